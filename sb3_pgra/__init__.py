@@ -1,0 +1,32 @@
+"""sb3-pgra: policy gradients with learned action representations (PG-RA) for Stable-Baselines3."""
+
+from sb3_pgra.action_representation import ActionRepresentation
+from sb3_pgra.callbacks import ActionRepresentationCallback
+from sb3_pgra.diagnostics import structure_r2
+from sb3_pgra.envs import MazeEnv, register_envs
+from sb3_pgra.features import FourierFeaturesExtractor
+from sb3_pgra.policies import (
+    EmbeddingActorCriticPolicy,
+    MultiInputEmbeddingActorCriticPolicy,
+    MultiInputPGRAPolicy,
+    PGRAPolicy,
+)
+from sb3_pgra.vec_action_embedding import EmbeddingSpace, VecActionEmbedding
+
+register_envs()
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "ActionRepresentation",
+    "ActionRepresentationCallback",
+    "EmbeddingActorCriticPolicy",
+    "EmbeddingSpace",
+    "FourierFeaturesExtractor",
+    "MazeEnv",
+    "MultiInputEmbeddingActorCriticPolicy",
+    "MultiInputPGRAPolicy",
+    "PGRAPolicy",
+    "VecActionEmbedding",
+    "structure_r2",
+]

@@ -1,0 +1,263 @@
+"""The action-representation module: the table f̂ and the transition encoder ĝ(s, s')."""
+
+from __future__ import annotations
+
+import weakref
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.preprocessing import get_flattened_obs_dim, preprocess_obs
+from torch import nn
+from torch.nn import functional as F
+
+METRICS = ("euclidean", "dot")
+# Rows are mapped in chunks so that 10^6 actions never need an (batch, |A|) matrix larger than this.
+_MAPPING_CHUNK = 1 << 16
+
+
+def flatten_observation(obs: th.Tensor | dict[str, th.Tensor], observation_space: spaces.Space) -> th.Tensor:
+    """
+    Preprocess an observation batch the way SB3 does (one-hot for discrete, images to [0, 1])
+    and flatten it to ``(batch, features)``; Dict observations are concatenated key by key.
+
+    :param obs: Observation batch as a tensor, or a dict of tensors for Dict spaces
+    :param observation_space: The observation space the batch comes from
+    :return: Flat float tensor
+    """
+    processed = preprocess_obs(obs, observation_space, normalize_images=True)
+    if isinstance(processed, dict):
+        return th.cat([th.flatten(processed[key], start_dim=1) for key in observation_space.spaces], dim=1)
+    return th.flatten(processed, start_dim=1)
+
+
+def flat_observation_dim(observation_space: spaces.Space) -> int:
+    """:return: The width of :func:`flatten_observation`'s output for this space."""
+    if isinstance(observation_space, spaces.Dict):
+        return sum(get_flattened_obs_dim(sub) for sub in observation_space.spaces.values())
+    return get_flattened_obs_dim(observation_space)
+
+
+class ActionRepresentation(nn.Module):
+    """
+    PG-RA's action-representation module (Chandak et al., 2019, Sec. 4.2 and Appendix D).
+
+    - f̂: a learnable table ``W`` of shape ``(n_actions, embedding_dim)``; rows are bounded in
+      ``[-1, 1]`` by ``tanh``. An embedding is mapped to the action whose row is the most similar
+      (smallest squared Euclidean distance by default, largest dot product as an option).
+    - ĝ(s, s'): the flattened features of ``s`` and ``s'`` concatenated (as ``[s, s' - s]``,
+      standardised: see :meth:`encoder_inputs`), then an MLP (``g_net_arch``; the paper's single
+      layer by default) and ``tanh``.
+
+    Both are trained by minimising ``-log P̂(a | s, s')`` with ``P̂`` a softmax (τ = 1) over the
+    similarities between ĝ(s, s') and every row.
+
+    :param observation_space: Observation space of the environment (raw, before any normalisation)
+    :param n_actions: Number of discrete actions |A|
+    :param embedding_dim: Dimension d of the embedding space
+    :param metric: ``"euclidean"`` (squared Euclidean distance, the paper's best) or ``"dot"``
+    :param g_net_arch: Hidden layer sizes of ĝ before its output layer (empty: one layer)
+    :param initial_embeddings: Optional a-priori table, shape ``(n_actions, embedding_dim)``,
+        entries in ``[-1, 1]``; random uniform in ``[-tanh(1), tanh(1)]`` otherwise
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        n_actions: int,
+        embedding_dim: int,
+        metric: str = "euclidean",
+        g_net_arch: Sequence[int] = (),
+        initial_embeddings: np.ndarray | None = None,
+    ):
+        super().__init__()
+        validate_table_spec(n_actions, embedding_dim, metric)
+        self.observation_space = observation_space
+        self.n_actions = int(n_actions)
+        self.embedding_dim = int(embedding_dim)
+        self.metric = metric
+        self.g_net_arch = tuple(int(width) for width in g_net_arch)
+
+        if initial_embeddings is None:
+            raw = th.empty(self.n_actions, self.embedding_dim).uniform_(-1.0, 1.0)
+        else:
+            table = validate_initial_embeddings(initial_embeddings, self.n_actions, self.embedding_dim)
+            # Stored pre-tanh: clip away from ±1 so atanh stays finite and gradients do not vanish.
+            raw = th.atanh(th.as_tensor(np.clip(table, -0.999, 0.999), dtype=th.float32))
+        self.raw_embeddings = nn.Parameter(raw)
+
+        layers: list[nn.Module] = []
+        width = 2 * flat_observation_dim(observation_space)
+        self.register_buffer("input_mean", th.zeros(width))
+        self.register_buffer("input_std", th.ones(width))
+        for hidden in self.g_net_arch:
+            layers += [nn.Linear(width, hidden), nn.ReLU()]
+            width = hidden
+        layers += [nn.Linear(width, self.embedding_dim), nn.Tanh()]
+        self.transition_encoder = nn.Sequential(*layers)
+
+        self._cache_version: tuple[int, int] | None = None
+        self._cached_table: th.Tensor | None = None
+        self._cached_sq_norms: th.Tensor | None = None
+        self._owner_ref: weakref.ReferenceType | None = None
+
+    # --- ownership and pickling ----------------------------------------------------------------
+    @property
+    def owner(self) -> nn.Module | None:
+        """The policy that owns (saves and loads) this module, if it is alive."""
+        return None if self._owner_ref is None else self._owner_ref()
+
+    def set_owner(self, policy: nn.Module) -> None:
+        """:param policy: The policy that holds this module as ``policy.action_representation``."""
+        self._owner_ref = weakref.ref(policy)
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        # A weak reference cannot be pickled, and a copy is owned by nobody until adopted.
+        state.update(_owner_ref=None, _cache_version=None, _cached_table=None, _cached_sq_norms=None)
+        return state
+
+    # --- f̂ -----------------------------------------------------------------------------------
+    def action_embeddings(self) -> th.Tensor:
+        """:return: The bounded table ``tanh(W)``, shape ``(n_actions, embedding_dim)``, differentiable."""
+        return th.tanh(self.raw_embeddings)
+
+    def _current_table(self) -> tuple[th.Tensor, th.Tensor]:
+        # The mapping runs every env step; recompute tanh(W) and ‖W‖² only when W changed
+        # (an optimiser step or load_state_dict bumps the parameter's version counter).
+        version = (id(self.raw_embeddings), self.raw_embeddings._version)
+        if version != self._cache_version:
+            with th.no_grad():
+                table = self.action_embeddings().detach()
+                self._cached_table = table
+                self._cached_sq_norms = (table * table).sum(dim=1)
+            self._cache_version = version
+        assert self._cached_table is not None and self._cached_sq_norms is not None
+        return self._cached_table, self._cached_sq_norms
+
+    @th.no_grad()
+    def map_to_actions(self, embeddings: th.Tensor | np.ndarray) -> th.Tensor:
+        """
+        Map a batch of embeddings to action ids: the most similar row of the table.
+        Ties go to the lowest action id.
+
+        :param embeddings: Shape ``(batch, embedding_dim)``
+        :return: Long tensor of shape ``(batch,)``
+        """
+        emb = th.as_tensor(embeddings, dtype=th.float32, device=self.raw_embeddings.device)
+        if emb.ndim != 2 or emb.shape[1] != self.embedding_dim:
+            raise ValueError(f"Expected embeddings of shape (batch, {self.embedding_dim}), got {tuple(emb.shape)}.")
+        finite = th.isfinite(emb).all(dim=1)
+        if not bool(finite.all()):
+            raise ValueError(
+                f"NaN or inf embeddings in row(s) {th.nonzero(~finite).flatten().tolist()} of the batch "
+                "(one row per sub-env or observation): the policy has diverged. Lower the learning rate or "
+                "clip gradients (max_grad_norm), and check the observations for NaN (VecCheckNan)."
+            )
+        table, sq_norms = self._current_table()
+        best_score = th.full((emb.shape[0],), -th.inf, device=emb.device)
+        best_index = th.zeros(emb.shape[0], dtype=th.long, device=emb.device)
+        for start in range(0, self.n_actions, _MAPPING_CHUNK):
+            scores = self._scores(emb, table[start : start + _MAPPING_CHUNK], sq_norms[start : start + _MAPPING_CHUNK])
+            chunk_score, chunk_index = scores.max(dim=1)  # first maximum within the chunk
+            better = chunk_score > best_score  # strict: an earlier chunk keeps its tie
+            best_score = th.where(better, chunk_score, best_score)
+            best_index = th.where(better, chunk_index + start, best_index)
+        return best_index
+
+    def _scores(self, emb: th.Tensor, table: th.Tensor, sq_norms: th.Tensor) -> th.Tensor:
+        # Similarity z_a. For the Euclidean metric, -‖e - w‖² = 2 e·w - ‖w‖² - ‖e‖²; the last term
+        # is the same for every action, so it changes neither the argmax nor the softmax.
+        dots = emb @ table.T
+        if self.metric == "dot":
+            return dots
+        return 2.0 * dots - sq_norms
+
+    # --- ĝ and the supervised loss --------------------------------------------------------------
+    def encoder_inputs(self, obs: th.Tensor | dict[str, th.Tensor], next_obs: th.Tensor | dict[str, th.Tensor]) -> th.Tensor:
+        """
+        ĝ's input: ``[φ(s), φ(s') - φ(s)]``, standardised. This is the paper's concatenation
+        ``[φ(s), φ(s')]`` under an invertible linear change of coordinates (the same function
+        class for ĝ's first layer), but well conditioned: what an action changes is small next to
+        where the agent is, and would otherwise take ĝ many epochs to single out.
+        """
+        flat_obs = flatten_observation(obs, self.observation_space).float()
+        flat_next = flatten_observation(next_obs, self.observation_space).float()
+        return (th.cat([flat_obs, flat_next - flat_obs], dim=1) - self.input_mean) / self.input_std
+
+    @th.no_grad()
+    def fit_input_normalization(
+        self, obs: th.Tensor | dict[str, th.Tensor], next_obs: th.Tensor | dict[str, th.Tensor]
+    ) -> None:
+        """
+        Set the standardisation of ĝ's inputs from a batch of transitions (the initial phase's).
+
+        :param obs: Observations s
+        :param next_obs: Next observations s'
+        """
+        self.input_mean.zero_()
+        self.input_std.fill_(1.0)
+        inputs = self.encoder_inputs(obs, next_obs)
+        self.input_mean.copy_(inputs.mean(dim=0))
+        # Constant features (e.g. one-hot entries never seen) keep a unit scale.
+        std = inputs.std(dim=0)
+        self.input_std.copy_(th.where(std > 1e-6, std, th.ones_like(std)))
+
+    def encode_transitions(
+        self, obs: th.Tensor | dict[str, th.Tensor], next_obs: th.Tensor | dict[str, th.Tensor]
+    ) -> th.Tensor:
+        """:return: ĝ(s, s'), shape ``(batch, embedding_dim)``, in ``[-1, 1]``."""
+        return self.transition_encoder(self.encoder_inputs(obs, next_obs))
+
+    def action_logits(self, obs: th.Tensor | dict[str, th.Tensor], next_obs: th.Tensor | dict[str, th.Tensor]) -> th.Tensor:
+        """:return: Logits of P̂(a | s, s') over all actions (τ = 1), shape ``(batch, n_actions)``."""
+        table = self.action_embeddings()
+        return self._scores(self.encode_transitions(obs, next_obs), table, (table * table).sum(dim=1))
+
+    def loss_and_accuracy(
+        self,
+        obs: th.Tensor | dict[str, th.Tensor],
+        actions: th.Tensor,
+        next_obs: th.Tensor | dict[str, th.Tensor],
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """
+        :return: The supervised loss ``-log P̂(a | s, s')`` (mean over the batch, differentiable)
+            and the top-1 accuracy of predicting ``a`` (a detached scalar in ``[0, 1]``).
+        """
+        logits = self.action_logits(obs, next_obs)
+        actions = actions.long().reshape(-1)
+        loss = F.cross_entropy(logits, actions)
+        accuracy = (logits.argmax(dim=1) == actions).float().mean().detach()
+        return loss, accuracy
+
+
+def validate_table_spec(n_actions: int, embedding_dim: int, metric: str) -> None:
+    """Raise a ``ValueError`` naming the fix when the table's size or metric is invalid."""
+    if int(n_actions) < 1:
+        raise ValueError(f"n_actions must be at least 1, got {n_actions}.")
+    if not float(embedding_dim).is_integer() or int(embedding_dim) < 1:
+        raise ValueError(f"embedding_dim must be a whole number >= 1, got {embedding_dim!r}.")
+    if metric not in METRICS:
+        raise ValueError(f"metric must be one of {METRICS}, got {metric!r}.")
+
+
+def validate_initial_embeddings(initial_embeddings: np.ndarray, n_actions: int, embedding_dim: int) -> np.ndarray:
+    """
+    :return: The a-priori table as float32, after checking its shape, finiteness and range.
+    """
+    table = np.asarray(initial_embeddings, dtype=np.float32)
+    if table.shape != (n_actions, embedding_dim):
+        raise ValueError(
+            f"initial_embeddings must have shape (n_actions, embedding_dim) = ({n_actions}, {embedding_dim}), "
+            f"got {table.shape}: one row per discrete action of the wrapped env, one column per embedding dimension."
+        )
+    if not np.all(np.isfinite(table)):
+        raise ValueError("initial_embeddings contains NaN or inf values.")
+    if np.abs(table).max(initial=0.0) > 1.0:
+        raise ValueError(
+            "initial_embeddings must lie in [-1, 1] (the table is tanh-bounded): rescale them, "
+            "e.g. table / np.abs(table).max()."
+        )
+    return table

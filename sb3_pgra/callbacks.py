@@ -1,0 +1,264 @@
+"""Training f̂ and ĝ by supervised learning, alongside any SB3 algorithm."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.vec_env import unwrap_vec_wrapper
+
+from sb3_pgra.action_representation import ActionRepresentation
+from sb3_pgra.transitions import TransitionBuffer, Transitions, collect_random_transitions, observation_to_tensor
+from sb3_pgra.vec_action_embedding import VecActionEmbedding
+
+TensorObs = th.Tensor | dict[str, th.Tensor]
+
+
+def auto_initial_phase_steps(n_actions: int) -> int:
+    """
+    Default size of the random-action phase: enough transitions to see every action ~50 times
+    (measured on the Maze: the table's structure needs tens of samples per action), at least 20k.
+    """
+    return max(20_000, 50 * int(n_actions))
+
+
+class ActionRepresentationCallback(BaseCallback):
+    """
+    PG-RA's supervised learning of the action representation (f̂ and ĝ), for any SB3 algorithm
+    trained on a :class:`~sb3_pgra.VecActionEmbedding`-wrapped env.
+
+    1. Initial phase, on a fresh model: ``initial_phase_steps`` uniformly random discrete actions,
+       then full passes over those transitions until the loss plateaus; the env is then reset so
+       the algorithm's first observation is valid.
+    2. Afterwards, unless ``freeze``: after every rollout, the new (s, a, s') tuples join a buffer
+       of the ``replay_size`` most recent ones and the module takes
+       ``n_epochs * ceil(new / batch_size)`` gradient steps on minibatches drawn from it.
+
+    Logs ``pgra/...`` metrics (loss, action-prediction accuracy, table and exploration statistics,
+    time spent) through the SB3 logger.
+
+    :param initial_phase_steps: Random-action transitions for the initial phase; ``"auto"``
+        scales with |A| (:func:`auto_initial_phase_steps`); 0 skips the phase
+    :param freeze: Keep the table fixed after the initial phase (the paper on the Maze)
+    :param learning_rate: Adam learning rate for f̂ and ĝ
+    :param batch_size: Minibatch size
+    :param n_epochs: Passes over each rollout's new transitions (in gradient steps) after the initial phase
+    :param replay_size: How many recent transitions the post-initial updates sample from
+    :param max_initial_epochs: Cap on the initial phase's passes
+    :param plateau_tolerance: Relative loss improvement below which an initial epoch counts as flat
+    :param plateau_patience: Flat epochs in a row that end the initial phase
+    :param seed: Seed for the random actions and minibatches (default: the model's seed)
+    :param verbose: 1 prints the initial phase's summary
+    """
+
+    def __init__(
+        self,
+        initial_phase_steps: int | str = "auto",
+        freeze: bool = False,
+        learning_rate: float = 1e-2,
+        batch_size: int = 512,
+        n_epochs: int = 1,
+        replay_size: int = 50_000,
+        max_initial_epochs: int = 100,
+        plateau_tolerance: float = 2e-3,
+        plateau_patience: int = 3,
+        seed: int | None = None,
+        verbose: int = 0,
+    ):
+        super().__init__(verbose)
+        if initial_phase_steps != "auto" and (not isinstance(initial_phase_steps, int) or initial_phase_steps < 0):
+            raise ValueError(f"initial_phase_steps must be 'auto' or an int >= 0, got {initial_phase_steps!r}.")
+        sizes = {"batch_size": batch_size, "replay_size": replay_size, "max_initial_epochs": max_initial_epochs}
+        for name, value in sizes.items():
+            if value < 1:
+                raise ValueError(f"{name} must be at least 1, got {value}.")
+        self.initial_phase_steps = initial_phase_steps
+        self.freeze = freeze
+        self.learning_rate = learning_rate
+        self.batch_size = batch_size
+        self.n_epochs = n_epochs
+        self.replay_size = replay_size
+        self.max_initial_epochs = max_initial_epochs
+        self.plateau_tolerance = plateau_tolerance
+        self.plateau_patience = plateau_patience
+        self.seed = seed
+        self.wrapper: VecActionEmbedding | None = None
+        self.buffer = TransitionBuffer(replay_size)
+        self.initial_phase_stats: dict[str, float] = {}
+        self._optimizer: th.optim.Optimizer | None = None
+        self._rng = np.random.default_rng(seed)
+
+    @property
+    def representation(self) -> ActionRepresentation:
+        return self.model.policy.action_representation
+
+    # --- SB3 hooks ---------------------------------------------------------------------------------
+    def _init_callback(self) -> None:
+        wrapper = unwrap_vec_wrapper(self.model.get_env(), VecActionEmbedding)
+        if wrapper is None:
+            raise ValueError(
+                "ActionRepresentationCallback needs the training env wrapped in VecActionEmbedding "
+                "(env = VecActionEmbedding(venv, embedding_dim=2)), and a PG-RA policy such as PGRAPolicy."
+            )
+        if not isinstance(getattr(self.model.policy, "action_representation", None), ActionRepresentation):
+            raise ValueError(
+                f"{type(self.model.policy).__name__} has no action_representation: use PGRAPolicy "
+                "(or another sb3_pgra policy) with ActionRepresentationCallback."
+            )
+        # After A2C.load(path, env=...), the env's wrapper still holds its own table: use the model's.
+        if wrapper.action_representation is not self.representation:
+            wrapper.set_action_representation(self.representation)
+        self.wrapper = wrapper
+        if self.seed is None and self.model.seed is not None:
+            self._rng = np.random.default_rng(self.model.seed)
+        if self._optimizer is None or self._optimizer.param_groups[0]["params"][0] is not self.representation.raw_embeddings:
+            self._optimizer = th.optim.Adam(self.representation.parameters(), lr=self.learning_rate)
+
+    def _on_training_start(self) -> None:
+        if self.model.num_timesteps == 0 and not self.initial_phase_stats:
+            n_transitions = self._initial_phase_size()
+            if n_transitions > 0:
+                self.run_initial_phase(n_transitions)
+                self._restart_episodes()
+        self._set_recording()
+
+    def _on_rollout_start(self) -> None:
+        self._set_recording()
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_end(self) -> None:
+        assert self.wrapper is not None
+        recorded = self.wrapper.pop_recorded()
+        if recorded is None:
+            return
+        transitions, embeddings = recorded
+        self._log_exploration(transitions, embeddings)
+        if self.freeze:
+            return
+        start = time.perf_counter()
+        self.buffer.add(transitions)
+        n_steps = self.n_epochs * -(-len(transitions) // self.batch_size)
+        loss, accuracy = self._train_steps(n_steps)
+        self.logger.record_mean("pgra/loss", loss)
+        self.logger.record_mean("pgra/accuracy", accuracy)
+        self._log_table()
+        self.logger.record_mean("pgra/update_time_s", time.perf_counter() - start)
+
+    def _on_training_end(self) -> None:
+        if self.wrapper is not None:
+            self.wrapper.recording = False
+
+    # --- the initial phase ------------------------------------------------------------------------
+    def _initial_phase_size(self) -> int:
+        if self.initial_phase_steps == "auto":
+            return auto_initial_phase_steps(self.representation.n_actions)
+        return int(self.initial_phase_steps)
+
+    def run_initial_phase(self, n_transitions: int) -> dict[str, float]:
+        """
+        Collect ``n_transitions`` random-action transitions and fit the module until the loss
+        plateaus. Fills and returns ``initial_phase_stats``.
+
+        :param n_transitions: Number of random transitions
+        """
+        assert self.wrapper is not None
+        start = time.perf_counter()
+        data = collect_random_transitions(self.wrapper.venv, n_transitions, self._rng)
+        collect_time = time.perf_counter() - start
+        self.buffer.add(data)
+        self.representation.fit_input_normalization(*self._to_tensors(data)[::2])
+        epochs, loss, accuracy = self._fit_until_plateau(data)
+        self.initial_phase_stats = {
+            "transitions": float(len(data)),
+            "epochs": float(epochs),
+            "loss": loss,
+            "accuracy": accuracy,
+            "collect_time_s": collect_time,
+            "fit_time_s": time.perf_counter() - start - collect_time,
+        }
+        for key, value in self.initial_phase_stats.items():
+            self.logger.record(f"pgra/initial_{key}", value)
+        self._log_table()
+        if self.verbose >= 1:
+            print(
+                f"PG-RA initial phase: {len(data)} random transitions, {epochs} epochs, loss {loss:.3f} "
+                f"(uniform: {np.log(self.representation.n_actions):.3f}), accuracy {accuracy:.3f}, "
+                f"{collect_time:.1f}s collecting, {self.initial_phase_stats['fit_time_s']:.1f}s fitting"
+            )
+        return self.initial_phase_stats
+
+    def _fit_until_plateau(self, data: Transitions) -> tuple[int, float, float]:
+        tensors = self._to_tensors(data)
+        best, flat_epochs = np.inf, 0
+        loss = accuracy = float("nan")
+        for epoch in range(1, self.max_initial_epochs + 1):
+            order = th.as_tensor(self._rng.permutation(len(data)))
+            losses, accuracies = [], []
+            for batch in th.split(order, self.batch_size):
+                batch_loss, batch_accuracy = self._gradient_step(*self._index(tensors, batch))
+                losses.append(batch_loss)
+                accuracies.append(batch_accuracy)
+            loss, accuracy = float(np.mean(losses)), float(np.mean(accuracies))
+            flat_epochs = flat_epochs + 1 if loss > best - self.plateau_tolerance * abs(best) else 0
+            best = min(best, loss)
+            if flat_epochs >= self.plateau_patience:
+                return epoch, loss, accuracy
+        return self.max_initial_epochs, loss, accuracy
+
+    def _restart_episodes(self) -> None:
+        # The random phase stepped the envs: start RL from a fresh reset, through every wrapper.
+        self.model._last_obs = self.model.env.reset()
+        self.model._last_episode_starts = np.ones((self.model.env.num_envs,), dtype=bool)
+        vec_normalize = getattr(self.model, "_vec_normalize_env", None)
+        if vec_normalize is not None and hasattr(self.model, "_last_original_obs"):
+            self.model._last_original_obs = vec_normalize.get_original_obs()
+
+    # --- updates ---------------------------------------------------------------------------------
+    def _train_steps(self, n_steps: int) -> tuple[float, float]:
+        losses, accuracies = [], []
+        for _ in range(n_steps):
+            batch = self.buffer.sample(self.batch_size, self._rng)
+            loss, accuracy = self._gradient_step(*self._to_tensors(batch))
+            losses.append(loss)
+            accuracies.append(accuracy)
+        return float(np.mean(losses)), float(np.mean(accuracies))
+
+    def _gradient_step(self, obs: TensorObs, actions: th.Tensor, next_obs: TensorObs) -> tuple[float, float]:
+        assert self._optimizer is not None
+        loss, accuracy = self.representation.loss_and_accuracy(obs, actions, next_obs)
+        self._optimizer.zero_grad()
+        loss.backward()
+        self._optimizer.step()
+        return loss.item(), accuracy.item()
+
+    def _to_tensors(self, data: Transitions) -> tuple:
+        device = self.representation.raw_embeddings.device
+        return (
+            observation_to_tensor(data.observations, device),
+            th.as_tensor(data.actions, device=device),
+            observation_to_tensor(data.next_observations, device),
+        )
+
+    @staticmethod
+    def _index(tensors: tuple, index: th.Tensor) -> tuple:
+        return tuple({k: v[index] for k, v in part.items()} if isinstance(part, dict) else part[index] for part in tensors)
+
+    def _set_recording(self) -> None:
+        assert self.wrapper is not None
+        self.wrapper.recording = True  # also when frozen: the exploration statistics need the tuples
+
+    # --- logging ---------------------------------------------------------------------------------
+    def _log_exploration(self, transitions: Transitions, embeddings: np.ndarray) -> None:
+        self.logger.record_mean("pgra/distinct_actions", len(np.unique(transitions.actions)) / len(transitions))
+        self.logger.record_mean("pgra/embedding_norm", float(np.linalg.norm(embeddings, axis=1).mean()))
+        self.logger.record_mean("pgra/embedding_outside_table", float((np.abs(embeddings) > 1.0).any(axis=1).mean()))
+
+    def _log_table(self) -> None:
+        with th.no_grad():
+            table = self.representation.action_embeddings()
+            self.logger.record("pgra/table_abs_mean", float(table.abs().mean()))
+            self.logger.record("pgra/table_saturation", float((table.abs() > 0.99).float().mean()))

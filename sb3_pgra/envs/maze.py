@@ -1,0 +1,125 @@
+"""The Maze of Chandak et al. (2019, Sec. 6.1): 2^n actions from n actuators, one sparse goal."""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+# Geometry (fractions of the unit square), as in the authors' code: the agent starts below a
+# horizontal wall and must go round the end of a vertical one to reach the goal above it.
+START = (0.25, 0.1)
+GOAL = (0.25, 0.45, 0.30, 0.50)  # x_min, y_min, x_max, y_max
+WALLS = np.array([(0.0, 0.25, 0.50, 0.30), (0.50, 0.25, 0.55, 0.80)])
+WALL_WIDTH = 0.05
+SUB_STEP = WALL_WIDTH - 0.005  # one sub-step never jumps across a wall
+SUB_STEPS = 4  # int(0.2 / SUB_STEP): a full-strength action moves the agent 0.18
+
+
+def actuator_subsets(n_actuators: int) -> np.ndarray:
+    """:return: ``(2^n, n)`` 0/1 matrix; row ``a`` holds the bits of ``a`` (actuator ``i`` is bit ``i``)."""
+    return (np.arange(2**n_actuators)[:, None] >> np.arange(n_actuators)) & 1
+
+
+def action_displacements(n_actuators: int) -> np.ndarray:
+    """
+    :return: ``(2^n, 2)`` unit-free displacement of every action: the vector sum of the switched-on
+        actuators' directions (equally spaced around the agent), scaled so the largest has norm 1.
+    """
+    angles = np.linspace(0.0, 2.0 * np.pi, n_actuators, endpoint=False)
+    directions = np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    displacements = actuator_subsets(n_actuators) @ directions
+    return displacements / np.linalg.norm(displacements, axis=1).max()
+
+
+class MazeEnv(gym.Env):
+    """
+    Continuous 2-D maze. State: the agent's position in ``[0, 1]^2``. Action ``a`` in
+    ``Discrete(2^n)`` switches on the actuators given by the bits of ``a``; the agent moves by
+    the normalised vector sum in ``SUB_STEPS`` sub-steps, stopping at a wall or the border. With
+    probability ``noise_probability`` a sub-step is replaced by a random one (a uniformly random
+    direction and length up to a full sub-step; the authors' code drew it from the positive
+    quadrant only, a bias we do not copy). Reward -0.05 per step, +100 on reaching the goal,
+    which ends the episode; ``TimeLimit`` truncates at 150 steps when made through ``gym.make``.
+
+    :param n_actuators: Number of actuators n (|A| = 2^n)
+    :param noise_probability: Chance that a sub-step is random
+    :param step_reward: Reward of every step
+    :param goal_reward: Reward for reaching the goal
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(
+        self,
+        n_actuators: int = 8,
+        noise_probability: float = 0.1,
+        step_reward: float = -0.05,
+        goal_reward: float = 100.0,
+        render_mode: str | None = None,
+    ):
+        if not 1 <= int(n_actuators) <= 20:
+            raise ValueError(f"n_actuators must be between 1 and 20 (2^n actions), got {n_actuators}.")
+        self.n_actuators = int(n_actuators)
+        self.noise_probability = float(noise_probability)
+        self.step_reward = float(step_reward)
+        self.goal_reward = float(goal_reward)
+        self.render_mode = render_mode
+        self.action_displacements = action_displacements(self.n_actuators)
+        self.action_space = spaces.Discrete(2**self.n_actuators)
+        self.observation_space = spaces.Box(0.0, 1.0, shape=(2,), dtype=np.float32)
+        self._position = np.array(START, dtype=np.float64)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        self._position = np.array(START, dtype=np.float64)
+        return self._position.astype(np.float32), {}
+
+    def step(self, action: int):
+        if not self.action_space.contains(action):
+            raise ValueError(f"Action {action!r} is not in {self.action_space}.")
+        deltas = np.broadcast_to(self.action_displacements[int(action)] * SUB_STEP, (SUB_STEPS, 2)).copy()
+        noisy = self.np_random.random(SUB_STEPS) < self.noise_probability
+        if noisy.any():
+            n = int(noisy.sum())
+            angle = self.np_random.uniform(0.0, 2.0 * np.pi, n)
+            length = self.np_random.uniform(0.0, SUB_STEP, n)
+            deltas[noisy] = np.stack([np.cos(angle), np.sin(angle)], axis=1) * length[:, None]
+        reached = False
+        x, y = self._position
+        for dx, dy in deltas:
+            nx, ny = x + dx, y + dy
+            if not _free(nx, ny):
+                break
+            x, y = nx, ny
+            if GOAL[0] <= x <= GOAL[2] and GOAL[1] <= y <= GOAL[3]:
+                reached = True
+                break
+        self._position = np.array((x, y))
+        reward = self.step_reward + (self.goal_reward if reached else 0.0)
+        return self._position.astype(np.float32), reward, reached, False, {"is_success": reached}
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode != "rgb_array":
+            return None
+        size = 200
+        image = np.full((size, size, 3), 255, dtype=np.uint8)
+        for x0, y0, x1, y1 in WALLS:
+            image[size - int(y1 * size) : size - int(y0 * size), int(x0 * size) : int(x1 * size)] = 90
+        x0, y0, x1, y1 = GOAL
+        image[size - int(y1 * size) : size - int(y0 * size), int(x0 * size) : int(x1 * size)] = (250, 200, 0)
+        px, py = (self._position * (size - 1)).astype(int)
+        image[max(size - 1 - py - 2, 0) : size - py + 1, max(px - 2, 0) : px + 3] = (220, 0, 0)
+        return image
+
+
+def _free(x: float, y: float) -> bool:
+    # Scalar comparisons: cheaper than numpy for two walls, and this runs every sub-step.
+    if not (0.0 <= x <= 1.0 and 0.0 <= y <= 1.0):
+        return False
+    return all(not (x0 <= x <= x1 and y0 <= y <= y1) for x0, y0, x1, y1 in _WALL_TUPLES)
+
+
+_WALL_TUPLES = tuple(tuple(float(v) for v in wall) for wall in WALLS)

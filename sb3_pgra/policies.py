@@ -1,0 +1,114 @@
+"""Actor-critic policies whose actions are embeddings: π_i, with the table f̂ it points into."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.distributions import Distribution
+from stable_baselines3.common.policies import ActorCriticPolicy
+from stable_baselines3.common.torch_layers import CombinedExtractor
+
+from sb3_pgra.action_representation import ActionRepresentation
+from sb3_pgra.vec_action_embedding import EmbeddingSpace
+
+
+def attach_action_representation(policy: th.nn.Module, action_space: spaces.Space) -> ActionRepresentation:
+    """
+    Give a policy its ``action_representation``: the live wrapper's module when the policy is
+    built for a fresh model (one table for env and policy), a new one of the same shape when it
+    is built to load saved weights into.
+
+    Called after the policy built its optimiser, so the table is not trained by the RL loss.
+
+    :param policy: The policy being constructed
+    :param action_space: Its action space, which must come from a :class:`VecActionEmbedding`
+    :return: The attached module
+    """
+    if not isinstance(action_space, EmbeddingSpace):
+        raise TypeError(
+            f"{type(policy).__name__} acts in a learned embedding space, but the env's action space is {action_space}. "
+            "Wrap the env first: env = VecActionEmbedding(venv, embedding_dim=2), then A2C(PGRAPolicy, env)."
+        )
+    representation = action_space.live_representation() or action_space.build_representation()
+    policy.action_representation = representation
+    representation.set_owner(policy)
+    return representation
+
+
+class EmbeddingActorCriticPolicy(ActorCriticPolicy):
+    """
+    The internal policy π_i of PG-RA for A2C/PPO: a diagonal Gaussian over embeddings in ``R^d``,
+    plus the action-representation module ``action_representation`` (saved and loaded with the
+    policy) that maps an embedding to a discrete action. Needs an env wrapped in
+    :class:`~sb3_pgra.VecActionEmbedding`. All ``ActorCriticPolicy`` arguments apply, and:
+
+    :param learn_std: Learn the standard deviation (the paper's "-1"), or keep it at
+        ``exp(log_std_init)``
+    :param squash_mean: Bound the Gaussian's mean to the table's ``[-1, 1]^d`` with ``tanh``
+        (samples stay unbounded). This keeps the mean from drifting far outside the table, where
+        every nearby sample maps to the same edge row and exploration stops.
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        lr_schedule: Any,
+        *args: Any,
+        learn_std: bool = True,
+        squash_mean: bool = False,
+        **kwargs: Any,
+    ):
+        if not isinstance(action_space, EmbeddingSpace):
+            attach_action_representation(self, action_space)  # raises the explanatory error
+        if kwargs.get("use_sde", False):
+            raise ValueError("gSDE (use_sde=True) is not supported in the embedding space: PG-RA's π_i is a plain Gaussian.")
+        self.learn_std = learn_std
+        self.squash_mean = squash_mean
+        super().__init__(observation_space, action_space, lr_schedule, *args, **kwargs)
+        self.log_std.requires_grad_(learn_std)
+        attach_action_representation(self, action_space)
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(learn_std=self.learn_std, squash_mean=self.squash_mean)
+        return data
+
+    def _get_action_dist_from_latent(self, latent_pi: th.Tensor) -> Distribution:
+        mean = self.action_net(latent_pi)
+        if self.squash_mean:
+            mean = th.tanh(mean)
+        return self.action_dist.proba_distribution(mean, self.log_std)
+
+    def predict_discrete(
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        deterministic: bool = True,
+    ) -> np.ndarray:
+        """
+        Deploy the overall policy π_o = f̂ ∘ π_i: observations in, discrete action ids out,
+        no training env needed.
+
+        :param observation: One observation or a batch (as the policy saw them in training: apply
+            ``VecNormalize.normalize_obs`` first if the model was trained under ``VecNormalize``)
+        :param deterministic: Use the Gaussian's mean instead of a sample
+        :return: An action id (for one observation) or an array of ids (for a batch)
+        """
+        embeddings, _ = self.predict(observation, deterministic=deterministic)
+        batch = embeddings.reshape(-1, self.action_representation.embedding_dim)
+        actions = self.action_representation.map_to_actions(batch).cpu().numpy()
+        return actions if embeddings.ndim == 2 else actions[0]
+
+
+class MultiInputEmbeddingActorCriticPolicy(EmbeddingActorCriticPolicy):
+    """:class:`EmbeddingActorCriticPolicy` for Dict observation spaces (``CombinedExtractor`` by default)."""
+
+    def __init__(self, *args: Any, features_extractor_class: type = CombinedExtractor, **kwargs: Any):
+        super().__init__(*args, features_extractor_class=features_extractor_class, **kwargs)
+
+
+PGRAPolicy = EmbeddingActorCriticPolicy
+MultiInputPGRAPolicy = MultiInputEmbeddingActorCriticPolicy

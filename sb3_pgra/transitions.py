@@ -1,0 +1,138 @@
+"""(s, a, s') transitions: exact next observations at episode ends, and a buffer of recent ones."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.vec_env import VecEnv
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs
+
+Observation = np.ndarray | dict[str, np.ndarray]
+
+
+class Transitions(NamedTuple):
+    """A batch of transitions; observations are arrays, or dicts of arrays for Dict spaces."""
+
+    observations: Observation
+    actions: np.ndarray
+    next_observations: Observation
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+
+def map_observation(fn: Callable[[np.ndarray], np.ndarray], obs: Observation) -> Observation:
+    """Apply ``fn`` to an observation array, or to every array of a Dict observation."""
+    if isinstance(obs, dict):
+        return {key: fn(value) for key, value in obs.items()}
+    return fn(obs)
+
+
+def concatenate_observations(parts: list[Observation]) -> Observation:
+    """Concatenate observation batches along the first axis."""
+    if isinstance(parts[0], dict):
+        return {key: np.concatenate([part[key] for part in parts]) for key in parts[0]}
+    return np.concatenate(parts)
+
+
+def observation_to_tensor(obs: Observation, device: th.device | str = "cpu") -> th.Tensor | dict[str, th.Tensor]:
+    """Convert an observation batch to torch, keeping Dict structure."""
+    return map_observation(lambda value: th.as_tensor(value, device=device), obs)
+
+
+def next_observations_with_terminals(new_obs: VecEnvObs, dones: np.ndarray, infos: list[dict]) -> Observation:
+    """
+    The true s' of every sub-env. A VecEnv resets finished sub-envs at once and returns the next
+    episode's first observation; the observation that ended the episode is in
+    ``infos[i]["terminal_observation"]``.
+
+    :param new_obs: Observations returned by ``VecEnv.step_wait``
+    :param dones: Episode-end flags returned with them
+    :param infos: Infos returned with them
+    :return: A copy of ``new_obs`` with the terminal observations put back
+    """
+    next_obs = map_observation(np.array, new_obs)  # copy: the caller keeps new_obs for the next step
+    for env_index in np.flatnonzero(dones):
+        terminal = infos[env_index]["terminal_observation"]
+        if isinstance(next_obs, dict):
+            for key in next_obs:
+                next_obs[key][env_index] = terminal[key]
+        else:
+            next_obs[env_index] = terminal
+    return next_obs
+
+
+def collect_random_transitions(venv: VecEnv, n_transitions: int, rng: np.random.Generator) -> Transitions:
+    """
+    Step a ``Discrete(n)`` VecEnv with uniformly random actions and record exact (s, a, s') tuples.
+    The env is left mid-episode: reset it before handing it to an RL algorithm.
+
+    :param venv: The VecEnv, with discrete actions
+    :param n_transitions: How many transitions to record (rounded up to a multiple of ``num_envs``)
+    :param rng: Random generator for the actions
+    :return: The recorded transitions
+    """
+    n_actions = int(venv.action_space.n)
+    obs = venv.reset()
+    observations, actions, next_observations = [], [], []
+    for _ in range(-(-n_transitions // venv.num_envs)):
+        action = rng.integers(n_actions, size=venv.num_envs)
+        new_obs, _, dones, infos = venv.step(action)
+        observations.append(obs)
+        actions.append(action)
+        next_observations.append(next_observations_with_terminals(new_obs, dones, infos))
+        obs = new_obs
+    return Transitions(
+        concatenate_observations(observations), np.concatenate(actions), concatenate_observations(next_observations)
+    )
+
+
+class TransitionBuffer:
+    """
+    The most recent ``capacity`` transitions in preallocated ring storage, for training the
+    representation from the agent's own experience.
+
+    :param capacity: Maximum number of transitions kept
+    """
+
+    def __init__(self, capacity: int):
+        if capacity < 1:
+            raise ValueError(f"capacity must be at least 1, got {capacity}.")
+        self.capacity = int(capacity)
+        self._storage: Transitions | None = None
+        self._position = 0
+        self._size = 0
+
+    def __len__(self) -> int:
+        return self._size
+
+    def add(self, transitions: Transitions) -> None:
+        """Append a batch; the oldest transitions beyond ``capacity`` are overwritten."""
+        if len(transitions) > self.capacity:
+            transitions = self._select(transitions, slice(len(transitions) - self.capacity, None))
+        if self._storage is None:
+            self._storage = Transitions(
+                *(map_observation(lambda v: np.empty((self.capacity, *v.shape[1:]), v.dtype), part) for part in transitions)
+            )
+        index = (self._position + np.arange(len(transitions))) % self.capacity
+        for stored, new in zip(self._storage, transitions):
+            if isinstance(stored, dict):
+                for key in stored:
+                    stored[key][index] = new[key]
+            else:
+                stored[index] = new
+        self._position = (self._position + len(transitions)) % self.capacity
+        self._size = min(self.capacity, self._size + len(transitions))
+
+    def sample(self, batch_size: int, rng: np.random.Generator) -> Transitions:
+        """:return: ``batch_size`` transitions drawn uniformly with replacement."""
+        if self._storage is None:
+            raise RuntimeError("sample() on an empty TransitionBuffer")
+        return self._select(self._storage, rng.integers(self._size, size=batch_size))
+
+    @staticmethod
+    def _select(data: Transitions, index: slice | np.ndarray) -> Transitions:
+        return Transitions(*(map_observation(lambda value: value[index], part) for part in data))

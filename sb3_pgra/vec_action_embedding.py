@@ -1,0 +1,278 @@
+"""A VecEnv wrapper that exposes a ``Discrete(n)`` env as a continuous embedding space."""
+
+from __future__ import annotations
+
+import pickle
+import warnings
+import weakref
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
+
+from sb3_pgra.action_representation import ActionRepresentation, validate_table_spec
+from sb3_pgra.transitions import Transitions, concatenate_observations, map_observation, next_observations_with_terminals
+
+DISCRETE_ACTION_KEY = "discrete_action"
+
+
+class EmbeddingSpace(spaces.Box):
+    """
+    The action space of a :class:`VecActionEmbedding`: the box ``[-bound, bound]^d``.
+
+    The bound lies far outside the table's ``[-1, 1]^d`` on purpose. SB3 clips sampled actions to
+    the space's bounds (and needs them finite); clipping a Gaussian sample to the table's box would
+    pile the exploration mass onto its boundary, while an unclipped far-out sample maps to a row on
+    the table's edge (in the Maze, a large displacement), which is what exploration here needs.
+
+    It also carries what a policy needs to build (or share) the action-representation module.
+
+    :param n_actions: Number of discrete actions of the wrapped env
+    :param embedding_dim: Dimension d
+    :param representation_kwargs: Keyword arguments of :class:`ActionRepresentation` other than
+        ``n_actions``, ``embedding_dim`` and ``initial_embeddings``
+    :param bound: Half-width of the box
+    :param wrapper: The live wrapper (not pickled), whose table a new policy adopts
+    """
+
+    def __init__(
+        self,
+        n_actions: int,
+        embedding_dim: int,
+        representation_kwargs: dict[str, Any],
+        bound: float = 10.0,
+        wrapper: VecActionEmbedding | None = None,
+    ):
+        super().__init__(low=-bound, high=bound, shape=(embedding_dim,), dtype=np.float32)
+        self.n_actions = int(n_actions)
+        self.representation_kwargs = dict(representation_kwargs)
+        self._wrapper_ref = None if wrapper is None else weakref.ref(wrapper)
+
+    def live_representation(self) -> ActionRepresentation | None:
+        """:return: The table of the wrapper this space belongs to, if that wrapper is alive."""
+        wrapper = None if self._wrapper_ref is None else self._wrapper_ref()
+        return None if wrapper is None else wrapper.action_representation
+
+    def build_representation(self) -> ActionRepresentation:
+        """:return: A new (untrained) module of the right shape, e.g. to load saved weights into."""
+        return ActionRepresentation(n_actions=self.n_actions, embedding_dim=self.shape[0], **self.representation_kwargs)
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_wrapper_ref"] = None
+        return state
+
+    def __eq__(self, other: object) -> bool:
+        # Two spaces of the same d but different |A| must not pass SB3's env/model space check.
+        return super().__eq__(other) and getattr(other, "n_actions", None) == self.n_actions
+
+    __hash__ = None  # type: ignore[assignment]
+
+    def __repr__(self) -> str:
+        return f"EmbeddingSpace(embedding_dim={self.shape[0]}, n_actions={self.n_actions}, bound={float(self.high[0])})"
+
+
+class VecActionEmbedding(VecEnvWrapper):
+    """
+    Wrap a VecEnv of ``Discrete(n)`` envs so that its actions are embeddings in ``R^d``.
+
+    Each incoming embedding is mapped, in the main process and for all sub-envs at once, to the
+    action whose row of the learned table is nearest; the action taken is reported as
+    ``info["discrete_action"]``. While ``recording`` is on (the
+    :class:`~sb3_pgra.ActionRepresentationCallback` turns it on) the exact (s, a, s') tuples are
+    kept, terminal observations included, for training the table.
+
+    Put observation/reward normalisation (``VecNormalize``) on top of this wrapper, so that the
+    table learns from raw observations.
+
+    :param venv: The VecEnv to wrap (Dummy or Subproc), with a ``Discrete`` action space
+    :param embedding_dim: Dimension d of the embedding space (the paper: 2 on the Maze, 16-64 on
+        the recommender domains)
+    :param initial_embeddings: Optional a-priori table of shape ``(n, d)`` with entries in
+        ``[-1, 1]``; random otherwise
+    :param metric: ``"euclidean"`` (default) or ``"dot"``
+    :param g_net_arch: Hidden layers of ĝ(s, s') (default: none, the paper's single layer)
+    :param action_representation: An existing module to share instead of creating one (e.g.
+        ``model.policy.action_representation`` for an evaluation env)
+    :param action_bound: Half-width of the action box; SB3 clips samples to it. Keep it well
+        outside the table's ``[-1, 1]`` (see :class:`EmbeddingSpace`)
+    """
+
+    def __init__(
+        self,
+        venv: VecEnv,
+        embedding_dim: int = 2,
+        initial_embeddings: np.ndarray | None = None,
+        metric: str = "euclidean",
+        g_net_arch: Sequence[int] = (),
+        action_representation: ActionRepresentation | None = None,
+        action_bound: float = 10.0,
+    ):
+        if not np.isfinite(action_bound) or action_bound < 1.0:
+            raise ValueError(f"action_bound must be finite and >= 1 (the table spans [-1, 1]), got {action_bound}.")
+        self.action_bound = float(action_bound)
+        if not isinstance(venv.action_space, spaces.Discrete):
+            raise TypeError(
+                f"VecActionEmbedding wraps envs with a Discrete action space, got {venv.action_space}. "
+                "MultiDiscrete or MultiBinary actions can be enumerated into one Discrete space first "
+                "(e.g. the Maze's 2^n actuator subsets)."
+            )
+        n_actions = int(venv.action_space.n)
+        validate_table_spec(n_actions, embedding_dim, metric)
+        if action_representation is None:
+            action_representation = ActionRepresentation(
+                venv.observation_space, n_actions, int(embedding_dim), metric, g_net_arch, initial_embeddings
+            )
+        elif initial_embeddings is not None:
+            raise ValueError("Pass either initial_embeddings or action_representation, not both.")
+        self.recording = False
+        self._recorded: list[tuple[VecEnvObs, np.ndarray, VecEnvObs, np.ndarray]] = []
+        self._last_obs: VecEnvObs | None = None
+        self._pending: tuple[np.ndarray, np.ndarray] | None = None
+        self._warned_unowned = False
+        self.action_representation = action_representation  # set before the space refers to it
+        self._check_representation(action_representation, venv, n_actions)
+        super().__init__(venv, action_space=self._make_space())
+
+    # --- the table -------------------------------------------------------------------------------
+    @staticmethod
+    def _check_representation(representation: ActionRepresentation, venv: VecEnv, n_actions: int) -> None:
+        if representation.n_actions != n_actions:
+            raise ValueError(
+                f"The action-representation table has {representation.n_actions} rows but the wrapped env has "
+                f"{n_actions} actions: the model or table was trained on a different env (one row per action)."
+            )
+        if representation.observation_space.shape != venv.observation_space.shape:
+            raise ValueError(
+                f"The action-representation module was built for observations of shape "
+                f"{representation.observation_space.shape}, the wrapped env has {venv.observation_space.shape}."
+            )
+
+    def _make_space(self) -> EmbeddingSpace:
+        rep = self.action_representation
+        kwargs = dict(observation_space=rep.observation_space, metric=rep.metric, g_net_arch=rep.g_net_arch)
+        return EmbeddingSpace(rep.n_actions, rep.embedding_dim, kwargs, bound=self.action_bound, wrapper=self)
+
+    @property
+    def embedding_dim(self) -> int:
+        return self.action_representation.embedding_dim
+
+    def set_action_representation(self, action_representation: ActionRepresentation) -> None:
+        """
+        Map through another module from now on, e.g. ``model.policy.action_representation`` after
+        ``A2C.load(path, env=...)`` (the :class:`~sb3_pgra.ActionRepresentationCallback` does this itself).
+
+        :param action_representation: The module to use; its table must have one row per action
+        """
+        self._check_representation(action_representation, self.venv, self.action_space.n_actions)
+        if action_representation.embedding_dim != self.embedding_dim:
+            raise ValueError(
+                f"The table has embedding_dim={action_representation.embedding_dim}, this wrapper "
+                f"{self.embedding_dim}: wrap the env with embedding_dim={action_representation.embedding_dim}."
+            )
+        self.action_representation = action_representation
+        self._warned_unowned = False
+
+    def embeddings_to_actions(self, embeddings: np.ndarray) -> np.ndarray:
+        """
+        :param embeddings: Shape ``(num_envs, d)``
+        :return: Discrete action ids, shape ``(num_envs,)``
+        """
+        return self.action_representation.map_to_actions(embeddings).cpu().numpy()
+
+    # --- VecEnv API ------------------------------------------------------------------------------
+    def reset(self) -> VecEnvObs:
+        obs = self.venv.reset()
+        self._last_obs = obs
+        return obs
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._warn_if_unowned()
+        embeddings = np.asarray(actions, dtype=np.float32).reshape(self.num_envs, self.embedding_dim)
+        discrete = self.embeddings_to_actions(embeddings)
+        self._pending = (discrete, embeddings)
+        self.venv.step_async(discrete)
+
+    def step_wait(self) -> VecEnvStepReturn:
+        obs, rewards, dones, infos = self.venv.step_wait()
+        assert self._pending is not None, "step_wait() without step_async()"
+        discrete, embeddings = self._pending
+        for info, action in zip(infos, discrete):
+            info[DISCRETE_ACTION_KEY] = int(action)
+        if self.recording and self._last_obs is not None:
+            next_obs = next_observations_with_terminals(obs, dones, infos)
+            self._recorded.append((self._last_obs, discrete, next_obs, embeddings))
+        self._last_obs = obs
+        return obs, rewards, dones, infos
+
+    def pop_recorded(self) -> tuple[Transitions, np.ndarray] | None:
+        """
+        :return: The transitions recorded since the last call and the embeddings that chose their
+            actions, or ``None`` if nothing was recorded
+        """
+        if not self._recorded:
+            return None
+        obs, actions, next_obs, embeddings = zip(*self._recorded)
+        self._recorded = []
+        copy = lambda parts: concatenate_observations([map_observation(np.asarray, part) for part in parts])  # noqa: E731
+        return Transitions(copy(obs), np.concatenate(actions), copy(next_obs)), np.concatenate(embeddings)
+
+    def _warn_if_unowned(self) -> None:
+        if self._warned_unowned or self.action_representation.owner is not None:
+            return
+        self._warned_unowned = True
+        warnings.warn(
+            "VecActionEmbedding maps through a table that no live policy owns (e.g. after A2C.load(path, env=...)): "
+            "the model's learned table is not used. Call env.set_action_representation(model.policy.action_representation) "
+            "or train with ActionRepresentationCallback, which does it.",
+            stacklevel=3,
+        )
+
+    # --- persistence, like VecNormalize ------------------------------------------------------------
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        for key in ("venv", "class_attributes", "_recorded", "_last_obs", "_pending"):
+            state.pop(key, None)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._recorded, self._last_obs, self._pending = [], None, None
+
+    def set_venv(self, venv: VecEnv) -> None:
+        """
+        Set the wrapped VecEnv after loading; it must match the saved table.
+
+        :param venv: VecEnv with a ``Discrete`` action space of the saved size
+        """
+        if not isinstance(venv.action_space, spaces.Discrete):
+            raise TypeError(f"VecActionEmbedding wraps envs with a Discrete action space, got {venv.action_space}.")
+        self._check_representation(self.action_representation, venv, int(venv.action_space.n))
+        VecEnvWrapper.__init__(self, venv, action_space=self._make_space())
+
+    def save(self, save_path: str) -> None:
+        """
+        Save the wrapper (its table and settings, not the wrapped env), like ``VecNormalize.save``.
+
+        :param save_path: File path
+        """
+        with open(save_path, "wb") as file_handler:
+            pickle.dump(self, file_handler)
+
+    @staticmethod
+    def load(load_path: str, venv: VecEnv) -> VecActionEmbedding:
+        """
+        Load a saved wrapper onto a VecEnv, like ``VecNormalize.load``.
+
+        :param load_path: File written by :meth:`save`
+        :param venv: The VecEnv to wrap
+        """
+        with open(load_path, "rb") as file_handler:
+            wrapper = pickle.load(file_handler)
+        if not isinstance(wrapper, VecActionEmbedding):
+            raise TypeError(f"{load_path} does not hold a VecActionEmbedding (got {type(wrapper).__name__}).")
+        wrapper.set_venv(venv)
+        return wrapper
