@@ -17,6 +17,9 @@ from sb3_pgra.action_representation import ActionRepresentation, validate_table_
 from sb3_pgra.transitions import Transitions, concatenate_observations, map_observation, next_observations_with_terminals
 
 DISCRETE_ACTION_KEY = "discrete_action"
+# Modules built for policies loaded from disk: a wrapper still mapping through a table of the
+# same shape that no policy owns is then most likely ignoring the loaded model's table.
+_LOADED_REPRESENTATIONS: weakref.WeakSet[ActionRepresentation] = weakref.WeakSet()
 
 
 class EmbeddingSpace(spaces.Box):
@@ -58,7 +61,11 @@ class EmbeddingSpace(spaces.Box):
 
     def build_representation(self) -> ActionRepresentation:
         """:return: A new (untrained) module of the right shape, e.g. to load saved weights into."""
-        return ActionRepresentation(n_actions=self.n_actions, embedding_dim=self.shape[0], **self.representation_kwargs)
+        representation = ActionRepresentation(
+            n_actions=self.n_actions, embedding_dim=self.shape[0], **self.representation_kwargs
+        )
+        _LOADED_REPRESENTATIONS.add(representation)
+        return representation
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
@@ -221,12 +228,16 @@ class VecActionEmbedding(VecEnvWrapper):
         return Transitions(copy(obs), np.concatenate(actions), copy(next_obs)), np.concatenate(embeddings)
 
     def _warn_if_unowned(self) -> None:
-        if self._warned_unowned or self.action_representation.owner is not None:
+        own = self.action_representation
+        if self._warned_unowned or own.owner is not None:
             return
+        shape = (own.n_actions, own.embedding_dim)
+        if not any(rep.owner is not None and (rep.n_actions, rep.embedding_dim) == shape for rep in _LOADED_REPRESENTATIONS):
+            return  # a stand-alone table (e.g. fixed a-priori embeddings): nothing to warn about
         self._warned_unowned = True
         warnings.warn(
-            "VecActionEmbedding maps through a table that no live policy owns (e.g. after A2C.load(path, env=...)): "
-            "the model's learned table is not used. Call env.set_action_representation(model.policy.action_representation) "
+            "VecActionEmbedding maps through its own table while a loaded policy holds another of the same shape "
+            "(after A2C.load(path, env=...)): the model's learned table is not used. Call env.set_action_representation(model.policy.action_representation) "
             "or train with ActionRepresentationCallback, which does it.",
             stacklevel=3,
         )

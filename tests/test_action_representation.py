@@ -1,0 +1,109 @@
+import numpy as np
+import pytest
+import torch as th
+from conftest import random_obs_space
+from gymnasium import spaces
+
+from sb3_pgra import ActionRepresentation
+from sb3_pgra import action_representation as ar_module
+
+
+def brute_force_nearest(embeddings: np.ndarray, table: np.ndarray, metric: str) -> np.ndarray:
+    emb, tab = embeddings.astype(np.float64), table.astype(np.float64)
+    if metric == "dot":
+        return np.argmax(emb @ tab.T, axis=1)
+    distances = ((emb[:, None, :] - tab[None, :, :]) ** 2).sum(axis=2)
+    return np.argmin(distances, axis=1)  # first minimum: lowest id on ties
+
+
+@pytest.mark.parametrize("metric", ["euclidean", "dot"])
+@pytest.mark.parametrize("chunk", [None, 7])
+def test_mapping_matches_brute_force(metric, chunk, monkeypatch):
+    if chunk is not None:  # exercise the chunked path (used for very large action sets)
+        monkeypatch.setattr(ar_module, "_MAPPING_CHUNK", chunk)
+    th.manual_seed(0)
+    rep = ActionRepresentation(random_obs_space(), n_actions=300, embedding_dim=3, metric=metric)
+    embeddings = np.random.default_rng(0).normal(scale=1.5, size=(500, 3)).astype(np.float32)
+    table = rep.action_embeddings().detach().numpy()
+    np.testing.assert_array_equal(rep.map_to_actions(embeddings).numpy(), brute_force_nearest(embeddings, table, metric))
+
+
+@pytest.mark.parametrize("chunk", [None, 2])
+def test_ties_go_to_lowest_action_id(chunk, monkeypatch):
+    if chunk is not None:
+        monkeypatch.setattr(ar_module, "_MAPPING_CHUNK", chunk)
+    table = np.array([[0.5, 0.5], [0.1, 0.1], [0.1, 0.1], [-0.5, 0.0], [0.1, 0.1]], dtype=np.float32)
+    rep = ActionRepresentation(random_obs_space(), 5, 2, initial_embeddings=table)
+    stored = rep.action_embeddings().detach().numpy()
+    assert np.allclose(stored[1], stored[2]) and np.array_equal(stored[1], stored[4])
+    ids = rep.map_to_actions(np.array([[0.1, 0.1], [0.12, 0.09], [0.5, 0.5]], dtype=np.float32))
+    assert ids.tolist() == [1, 1, 0]
+
+
+def test_initial_embeddings_are_kept_and_bounded():
+    table = np.random.default_rng(1).uniform(-0.9, 0.9, size=(10, 4)).astype(np.float32)
+    rep = ActionRepresentation(random_obs_space(), 10, 4, initial_embeddings=table)
+    np.testing.assert_allclose(rep.action_embeddings().detach().numpy(), table, atol=1e-5)
+    rep.raw_embeddings.data.mul_(100.0)
+    assert rep.action_embeddings().abs().max() <= 1.0
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(n_actions=10, embedding_dim=0), "embedding_dim"),
+        (dict(n_actions=10, embedding_dim=2, metric="cosine"), "metric"),
+        (dict(n_actions=10, embedding_dim=2, initial_embeddings=np.zeros((9, 2))), r"shape \(n_actions, embedding_dim\)"),
+        (dict(n_actions=10, embedding_dim=2, initial_embeddings=np.full((10, 2), 2.0)), r"\[-1, 1\]"),
+        (dict(n_actions=10, embedding_dim=2, initial_embeddings=np.full((10, 2), np.nan)), "NaN"),
+    ],
+)
+def test_bad_construction_names_the_problem(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        ActionRepresentation(random_obs_space(), **kwargs)
+
+
+def test_nan_embeddings_raise_a_clear_error():
+    rep = ActionRepresentation(random_obs_space(), 10, 2)
+    with pytest.raises(ValueError, match=r"NaN or inf embeddings in row\(s\) \[1\]"):
+        rep.map_to_actions(np.array([[0.0, 0.0], [np.nan, 0.0]], dtype=np.float32))
+    with pytest.raises(ValueError, match=r"shape \(batch, 2\)"):
+        rep.map_to_actions(np.zeros((3, 5), dtype=np.float32))
+
+
+def test_mapping_follows_table_updates():
+    rep = ActionRepresentation(random_obs_space(), 4, 2, initial_embeddings=np.eye(4, 2, dtype=np.float32) * 0.5)
+    query = np.array([[0.5, 0.0]], dtype=np.float32)
+    assert rep.map_to_actions(query).item() == 0
+    with th.no_grad():
+        rep.raw_embeddings[3] = th.atanh(th.tensor([0.5, 0.0]))
+        rep.raw_embeddings[0] = th.atanh(th.tensor([-0.5, 0.0]))
+    assert rep.map_to_actions(query).item() == 3  # the cached table was refreshed
+
+
+def test_supervised_loss_learns_which_action_caused_the_transition():
+    # Discrete-state toy: action a moves the state by a fixed vector; the module must recover a.
+    th.manual_seed(0)
+    rng = np.random.default_rng(0)
+    moves = rng.normal(size=(8, 2)).astype(np.float32)
+    obs = rng.uniform(-1, 1, size=(2048, 2)).astype(np.float32)
+    actions = rng.integers(8, size=2048)
+    next_obs = obs + 0.2 * moves[actions]
+    space = spaces.Box(-2, 2, shape=(2,), dtype=np.float32)
+    rep = ActionRepresentation(space, 8, 2)
+    tensors = th.as_tensor(obs), th.as_tensor(actions), th.as_tensor(next_obs)
+    rep.fit_input_normalization(tensors[0], tensors[2])
+    optimizer = th.optim.Adam(rep.parameters(), lr=1e-2)
+    first_loss, _ = rep.loss_and_accuracy(*tensors)
+    for _ in range(400):
+        loss, accuracy = rep.loss_and_accuracy(*tensors)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    assert first_loss.item() > np.log(8) - 0.3
+    assert accuracy.item() > 0.9
+    # P̂ is a softmax over negative squared distances: the logits agree with that definition.
+    logits = rep.action_logits(tensors[0][:5], tensors[2][:5])
+    g = rep.encode_transitions(tensors[0][:5], tensors[2][:5])
+    neg_dist = -th.cdist(g, rep.action_embeddings()) ** 2
+    th.testing.assert_close(th.log_softmax(logits, 1), th.log_softmax(neg_dist, 1), atol=1e-4, rtol=1e-4)

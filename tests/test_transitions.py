@@ -1,0 +1,38 @@
+import numpy as np
+import pytest
+from conftest import CounterEnv
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from sb3_pgra.transitions import TransitionBuffer, Transitions, collect_random_transitions
+
+
+def test_random_transitions_use_terminal_observations():
+    venv = DummyVecEnv([lambda: CounterEnv(length=3)] * 2)
+    data = collect_random_transitions(venv, 20, np.random.default_rng(0))
+    assert len(data) == 20
+    # Within an episode, s' is s one step later; at an episode end it is the terminal
+    # observation [episode, 3], never the next episode's first observation [episode + 1, 0].
+    np.testing.assert_array_equal(data.next_observations[:, 0], data.observations[:, 0])
+    np.testing.assert_array_equal(data.next_observations[:, 1], data.observations[:, 1] + 1)
+    assert (data.next_observations[:, 1] == 3).sum() > 0
+    assert data.actions.min() >= 0 and data.actions.max() < 6
+
+
+def _batch(start: int, size: int) -> Transitions:
+    values = np.arange(start, start + size, dtype=np.float32)[:, None]
+    return Transitions({"x": values}, np.arange(start, start + size), {"x": values + 0.5})
+
+
+def test_ring_buffer_keeps_the_most_recent_transitions():
+    buffer = TransitionBuffer(capacity=5)
+    buffer.add(_batch(0, 3))
+    buffer.add(_batch(3, 4))
+    assert len(buffer) == 5
+    sample = buffer.sample(200, np.random.default_rng(0))
+    assert set(sample.actions.tolist()) == {2, 3, 4, 5, 6}
+    np.testing.assert_array_equal(sample.observations["x"][:, 0], sample.actions)
+    np.testing.assert_array_equal(sample.next_observations["x"][:, 0], sample.actions + 0.5)
+    buffer.add(_batch(100, 12))  # larger than capacity: only the newest five survive
+    assert set(buffer.sample(200, np.random.default_rng(1)).actions.tolist()) == set(range(107, 112))
+    with pytest.raises(ValueError, match="capacity"):
+        TransitionBuffer(0)

@@ -1,0 +1,128 @@
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from conftest import CounterEnv, maze_venv
+from gymnasium import spaces
+from stable_baselines3 import A2C
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize
+
+from sb3_pgra import ActionRepresentation, PGRAPolicy, VecActionEmbedding
+
+
+def test_rejects_non_discrete_action_spaces():
+    venv = DummyVecEnv([lambda: gym.make("Pendulum-v1")])
+    with pytest.raises(TypeError, match="Discrete action space"):
+        VecActionEmbedding(venv)
+
+
+@pytest.mark.parametrize("dim", [0, -1, 1.5])
+def test_rejects_bad_embedding_dim(dim):
+    with pytest.raises(ValueError, match="embedding_dim"):
+        VecActionEmbedding(maze_venv(4), embedding_dim=dim)
+
+
+def test_rejects_mismatched_table():
+    with pytest.raises(ValueError, match=r"shape \(n_actions, embedding_dim\) = \(16, 2\)"):
+        VecActionEmbedding(maze_venv(4), embedding_dim=2, initial_embeddings=np.zeros((256, 2)))
+    other = ActionRepresentation(spaces.Box(0, 1, (2,)), n_actions=256, embedding_dim=2)
+    with pytest.raises(ValueError, match="256 rows but the wrapped env has 16 actions"):
+        VecActionEmbedding(maze_venv(4), action_representation=other)
+
+
+def test_space_is_a_wide_box_carrying_the_table_size(maze4_env):
+    space = maze4_env.action_space
+    assert space.shape == (2,) and space.high[0] >= 10 and space.n_actions == 16
+    wider = VecActionEmbedding(maze_venv(8), embedding_dim=2).action_space
+    assert space != wider  # same d, different |A|: SB3's env/model check must refuse it
+
+
+def test_step_reports_the_discrete_action_and_rejects_nan(maze4_env):
+    maze4_env.reset()
+    embeddings = np.array([[0.3, -0.2], [5.0, 5.0]], dtype=np.float32)
+    expected = maze4_env.action_representation.map_to_actions(embeddings).numpy()
+    _, _, _, infos = maze4_env.step(embeddings)
+    assert [info["discrete_action"] for info in infos] == expected.tolist()
+    with pytest.raises(ValueError, match="NaN or inf"):
+        maze4_env.step(np.array([[np.inf, 0.0], [0.0, 0.0]], dtype=np.float32))
+
+
+def test_recorded_tuples_are_exact_at_episode_ends_and_across_calls():
+    venv = DummyVecEnv([lambda: CounterEnv(length=3)] * 2)
+    env = VecActionEmbedding(venv, embedding_dim=2)
+    env.recording = True
+    obs = env.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(4):
+        obs, *_ = env.step(rng.normal(size=(2, 2)))
+    first, _ = env.pop_recorded()
+    for _ in range(3):  # a new "rollout": its first s must be the last s' above (or a fresh reset)
+        env.step(rng.normal(size=(2, 2)))
+    second, embeddings = env.pop_recorded()
+    for data in (first, second):
+        np.testing.assert_array_equal(data.next_observations[:, 0], data.observations[:, 0])
+        np.testing.assert_array_equal(data.next_observations[:, 1], data.observations[:, 1] + 1)
+    np.testing.assert_array_equal(second.observations[:2], obs)  # the boundary tuple starts where the last ended
+    assert embeddings.shape == (6, 2)
+    assert env.pop_recorded() is None
+
+
+
+def test_one_embedding_maps_to_one_action_under_subproc_and_dummy():
+    table = np.random.default_rng(0).uniform(-1, 1, size=(16, 3)).astype(np.float32)
+    # "module:id" makes the subprocesses import sb3_pgra, which registers the Maze.
+    envs = [
+        VecActionEmbedding(
+            make_vec_env("sb3_pgra:sb3_pgra/Maze4-v0", n_envs=2, vec_env_cls=cls), embedding_dim=3, initial_embeddings=table
+        )
+        for cls in (DummyVecEnv, SubprocVecEnv)
+    ]
+    try:
+        queries = np.random.default_rng(1).normal(size=(20, 2, 3)).astype(np.float32)
+        taken = []
+        for env in envs:
+            env.reset()
+            taken.append([[info["discrete_action"] for info in env.step(q)[3]] for q in queries])
+        assert taken[0] == taken[1]
+        # Same embedding in both sub-envs, same action.
+        same = np.repeat(queries[:, :1], 2, axis=1)
+        for q in same[:5]:
+            ids = [info["discrete_action"] for info in envs[1].step(q)[3]]
+            assert ids[0] == ids[1]
+    finally:
+        for env in envs:
+            env.close()
+
+
+def test_save_and_load_like_vec_normalize(tmp_path, maze4_env):
+    path = tmp_path / "embedding.pkl"
+    maze4_env.save(str(path))
+    loaded = VecActionEmbedding.load(str(path), maze_venv(4))
+    query = np.random.default_rng(0).normal(size=(2, 2)).astype(np.float32)
+    np.testing.assert_array_equal(loaded.embeddings_to_actions(query), maze4_env.embeddings_to_actions(query))
+    with pytest.raises(ValueError, match="16 rows but the wrapped env has 256 actions"):
+        VecActionEmbedding.load(str(path), maze_venv(8))
+
+
+def test_warns_when_mapping_through_a_table_no_policy_owns(tmp_path):
+    env = VecActionEmbedding(maze_venv(4), embedding_dim=2)
+    model = A2C(PGRAPolicy, env, n_steps=2)
+    model.save(tmp_path / "m.zip")
+    fresh_env = VecActionEmbedding(maze_venv(4), embedding_dim=2)
+    loaded = A2C.load(tmp_path / "m.zip", env=fresh_env)  # noqa: F841 - kept alive: it holds the other table
+    fresh_env.reset()
+    with pytest.warns(UserWarning, match="a loaded policy holds another"):
+        fresh_env.step(np.zeros((2, 2), dtype=np.float32))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        env.reset()
+        env.step(np.zeros((2, 2), dtype=np.float32))  # the model's own env: no warning
+
+
+def test_vec_normalize_goes_on_top():
+    env = VecNormalize(VecActionEmbedding(maze_venv(4), embedding_dim=2))
+    model = A2C(PGRAPolicy, env, n_steps=4)
+    model.learn(16)
+    assert model.policy.action_representation is env.venv.action_representation
