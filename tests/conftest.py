@@ -13,7 +13,6 @@ def _single_thread():
     th.set_num_threads(1)
 
 
-
 def maze_venv(n_actuators: int = 4, n_envs: int = 2, seed: int = 0, **kwargs):
     return make_vec_env(f"sb3_pgra/Maze{n_actuators}-v0", n_envs=n_envs, seed=seed, **kwargs)
 

@@ -105,5 +105,5 @@ def test_supervised_loss_learns_which_action_caused_the_transition():
     # P̂ is a softmax over negative squared distances: the logits agree with that definition.
     logits = rep.action_logits(tensors[0][:5], tensors[2][:5])
     g = rep.encode_transitions(tensors[0][:5], tensors[2][:5])
-    neg_dist = -th.cdist(g, rep.action_embeddings()) ** 2
+    neg_dist = -(th.cdist(g, rep.action_embeddings()) ** 2)
     th.testing.assert_close(th.log_softmax(logits, 1), th.log_softmax(neg_dist, 1), atol=1e-4, rtol=1e-4)

@@ -69,7 +69,6 @@ def test_recorded_tuples_are_exact_at_episode_ends_and_across_calls():
     assert env.pop_recorded() is None
 
 
-
 def test_one_embedding_maps_to_one_action_under_subproc_and_dummy():
     table = np.random.default_rng(0).uniform(-1, 1, size=(16, 3)).astype(np.float32)
     # "module:id" makes the subprocesses import sb3_pgra, which registers the Maze.

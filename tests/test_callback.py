@@ -1,0 +1,81 @@
+import numpy as np
+import pytest
+import torch as th
+from conftest import maze_venv
+from stable_baselines3 import A2C
+from stable_baselines3.common.logger import configure
+
+from sb3_pgra import ActionRepresentationCallback, PGRAPolicy, VecActionEmbedding, structure_r2
+from sb3_pgra.callbacks import auto_initial_phase_steps
+from sb3_pgra.envs.maze import START
+
+
+def test_requires_the_wrapper():
+    model = A2C("MlpPolicy", maze_venv(4), n_steps=4)
+    with pytest.raises(ValueError, match="wrapped in VecActionEmbedding"):
+        model.learn(8, callback=ActionRepresentationCallback())
+
+
+def test_rejects_bad_settings():
+    with pytest.raises(ValueError, match="initial_phase_steps"):
+        ActionRepresentationCallback(initial_phase_steps=-5)
+    with pytest.raises(ValueError, match="batch_size"):
+        ActionRepresentationCallback(batch_size=0)
+
+
+def test_initial_phase_recovers_the_maze_structure():
+    """The paper's Fig. 3 as a number: after the initial phase alone, on 2^8 actions."""
+    venv = maze_venv(8, n_envs=8, seed=3)
+    env = VecActionEmbedding(venv, embedding_dim=2)
+    model = A2C(PGRAPolicy, env, n_steps=5, seed=3)
+    callback = ActionRepresentationCallback(initial_phase_steps=auto_initial_phase_steps(256), freeze=True)
+    model.learn(1, callback=callback)
+    table = model.policy.action_representation.action_embeddings().detach().numpy()
+    r2 = structure_r2(table, venv.envs[0].unwrapped.action_displacements)
+    assert r2 >= 0.8, f"R² {r2:.3f}, initial phase {callback.initial_phase_stats}"
+    assert callback.initial_phase_stats["loss"] < np.log(256) - 0.5
+
+
+def test_rl_starts_from_a_fresh_reset_after_the_initial_phase():
+    env = VecActionEmbedding(maze_venv(4, n_envs=2), embedding_dim=2)
+    model = A2C(PGRAPolicy, env, n_steps=5)
+    callback = ActionRepresentationCallback(initial_phase_steps=1_001)
+    observed = {}
+
+    def probe(locals_, globals_):
+        observed.setdefault("first_obs", locals_["self"]._last_obs.copy())
+        return True
+
+    model.learn(10, callback=[callback, probe_callback(probe)])
+    np.testing.assert_allclose(observed["first_obs"], np.tile(START, (2, 1)), atol=1e-6)
+
+
+def probe_callback(fn):
+    from stable_baselines3.common.callbacks import CallbackList, ConvertCallback
+
+    return CallbackList([ConvertCallback(fn)])
+
+
+@pytest.mark.parametrize("freeze", [True, False])
+def test_freeze_keeps_the_table_and_learning_moves_it(freeze):
+    env = VecActionEmbedding(maze_venv(4), embedding_dim=2)
+    model = A2C(PGRAPolicy, env, n_steps=8)
+    model.set_logger(configure(None, ["csv"]))
+    callback = ActionRepresentationCallback(initial_phase_steps=1_000, freeze=freeze)
+    callback_table = {}
+
+    def after_initial_phase(locals_, globals_):
+        callback_table.setdefault("t", model.policy.action_representation.action_embeddings().detach().clone())
+        return True
+
+    model.learn(320, callback=[callback, probe_callback(after_initial_phase)])
+    moved = not th.allclose(model.policy.action_representation.action_embeddings(), callback_table["t"])
+    assert moved != freeze
+    logged = model.logger.name_to_value
+    assert "pgra/distinct_actions" in logged
+    assert ("pgra/loss" in logged) != freeze
+
+
+def test_auto_initial_phase_scales_with_the_action_set():
+    assert auto_initial_phase_steps(16) == 20_000
+    assert auto_initial_phase_steps(4096) == 204_800

@@ -1,0 +1,67 @@
+import gymnasium as gym
+import numpy as np
+import pytest
+from stable_baselines3.common.env_checker import check_env
+
+from sb3_pgra import MazeEnv
+from sb3_pgra.envs.maze import GOAL, START, SUB_STEP, SUB_STEPS, action_displacements
+
+
+@pytest.mark.parametrize("n", [4, 8, 12])
+def test_registered_ids_and_action_table(n):
+    env = gym.make(f"sb3_pgra/Maze{n}-v0")
+    assert env.action_space.n == 2**n
+    table = env.unwrapped.action_displacements
+    assert table.shape == (2**n, 2)
+    np.testing.assert_allclose(np.linalg.norm(table, axis=1).max(), 1.0)
+    np.testing.assert_allclose(table[0], 0.0)  # no actuator on: no movement
+    assert gym.make("sb3_pgra/Maze-v0", n_actuators=n).action_space.n == 2**n
+
+
+def test_displacement_is_the_sum_of_switched_on_actuators():
+    table = action_displacements(4)  # actuators point right, up, left, down
+    scale = 1 / np.sqrt(2)  # the largest sum is two neighbouring actuators
+    np.testing.assert_allclose(table[0b0001], [scale, 0], atol=1e-12)
+    np.testing.assert_allclose(table[0b0011], [scale, scale], atol=1e-12)
+    np.testing.assert_allclose(table[0b0101], [0, 0], atol=1e-12)  # opposite actuators cancel
+
+
+def test_passes_sb3_env_checker():
+    check_env(MazeEnv(4), warn=True)
+
+
+def test_moves_stops_at_walls_and_truncates():
+    env = gym.make("sb3_pgra/Maze4-v0", noise_probability=0.0)
+    obs, _ = env.reset(seed=0)
+    np.testing.assert_allclose(obs, START)
+    up = 0b0010
+    obs, reward, terminated, truncated, _ = env.step(up)
+    np.testing.assert_allclose(obs, [START[0], START[1] + SUB_STEPS * SUB_STEP / np.sqrt(2)], atol=1e-6)
+    assert reward == pytest.approx(-0.05) and not terminated and not truncated
+    for _ in range(20):  # the horizontal wall at y = 0.25 stops the agent below it
+        obs, *_ = env.step(up)
+    assert 0.25 - SUB_STEP <= obs[1] < 0.25
+    steps = 21
+    while not truncated:
+        _, _, terminated, truncated, _ = env.step(up)
+        steps += 1
+    assert steps == 150 and not terminated
+
+
+def test_goal_gives_the_reward_and_terminates():
+    env = MazeEnv(4, noise_probability=0.0)
+    env.reset(seed=0)
+    env._position = np.array([GOAL[0] + 0.01, GOAL[1] - 0.05])
+    _, reward, terminated, truncated, info = env.step(0b0010)
+    assert terminated and not truncated and info["is_success"]
+    assert reward == pytest.approx(100 - 0.05)
+
+
+def test_noise_is_seeded():
+    def rollout(seed):
+        env = gym.make("sb3_pgra/Maze8-v0", noise_probability=0.5)
+        env.reset(seed=seed)
+        return np.array([env.step(17)[0] for _ in range(10)])
+
+    np.testing.assert_array_equal(rollout(1), rollout(1))
+    assert not np.array_equal(rollout(1), rollout(2))

@@ -1,0 +1,101 @@
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from conftest import maze_venv
+from gymnasium import spaces
+from stable_baselines3 import A2C, PPO
+from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+from sb3_pgra import (
+    ActionRepresentationCallback,
+    EmbeddingActorCriticPolicy,
+    MultiInputPGRAPolicy,
+    PGRAPolicy,
+    VecActionEmbedding,
+)
+
+
+@pytest.mark.parametrize("algo", [A2C, PPO])
+def test_works_with_no_policy_kwargs_and_shares_one_table(algo, maze4_env):
+    model = algo(PGRAPolicy, maze4_env, n_steps=8, **({"batch_size": 16} if algo is PPO else {}))
+    assert PGRAPolicy is EmbeddingActorCriticPolicy
+    assert model.policy.action_representation is maze4_env.action_representation
+    table_before = model.policy.action_representation.action_embeddings().detach().clone()
+    model.learn(64)
+    # The RL loss never trains the table (no callback here): it is the supervised module's job.
+    th.testing.assert_close(model.policy.action_representation.action_embeddings(), table_before)
+
+
+def test_refuses_an_env_without_the_wrapper():
+    with pytest.raises(TypeError, match=r"Wrap the env first: env = VecActionEmbedding"):
+        A2C(PGRAPolicy, maze_venv(4))
+
+
+def test_fixed_std_stays_fixed(maze4_env):
+    model = A2C(PGRAPolicy, maze4_env, n_steps=8, policy_kwargs=dict(learn_std=False, log_std_init=0.25))
+    model.learn(80)
+    th.testing.assert_close(model.policy.log_std.detach(), th.full((2,), 0.25))
+
+
+def test_squashed_mean_stays_inside_the_table(maze4_env):
+    model = A2C(PGRAPolicy, maze4_env, policy_kwargs=dict(squash_mean=True))
+    with th.no_grad():
+        model.policy.action_net.bias.fill_(50.0)
+    obs = th.as_tensor(np.random.default_rng(0).uniform(size=(10, 2)), dtype=th.float32)
+    mean = model.policy.get_distribution(obs).distribution.mean
+    assert mean.abs().max() <= 1.0
+
+
+def test_save_load_deploy_and_continue(tmp_path):
+    env = VecActionEmbedding(maze_venv(4), embedding_dim=2)
+    model = A2C(PGRAPolicy, env, n_steps=8, seed=0)
+    callback = ActionRepresentationCallback(initial_phase_steps=2_000)
+    model.learn(400, callback=callback)
+    observations = np.random.default_rng(0).uniform(size=(64, 2)).astype(np.float32)
+    expected = model.policy.predict_discrete(observations)
+    assert expected.shape == (64,) and expected.dtype.kind == "i"
+    assert model.policy.predict_discrete(observations[0]) == expected[0]
+    model.save(tmp_path / "model.zip")
+
+    # Deploy without any training env.
+    loaded = A2C.load(tmp_path / "model.zip")
+    np.testing.assert_array_equal(loaded.policy.predict_discrete(observations), expected)
+    policy_only = tmp_path / "policy.zip"
+    model.policy.save(policy_only)
+    np.testing.assert_array_equal(PGRAPolicy.load(policy_only).predict_discrete(observations), expected)
+
+    # Continue training on a fresh wrapper: the callback binds it to the loaded table and keeps learning it.
+    fresh_env = VecActionEmbedding(maze_venv(4), embedding_dim=2)
+    resumed = A2C.load(tmp_path / "model.zip", env=fresh_env)
+    table = resumed.policy.action_representation.action_embeddings().detach().clone()
+    resumed.learn(200, callback=ActionRepresentationCallback(initial_phase_steps=2_000), reset_num_timesteps=False)
+    assert fresh_env.action_representation is resumed.policy.action_representation
+    assert not th.allclose(resumed.policy.action_representation.action_embeddings(), table)
+    assert resumed.num_timesteps >= 600
+
+
+def test_dict_observations():
+    class DictMaze(gym.ObservationWrapper):
+        def __init__(self, env):
+            super().__init__(env)
+            self.observation_space = spaces.Dict({"position": env.observation_space, "flag": spaces.Discrete(2)})
+
+        def observation(self, observation):
+            return {"position": observation, "flag": int(observation[0] > 0.5)}
+
+    venv = DummyVecEnv([lambda: DictMaze(gym.make("sb3_pgra/Maze4-v0"))] * 2)
+    env = VecActionEmbedding(venv, embedding_dim=2)
+    model = PPO(MultiInputPGRAPolicy, env, n_steps=16, batch_size=16)
+    model.learn(64, callback=ActionRepresentationCallback(initial_phase_steps=500))
+    obs = env.reset()
+    assert model.policy.predict_discrete(obs).shape == (2,)
+
+
+def test_under_vec_normalize_the_table_learns_from_raw_observations():
+    env = VecNormalize(VecActionEmbedding(maze_venv(4), embedding_dim=2))
+    model = A2C(PGRAPolicy, env, n_steps=8)
+    callback = ActionRepresentationCallback(initial_phase_steps=1_000)
+    model.learn(160, callback=callback)
+    sample = callback.buffer.sample(256, np.random.default_rng(0))
+    assert sample.observations.min() >= 0.0 and sample.observations.max() <= 1.0  # raw Maze positions
