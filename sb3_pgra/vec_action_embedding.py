@@ -237,8 +237,9 @@ class VecActionEmbedding(VecEnvWrapper):
         self._warned_unowned = True
         warnings.warn(
             "VecActionEmbedding maps through its own table while a loaded policy holds another of the same shape "
-            "(after A2C.load(path, env=...)): the model's learned table is not used. Call env.set_action_representation(model.policy.action_representation) "
-            "or train with ActionRepresentationCallback, which does it.",
+            "(after A2C.load(path, env=...)): the model's learned table is not used. Call "
+            "env.set_action_representation(model.policy.action_representation) or train with "
+            "ActionRepresentationCallback, which does it.",
             stacklevel=3,
         )
 
