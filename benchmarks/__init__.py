@@ -1,0 +1,1 @@
+"""The sb3-pgra benchmark suite (``python -m benchmarks --help``)."""

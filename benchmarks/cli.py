@@ -1,0 +1,76 @@
+"""``python -m benchmarks``: PG-RA against vanilla SB3 on a grid of envs, algorithms and seeds."""
+
+from __future__ import annotations
+
+import argparse
+import os
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from multiprocessing import get_context
+from pathlib import Path
+
+from tqdm import tqdm
+
+from benchmarks.config import ALGORITHMS, parse_override, resolve
+from benchmarks.report import write_report
+from benchmarks.runner import run_one
+
+QUICK = dict(envs=["maze8"], algos=list(ALGORITHMS), seeds=[0, 1], steps=100_000, eval_freq=10_000, eval_episodes=10)
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__)
+    parser.add_argument("--quick", action="store_true", help="the README's main job: maze8, 4 algorithms, 2 seeds, 100k steps")
+    parser.add_argument("--envs", nargs="+", default=["maze4", "maze8", "maze12"], help="maze4/8/12/16 or gymnasium ids")
+    parser.add_argument("--algos", nargs="+", default=list(ALGORITHMS), choices=ALGORITHMS)
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
+    parser.add_argument("--steps", type=int, default=1_000_000, help="RL env steps per run (the initial phase is extra)")
+    parser.add_argument("--eval-freq", type=int, default=50_000, help="env steps between evaluations")
+    parser.add_argument("--eval-episodes", type=int, default=20, help="deterministic episodes per evaluation")
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a default, e.g. --set hyperparams.learning_rate=3e-4 --set embedding_dim=4",
+    )
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel runs (default: cores)")
+    parser.add_argument("--output", type=Path, default=Path("benchmark-results"), help="folder; an existing one resumes")
+    args = parser.parse_args(argv)
+    if args.quick:
+        for key, value in QUICK.items():
+            setattr(args, key, value)
+        if args.output == Path("benchmark-results"):
+            args.output = Path("benchmark-results/quick")
+    for name in ("steps", "eval_freq", "eval_episodes", "workers"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be at least 1")
+    try:
+        args.overrides = dict(parse_override(text) for text in args.overrides)
+        args.configs = [resolve(env, algo, args.overrides) for env in args.envs for algo in args.algos]
+    except ValueError as error:
+        parser.error(str(error))
+    return args
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
+    args = parse_args(argv)
+    args.output.mkdir(parents=True, exist_ok=True)
+    jobs = [(config, seed) for config in args.configs for seed in args.seeds]
+    results = []
+    with ProcessPoolExecutor(max_workers=min(args.workers, len(jobs)), mp_context=get_context("spawn")) as pool:
+        futures = {
+            pool.submit(run_one, config, seed, args.steps, args.eval_freq, args.eval_episodes, args.output): (config, seed)
+            for config, seed in jobs
+        }
+        with tqdm(total=len(futures), desc="benchmark runs", unit="run") as progress:
+            for future in as_completed(futures):
+                result = future.result()
+                results.append(result)
+                progress.set_postfix_str(
+                    f"{result['env']} {result['algorithm']} s{result['seed']}: success {result['final_success_rate']:.2f}"
+                )
+                progress.update()
+    report = write_report(args.output, results)
+    print(f"Results: {report}\nTensorBoard: tensorboard --logdir {args.output / 'runs'}")
+    return results

@@ -1,0 +1,86 @@
+"""The benchmark's defaults (``hyperparams.yml``) resolved for one env and algorithm."""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+CONFIG_PATH = Path(__file__).with_name("hyperparams.yml")
+ALGORITHMS = ("a2c", "ppo", "a2c-pgra", "ppo-pgra")
+MAZES = {"maze4": 4, "maze8": 8, "maze12": 12, "maze16": 16}
+
+
+@dataclass
+class RunConfig:
+    """Everything one run needs, after defaults and overrides."""
+
+    env: str
+    algorithm: str
+    env_id: str
+    n_envs: int
+    features: str
+    embedding_dim: int
+    hyperparams: dict[str, Any] = field(default_factory=dict)
+    policy_kwargs: dict[str, Any] = field(default_factory=dict)
+    pgra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def uses_pgra(self) -> bool:
+        return self.algorithm.endswith("-pgra")
+
+    @property
+    def base_algorithm(self) -> str:
+        return self.algorithm.removesuffix("-pgra")
+
+
+def env_id_for(env: str) -> str:
+    """:return: The gymnasium id of a benchmark env name (``maze8``) or the name itself (any id)."""
+    if env in MAZES:
+        return f"sb3_pgra:sb3_pgra/Maze{MAZES[env]}-v0"  # "module:" so subprocesses register the Maze
+    return env
+
+
+def resolve(env: str, algorithm: str, overrides: dict[str, Any] | None = None, path: Path = CONFIG_PATH) -> RunConfig:
+    """
+    :param env: Benchmark env name or gymnasium id
+    :param algorithm: One of ``ALGORITHMS``
+    :param overrides: Dotted keys, e.g. ``{"hyperparams.learning_rate": 3e-4, "embedding_dim": 4}``
+    :param path: The YAML file
+    """
+    if algorithm not in ALGORITHMS:
+        raise ValueError(f"Unknown algorithm {algorithm!r}: choose from {', '.join(ALGORITHMS)}.")
+    with open(path) as file:
+        table = yaml.safe_load(file)
+    family = copy.deepcopy(table["maze" if env in MAZES else "default"])
+    algo = family.pop("algorithms")[algorithm]
+    merged: dict[str, Any] = {
+        "n_envs": family["n_envs"],
+        "features": family["features"],
+        "embedding_dim": family["embedding_dim"],
+        "hyperparams": algo.get("hyperparams", {}),
+        "policy_kwargs": algo.get("policy_kwargs", {}),
+        "pgra": algo.get("pgra", {}),
+    }
+    for dotted, value in (overrides or {}).items():
+        head, _, tail = dotted.partition(".")
+        if head not in merged or (tail and not isinstance(merged[head], dict)):
+            raise ValueError(
+                f"Unknown setting {dotted!r}: use n_envs, features, embedding_dim or hyperparams./policy_kwargs./pgra."
+            )
+        if tail:
+            merged[head][tail] = value
+        else:
+            merged[head] = value
+    return RunConfig(env=env, algorithm=algorithm, env_id=env_id_for(env), **merged)
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """Parse ``key=value`` with a YAML value (numbers, booleans, lists...)."""
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise ValueError(f"--set takes key=value, got {text!r}.")
+    return key.strip(), yaml.safe_load(value)

@@ -1,0 +1,43 @@
+# Defaults of the learning benchmark, per env family and algorithm. Each choice names its source.
+# Keys under `hyperparams` go to the SB3 algorithm, `policy_kwargs` to its policy, `pgra` to
+# ActionRepresentationCallback. Override any of them from the command line with --set.
+
+maze:                      # maze4, maze8, maze12, maze16 (sb3_pgra/Maze{n}-v0)
+  n_envs: 8                # ours: 2 cores, cheap env
+  features: fourier        # paper, Appendix D: 3rd-order coupled Fourier basis of the position
+  embedding_dim: 2         # paper, Appendix D: d = 2 on the Maze
+  algorithms:
+    a2c:
+      hyperparams: {}      # SB3 defaults (n_steps 5, RMSprop 7e-4, gamma 0.99)
+    ppo:
+      hyperparams: {}      # SB3 defaults (n_steps 2048, batch 64, 10 epochs)
+    a2c-pgra:
+      hyperparams: {}      # SB3 defaults, as the vanilla baseline
+      policy_kwargs:
+        log_std_init: 0.239   # std 1.27: paper's variance range; samples reach the table's edge
+        squash_mean: true     # measured: without it A2C's mean drifts outside the table (RESULTS.md)
+      pgra:
+        freeze: true          # paper, Appendix D: on the Maze the representation is trained once
+    ppo-pgra:
+      hyperparams: {}      # SB3 defaults, as the vanilla baseline
+      policy_kwargs:
+        log_std_init: 0.239
+        squash_mean: true
+      pgra:
+        freeze: true
+
+default:                   # any other gymnasium id with a Discrete action space
+  n_envs: 8
+  features: none
+  embedding_dim: 16        # paper, Appendix D: {16, 32, 64} on the real domains
+  algorithms:
+    a2c: {hyperparams: {}}
+    ppo: {hyperparams: {}}
+    a2c-pgra:
+      hyperparams: {}
+      policy_kwargs: {squash_mean: true}
+      pgra: {freeze: false}   # paper, Appendix D: keeps learning on the real domains
+    ppo-pgra:
+      hyperparams: {}
+      policy_kwargs: {squash_mean: true}
+      pgra: {freeze: false}

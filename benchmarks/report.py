@@ -1,0 +1,129 @@
+"""Grid reports: learning curves (Fig. 4), embedding plots (Fig. 3), and an rliable table."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+from rliable import library as rly
+from rliable import metrics
+
+from benchmarks.runner import run_name
+
+
+def _run_dir(out_dir: Path, result: dict) -> Path:
+    return out_dir / "runs" / run_name(result["env"], result["algorithm"], result["seed"])
+
+
+def plot_learning_curves(out_dir: Path, results: list[dict]) -> list[Path]:
+    """One figure per env: evaluation success rate over env steps, mean ± std over seeds."""
+    by_env: dict[str, dict[str, list[pd.DataFrame]]] = defaultdict(lambda: defaultdict(list))
+    for result in results:
+        curve = _run_dir(out_dir, result) / "eval.csv"
+        if curve.exists():
+            by_env[result["env"]][result["algorithm"]].append(pd.read_csv(curve))
+    paths = []
+    for env, per_algo in sorted(by_env.items()):
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for algorithm, curves in sorted(per_algo.items()):
+            length = min(len(curve) for curve in curves)
+            steps = curves[0]["timesteps"].to_numpy()[:length]
+            values = np.stack([curve["success_rate"].to_numpy()[:length] for curve in curves])
+            mean, std = values.mean(axis=0), values.std(axis=0)
+            ax.plot(steps, mean, label=f"{algorithm} ({len(curves)} seeds)")
+            ax.fill_between(steps, np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1), alpha=0.2)
+        ax.set(xlabel="env steps", ylabel="evaluation success rate", title=env, ylim=(-0.02, 1.02))
+        ax.legend(loc="best", fontsize=8)
+        fig.tight_layout()
+        path = out_dir / f"curves_{env}.png"
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def plot_embeddings(out_dir: Path, results: list[dict]) -> list[Path]:
+    """For envs with known action structure: true displacements next to the learned table (Fig. 3)."""
+    paths = []
+    done = set()
+    for result in sorted(results, key=lambda r: (r["env"], r["algorithm"], r["seed"])):
+        run_dir = _run_dir(out_dir, result)
+        truth_path, table_path = run_dir / "true_displacements.npy", run_dir / "table.npy"
+        if result["env"] in done or not truth_path.exists() or not table_path.exists():
+            continue
+        done.add(result["env"])
+        truth, table = np.load(truth_path), np.load(table_path)
+        span = truth.max(axis=0) - truth.min(axis=0)
+        unit = (truth - truth.min(axis=0)) / np.where(span > 0, span, 1)
+        colours = np.column_stack([unit[:, 0], unit[:, 1], np.full(len(unit), 0.5)])  # the paper's R, G, B
+        fig, axes = plt.subplots(1, 2, figsize=(9, 4.2))
+        axes[0].scatter(truth[:, 0], truth[:, 1], c=colours, s=6)
+        axes[0].set(title="true displacements (Δx, Δy)", aspect="equal")
+        learned = table[:, :2] if table.shape[1] >= 2 else np.column_stack([table[:, 0], np.zeros(len(table))])
+        axes[1].scatter(learned[:, 0], learned[:, 1], c=colours, s=6)
+        r2 = result.get("table_r2")
+        axes[1].set(title=f"learned embeddings ({result['algorithm']}, seed {result['seed']}, R² {r2:.2f})", aspect="equal")
+        fig.suptitle(f"{result['env']}: {len(truth)} actions")
+        fig.tight_layout()
+        path = out_dir / f"embeddings_{result['env']}.png"
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def aggregate_table(results: list[dict], reps: int = 2000) -> pd.DataFrame:
+    """Final success rate per (env, algorithm): IQM with a 95% stratified-bootstrap CI (rliable)."""
+    rows = []
+    groups: dict[tuple[str, str], list[dict]] = defaultdict(list)
+    for result in results:
+        groups[(result["env"], result["algorithm"])].append(result)
+    for (env, algorithm), runs in sorted(groups.items()):
+        scores = {algorithm: np.array([[run["final_success_rate"]] for run in runs])}
+        point, interval = rly.get_interval_estimates(
+            scores, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps, confidence_interval_size=0.95
+        )
+        r2 = [run["table_r2"] for run in runs if "table_r2" in run]
+        rows.append(
+            {
+                "env": env,
+                "algorithm": algorithm,
+                "seeds": len(runs),
+                "success IQM": float(point[algorithm][0]),
+                "95% CI": f"[{interval[algorithm][0, 0]:.2f}, {interval[algorithm][1, 0]:.2f}]",
+                "success median": float(np.median([run["final_success_rate"] for run in runs])),
+                "final return (mean)": float(np.mean([run["final_mean_return"] for run in runs])),
+                "table R² (mean)": float(np.mean(r2)) if r2 else float("nan"),
+                "RL steps": int(np.median([run["timesteps"] for run in runs])),
+                "initial-phase steps": int(np.median([run.get("initial_phase", {}).get("transitions", 0) for run in runs])),
+                "wall time s (median)": float(np.median([run["wall_time_s"] for run in runs])),
+            }
+        )
+    return pd.DataFrame(rows)
+
+
+def write_report(out_dir: Path, results: list[dict]) -> Path:
+    """Write ``results.csv``, ``results.md`` and the figures; :return: the Markdown path."""
+    out_dir = Path(out_dir)
+    table = aggregate_table(results)
+    table.to_csv(out_dir / "results.csv", index=False)
+    figures = plot_learning_curves(out_dir, results) + plot_embeddings(out_dir, results)
+    lines = [
+        "# Benchmark results",
+        "",
+        "Final deterministic-evaluation success rate; IQM and 95% stratified-bootstrap CI over seeds (rliable).",
+        "",
+        table.to_markdown(index=False, floatfmt=".2f"),
+        "",
+        *[f"![{path.stem}]({path.name})" for path in figures],
+        "",
+    ]
+    path = out_dir / "results.md"
+    path.write_text("\n".join(lines))
+    return path

@@ -1,0 +1,145 @@
+"""One benchmark run: train an agent on an env with periodic deterministic evaluation."""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from stable_baselines3 import A2C, PPO
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.env_util import make_vec_env
+
+from benchmarks.config import RunConfig
+from sb3_pgra import ActionRepresentationCallback, FourierFeaturesExtractor, PGRAPolicy, VecActionEmbedding, structure_r2
+
+ALGORITHM_CLASSES: dict[str, type[BaseAlgorithm]] = {"a2c": A2C, "ppo": PPO}
+EVAL_FIELDS = ("timesteps", "success_rate", "mean_return", "wall_time_s")
+
+
+def run_name(env: str, algorithm: str, seed: int) -> str:
+    """:return: The folder name of one run under ``<output>/runs``."""
+    return f"{env.replace('/', '_').replace(':', '_')}__{algorithm}__seed{seed}"
+
+
+class EvaluationCurve(BaseCallback):
+    """
+    Every ``eval_freq`` env steps, ``n_episodes`` deterministic episodes on a fresh, un-wrapped
+    env: discrete actions from ``predict_discrete`` for PG-RA (how the agent is deployed), from
+    ``predict`` otherwise. Logs ``eval/...`` and appends a row to a CSV file.
+
+    :param env_id: Gymnasium id of the evaluation env
+    :param eval_freq: Env steps between evaluations
+    :param n_episodes: Episodes per evaluation
+    :param csv_path: Where the rows go
+    :param seed: Seeds of the evaluation episodes start here
+    """
+
+    def __init__(self, env_id: str, eval_freq: int, n_episodes: int, csv_path: Path, seed: int):
+        super().__init__()
+        self.eval_env = gym.make(env_id)
+        self.eval_freq = eval_freq
+        self.n_episodes = n_episodes
+        self.csv_path = csv_path
+        self.seed = seed
+        self.rows: list[dict[str, float]] = []
+        self._next = eval_freq
+        self._start = time.perf_counter()
+
+    def _act(self, obs: np.ndarray) -> int:
+        policy = self.model.policy
+        if hasattr(policy, "predict_discrete"):
+            return int(policy.predict_discrete(obs, deterministic=True))
+        return int(self.model.predict(obs, deterministic=True)[0])
+
+    def evaluate(self) -> dict[str, float]:
+        successes, returns = [], []
+        for episode in range(self.n_episodes):
+            obs, _ = self.eval_env.reset(seed=self.seed * 100_003 + episode)
+            total, done, terminated, info = 0.0, False, False, {}
+            while not done:
+                obs, reward, terminated, truncated, info = self.eval_env.step(self._act(obs))
+                total += float(reward)
+                done = terminated or truncated
+            successes.append(float(info.get("is_success", terminated)))
+            returns.append(total)
+        row = {
+            "timesteps": float(self.num_timesteps),
+            "success_rate": float(np.mean(successes)),
+            "mean_return": float(np.mean(returns)),
+            "wall_time_s": time.perf_counter() - self._start,
+        }
+        self.rows.append(row)
+        self.logger.record("eval/success_rate", row["success_rate"])
+        self.logger.record("eval/mean_return", row["mean_return"])
+        with open(self.csv_path, "w", newline="") as file:
+            writer = csv.DictWriter(file, fieldnames=EVAL_FIELDS)
+            writer.writeheader()
+            writer.writerows(self.rows)
+        return row
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps >= self._next:
+            self._next += self.eval_freq
+            self.evaluate()
+        return True
+
+
+def build_model(config: RunConfig, seed: int, tensorboard_dir: Path) -> tuple[BaseAlgorithm, list[BaseCallback]]:
+    """:return: The model for ``config`` and the PG-RA callback list (empty for vanilla)."""
+    venv = make_vec_env(config.env_id, n_envs=config.n_envs, seed=seed)
+    policy_kwargs: dict[str, Any] = dict(config.policy_kwargs)
+    if config.features == "fourier":
+        policy_kwargs["features_extractor_class"] = FourierFeaturesExtractor
+    algorithm = ALGORITHM_CLASSES[config.base_algorithm]
+    common = dict(seed=seed, tensorboard_log=str(tensorboard_dir), policy_kwargs=policy_kwargs, **config.hyperparams)
+    if not config.uses_pgra:
+        return algorithm("MlpPolicy", venv, **common), []
+    env = VecActionEmbedding(venv, embedding_dim=config.embedding_dim)
+    return algorithm(PGRAPolicy, env, **common), [ActionRepresentationCallback(seed=seed, **config.pgra)]
+
+
+def run_one(config: RunConfig, seed: int, total_steps: int, eval_freq: int, eval_episodes: int, out_dir: Path) -> dict:
+    """
+    Train and evaluate one (env, algorithm, seed); skip it if its result already exists (resume).
+
+    :return: The run's summary, also written to ``result.json`` in its folder
+    """
+    run_dir = Path(out_dir) / "runs" / run_name(config.env, config.algorithm, seed)
+    result_path = run_dir / "result.json"
+    if result_path.exists():
+        return json.loads(result_path.read_text())
+    run_dir.mkdir(parents=True, exist_ok=True)
+    th.set_num_threads(1)  # one core per worker
+    start = time.perf_counter()
+    model, callbacks = build_model(config, seed, run_dir / "tb")
+    curve = EvaluationCurve(config.env_id, eval_freq, eval_episodes, run_dir / "eval.csv", seed)
+    model.learn(total_steps, callback=[*callbacks, curve], tb_log_name=config.algorithm)
+    final = curve.rows[-1] if curve.rows and curve.rows[-1]["timesteps"] >= model.num_timesteps else curve.evaluate()
+    result: dict[str, Any] = {
+        "env": config.env,
+        "algorithm": config.algorithm,
+        "seed": seed,
+        "timesteps": model.num_timesteps,
+        "final_success_rate": final["success_rate"],
+        "final_mean_return": final["mean_return"],
+        "wall_time_s": time.perf_counter() - start,
+        "config": vars(config),
+    }
+    if callbacks:
+        stats = callbacks[0].initial_phase_stats
+        result["initial_phase"] = stats
+        table = model.policy.action_representation.action_embeddings().detach().numpy()
+        np.save(run_dir / "table.npy", table)
+        truth = getattr(curve.eval_env.unwrapped, "action_displacements", None)
+        if truth is not None:
+            np.save(run_dir / "true_displacements.npy", truth)
+            result["table_r2"] = structure_r2(table, truth)
+    result_path.write_text(json.dumps(result, indent=2))
+    return result

@@ -1,0 +1,47 @@
+import json
+
+import pytest
+
+from benchmarks import cli
+from benchmarks.config import resolve
+
+
+def test_config_resolves_defaults_and_overrides():
+    config = resolve("maze12", "a2c-pgra", {"hyperparams.learning_rate": 3e-4, "embedding_dim": 4})
+    assert config.env_id == "sb3_pgra:sb3_pgra/Maze12-v0"
+    assert config.features == "fourier" and config.embedding_dim == 4
+    assert config.hyperparams["learning_rate"] == 3e-4
+    assert config.pgra["freeze"] is True and config.uses_pgra and config.base_algorithm == "a2c"
+    assert resolve("CartPole-v1", "ppo").features == "none"
+    with pytest.raises(ValueError, match="Unknown setting"):
+        resolve("maze4", "a2c", {"bogus": 1})
+    with pytest.raises(ValueError, match="Unknown algorithm"):
+        resolve("maze4", "dqn")
+
+
+def test_argument_errors(capsys):
+    with pytest.raises(SystemExit):
+        cli.parse_args(["--steps", "0"])
+    with pytest.raises(SystemExit):
+        cli.parse_args(["--set", "no-equals-sign"])
+    args = cli.parse_args(["--quick"])
+    assert args.envs == ["maze8"] and args.seeds == [0, 1] and str(args.output).endswith("quick")
+
+
+def test_tiny_grid_writes_reports_and_resumes(tmp_path):
+    argv = ["--envs", "maze4", "--algos", "a2c", "a2c-pgra", "--seeds", "0", "--steps", "400",
+            "--eval-freq", "200", "--eval-episodes", "1", "--workers", "2", "--output", str(tmp_path),
+            "--set", "pgra.initial_phase_steps=500"]  # fmt: skip
+    results = cli.main(argv)
+    assert {r["algorithm"] for r in results} == {"a2c", "a2c-pgra"}
+    for name in ("results.md", "results.csv", "curves_maze4.png", "embeddings_maze4.png"):
+        assert (tmp_path / name).stat().st_size > 0
+    run = tmp_path / "runs" / "maze4__a2c-pgra__seed0"
+    assert (run / "eval.csv").read_text().count("\n") == 3  # header + evaluations at 200 and 400 steps
+    assert any((run / "tb").rglob("events.out.tfevents.*"))
+    assert "table_r2" in json.loads((run / "result.json").read_text())
+    assert "| maze4 | a2c-pgra" in (tmp_path / "results.md").read_text()
+
+    stamp = (run / "result.json").stat().st_mtime_ns
+    cli.main(argv)  # resume: finished runs are not run again
+    assert (run / "result.json").stat().st_mtime_ns == stamp
