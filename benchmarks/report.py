@@ -21,6 +21,13 @@ def _run_dir(out_dir: Path, result: dict) -> Path:
     return out_dir / "runs" / run_name(result["env"], result["algorithm"], result["seed"])
 
 
+def _save(fig: plt.Figure, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def plot_learning_curves(out_dir: Path, results: list[dict]) -> list[Path]:
     """One figure per env: evaluation success rate over env steps, mean ± std over seeds."""
     by_env: dict[str, dict[str, list[pd.DataFrame]]] = defaultdict(lambda: defaultdict(list))
@@ -40,11 +47,7 @@ def plot_learning_curves(out_dir: Path, results: list[dict]) -> list[Path]:
             ax.fill_between(steps, np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1), alpha=0.2)
         ax.set(xlabel="env steps", ylabel="evaluation success rate", title=env, ylim=(-0.02, 1.02))
         ax.legend(loc="best", fontsize=8)
-        fig.tight_layout()
-        path = out_dir / f"curves_{env}.png"
-        fig.savefig(path, dpi=120)
-        plt.close(fig)
-        paths.append(path)
+        paths.append(_save(fig, out_dir / f"curves_{env}.png"))
     return paths
 
 
@@ -70,11 +73,7 @@ def plot_embeddings(out_dir: Path, results: list[dict]) -> list[Path]:
         r2 = result.get("table_r2")
         axes[1].set(title=f"learned embeddings ({result['algorithm']}, seed {result['seed']}, R² {r2:.2f})", aspect="equal")
         fig.suptitle(f"{result['env']}: {len(truth)} actions")
-        fig.tight_layout()
-        path = out_dir / f"embeddings_{result['env']}.png"
-        fig.savefig(path, dpi=120)
-        plt.close(fig)
-        paths.append(path)
+        paths.append(_save(fig, out_dir / f"embeddings_{result['env']}.png"))
     return paths
 
 
