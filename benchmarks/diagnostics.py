@@ -1,0 +1,126 @@
+"""
+Measurements behind the defaults (``python -m benchmarks.diagnostics table|exploration``):
+
+- ``table``: quality of the table after the initial phase alone (R² against the Maze's true
+  displacements), loss, epochs and time, per Maze size and seed.
+- ``exploration``: where A2C + PG-RA goes before it has ever seen the goal: Maze cells visited per
+  10k steps and goals reached, with raw positions vs the Fourier basis as state features; and
+  how often undirected exploration (uniform actions, a zero-mean Gaussian in the embedding
+  space) reaches the goal.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from stable_baselines3 import A2C
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.env_util import make_vec_env
+
+from sb3_pgra import ActionRepresentationCallback, FourierFeaturesExtractor, PGRAPolicy, VecActionEmbedding, structure_r2
+
+
+def fitted_model(n_actuators: int, seed: int, policy_kwargs: dict | None = None) -> tuple[A2C, ActionRepresentationCallback]:
+    """:return: A2C + PG-RA on the Maze right after the (default-sized) initial phase."""
+    venv = make_vec_env(f"sb3_pgra/Maze{n_actuators}-v0", n_envs=8, seed=seed)
+    model = A2C(PGRAPolicy, VecActionEmbedding(venv, embedding_dim=2), seed=seed, policy_kwargs=policy_kwargs)
+    callback = ActionRepresentationCallback(freeze=True, seed=seed)
+    model.learn(1, callback=callback)
+    return model, callback
+
+
+def table_report(mazes: list[int], seeds: list[int]) -> None:
+    print("| actions | seed | transitions | epochs | loss (uniform) | R² | collect s | fit s |")
+    print("|---|---|---|---|---|---|---|---|")
+    for n in mazes:
+        for seed in seeds:
+            model, callback = fitted_model(n, seed)
+            stats = callback.initial_phase_stats
+            table = model.policy.action_representation.action_embeddings().detach().numpy()
+            truth = model.get_env().get_attr("action_displacements", [0])[0]
+            print(
+                f"| 2^{n} | {seed} | {int(stats['transitions'])} | {int(stats['epochs'])} | "
+                f"{stats['loss']:.3f} ({np.log(2**n):.3f}) | {structure_r2(table, truth):.3f} | "
+                f"{stats['collect_time_s']:.1f} | {stats['fit_time_s']:.1f} |",
+                flush=True,
+            )
+
+
+class CoverageProbe(BaseCallback):
+    """Counts distinct 0.1 × 0.1 Maze cells visited per ``window`` env steps, and goals reached."""
+
+    def __init__(self, window: int = 10_000):
+        super().__init__()
+        self.window = window
+        self.windows: list[tuple[int, int]] = []
+        self._cells: set[tuple[int, int]] = set()
+        self._goals = 0
+
+    def _on_step(self) -> bool:
+        self._cells.update((int(x * 10), int(y * 10)) for x, y in self.locals["new_obs"])
+        self._goals += sum(bool(info.get("is_success")) for info in self.locals["infos"])
+        if self.num_timesteps % self.window < self.training_env.num_envs:
+            self.windows.append((len(self._cells), self._goals))
+            self._cells = set()
+        return True
+
+
+def undirected_success(n_actuators: int, sampler_name: str, episodes: int, seed: int) -> float:
+    model, _ = fitted_model(n_actuators, seed)
+    representation = model.policy.action_representation
+    rng = np.random.default_rng(seed)
+    samplers = {
+        "uniform actions": lambda: int(rng.integers(2**n_actuators)),
+        "N(0, 1.27²) embeddings": lambda: int(representation.map_to_actions(rng.normal(0, 1.27, (1, 2)))[0]),
+    }
+    env = gym.make(f"sb3_pgra/Maze{n_actuators}-v0")
+    successes = 0
+    for episode in range(episodes):
+        env.reset(seed=episode)
+        terminated = truncated = False
+        while not (terminated or truncated):
+            _, _, terminated, truncated, _ = env.step(samplers[sampler_name]())
+        successes += terminated
+    return successes / episodes
+
+
+def exploration_report(n_actuators: int, steps: int, seeds: list[int], episodes: int) -> None:
+    print(f"Undirected exploration on 2^{n_actuators} actions ({episodes} episodes):")
+    for name in ("uniform actions", "N(0, 1.27²) embeddings"):
+        print(f"- {name}: success {undirected_success(n_actuators, name, episodes, seeds[0]):.3f}", flush=True)
+    print(f"\nA2C + PG-RA (squash_mean, std 1.27), cells visited per 10k steps (of 100) and cumulative goals, {steps} steps:")
+    for name, extra in (("raw position", {}), ("Fourier basis", {"features_extractor_class": FourierFeaturesExtractor})):
+        for seed in seeds:
+            venv = make_vec_env(f"sb3_pgra/Maze{n_actuators}-v0", n_envs=8, seed=seed)
+            policy_kwargs = dict(log_std_init=0.239, squash_mean=True, **extra)
+            model = A2C(PGRAPolicy, VecActionEmbedding(venv, embedding_dim=2), seed=seed, policy_kwargs=policy_kwargs)
+            probe = CoverageProbe()
+            model.learn(steps, callback=[ActionRepresentationCallback(freeze=True, seed=seed), probe])
+            print(f"- {name}, seed {seed}: " + " ".join(f"{cells}/{goals}" for cells, goals in probe.windows), flush=True)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.diagnostics", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    sub = parser.add_subparsers(dest="command", required=True)
+    table = sub.add_parser("table")
+    table.add_argument("--mazes", nargs="+", type=int, default=[4, 8, 12])
+    table.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    exploration = sub.add_parser("exploration")
+    exploration.add_argument("--maze", type=int, default=8)
+    exploration.add_argument("--steps", type=int, default=60_000)
+    exploration.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
+    exploration.add_argument("--episodes", type=int, default=200)
+    args = parser.parse_args(argv)
+    th.set_num_threads(1)
+    if args.command == "table":
+        table_report(args.mazes, args.seeds)
+    else:
+        exploration_report(args.maze, args.steps, args.seeds, args.episodes)
+
+
+if __name__ == "__main__":
+    main()
