@@ -56,6 +56,8 @@ def test_save_load_deploy_and_continue(tmp_path):
     expected = model.policy.predict_discrete(observations)
     assert expected.shape == (64,) and expected.dtype.kind == "i"
     assert model.policy.predict_discrete(observations[0]) == expected[0]
+    embeddings, _ = model.predict(observations[:2], deterministic=True)  # the env maps them the same way
+    np.testing.assert_array_equal(env.embeddings_to_actions(embeddings), expected[:2])
     model.save(tmp_path / "model.zip")
 
     # Deploy without any training env.
