@@ -33,8 +33,8 @@ class ActionRepresentationCallback(BaseCallback):
        then full passes over those transitions until the loss plateaus; the env is then reset so
        the algorithm's first observation is valid.
     2. Afterwards, unless ``freeze``: after every rollout, the new (s, a, s') tuples join a buffer
-       of the ``replay_size`` most recent ones and the module takes
-       ``n_epochs * ceil(new / batch_size)`` gradient steps on minibatches drawn from it.
+       of the ``replay_size`` most recent ones, and the module takes ``n_epochs * new / batch_size``
+       gradient steps (the fraction carried over to the next rollout) on minibatches drawn from it.
 
     Logs ``pgra/...`` metrics (loss, action-prediction accuracy, table and exploration statistics,
     time spent) through the SB3 logger.
@@ -44,7 +44,7 @@ class ActionRepresentationCallback(BaseCallback):
     :param freeze: Keep the table fixed after the initial phase (the paper on the Maze)
     :param learning_rate: Adam learning rate for f̂ and ĝ
     :param batch_size: Minibatch size
-    :param n_epochs: Passes over each rollout's new transitions (in gradient steps) after the initial phase
+    :param n_epochs: Gradient steps per ``batch_size`` new transitions after the initial phase
     :param replay_size: How many recent transitions the post-initial updates sample from
     :param max_initial_epochs: Cap on the initial phase's passes
     :param plateau_tolerance: Relative loss improvement below which an initial epoch counts as flat
@@ -87,6 +87,8 @@ class ActionRepresentationCallback(BaseCallback):
         self.wrapper: VecActionEmbedding | None = None
         self.buffer = TransitionBuffer(replay_size)
         self.initial_phase_stats: dict[str, float] = {}
+        self.update_seconds = 0.0  # total time in post-initial representation updates
+        self._pending_steps = 0.0
         self._optimizer: th.optim.Optimizer | None = None
         self._rng = np.random.default_rng(seed)
 
@@ -141,12 +143,19 @@ class ActionRepresentationCallback(BaseCallback):
             return
         start = time.perf_counter()
         self.buffer.add(transitions)
-        n_steps = self.n_epochs * -(-len(transitions) // self.batch_size)
-        loss, accuracy = self._train_steps(n_steps)
-        self.logger.record_mean("pgra/loss", loss)
-        self.logger.record_mean("pgra/accuracy", accuracy)
-        self._log_table()
-        self.logger.record_mean("pgra/update_time_s", time.perf_counter() - start)
+        # n_epochs passes' worth of gradient steps per new transition, carried over between
+        # rollouts: A2C's rollouts (40 transitions) are far smaller than a minibatch.
+        self._pending_steps += self.n_epochs * len(transitions) / self.batch_size
+        n_steps = int(self._pending_steps)
+        self._pending_steps -= n_steps
+        if n_steps > 0:
+            loss, accuracy = self._train_steps(n_steps)
+            self.logger.record_mean("pgra/loss", loss)
+            self.logger.record_mean("pgra/accuracy", accuracy)
+            self._log_table()
+        elapsed = time.perf_counter() - start
+        self.update_seconds += elapsed
+        self.logger.record_mean("pgra/update_time_s", elapsed)
 
     def _on_training_end(self) -> None:
         if self.wrapper is not None:

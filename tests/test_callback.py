@@ -61,7 +61,7 @@ def test_freeze_keeps_the_table_and_learning_moves_it(freeze):
     env = VecActionEmbedding(maze_venv(4), embedding_dim=2)
     model = A2C(PGRAPolicy, env, n_steps=8)
     model.set_logger(configure(None, ["csv"]))
-    callback = ActionRepresentationCallback(initial_phase_steps=1_000, freeze=freeze)
+    callback = ActionRepresentationCallback(initial_phase_steps=1_000, freeze=freeze, batch_size=64)
     callback_table = {}
 
     def after_initial_phase(locals_, globals_):

@@ -1,0 +1,135 @@
+"""
+Speed and scale (``python -m benchmarks.speed``), in one process:
+
+1. env steps/s of vanilla A2C and of A2C + PG-RA (table frozen, and table learning after every
+   rollout) on the same Maze and number of envs, with the ratio to vanilla and the share of time
+   spent mapping embeddings to actions and updating the representation;
+2. the mapping's cost per call and its memory as |A| grows, for each embedding dimension.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3 import A2C
+from stable_baselines3.common.env_util import make_vec_env
+
+from sb3_pgra import ActionRepresentation, ActionRepresentationCallback, PGRAPolicy, VecActionEmbedding
+from sb3_pgra.action_representation import _MAPPING_CHUNK
+
+
+class TimedMapping:
+    """Wraps a wrapper's ``embeddings_to_actions`` and adds up the time spent in it."""
+
+    def __init__(self, wrapper: VecActionEmbedding):
+        self.seconds = 0.0
+        self._inner = wrapper.embeddings_to_actions
+        wrapper.embeddings_to_actions = self  # instance attribute shadows the method
+
+    def __call__(self, embeddings: np.ndarray) -> np.ndarray:
+        start = time.perf_counter()
+        actions = self._inner(embeddings)
+        self.seconds += time.perf_counter() - start
+        return actions
+
+
+def throughput(n_actuators: int, n_envs: int, steps: int, seed: int = 0) -> list[dict]:
+    rows = []
+    for variant in ("vanilla A2C", "A2C + PG-RA (frozen)", "A2C + PG-RA (learning)"):
+        venv = make_vec_env(f"sb3_pgra/Maze{n_actuators}-v0", n_envs=n_envs, seed=seed)
+        mapping = callback = None
+        if variant == "vanilla A2C":
+            model = A2C("MlpPolicy", venv, seed=seed)
+        else:
+            env = VecActionEmbedding(venv, embedding_dim=2)
+            mapping = TimedMapping(env)
+            model = A2C(PGRAPolicy, env, seed=seed)
+            callback = ActionRepresentationCallback(initial_phase_steps=0, freeze=variant.endswith("(frozen)"))
+        start = time.perf_counter()
+        model.learn(steps, callback=callback)
+        total = time.perf_counter() - start
+        update = callback.update_seconds if callback is not None else 0.0
+        rows.append(
+            {
+                "variant": variant,
+                "steps/s": steps / total,
+                "mapping share": (mapping.seconds / total) if mapping else 0.0,
+                "update share": update / total,
+            }
+        )
+    base = rows[0]["steps/s"]
+    for row in rows:
+        row["ratio"] = row["steps/s"] / base
+    return rows
+
+
+def mapping_cost(action_counts: list[int], dims: list[int], batch: int, calls: int) -> list[dict]:
+    rows = []
+    space = spaces.Box(0, 1, shape=(2,), dtype=np.float32)
+    rng = np.random.default_rng(0)
+    for n in action_counts:
+        for d in dims:
+            representation = ActionRepresentation(space, n, d)
+            queries = rng.normal(size=(calls, batch, d)).astype(np.float32)
+            representation.map_to_actions(queries[0])  # fill the table cache
+            times = []
+            for query in queries:
+                start = time.perf_counter()
+                representation.map_to_actions(query)
+                times.append(time.perf_counter() - start)
+            start = time.perf_counter()
+            with th.no_grad():
+                representation.raw_embeddings.add_(0.0)  # as after an update: the cache is rebuilt
+            representation.map_to_actions(queries[0])
+            refresh = time.perf_counter() - start
+            table_bytes = 2 * n * d * 4 + n * 4  # W, the cached tanh(W), and ‖tanh(W)‖² (float32)
+            scratch_bytes = 2 * batch * min(n, _MAPPING_CHUNK) * 4
+            rows.append(
+                {
+                    "actions": n,
+                    "d": d,
+                    "batch": batch,
+                    "median ms/call": 1e3 * float(np.median(times)),
+                    "p95 ms/call": 1e3 * float(np.percentile(times, 95)),
+                    "ms after a table update": 1e3 * refresh,
+                    "table + cache MiB": table_bytes / 2**20,
+                    "scratch MiB": scratch_bytes / 2**20,
+                }
+            )
+    return rows
+
+
+def markdown(rows: list[dict]) -> str:
+    keys = list(rows[0])
+    lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
+    for row in rows:
+        lines.append("| " + " | ".join(f"{v:.3g}" if isinstance(v, float) else str(v) for v in row.values()) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.speed", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    parser.add_argument("--maze", type=int, default=12, help="n_actuators of the throughput Maze")
+    parser.add_argument("--n-envs", type=int, default=8)
+    parser.add_argument("--steps", type=int, default=100_000)
+    parser.add_argument("--actions", nargs="+", type=int, default=[10**3, 10**4, 10**5, 10**6])
+    parser.add_argument("--dims", nargs="+", type=int, default=[2, 16])
+    parser.add_argument("--batch", type=int, default=16, help="embeddings per mapping call (= n_envs)")
+    parser.add_argument("--calls", type=int, default=200)
+    parser.add_argument("--threads", type=int, default=2, help="torch threads for the mapping benchmark")
+    args = parser.parse_args(argv)
+    th.set_num_threads(1)
+    print(f"## Throughput: Maze 2^{args.maze}, {args.n_envs} envs, {args.steps} steps, 1 torch thread\n")
+    print(markdown(throughput(args.maze, args.n_envs, args.steps)), flush=True)
+    th.set_num_threads(args.threads)
+    print(f"\n## Mapping cost, {args.threads} torch threads\n")
+    print(markdown(mapping_cost(args.actions, args.dims, args.batch, args.calls)))
+
+
+if __name__ == "__main__":
+    main()
