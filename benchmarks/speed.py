@@ -86,7 +86,7 @@ def mapping_cost(action_counts: list[int], dims: list[int], batch: int, calls: i
                 representation.raw_embeddings.add_(0.0)  # as after an update: the cache is rebuilt
             representation.map_to_actions(queries[0])
             refresh = time.perf_counter() - start
-            table_bytes = 2 * n * d * 4 + n * 4  # W, the cached tanh(W), and ‖tanh(W)‖² (float32)
+            table_bytes = (2 * d + 1) * n * 4  # W and the cached [tanh(W)ᵀ; -‖tanh(W)‖²], float32
             scratch_bytes = 2 * batch * min(n, _MAPPING_CHUNK) * 4
             rows.append(
                 {

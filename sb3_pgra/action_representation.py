@@ -14,8 +14,9 @@ from torch import nn
 from torch.nn import functional as F
 
 METRICS = ("euclidean", "dot")
-# Rows are mapped in chunks so that 10^6 actions never need an (batch, |A|) matrix larger than this.
-_MAPPING_CHUNK = 1 << 16
+# Actions are scored in chunks of this many: no (batch, |A|) score matrix for 10^6 actions, and
+# each chunk's scores stay in cache (measured fastest of 4k-256k on 10^6 actions, benchmarks/speed.py).
+_MAPPING_CHUNK = 4096
 
 
 def flatten_observation(obs: th.Tensor | dict[str, th.Tensor], observation_space: spaces.Space) -> th.Tensor:
@@ -99,8 +100,7 @@ class ActionRepresentation(nn.Module):
         self.transition_encoder = nn.Sequential(*layers)
 
         self._cache_version: tuple[int, int] | None = None
-        self._cached_table: th.Tensor | None = None
-        self._cached_sq_norms: th.Tensor | None = None
+        self._cached_matrix: th.Tensor | None = None
         self._owner_ref: weakref.ReferenceType | None = None
 
     # --- ownership and pickling ----------------------------------------------------------------
@@ -116,7 +116,7 @@ class ActionRepresentation(nn.Module):
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
         # A weak reference cannot be pickled, and a copy is owned by nobody until adopted.
-        state.update(_owner_ref=None, _cache_version=None, _cached_table=None, _cached_sq_norms=None)
+        state.update(_owner_ref=None, _cache_version=None, _cached_matrix=None)
         return state
 
     # --- f̂ -----------------------------------------------------------------------------------
@@ -124,18 +124,20 @@ class ActionRepresentation(nn.Module):
         """:return: The bounded table ``tanh(W)``, shape ``(n_actions, embedding_dim)``, differentiable."""
         return th.tanh(self.raw_embeddings)
 
-    def _current_table(self) -> tuple[th.Tensor, th.Tensor]:
-        # The mapping runs every env step; recompute tanh(W) and ‖W‖² only when W changed
-        # (an optimiser step or load_state_dict bumps the parameter's version counter).
+    def _mapping_matrix(self) -> th.Tensor:
+        # The mapping runs every env step: score all rows with one matmul against a cached
+        # (d + 1, |A|) matrix [tanh(W)ᵀ; -‖tanh(W)‖²] (the query is [2e, 1]: 2 e·w - ‖w‖²), laid out
+        # so each chunk of actions is contiguous. Rebuilt only when W changed (an optimiser step
+        # or load_state_dict bumps the parameter's version counter).
         version = (id(self.raw_embeddings), self.raw_embeddings._version)
         if version != self._cache_version:
             with th.no_grad():
-                table = self.action_embeddings().detach()
-                self._cached_table = table
-                self._cached_sq_norms = (table * table).sum(dim=1)
+                table = self.action_embeddings()
+                last = -(table * table).sum(dim=1) if self.metric == "euclidean" else th.zeros(self.n_actions)
+                self._cached_matrix = th.cat([table.T, last[None, :]], dim=0).contiguous()
             self._cache_version = version
-        assert self._cached_table is not None and self._cached_sq_norms is not None
-        return self._cached_table, self._cached_sq_norms
+        assert self._cached_matrix is not None
+        return self._cached_matrix
 
     @th.no_grad()
     def map_to_actions(self, embeddings: th.Tensor | np.ndarray) -> th.Tensor:
@@ -148,7 +150,9 @@ class ActionRepresentation(nn.Module):
         """
         emb = th.as_tensor(embeddings, dtype=th.float32, device=self.raw_embeddings.device)
         if emb.ndim != 2 or emb.shape[1] != self.embedding_dim:
-            raise ValueError(f"Expected embeddings of shape (batch, {self.embedding_dim}), got {tuple(emb.shape)}.")
+            raise ValueError(
+                f"Expected embeddings of shape (batch, {self.embedding_dim}), got {tuple(emb.shape)}."
+            )
         finite = th.isfinite(emb).all(dim=1)
         if not bool(finite.all()):
             raise ValueError(
@@ -156,12 +160,15 @@ class ActionRepresentation(nn.Module):
                 "(one row per sub-env or observation): the policy has diverged. Lower the learning rate or "
                 "clip gradients (max_grad_norm), and check the observations for NaN (VecCheckNan)."
             )
-        table, sq_norms = self._current_table()
+        matrix = self._mapping_matrix()
+        scale = 2.0 if self.metric == "euclidean" else 1.0
+        query = th.cat([scale * emb, th.ones(emb.shape[0], 1, device=emb.device)], dim=1)
+        if self.n_actions <= _MAPPING_CHUNK:
+            return (query @ matrix).argmax(dim=1)
         best_score = th.full((emb.shape[0],), -th.inf, device=emb.device)
         best_index = th.zeros(emb.shape[0], dtype=th.long, device=emb.device)
         for start in range(0, self.n_actions, _MAPPING_CHUNK):
-            scores = self._scores(emb, table[start : start + _MAPPING_CHUNK], sq_norms[start : start + _MAPPING_CHUNK])
-            chunk_score, chunk_index = scores.max(dim=1)  # first maximum within the chunk
+            chunk_score, chunk_index = (query @ matrix[:, start : start + _MAPPING_CHUNK]).max(dim=1)
             better = chunk_score > best_score  # strict: an earlier chunk keeps its tie
             best_score = th.where(better, chunk_score, best_score)
             best_index = th.where(better, chunk_index + start, best_index)
