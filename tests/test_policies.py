@@ -71,7 +71,7 @@ def test_save_load_deploy_and_continue(tmp_path):
     fresh_env = VecActionEmbedding(maze_venv(4), embedding_dim=2)
     resumed = A2C.load(tmp_path / "model.zip", env=fresh_env)
     table = resumed.policy.action_representation.action_embeddings().detach().clone()
-    resumed.learn(200, callback=ActionRepresentationCallback(initial_phase_steps=2_000), reset_num_timesteps=False)
+    resumed.learn(200, callback=ActionRepresentationCallback(batch_size=32), reset_num_timesteps=False)
     assert fresh_env.action_representation is resumed.policy.action_representation
     assert not th.allclose(resumed.policy.action_representation.action_embeddings(), table)
     assert resumed.num_timesteps >= 600
