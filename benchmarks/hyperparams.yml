@@ -14,8 +14,8 @@ maze:                      # maze4, maze8, maze12, maze16 (sb3_pgra/Maze{n}-v0)
     a2c-pgra:
       hyperparams: {}      # SB3 defaults, as the vanilla baseline
       policy_kwargs:
-        log_std_init: 0.239   # std 1.27: paper's variance range; samples reach the table's edge
-        squash_mean: true     # measured: without it A2C's mean drifts outside the table (RESULTS.md)
+        log_std_init: 0.239   # std 1.27 (variance 1.6, the paper's range): samples reach the table's edge
+        # squash_mean stays off: measured, it makes A2C's std collapse and the policy fail late (RESULTS.md)
       pgra:
         freeze: true          # paper, Appendix D: on the Maze the representation is trained once
     ppo-pgra:

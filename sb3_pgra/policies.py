@@ -48,8 +48,9 @@ class EmbeddingActorCriticPolicy(ActorCriticPolicy):
     :param learn_std: Learn the standard deviation (the paper's "-1"), or keep it at
         ``exp(log_std_init)``
     :param squash_mean: Bound the Gaussian's mean to the table's ``[-1, 1]^d`` with ``tanh``
-        (samples stay unbounded). This keeps the mean from drifting far outside the table, where
-        every nearby sample maps to the same edge row and exploration stops.
+        (samples stay unbounded), so the mean cannot drift far outside the table. Off by default:
+        on the Maze the optimal actions are edge rows, which a squashed mean reaches only by
+        saturating ``tanh`` and shrinking the std (measured: A2C then collapsed late in training).
     """
 
     def __init__(

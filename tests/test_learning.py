@@ -8,7 +8,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from sb3_pgra import ActionRepresentationCallback, FourierFeaturesExtractor, PGRAPolicy, VecActionEmbedding
 
 # The Maze defaults we ship (benchmarks/hyperparams.yml).
-POLICY_KWARGS = dict(features_extractor_class=FourierFeaturesExtractor, squash_mean=True, log_std_init=0.239)
+POLICY_KWARGS = dict(features_extractor_class=FourierFeaturesExtractor, log_std_init=0.239)
 
 
 def success_rate(policy, n_actuators: int, episodes: int = 10) -> float:
