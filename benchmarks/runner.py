@@ -15,6 +15,7 @@ from stable_baselines3 import A2C, PPO
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.utils import set_random_seed
 
 from benchmarks.config import RunConfig
 from sb3_pgra import ActionRepresentationCallback, FourierFeaturesExtractor, PGRAPolicy, VecActionEmbedding, structure_r2
@@ -93,6 +94,7 @@ class EvaluationCurve(BaseCallback):
 
 def build_model(config: RunConfig, seed: int, tensorboard_dir: Path) -> tuple[BaseAlgorithm, list[BaseCallback]]:
     """:return: The model for ``config`` and the PG-RA callback list (empty for vanilla)."""
+    set_random_seed(seed)  # the wrapper draws its initial table before the model seeds torch
     venv = make_vec_env(config.env_id, n_envs=config.n_envs, seed=seed)
     policy_kwargs: dict[str, Any] = dict(config.policy_kwargs)
     if config.features == "fourier":
