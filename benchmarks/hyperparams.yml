@@ -10,7 +10,9 @@ maze:                      # maze4, maze8, maze12, maze16 (sb3_pgra/Maze{n}-v0)
     a2c:
       hyperparams: {}      # SB3 defaults (n_steps 5, RMSprop 7e-4, gamma 0.99)
     ppo:
-      hyperparams: {}      # SB3 defaults (n_steps 2048, batch 64, 10 epochs)
+      hyperparams:         # SB3 defaults but for the rollout size, as for ppo-pgra
+        n_steps: 256       # measured: with SB3's 2048 (16k steps per update), PPO + PG-RA made too
+        batch_size: 256    # few updates to ever reach the goal on 2^12 (RESULTS.md); 8x more here
     a2c-pgra:
       hyperparams: {}      # SB3 defaults, as the vanilla baseline
       policy_kwargs:
@@ -19,10 +21,9 @@ maze:                      # maze4, maze8, maze12, maze16 (sb3_pgra/Maze{n}-v0)
       pgra:
         freeze: true          # paper, Appendix D: on the Maze the representation is trained once
     ppo-pgra:
-      hyperparams: {}      # SB3 defaults, as the vanilla baseline
+      hyperparams: {n_steps: 256, batch_size: 256}   # as the vanilla baseline above
       policy_kwargs:
         log_std_init: 0.239
-        squash_mean: true
       pgra:
         freeze: true
 
