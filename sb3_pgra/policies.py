@@ -15,6 +15,15 @@ from sb3_pgra.action_representation import ActionRepresentation
 from sb3_pgra.vec_action_embedding import EmbeddingSpace
 
 
+def check_embedding_space(action_space: spaces.Space, policy_name: str) -> None:
+    """Raise a ``TypeError`` naming the fix unless the space comes from a :class:`VecActionEmbedding`."""
+    if not isinstance(action_space, EmbeddingSpace):
+        raise TypeError(
+            f"{policy_name} acts in a learned embedding space, but the env's action space is {action_space}. "
+            "Wrap the env first: env = VecActionEmbedding(venv, embedding_dim=2), then A2C(PGRAPolicy, env)."
+        )
+
+
 def attach_action_representation(policy: th.nn.Module, action_space: spaces.Space) -> ActionRepresentation:
     """
     Give a policy its ``action_representation``: the live wrapper's module when the policy is
@@ -27,11 +36,7 @@ def attach_action_representation(policy: th.nn.Module, action_space: spaces.Spac
     :param action_space: Its action space, which must come from a :class:`VecActionEmbedding`
     :return: The attached module
     """
-    if not isinstance(action_space, EmbeddingSpace):
-        raise TypeError(
-            f"{type(policy).__name__} acts in a learned embedding space, but the env's action space is {action_space}. "
-            "Wrap the env first: env = VecActionEmbedding(venv, embedding_dim=2), then A2C(PGRAPolicy, env)."
-        )
+    check_embedding_space(action_space, type(policy).__name__)
     representation = action_space.live_representation() or action_space.build_representation()
     policy.action_representation = representation
     representation.set_owner(policy)
@@ -63,8 +68,7 @@ class EmbeddingActorCriticPolicy(ActorCriticPolicy):
         squash_mean: bool = False,
         **kwargs: Any,
     ):
-        if not isinstance(action_space, EmbeddingSpace):
-            attach_action_representation(self, action_space)  # raises the explanatory error
+        check_embedding_space(action_space, type(self).__name__)
         if kwargs.get("use_sde", False):
             raise ValueError("gSDE (use_sde=True) is not supported in the embedding space: PG-RA's π_i is a plain Gaussian.")
         self.learn_std = learn_std
