@@ -19,25 +19,27 @@ import torch as th
 from stable_baselines3 import A2C
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.utils import set_random_seed
 
 from sb3_pgra import ActionRepresentationCallback, FourierFeaturesExtractor, PGRAPolicy, VecActionEmbedding, structure_r2
 
 
-def fitted_model(n_actuators: int, seed: int, policy_kwargs: dict | None = None) -> tuple[A2C, ActionRepresentationCallback]:
-    """:return: A2C + PG-RA on the Maze right after the (default-sized) initial phase."""
+def fitted_model(n_actuators: int, seed: int, transitions: int | str = "auto") -> tuple[A2C, ActionRepresentationCallback]:
+    """:return: A2C + PG-RA on the Maze right after the initial phase."""
+    set_random_seed(seed)  # the wrapper draws its initial table before the model seeds torch
     venv = make_vec_env(f"sb3_pgra/Maze{n_actuators}-v0", n_envs=8, seed=seed)
-    model = A2C(PGRAPolicy, VecActionEmbedding(venv, embedding_dim=2), seed=seed, policy_kwargs=policy_kwargs)
-    callback = ActionRepresentationCallback(freeze=True, seed=seed)
+    model = A2C(PGRAPolicy, VecActionEmbedding(venv, embedding_dim=2), seed=seed)
+    callback = ActionRepresentationCallback(initial_phase_steps=transitions, freeze=True, seed=seed)
     model.learn(1, callback=callback)
     return model, callback
 
 
-def table_report(mazes: list[int], seeds: list[int]) -> None:
+def table_report(mazes: list[int], seeds: list[int], transitions: int | str) -> None:
     print("| actions | seed | transitions | epochs | loss (uniform) | R² | collect s | fit s |")
     print("|---|---|---|---|---|---|---|---|")
     for n in mazes:
         for seed in seeds:
-            model, callback = fitted_model(n, seed)
+            model, callback = fitted_model(n, seed, transitions)
             stats = callback.initial_phase_stats
             table = model.policy.action_representation.action_embeddings().detach().numpy()
             truth = model.get_env().get_attr("action_displacements", [0])[0]
@@ -94,6 +96,7 @@ def exploration_report(n_actuators: int, steps: int, seeds: list[int], episodes:
     print(f"\nA2C + PG-RA (squash_mean, std 1.27), cells visited per 10k steps (of 100) and cumulative goals, {steps} steps:")
     for name, extra in (("raw position", {}), ("Fourier basis", {"features_extractor_class": FourierFeaturesExtractor})):
         for seed in seeds:
+            set_random_seed(seed)
             venv = make_vec_env(f"sb3_pgra/Maze{n_actuators}-v0", n_envs=8, seed=seed)
             policy_kwargs = dict(log_std_init=0.239, squash_mean=True, **extra)
             model = A2C(PGRAPolicy, VecActionEmbedding(venv, embedding_dim=2), seed=seed, policy_kwargs=policy_kwargs)
@@ -109,6 +112,7 @@ def main(argv: list[str] | None = None) -> None:
     table = sub.add_parser("table")
     table.add_argument("--mazes", nargs="+", type=int, default=[4, 8, 12])
     table.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    table.add_argument("--transitions", type=int, default=None, help="initial-phase size (default: auto)")
     exploration = sub.add_parser("exploration")
     exploration.add_argument("--maze", type=int, default=8)
     exploration.add_argument("--steps", type=int, default=60_000)
@@ -117,7 +121,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     th.set_num_threads(1)
     if args.command == "table":
-        table_report(args.mazes, args.seeds)
+        table_report(args.mazes, args.seeds, args.transitions or "auto")
     else:
         exploration_report(args.maze, args.steps, args.seeds, args.episodes)
 
