@@ -4,6 +4,7 @@ import torch as th
 from conftest import maze_venv
 from stable_baselines3 import A2C
 from stable_baselines3.common.logger import configure
+from stable_baselines3.common.utils import set_random_seed
 
 from sb3_pgra import ActionRepresentationCallback, PGRAPolicy, VecActionEmbedding, structure_r2
 from sb3_pgra.callbacks import auto_initial_phase_steps
@@ -25,6 +26,7 @@ def test_rejects_bad_settings():
 
 def test_initial_phase_recovers_the_maze_structure():
     """The paper's Fig. 3 as a number: after the initial phase alone, on 2^8 actions."""
+    set_random_seed(3)  # the initial table too (measured R² 0.805-0.821 over seeds 0-6)
     venv = maze_venv(8, n_envs=8, seed=3)
     env = VecActionEmbedding(venv, embedding_dim=2)
     model = A2C(PGRAPolicy, env, n_steps=5, seed=3)
