@@ -67,7 +67,7 @@ def resolve(env: str, algorithm: str, overrides: dict[str, Any] | None = None, p
     }
     for dotted, value in (overrides or {}).items():
         head, _, tail = dotted.partition(".")
-        if head not in merged or (tail and not isinstance(merged[head], dict)):
+        if head not in merged or (tail and not isinstance(merged[head], dict)) or "." in tail:
             raise ValueError(
                 f"Unknown setting {dotted!r}: use n_envs, features, embedding_dim or hyperparams./policy_kwargs./pgra."
             )

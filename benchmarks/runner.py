@@ -137,7 +137,7 @@ def run_one(config: RunConfig, seed: int, total_steps: int, eval_freq: int, eval
     if callbacks:
         stats = callbacks[0].initial_phase_stats
         result["initial_phase"] = stats
-        table = model.policy.action_representation.action_embeddings().detach().numpy()
+        table = model.policy.action_representation.action_embeddings().detach().cpu().numpy()
         np.save(run_dir / "table.npy", table)
         truth = getattr(curve.eval_env.unwrapped, "action_displacements", None)
         if truth is not None:

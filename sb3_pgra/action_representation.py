@@ -61,7 +61,7 @@ class ActionRepresentation(nn.Module):
     :param metric: ``"euclidean"`` (squared Euclidean distance, the paper's best) or ``"dot"``
     :param g_net_arch: Hidden layer sizes of ĝ before its output layer (empty: one layer)
     :param initial_embeddings: Optional a-priori table, shape ``(n_actions, embedding_dim)``,
-        entries in ``[-1, 1]``; random uniform in ``[-tanh(1), tanh(1)]`` otherwise
+        entries in ``[-1, 1]``; otherwise ``tanh`` of uniform ``[-1, 1]`` draws (torch's global RNG)
     """
 
     def __init__(
@@ -93,6 +93,8 @@ class ActionRepresentation(nn.Module):
         width = 2 * flat_observation_dim(observation_space)
         self.register_buffer("input_mean", th.zeros(width))
         self.register_buffer("input_std", th.ones(width))
+        # Saved with the weights: a loaded, already fitted module skips the random initial phase.
+        self.register_buffer("fitted", th.tensor(False))
         for hidden in self.g_net_arch:
             layers += [nn.Linear(width, hidden), nn.ReLU()]
             width = hidden
@@ -124,17 +126,35 @@ class ActionRepresentation(nn.Module):
         """:return: The bounded table ``tanh(W)``, shape ``(n_actions, embedding_dim)``, differentiable."""
         return th.tanh(self.raw_embeddings)
 
+    def score_matrix(self, table: th.Tensor) -> th.Tensor:
+        """
+        The similarity z_a of every action as one matmul: ``query(e) @ score_matrix(W)``, with the
+        ``(d + 1, |A|)`` matrix ``[Wᵀ; -‖w‖²]`` and the query ``[2e, 1]`` (Euclidean:
+        -‖e - w‖² = 2 e·w - ‖w‖² - ‖e‖², and the last term, the same for every action, changes
+        neither the argmax nor the softmax), or ``[Wᵀ; 0]`` and ``[e, 1]`` (dot product).
+
+        :param table: ``(n_actions, d)`` rows
+        """
+        last = -(table * table).sum(dim=1) if self.metric == "euclidean" else table.new_zeros(len(table))
+        return th.cat([table.T, last[None, :]], dim=0)
+
+    def query(self, emb: th.Tensor) -> th.Tensor:
+        """:return: ``[2e, 1]`` (Euclidean) or ``[e, 1]`` (dot), the left factor of :meth:`score_matrix`."""
+        scale = 2.0 if self.metric == "euclidean" else 1.0
+        return th.cat([scale * emb, emb.new_ones(len(emb), 1)], dim=1)
+
+    def invalidate_cache(self) -> None:
+        """Rebuild the mapping's cached table on next use (needed only after writes through ``.data``)."""
+        self._cache_version = None
+
     def _mapping_matrix(self) -> th.Tensor:
-        # The mapping runs every env step: score all rows with one matmul against a cached
-        # (d + 1, |A|) matrix [tanh(W)ᵀ; -‖tanh(W)‖²] (the query is [2e, 1]: 2 e·w - ‖w‖²), laid out
-        # so each chunk of actions is contiguous. Rebuilt only when W changed (an optimiser step
-        # or load_state_dict bumps the parameter's version counter).
-        version = (id(self.raw_embeddings), self.raw_embeddings._version)
+        # The mapping runs every env step: keep score_matrix(tanh(W)) until W changes. An
+        # optimiser step or load_state_dict bumps the version counter; .to() moves the storage.
+        raw = self.raw_embeddings
+        version = (raw.data_ptr(), raw.device, raw._version)
         if version != self._cache_version:
             with th.no_grad():
-                table = self.action_embeddings()
-                last = -(table * table).sum(dim=1) if self.metric == "euclidean" else th.zeros(self.n_actions)
-                self._cached_matrix = th.cat([table.T, last[None, :]], dim=0).contiguous()
+                self._cached_matrix = self.score_matrix(self.action_embeddings()).contiguous()
             self._cache_version = version
         assert self._cached_matrix is not None
         return self._cached_matrix
@@ -150,9 +170,7 @@ class ActionRepresentation(nn.Module):
         """
         emb = th.as_tensor(embeddings, dtype=th.float32, device=self.raw_embeddings.device)
         if emb.ndim != 2 or emb.shape[1] != self.embedding_dim:
-            raise ValueError(
-                f"Expected embeddings of shape (batch, {self.embedding_dim}), got {tuple(emb.shape)}."
-            )
+            raise ValueError(f"Expected embeddings of shape (batch, {self.embedding_dim}), got {tuple(emb.shape)}.")
         finite = th.isfinite(emb).all(dim=1)
         if not bool(finite.all()):
             raise ValueError(
@@ -161,8 +179,7 @@ class ActionRepresentation(nn.Module):
                 "clip gradients (max_grad_norm), and check the observations for NaN (VecCheckNan)."
             )
         matrix = self._mapping_matrix()
-        scale = 2.0 if self.metric == "euclidean" else 1.0
-        query = th.cat([scale * emb, th.ones(emb.shape[0], 1, device=emb.device)], dim=1)
+        query = self.query(emb)
         if self.n_actions <= _MAPPING_CHUNK:
             return (query @ matrix).argmax(dim=1)
         best_score = th.full((emb.shape[0],), -th.inf, device=emb.device)
@@ -173,14 +190,6 @@ class ActionRepresentation(nn.Module):
             best_score = th.where(better, chunk_score, best_score)
             best_index = th.where(better, chunk_index + start, best_index)
         return best_index
-
-    def _scores(self, emb: th.Tensor, table: th.Tensor, sq_norms: th.Tensor) -> th.Tensor:
-        # Similarity z_a. For the Euclidean metric, -‖e - w‖² = 2 e·w - ‖w‖² - ‖e‖²; the last term
-        # is the same for every action, so it changes neither the argmax nor the softmax.
-        dots = emb @ table.T
-        if self.metric == "dot":
-            return dots
-        return 2.0 * dots - sq_norms
 
     # --- ĝ and the supervised loss --------------------------------------------------------------
     def encoder_inputs(self, obs: th.Tensor | dict[str, th.Tensor], next_obs: th.Tensor | dict[str, th.Tensor]) -> th.Tensor:
@@ -220,8 +229,7 @@ class ActionRepresentation(nn.Module):
 
     def action_logits(self, obs: th.Tensor | dict[str, th.Tensor], next_obs: th.Tensor | dict[str, th.Tensor]) -> th.Tensor:
         """:return: Logits of P̂(a | s, s') over all actions (τ = 1), shape ``(batch, n_actions)``."""
-        table = self.action_embeddings()
-        return self._scores(self.encode_transitions(obs, next_obs), table, (table * table).sum(dim=1))
+        return self.query(self.encode_transitions(obs, next_obs)) @ self.score_matrix(self.action_embeddings())
 
     def loss_and_accuracy(
         self,

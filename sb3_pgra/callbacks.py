@@ -10,7 +10,13 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import unwrap_vec_wrapper
 
 from sb3_pgra.action_representation import ActionRepresentation
-from sb3_pgra.transitions import TransitionBuffer, Transitions, collect_random_transitions, observation_to_tensor
+from sb3_pgra.transitions import (
+    TransitionBuffer,
+    Transitions,
+    collect_random_transitions,
+    map_observation,
+    observation_to_tensor,
+)
 from sb3_pgra.vec_action_embedding import VecActionEmbedding
 
 TensorObs = th.Tensor | dict[str, th.Tensor]
@@ -29,7 +35,8 @@ class ActionRepresentationCallback(BaseCallback):
     PG-RA's supervised learning of the action representation (f̂ and ĝ), for any SB3 algorithm
     trained on a :class:`~sb3_pgra.VecActionEmbedding`-wrapped env.
 
-    1. Initial phase, on a fresh model: ``initial_phase_steps`` uniformly random discrete actions,
+    1. Initial phase, unless the module is already fitted (e.g. loaded from a trained model):
+       ``initial_phase_steps`` uniformly random discrete actions,
        then full passes over those transitions until the loss plateaus; the env is then reset so
        the algorithm's first observation is valid.
     2. Afterwards, unless ``freeze``: after every rollout, the new (s, a, s') tuples join a buffer
@@ -91,6 +98,7 @@ class ActionRepresentationCallback(BaseCallback):
         self._pending_steps = 0.0
         self._optimizer: th.optim.Optimizer | None = None
         self._rng = np.random.default_rng(seed)
+        self._rng_from_model = False
 
     @property
     def representation(self) -> ActionRepresentation:
@@ -113,13 +121,15 @@ class ActionRepresentationCallback(BaseCallback):
         if wrapper.action_representation is not self.representation:
             wrapper.set_action_representation(self.representation)
         self.wrapper = wrapper
-        if self.seed is None and self.model.seed is not None:
-            self._rng = np.random.default_rng(self.model.seed)
+        if self.seed is None and self.model.seed is not None and not self._rng_from_model:
+            self._rng = np.random.default_rng(self.model.seed)  # once: later learn() calls go on with it
+            self._rng_from_model = True
         if self._optimizer is None or self._optimizer.param_groups[0]["params"][0] is not self.representation.raw_embeddings:
             self._optimizer = th.optim.Adam(self.representation.parameters(), lr=self.learning_rate)
 
     def _on_training_start(self) -> None:
-        if self.model.num_timesteps == 0 and not self.initial_phase_stats:
+        # A module loaded from a trained model is already fitted (the flag is saved with it).
+        if not bool(self.representation.fitted):
             n_transitions = self._initial_phase_size()
             if n_transitions > 0:
                 self.run_initial_phase(n_transitions)
@@ -143,9 +153,16 @@ class ActionRepresentationCallback(BaseCallback):
             return
         start = time.perf_counter()
         self.buffer.add(transitions)
+        if len(self.buffer) < self.batch_size:
+            return  # too few transitions yet: minibatches would repeat the same few
+        if not bool(self.representation.fitted):  # no initial phase: standardise ĝ's inputs now
+            self.representation.fit_input_normalization(
+                *self._to_tensors(self.buffer.sample(len(self.buffer), self._rng))[::2]
+            )
+            self.representation.fitted.fill_(True)
         # n_epochs passes' worth of gradient steps per new transition, carried over between
         # rollouts: A2C's rollouts (40 transitions) are far smaller than a minibatch.
-        self._pending_steps += self.n_epochs * len(transitions) / self.batch_size
+        self._pending_steps += self.n_epochs * transitions.size / self.batch_size
         n_steps = int(self._pending_steps)
         self._pending_steps -= n_steps
         if n_steps > 0:
@@ -160,6 +177,7 @@ class ActionRepresentationCallback(BaseCallback):
     def _on_training_end(self) -> None:
         if self.wrapper is not None:
             self.wrapper.recording = False
+            self.wrapper.pop_recorded()  # a rollout cut short must not leak into the next learn()
 
     # --- the initial phase ------------------------------------------------------------------------
     def _initial_phase_size(self) -> int:
@@ -181,8 +199,9 @@ class ActionRepresentationCallback(BaseCallback):
         self.buffer.add(data)
         self.representation.fit_input_normalization(*self._to_tensors(data)[::2])
         epochs, loss, accuracy = self._fit_until_plateau(data)
+        self.representation.fitted.fill_(True)
         self.initial_phase_stats = {
-            "transitions": float(len(data)),
+            "transitions": float(data.size),
             "epochs": float(epochs),
             "loss": loss,
             "accuracy": accuracy,
@@ -194,7 +213,7 @@ class ActionRepresentationCallback(BaseCallback):
         self._log_table()
         if self.verbose >= 1:
             print(
-                f"PG-RA initial phase: {len(data)} random transitions, {epochs} epochs, loss {loss:.3f} "
+                f"PG-RA initial phase: {data.size} random transitions, {epochs} epochs, loss {loss:.3f} "
                 f"(uniform: {np.log(self.representation.n_actions):.3f}), accuracy {accuracy:.3f}, "
                 f"{collect_time:.1f}s collecting, {self.initial_phase_stats['fit_time_s']:.1f}s fitting"
             )
@@ -205,10 +224,12 @@ class ActionRepresentationCallback(BaseCallback):
         best, flat_epochs = np.inf, 0
         loss = accuracy = float("nan")
         for epoch in range(1, self.max_initial_epochs + 1):
-            order = th.as_tensor(self._rng.permutation(len(data)))
+            order = th.as_tensor(self._rng.permutation(data.size))
             losses, accuracies = [], []
             for batch in th.split(order, self.batch_size):
-                batch_loss, batch_accuracy = self._gradient_step(*self._index(tensors, batch))
+                batch_loss, batch_accuracy = self._gradient_step(
+                    *(map_observation(lambda value, index=batch: value[index], part) for part in tensors)
+                )
                 losses.append(batch_loss)
                 accuracies.append(batch_accuracy)
             loss, accuracy = float(np.mean(losses)), float(np.mean(accuracies))
@@ -252,17 +273,13 @@ class ActionRepresentationCallback(BaseCallback):
             observation_to_tensor(data.next_observations, device),
         )
 
-    @staticmethod
-    def _index(tensors: tuple, index: th.Tensor) -> tuple:
-        return tuple({k: v[index] for k, v in part.items()} if isinstance(part, dict) else part[index] for part in tensors)
-
     def _set_recording(self) -> None:
         assert self.wrapper is not None
         self.wrapper.recording = True  # also when frozen: the exploration statistics need the tuples
 
     # --- logging ---------------------------------------------------------------------------------
     def _log_exploration(self, transitions: Transitions, embeddings: np.ndarray) -> None:
-        self.logger.record_mean("pgra/distinct_actions", len(np.unique(transitions.actions)) / len(transitions))
+        self.logger.record_mean("pgra/distinct_actions", len(np.unique(transitions.actions)) / transitions.size)
         self.logger.record_mean("pgra/embedding_norm", float(np.linalg.norm(embeddings, axis=1).mean()))
         self.logger.record_mean("pgra/embedding_outside_table", float((np.abs(embeddings) > 1.0).any(axis=1).mean()))
 

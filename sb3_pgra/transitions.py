@@ -20,7 +20,9 @@ class Transitions(NamedTuple):
     actions: np.ndarray
     next_observations: Observation
 
-    def __len__(self) -> int:
+    @property
+    def size(self) -> int:
+        """Number of transitions (``len()`` stays the tuple's field count, as NamedTuple needs)."""
         return len(self.actions)
 
 
@@ -111,27 +113,33 @@ class TransitionBuffer:
 
     def add(self, transitions: Transitions) -> None:
         """Append a batch; the oldest transitions beyond ``capacity`` are overwritten."""
-        if len(transitions) > self.capacity:
-            transitions = self._select(transitions, slice(len(transitions) - self.capacity, None))
+        if transitions.size > self.capacity:
+            transitions = self._select(transitions, slice(transitions.size - self.capacity, None))
         if self._storage is None:
             self._storage = Transitions(
                 *(map_observation(lambda v: np.empty((self.capacity, *v.shape[1:]), v.dtype), part) for part in transitions)
             )
-        index = (self._position + np.arange(len(transitions))) % self.capacity
+        index = (self._position + np.arange(transitions.size)) % self.capacity
         for stored, new in zip(self._storage, transitions):
             if isinstance(stored, dict):
                 for key in stored:
                     stored[key][index] = new[key]
             else:
                 stored[index] = new
-        self._position = (self._position + len(transitions)) % self.capacity
-        self._size = min(self.capacity, self._size + len(transitions))
+        self._position = (self._position + transitions.size) % self.capacity
+        self._size = min(self.capacity, self._size + transitions.size)
 
     def sample(self, batch_size: int, rng: np.random.Generator) -> Transitions:
         """:return: ``batch_size`` transitions drawn uniformly with replacement."""
         if self._storage is None:
             raise RuntimeError("sample() on an empty TransitionBuffer")
         return self._select(self._storage, rng.integers(self._size, size=batch_size))
+
+    def contents(self) -> Transitions:
+        """:return: Every stored transition (in storage order, not time order)."""
+        if self._storage is None:
+            raise RuntimeError("contents() of an empty TransitionBuffer")
+        return self._select(self._storage, slice(0, self._size))
 
     @staticmethod
     def _select(data: Transitions, index: slice | np.ndarray) -> Transitions:

@@ -96,8 +96,8 @@ class VecActionEmbedding(VecEnvWrapper):
     table learns from raw observations.
 
     :param venv: The VecEnv to wrap (Dummy or Subproc), with a ``Discrete`` action space
-    :param embedding_dim: Dimension d of the embedding space (the paper: 2 on the Maze, 16-64 on
-        the recommender domains)
+    :param embedding_dim: Dimension d of the embedding space (default 2; the paper: 2 on the Maze,
+        16-64 on the recommender domains)
     :param initial_embeddings: Optional a-priori table of shape ``(n, d)`` with entries in
         ``[-1, 1]``; random otherwise
     :param metric: ``"euclidean"`` (default) or ``"dot"``
@@ -111,30 +111,41 @@ class VecActionEmbedding(VecEnvWrapper):
     def __init__(
         self,
         venv: VecEnv,
-        embedding_dim: int = 2,
+        embedding_dim: int | None = None,
         initial_embeddings: np.ndarray | None = None,
-        metric: str = "euclidean",
-        g_net_arch: Sequence[int] = (),
+        metric: str | None = None,
+        g_net_arch: Sequence[int] | None = None,
         action_representation: ActionRepresentation | None = None,
         action_bound: float = 10.0,
     ):
         if not np.isfinite(action_bound) or action_bound < 1.0:
             raise ValueError(f"action_bound must be finite and >= 1 (the table spans [-1, 1]), got {action_bound}.")
         self.action_bound = float(action_bound)
-        if not isinstance(venv.action_space, spaces.Discrete):
-            raise TypeError(
-                f"VecActionEmbedding wraps envs with a Discrete action space, got {venv.action_space}. "
-                "MultiDiscrete or MultiBinary actions can be enumerated into one Discrete space first "
-                "(e.g. the Maze's 2^n actuator subsets)."
-            )
-        n_actions = int(venv.action_space.n)
-        validate_table_spec(n_actions, embedding_dim, metric)
+        n_actions = self._discrete_actions(venv)
         if action_representation is None:
+            embedding_dim = 2 if embedding_dim is None else embedding_dim
+            validate_table_spec(n_actions, embedding_dim, metric or "euclidean")
             action_representation = ActionRepresentation(
-                venv.observation_space, n_actions, int(embedding_dim), metric, g_net_arch, initial_embeddings
+                venv.observation_space,
+                n_actions,
+                int(embedding_dim),
+                metric or "euclidean",
+                g_net_arch or (),
+                initial_embeddings,
             )
-        elif initial_embeddings is not None:
-            raise ValueError("Pass either initial_embeddings or action_representation, not both.")
+        else:
+            shared = action_representation
+            arch = None if g_net_arch is None else tuple(g_net_arch)
+            settings = (("embedding_dim", embedding_dim, shared.embedding_dim), ("metric", metric, shared.metric),
+                        ("g_net_arch", arch, shared.g_net_arch))  # fmt: skip
+            conflicts = [name for name, value, own in settings if value is not None and value != own]
+            if initial_embeddings is not None:
+                conflicts.append("initial_embeddings")
+            if conflicts:
+                raise ValueError(
+                    f"{', '.join(conflicts)} conflict with the shared action_representation: pass only "
+                    "action_representation (its table fixes them), or build a new table without it."
+                )
         self.recording = False
         self._recorded: list[tuple[VecEnvObs, np.ndarray, VecEnvObs, np.ndarray]] = []
         self._last_obs: VecEnvObs | None = None
@@ -145,6 +156,16 @@ class VecActionEmbedding(VecEnvWrapper):
         super().__init__(venv, action_space=self._make_space())
 
     # --- the table -------------------------------------------------------------------------------
+    @staticmethod
+    def _discrete_actions(venv: VecEnv) -> int:
+        if not isinstance(venv.action_space, spaces.Discrete):
+            raise TypeError(
+                f"VecActionEmbedding wraps envs with a Discrete action space, got {venv.action_space}. "
+                "MultiDiscrete or MultiBinary actions can be enumerated into one Discrete space first "
+                "(e.g. the Maze's 2^n actuator subsets)."
+            )
+        return int(venv.action_space.n)
+
     @staticmethod
     def _check_representation(representation: ActionRepresentation, venv: VecEnv, n_actions: int) -> None:
         if representation.n_actions != n_actions:
@@ -193,7 +214,7 @@ class VecActionEmbedding(VecEnvWrapper):
     # --- VecEnv API ------------------------------------------------------------------------------
     def reset(self) -> VecEnvObs:
         obs = self.venv.reset()
-        self._last_obs = obs
+        self._last_obs = map_observation(np.array, obs)
         return obs
 
     def step_async(self, actions: np.ndarray) -> None:
@@ -212,7 +233,8 @@ class VecActionEmbedding(VecEnvWrapper):
         if self.recording and self._last_obs is not None:
             next_obs = next_observations_with_terminals(obs, dones, infos)
             self._recorded.append((self._last_obs, discrete, next_obs, embeddings))
-        self._last_obs = obs
+        # Kept for the next tuple's s; copied, since a VecEnv may reuse its observation buffers.
+        self._last_obs = map_observation(np.array, obs) if self.recording else obs
         return obs, rewards, dones, infos
 
     def pop_recorded(self) -> tuple[Transitions, np.ndarray] | None:
@@ -224,8 +246,12 @@ class VecActionEmbedding(VecEnvWrapper):
             return None
         obs, actions, next_obs, embeddings = zip(*self._recorded)
         self._recorded = []
-        copy = lambda parts: concatenate_observations([map_observation(np.asarray, part) for part in parts])  # noqa: E731
-        return Transitions(copy(obs), np.concatenate(actions), copy(next_obs)), np.concatenate(embeddings)
+        return (
+            Transitions(
+                concatenate_observations(list(obs)), np.concatenate(actions), concatenate_observations(list(next_obs))
+            ),
+            np.concatenate(embeddings),
+        )
 
     def _warn_if_unowned(self) -> None:
         own = self.action_representation
@@ -260,9 +286,7 @@ class VecActionEmbedding(VecEnvWrapper):
 
         :param venv: VecEnv with a ``Discrete`` action space of the saved size
         """
-        if not isinstance(venv.action_space, spaces.Discrete):
-            raise TypeError(f"VecActionEmbedding wraps envs with a Discrete action space, got {venv.action_space}.")
-        self._check_representation(self.action_representation, venv, int(venv.action_space.n))
+        self._check_representation(self.action_representation, venv, self._discrete_actions(venv))
         VecEnvWrapper.__init__(self, venv, action_space=self._make_space())
 
     def save(self, save_path: str) -> None:

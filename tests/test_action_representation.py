@@ -107,3 +107,12 @@ def test_supervised_loss_learns_which_action_caused_the_transition():
     g = rep.encode_transitions(tensors[0][:5], tensors[2][:5])
     neg_dist = -(th.cdist(g, rep.action_embeddings()) ** 2)
     th.testing.assert_close(th.log_softmax(logits, 1), th.log_softmax(neg_dist, 1), atol=1e-4, rtol=1e-4)
+
+
+def test_writes_through_data_need_invalidate_cache():
+    rep = ActionRepresentation(random_obs_space(), 2, 1, initial_embeddings=np.array([[0.5], [-0.5]], dtype=np.float32))
+    query = np.array([[0.4]], dtype=np.float32)
+    assert rep.map_to_actions(query).item() == 0
+    rep.raw_embeddings.data.neg_()  # bypasses autograd's version counter
+    rep.invalidate_cache()
+    assert rep.map_to_actions(query).item() == 1

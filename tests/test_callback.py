@@ -81,3 +81,27 @@ def test_freeze_keeps_the_table_and_learning_moves_it(freeze):
 def test_auto_initial_phase_scales_with_the_action_set():
     assert auto_initial_phase_steps(16) == 20_000
     assert auto_initial_phase_steps(4096) == 204_800
+
+
+def test_a_loaded_model_skips_the_initial_phase(tmp_path):
+    env = VecActionEmbedding(maze_venv(4), embedding_dim=2)
+    model = A2C(PGRAPolicy, env, n_steps=8)
+    model.learn(16, callback=ActionRepresentationCallback(initial_phase_steps=600))
+    model.save(tmp_path / "model.zip")
+    loaded = A2C.load(tmp_path / "model.zip", env=VecActionEmbedding(maze_venv(4), embedding_dim=2))
+    table = loaded.policy.action_representation.action_embeddings().detach().clone()
+    callback = ActionRepresentationCallback(initial_phase_steps=600, freeze=True)
+    loaded.learn(16, callback=callback)  # reset_num_timesteps=True, SB3's default
+    assert callback.initial_phase_stats == {}
+    th.testing.assert_close(loaded.policy.action_representation.action_embeddings(), table)
+
+
+def test_without_an_initial_phase_inputs_are_standardised_on_the_first_batch():
+    env = VecActionEmbedding(maze_venv(4), embedding_dim=2)
+    model = A2C(PGRAPolicy, env, n_steps=8)
+    representation = model.policy.action_representation
+    callback = ActionRepresentationCallback(initial_phase_steps=0, batch_size=64)
+    model.learn(32, callback=callback)  # 32 transitions < one batch: nothing trained yet
+    assert not bool(representation.fitted) and th.all(representation.input_std == 1)
+    model.learn(64, callback=callback, reset_num_timesteps=False)
+    assert bool(representation.fitted) and not th.all(representation.input_std == 1)

@@ -9,7 +9,7 @@ from sb3_pgra.transitions import TransitionBuffer, Transitions, collect_random_t
 def test_random_transitions_use_terminal_observations():
     venv = DummyVecEnv([lambda: CounterEnv(length=3)] * 2)
     data = collect_random_transitions(venv, 20, np.random.default_rng(0))
-    assert len(data) == 20
+    assert data.size == 20
     # Within an episode, s' is s one step later; at an episode end it is the terminal
     # observation [episode, 3], never the next episode's first observation [episode + 1, 0].
     np.testing.assert_array_equal(data.next_observations[:, 0], data.observations[:, 0])

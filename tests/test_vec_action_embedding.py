@@ -125,3 +125,13 @@ def test_vec_normalize_goes_on_top():
     model = A2C(PGRAPolicy, env, n_steps=4)
     model.learn(16)
     assert model.policy.action_representation is env.venv.action_representation
+
+
+def test_shared_table_settings_must_agree():
+    shared = ActionRepresentation(maze_venv(4).observation_space, n_actions=16, embedding_dim=3)
+    env = VecActionEmbedding(maze_venv(4), action_representation=shared)
+    assert env.embedding_dim == 3 and env.action_representation is shared
+    with pytest.raises(ValueError, match="embedding_dim conflict"):
+        VecActionEmbedding(maze_venv(4), embedding_dim=2, action_representation=shared)
+    with pytest.raises(ValueError, match="initial_embeddings conflict"):
+        VecActionEmbedding(maze_venv(4), initial_embeddings=np.zeros((16, 3)), action_representation=shared)

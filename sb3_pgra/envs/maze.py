@@ -38,7 +38,9 @@ class MazeEnv(gym.Env):
     """
     Continuous 2-D maze. State: the agent's position in ``[0, 1]^2``. Action ``a`` in
     ``Discrete(2^n)`` switches on the actuators given by the bits of ``a``; the agent moves by
-    the normalised vector sum in ``SUB_STEPS`` sub-steps, stopping at a wall or the border. With
+    the normalised vector sum in ``SUB_STEPS`` sub-steps, stopping before the first sub-step that
+    would end inside a wall or outside the border (only end points are checked, as in the
+    authors' code: a diagonal sub-step, shorter than a wall is thick, can clip a corner). With
     probability ``noise_probability`` a sub-step is replaced by a random one (a uniformly random
     direction and length up to a full sub-step; the authors' code drew it from the positive
     quadrant only, a bias we do not copy). Reward -0.05 per step, +100 on reaching the goal,
