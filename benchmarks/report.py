@@ -107,6 +107,26 @@ def aggregate_table(results: list[dict], reps: int = 2000) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def runs_table(out_dir: Path, results: list[dict], threshold: float = 0.8) -> pd.DataFrame:
+    """One row per run: final success and the first evaluation at which success reached ``threshold``."""
+    rows = []
+    for result in sorted(results, key=lambda r: (r["env"], r["algorithm"], r["seed"])):
+        curve = pd.read_csv(_run_dir(out_dir, result) / "eval.csv")
+        reached = curve.loc[curve["success_rate"] >= threshold, "timesteps"]
+        rows.append(
+            {
+                "env": result["env"],
+                "algorithm": result["algorithm"],
+                "seed": result["seed"],
+                "final success": result["final_success_rate"],
+                f"first eval with success >= {threshold:g}": int(reached.iloc[0]) if len(reached) else "never",
+                "table R²": result.get("table_r2", float("nan")),
+                "wall time s": result["wall_time_s"],
+            }
+        )
+    return pd.DataFrame(rows)
+
+
 def write_report(out_dir: Path, results: list[dict]) -> Path:
     """Write ``results.csv``, ``results.md`` and the figures; :return: the Markdown path."""
     out_dir = Path(out_dir)
@@ -119,6 +139,10 @@ def write_report(out_dir: Path, results: list[dict]) -> Path:
         "Final deterministic-evaluation success rate; IQM and 95% stratified-bootstrap CI over seeds (rliable).",
         "",
         table.to_markdown(index=False, floatfmt=".2f"),
+        "",
+        "Per run:",
+        "",
+        runs_table(out_dir, results).to_markdown(index=False, floatfmt=".2f"),
         "",
         *[f"![{path.stem}]({path.name})" for path in figures],
         "",
