@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import os
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from multiprocessing import get_context
@@ -36,6 +37,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel runs (default: cores)")
     parser.add_argument("--output", type=Path, default=Path("benchmark-results"), help="folder; an existing one resumes")
+    parser.add_argument("--report-only", action="store_true", help="run nothing: report every finished run in --output")
     args = parser.parse_args(argv)
     if args.quick:
         for key, value in QUICK.items():
@@ -55,6 +57,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> list[dict]:
     args = parse_args(argv)
+    if args.report_only:
+        results = [json.loads(path.read_text()) for path in sorted(args.output.glob("runs/*/result.json"))]
+        if not results:
+            raise SystemExit(f"No finished runs under {args.output / 'runs'}.")
+        print(f"Results: {write_report(args.output, results)}")
+        return results
     args.output.mkdir(parents=True, exist_ok=True)
     jobs = [(config, seed) for config in args.configs for seed in args.seeds]
     results = []

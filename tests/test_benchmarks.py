@@ -45,3 +45,8 @@ def test_tiny_grid_writes_reports_and_resumes(tmp_path):
     stamp = (run / "result.json").stat().st_mtime_ns
     cli.main(argv)  # resume: finished runs are not run again
     assert (run / "result.json").stat().st_mtime_ns == stamp
+    (tmp_path / "results.md").unlink()
+    assert len(cli.main(["--report-only", "--output", str(tmp_path)])) == 2
+    assert (tmp_path / "results.md").exists() and (run / "result.json").stat().st_mtime_ns == stamp
+    with pytest.raises(SystemExit, match="No finished runs"):
+        cli.main(["--report-only", "--output", str(tmp_path / "empty")])
