@@ -4,6 +4,7 @@ import gymnasium as gym
 import pytest
 from stable_baselines3 import A2C, PPO
 from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.utils import set_random_seed
 
 from sb3_pgra import ActionRepresentationCallback, FourierFeaturesExtractor, PGRAPolicy, VecActionEmbedding
 
@@ -24,6 +25,7 @@ def success_rate(policy, n_actuators: int, episodes: int = 10) -> float:
 
 
 def train(algorithm, n_actuators: int, steps: int, seed: int = 0, **kwargs):
+    set_random_seed(seed)  # the initial table too: the runs below are then those of the benchmark grid
     env = VecActionEmbedding(make_vec_env(f"sb3_pgra/Maze{n_actuators}-v0", n_envs=8, seed=seed), embedding_dim=2)
     model = algorithm(PGRAPolicy, env, seed=seed, policy_kwargs=POLICY_KWARGS, **kwargs)
     model.learn(steps, callback=ActionRepresentationCallback(freeze=True))
@@ -38,7 +40,10 @@ def test_a2c_pgra_reaches_the_goal_on_maze4():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("algorithm, steps", [(A2C, 200_000), (PPO, 300_000)])
-def test_pgra_reaches_the_goal_on_maze8(algorithm, steps):
-    model = train(algorithm, 8, steps)
+@pytest.mark.parametrize(
+    "algorithm, steps, kwargs", [(A2C, 200_000, {}), (PPO, 300_000, {"n_steps": 256, "batch_size": 256})]
+)
+def test_pgra_reaches_the_goal_on_maze8(algorithm, steps, kwargs):
+    # Seed 0 reached 100% by 60k (A2C) and 120k (PPO) steps in the 2^8 grid of benchmarks/RESULTS.md.
+    model = train(algorithm, 8, steps, **kwargs)
     assert success_rate(model.policy, 8) >= 0.8
