@@ -202,6 +202,7 @@ class VecActionEmbedding(VecEnvWrapper):
                 f"{self.embedding_dim}: wrap the env with embedding_dim={action_representation.embedding_dim}."
             )
         self.action_representation = action_representation
+        self.action_space = self._make_space()  # carries the new module's metric and ĝ layout
         self._warned_unowned = False
 
     def embeddings_to_actions(self, embeddings: np.ndarray) -> np.ndarray:
