@@ -11,6 +11,12 @@ from sb3_pgra.policies import (
     MultiInputPGRAPolicy,
     PGRAPolicy,
 )
+from sb3_pgra.td3_policies import (
+    EmbeddingTD3Policy,
+    MultiInputEmbeddingTD3Policy,
+    MultiInputPGRATD3Policy,
+    PGRATD3Policy,
+)
 from sb3_pgra.vec_action_embedding import EmbeddingSpace, VecActionEmbedding
 
 register_envs()
@@ -22,11 +28,15 @@ __all__ = [
     "ActionRepresentationCallback",
     "EmbeddingActorCriticPolicy",
     "EmbeddingSpace",
+    "EmbeddingTD3Policy",
     "FourierFeaturesExtractor",
     "MazeEnv",
     "MultiInputEmbeddingActorCriticPolicy",
+    "MultiInputEmbeddingTD3Policy",
     "MultiInputPGRAPolicy",
+    "MultiInputPGRATD3Policy",
     "PGRAPolicy",
+    "PGRATD3Policy",
     "VecActionEmbedding",
     "structure_r2",
 ]

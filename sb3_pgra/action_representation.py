@@ -168,16 +168,7 @@ class ActionRepresentation(nn.Module):
         :param embeddings: Shape ``(batch, embedding_dim)``
         :return: Long tensor of shape ``(batch,)``
         """
-        emb = th.as_tensor(embeddings, dtype=th.float32, device=self.raw_embeddings.device)
-        if emb.ndim != 2 or emb.shape[1] != self.embedding_dim:
-            raise ValueError(f"Expected embeddings of shape (batch, {self.embedding_dim}), got {tuple(emb.shape)}.")
-        finite = th.isfinite(emb).all(dim=1)
-        if not bool(finite.all()):
-            raise ValueError(
-                f"NaN or inf embeddings in row(s) {th.nonzero(~finite).flatten().tolist()} of the batch "
-                "(one row per sub-env or observation): the policy has diverged. Lower the learning rate or "
-                "clip gradients (max_grad_norm), and check the observations for NaN (VecCheckNan)."
-            )
+        emb = self._checked_embeddings(embeddings)
         matrix = self._mapping_matrix()
         query = self.query(emb)
         if self.n_actions <= _MAPPING_CHUNK:
@@ -190,6 +181,46 @@ class ActionRepresentation(nn.Module):
             best_score = th.where(better, chunk_score, best_score)
             best_index = th.where(better, chunk_index + start, best_index)
         return best_index
+
+    @th.no_grad()
+    def nearest_actions(self, embeddings: th.Tensor | np.ndarray, k: int) -> th.Tensor:
+        """
+        The ``k`` most similar rows of every embedding, most similar first (the candidate set of
+        Dulac-Arnold et al.'s k-nearest-neighbour refinement). Chunked like :meth:`map_to_actions`.
+
+        :param embeddings: Shape ``(batch, embedding_dim)``
+        :param k: Number of neighbours, at most ``n_actions``
+        :return: Long tensor of shape ``(batch, k)``
+        """
+        if not 1 <= k <= self.n_actions:
+            raise ValueError(f"k must be between 1 and the number of actions ({self.n_actions}), got {k}.")
+        emb = self._checked_embeddings(embeddings)
+        matrix = self._mapping_matrix()
+        query = self.query(emb)
+        best_score = th.empty(emb.shape[0], 0, device=emb.device)
+        best_index = th.empty(emb.shape[0], 0, dtype=th.long, device=emb.device)
+        for start in range(0, self.n_actions, _MAPPING_CHUNK):
+            chunk = query @ matrix[:, start : start + _MAPPING_CHUNK]
+            chunk_score, chunk_index = chunk.topk(min(k, chunk.shape[1]), dim=1)
+            # Keep the k best of (the best so far, this chunk's best): memory O(batch * k).
+            scores = th.cat([best_score, chunk_score], dim=1)
+            indices = th.cat([best_index, chunk_index + start], dim=1)
+            best_score, order = scores.topk(min(k, scores.shape[1]), dim=1)
+            best_index = indices.gather(1, order)
+        return best_index
+
+    def _checked_embeddings(self, embeddings: th.Tensor | np.ndarray) -> th.Tensor:
+        emb = th.as_tensor(embeddings, dtype=th.float32, device=self.raw_embeddings.device)
+        if emb.ndim != 2 or emb.shape[1] != self.embedding_dim:
+            raise ValueError(f"Expected embeddings of shape (batch, {self.embedding_dim}), got {tuple(emb.shape)}.")
+        finite = th.isfinite(emb).all(dim=1)
+        if not bool(finite.all()):
+            raise ValueError(
+                f"NaN or inf embeddings in row(s) {th.nonzero(~finite).flatten().tolist()} of the batch "
+                "(one row per sub-env or observation): the policy has diverged. Lower the learning rate or "
+                "clip gradients (max_grad_norm), and check the observations for NaN (VecCheckNan)."
+            )
+        return emb
 
     # --- ĝ and the supervised loss --------------------------------------------------------------
     def encoder_inputs(self, obs: th.Tensor | dict[str, th.Tensor], next_obs: th.Tensor | dict[str, th.Tensor]) -> th.Tensor:

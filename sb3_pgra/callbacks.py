@@ -43,6 +43,11 @@ class ActionRepresentationCallback(BaseCallback):
        of the ``replay_size`` most recent ones, and the module takes ``n_epochs * new / batch_size``
        gradient steps (the fraction carried over to the next rollout) on minibatches drawn from it.
 
+    The same holds for off-policy algorithms (DDPG/TD3 with :class:`~sb3_pgra.PGRATD3Policy`),
+    whose "rollouts" are ``train_freq`` steps: the tuples come from the wrapper, not the replay
+    buffer (which holds embeddings, not the actions they were mapped to), and the update
+    frequency is one gradient step per ``batch_size / n_epochs`` new transitions either way.
+
     Logs ``pgra/...`` metrics (loss, action-prediction accuracy, table and exploration statistics,
     time spent) through the SB3 logger.
 

@@ -43,7 +43,32 @@ def attach_action_representation(policy: th.nn.Module, action_space: spaces.Spac
     return representation
 
 
-class EmbeddingActorCriticPolicy(ActorCriticPolicy):
+class DiscreteDeploymentMixin:
+    """``predict_discrete`` for any SB3 policy holding ``action_representation``: π_o = f̂ ∘ π_i."""
+
+    action_representation: ActionRepresentation
+
+    def predict_discrete(
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        deterministic: bool = True,
+    ) -> np.ndarray:
+        """
+        Deploy the overall policy π_o = f̂ ∘ π_i: observations in, discrete action ids out,
+        no training env needed.
+
+        :param observation: One observation or a batch (as the policy saw them in training: apply
+            ``VecNormalize.normalize_obs`` first if the model was trained under ``VecNormalize``)
+        :param deterministic: Use the policy's mode (a Gaussian's mean) instead of a sample
+        :return: An action id (for one observation) or an array of ids (for a batch)
+        """
+        embeddings, _ = self.predict(observation, deterministic=deterministic)
+        batch = embeddings.reshape(-1, self.action_representation.embedding_dim)
+        actions = self.action_representation.map_to_actions(batch).cpu().numpy()
+        return actions if embeddings.ndim == 2 else actions[0]
+
+
+class EmbeddingActorCriticPolicy(DiscreteDeploymentMixin, ActorCriticPolicy):
     """
     The internal policy π_i of PG-RA for A2C/PPO: a diagonal Gaussian over embeddings in ``R^d``,
     plus the action-representation module ``action_representation`` (saved and loaded with the
@@ -88,31 +113,16 @@ class EmbeddingActorCriticPolicy(ActorCriticPolicy):
             mean = th.tanh(mean)
         return self.action_dist.proba_distribution(mean, self.log_std)
 
-    def predict_discrete(
-        self,
-        observation: np.ndarray | dict[str, np.ndarray],
-        deterministic: bool = True,
-    ) -> np.ndarray:
-        """
-        Deploy the overall policy π_o = f̂ ∘ π_i: observations in, discrete action ids out,
-        no training env needed.
 
-        :param observation: One observation or a batch (as the policy saw them in training: apply
-            ``VecNormalize.normalize_obs`` first if the model was trained under ``VecNormalize``)
-        :param deterministic: Use the Gaussian's mean instead of a sample
-        :return: An action id (for one observation) or an array of ids (for a batch)
-        """
-        embeddings, _ = self.predict(observation, deterministic=deterministic)
-        batch = embeddings.reshape(-1, self.action_representation.embedding_dim)
-        actions = self.action_representation.map_to_actions(batch).cpu().numpy()
-        return actions if embeddings.ndim == 2 else actions[0]
-
-
-class MultiInputEmbeddingActorCriticPolicy(EmbeddingActorCriticPolicy):
-    """:class:`EmbeddingActorCriticPolicy` for Dict observation spaces (``CombinedExtractor`` by default)."""
+class DictObservationsMixin:
+    """Makes SB3's ``CombinedExtractor`` the default features extractor, for Dict observation spaces."""
 
     def __init__(self, *args: Any, features_extractor_class: type = CombinedExtractor, **kwargs: Any):
         super().__init__(*args, features_extractor_class=features_extractor_class, **kwargs)
+
+
+class MultiInputEmbeddingActorCriticPolicy(DictObservationsMixin, EmbeddingActorCriticPolicy):
+    """:class:`EmbeddingActorCriticPolicy` for Dict observation spaces (``CombinedExtractor`` by default)."""
 
 
 PGRAPolicy = EmbeddingActorCriticPolicy

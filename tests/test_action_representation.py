@@ -28,6 +28,27 @@ def test_mapping_matches_brute_force(metric, chunk, monkeypatch):
     np.testing.assert_array_equal(rep.map_to_actions(embeddings).numpy(), brute_force_nearest(embeddings, table, metric))
 
 
+@pytest.mark.parametrize("metric", ["euclidean", "dot"])
+@pytest.mark.parametrize("chunk", [None, 7])
+def test_k_nearest_actions_match_brute_force(metric, chunk, monkeypatch):
+    if chunk is not None:
+        monkeypatch.setattr(ar_module, "_MAPPING_CHUNK", chunk)
+    th.manual_seed(1)
+    rep = ActionRepresentation(random_obs_space(), n_actions=300, embedding_dim=3, metric=metric)
+    embeddings = np.random.default_rng(1).normal(scale=1.5, size=(200, 3)).astype(np.float32)
+    table = rep.action_embeddings().detach().numpy().astype(np.float64)
+    emb = embeddings.astype(np.float64)
+    scores = emb @ table.T if metric == "dot" else -((emb[:, None, :] - table[None, :, :]) ** 2).sum(axis=2)
+    expected = np.argsort(-scores, axis=1, kind="stable")[:, :10]
+    found = rep.nearest_actions(embeddings, 10).numpy()
+    np.testing.assert_array_equal(found[:, 0], rep.map_to_actions(embeddings).numpy())
+    # Same neighbours, best first (compared by score: float32 vs float64 may swap near-equal ones).
+    np.testing.assert_allclose(np.take_along_axis(scores, found, 1), np.take_along_axis(scores, expected, 1), atol=1e-5)
+    assert all(len(set(row)) == 10 for row in found)
+    with pytest.raises(ValueError, match="k must be between 1"):
+        rep.nearest_actions(embeddings, 301)
+
+
 @pytest.mark.parametrize("chunk", [None, 2])
 def test_ties_go_to_lowest_action_id(chunk, monkeypatch):
     if chunk is not None:
