@@ -15,7 +15,14 @@ from benchmarks.config import ALGORITHMS, parse_override, resolve
 from benchmarks.report import write_report
 from benchmarks.runner import run_one
 
-QUICK = dict(envs=["maze8"], algos=list(ALGORITHMS), seeds=[0, 1], steps=100_000, eval_freq=10_000, eval_episodes=10)
+QUICK = dict(
+    envs=["maze8"],
+    algos=["a2c", "ppo", "a2c-pgra", "ppo-pgra"],
+    seeds=[0, 1],
+    steps=100_000,
+    eval_freq=10_000,
+    eval_episodes=10,
+)
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:

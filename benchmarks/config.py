@@ -10,7 +10,18 @@ from typing import Any
 import yaml
 
 CONFIG_PATH = Path(__file__).with_name("hyperparams.yml")
-ALGORITHMS = ("a2c", "ppo", "a2c-pgra", "ppo-pgra")
+# Name -> SB3 algorithm. "-pgra": a learned table; "ddpg": DDPG acting through a fixed random
+# table, "ddpg-prior" through the env's a-priori action features (Dulac-Arnold et al., 2015).
+ALGORITHMS = {
+    "a2c": "a2c",
+    "ppo": "ppo",
+    "a2c-pgra": "a2c",
+    "ppo-pgra": "ppo",
+    "ddpg": "ddpg",
+    "ddpg-prior": "ddpg",
+    "ddpg-pgra": "ddpg",
+}
+FIXED_EMBEDDINGS = {"ddpg": "random", "ddpg-prior": "prior"}
 MAZES = {"maze4": 4, "maze8": 8, "maze12": 12, "maze16": 16}
 
 
@@ -27,14 +38,27 @@ class RunConfig:
     hyperparams: dict[str, Any] = field(default_factory=dict)
     policy_kwargs: dict[str, Any] = field(default_factory=dict)
     pgra: dict[str, Any] = field(default_factory=dict)
+    wrapper: dict[str, Any] = field(default_factory=dict)
+    action_noise_std: float | None = None
 
     @property
     def uses_pgra(self) -> bool:
+        """A table learned by ``ActionRepresentationCallback``."""
         return self.algorithm.endswith("-pgra")
 
     @property
+    def fixed_embeddings(self) -> str | None:
+        """``"random"`` or ``"prior"`` for the fixed-table baselines, else ``None``."""
+        return FIXED_EMBEDDINGS.get(self.algorithm)
+
+    @property
+    def uses_embeddings(self) -> bool:
+        """Acts through ``VecActionEmbedding`` (learned or fixed table)."""
+        return self.uses_pgra or self.fixed_embeddings is not None
+
+    @property
     def base_algorithm(self) -> str:
-        return self.algorithm.removesuffix("-pgra")
+        return ALGORITHMS[self.algorithm]
 
 
 def env_id_for(env: str) -> str:
@@ -64,12 +88,15 @@ def resolve(env: str, algorithm: str, overrides: dict[str, Any] | None = None, p
         "hyperparams": algo.get("hyperparams", {}),
         "policy_kwargs": algo.get("policy_kwargs", {}),
         "pgra": algo.get("pgra", {}),
+        "wrapper": algo.get("wrapper", {}),
+        "action_noise_std": algo.get("action_noise_std"),
     }
     for dotted, value in (overrides or {}).items():
         head, _, tail = dotted.partition(".")
         if head not in merged or (tail and not isinstance(merged[head], dict)) or "." in tail:
             raise ValueError(
-                f"Unknown setting {dotted!r}: use n_envs, features, embedding_dim or hyperparams./policy_kwargs./pgra."
+                f"Unknown setting {dotted!r}: use n_envs, features, embedding_dim, action_noise_std or "
+                "hyperparams./policy_kwargs./pgra./wrapper."
             )
         if tail:
             merged[head][tail] = value

@@ -26,6 +26,21 @@ maze:                      # maze4, maze8, maze12, maze16 (sb3_pgra/Maze{n}-v0)
         log_std_init: 0.239
       pgra:
         freeze: true
+    ddpg: &ddpg            # prior work (Dulac-Arnold et al. 2015): DDPG through a fixed random table
+      hyperparams:
+        tau: 0.001         # paper, Appendix D: DPG's target update rate "fixed to its default 0.001"
+        learning_starts: 10000   # ours: a uniform warm-up over the table's box fills the replay buffer
+        batch_size: 256    # SB3 default; one gradient step per 8-env step (SB3's train_freq 1)
+      policy_kwargs:
+        net_arch: [64, 64] # paper, Appendix D: hidden layers searched in {64, 128, 256}
+      action_noise_std: 0.2  # ours: Gaussian noise on the actor's [-1, 1] output (SB3 DDPG has none by default)
+      wrapper:
+        action_bound: 1.0  # the actor's tanh box is the table's [-1, 1]^d
+    ddpg-prior: *ddpg      # prior work with a-priori features: the Maze's true displacements
+    ddpg-pgra:
+      <<: *ddpg
+      pgra:
+        freeze: true       # as a2c-pgra
 
 default:                   # any other gymnasium id with a Discrete action space
   n_envs: 8
@@ -41,4 +56,9 @@ default:                   # any other gymnasium id with a Discrete action space
     ppo-pgra:
       hyperparams: {}
       policy_kwargs: {squash_mean: true}
+      pgra: {freeze: false}
+    ddpg: *ddpg
+    ddpg-prior: *ddpg      # needs the env's action_features
+    ddpg-pgra:
+      <<: *ddpg
       pgra: {freeze: false}

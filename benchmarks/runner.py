@@ -11,16 +11,24 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch as th
-from stable_baselines3 import A2C, PPO
+from stable_baselines3 import A2C, DDPG, PPO
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.noise import NormalActionNoise
 from stable_baselines3.common.utils import set_random_seed
 
 from benchmarks.config import RunConfig
-from sb3_pgra import ActionRepresentationCallback, FourierFeaturesExtractor, PGRAPolicy, VecActionEmbedding, structure_r2
+from sb3_pgra import (
+    ActionRepresentationCallback,
+    FourierFeaturesExtractor,
+    PGRAPolicy,
+    PGRATD3Policy,
+    VecActionEmbedding,
+    structure_r2,
+)
 
-ALGORITHM_CLASSES: dict[str, type[BaseAlgorithm]] = {"a2c": A2C, "ppo": PPO}
+ALGORITHM_CLASSES: dict[str, type[BaseAlgorithm]] = {"a2c": A2C, "ppo": PPO, "ddpg": DDPG}
 EVAL_FIELDS = ("timesteps", "success_rate", "mean_return", "wall_time_s")
 
 
@@ -92,8 +100,21 @@ class EvaluationCurve(BaseCallback):
         return True
 
 
+def prior_embeddings(env_id: str) -> np.ndarray:
+    """
+    The env's a-priori action features (``action_features``, or the Maze's
+    ``action_displacements``), scaled into the table's ``[-1, 1]``.
+    """
+    env = gym.make(env_id).unwrapped
+    features = getattr(env, "action_features", getattr(env, "action_displacements", None))
+    if features is None:
+        raise ValueError(f"{env_id} exposes no a-priori action features (action_features): use 'ddpg' (random) instead.")
+    features = np.asarray(features, dtype=np.float32)
+    return features / max(float(np.abs(features).max()), 1e-8)
+
+
 def build_model(config: RunConfig, seed: int, tensorboard_dir: Path) -> tuple[BaseAlgorithm, list[BaseCallback]]:
-    """:return: The model for ``config`` and the PG-RA callback list (empty for vanilla)."""
+    """:return: The model for ``config`` and the PG-RA callback list (empty unless the table is learned)."""
     set_random_seed(seed)  # the wrapper draws its initial table before the model seeds torch
     venv = make_vec_env(config.env_id, n_envs=config.n_envs, seed=seed)
     policy_kwargs: dict[str, Any] = dict(config.policy_kwargs)
@@ -101,10 +122,19 @@ def build_model(config: RunConfig, seed: int, tensorboard_dir: Path) -> tuple[Ba
         policy_kwargs["features_extractor_class"] = FourierFeaturesExtractor
     algorithm = ALGORITHM_CLASSES[config.base_algorithm]
     common = dict(seed=seed, tensorboard_log=str(tensorboard_dir), policy_kwargs=policy_kwargs, **config.hyperparams)
-    if not config.uses_pgra:
+    if config.action_noise_std is not None:
+        noise = np.full(config.embedding_dim, config.action_noise_std)
+        common["action_noise"] = NormalActionNoise(np.zeros_like(noise), noise)
+    if not config.uses_embeddings:
         return algorithm("MlpPolicy", venv, **common), []
-    env = VecActionEmbedding(venv, embedding_dim=config.embedding_dim)
-    return algorithm(PGRAPolicy, env, **common), [ActionRepresentationCallback(seed=seed, **config.pgra)]
+    if config.fixed_embeddings == "prior":
+        table = prior_embeddings(config.env_id)
+        env = VecActionEmbedding(venv, embedding_dim=table.shape[1], initial_embeddings=table, **config.wrapper)
+    else:
+        env = VecActionEmbedding(venv, embedding_dim=config.embedding_dim, **config.wrapper)
+    policy = PGRATD3Policy if config.base_algorithm == "ddpg" else PGRAPolicy
+    model = algorithm(policy, env, **common)
+    return model, [ActionRepresentationCallback(seed=seed, **config.pgra)] if config.uses_pgra else []
 
 
 def run_one(config: RunConfig, seed: int, total_steps: int, eval_freq: int, eval_episodes: int, out_dir: Path) -> dict:

@@ -1,9 +1,13 @@
 import json
 
+import numpy as np
 import pytest
 
 from benchmarks import cli
 from benchmarks.config import resolve
+from benchmarks.runner import build_model, prior_embeddings
+from sb3_pgra import PGRATD3Policy
+from sb3_pgra.envs.maze import action_displacements
 
 
 def test_config_resolves_defaults_and_overrides():
@@ -17,6 +21,21 @@ def test_config_resolves_defaults_and_overrides():
         resolve("maze4", "a2c", {"bogus": 1})
     with pytest.raises(ValueError, match="Unknown algorithm"):
         resolve("maze4", "dqn")
+
+
+@pytest.mark.parametrize("algorithm", ["ddpg", "ddpg-prior", "ddpg-pgra"])
+def test_ddpg_variants_build_the_table_they_name(algorithm, tmp_path):
+    config = resolve("maze4", algorithm)
+    assert config.hyperparams["tau"] == 0.001 and config.wrapper == {"action_bound": 1.0}
+    model, callbacks = build_model(config, seed=0, tensorboard_dir=tmp_path)
+    assert isinstance(model.policy, PGRATD3Policy) and model.action_noise is not None
+    assert len(callbacks) == (algorithm == "ddpg-pgra")
+    table = model.policy.action_representation.action_embeddings().detach().numpy()
+    truth = action_displacements(4) / abs(action_displacements(4)).max()
+    assert np.allclose(table, truth, atol=1e-3) == (algorithm == "ddpg-prior")
+    np.testing.assert_allclose(prior_embeddings("sb3_pgra/Maze4-v0"), truth, rtol=1e-6)
+    with pytest.raises(ValueError, match="no a-priori action features"):
+        prior_embeddings("CartPole-v1")
 
 
 def test_argument_errors(capsys):
