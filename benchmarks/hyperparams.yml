@@ -29,11 +29,13 @@ maze:                      # maze4, maze8, maze12, maze16 (sb3_pgra/Maze{n}-v0)
     ddpg: &ddpg            # prior work (Dulac-Arnold et al. 2015): DDPG through a fixed random table
       hyperparams:
         tau: 0.001         # paper, Appendix D: DPG's target update rate "fixed to its default 0.001"
-        learning_starts: 10000   # ours: a uniform warm-up over the table's box fills the replay buffer
+        learning_starts: 50000   # ours: a uniform warm-up over the box; measured on maze8: with 10k the
+                                 # buffer held no goal transition and DDPG never found the goal
         batch_size: 256    # SB3 default; one gradient step per 8-env step (SB3's train_freq 1)
       policy_kwargs:
         net_arch: [64, 64] # paper, Appendix D: hidden layers searched in {64, 128, 256}
-      action_noise_std: 0.2  # ours: Gaussian noise on the actor's [-1, 1] output (SB3 DDPG has none by default)
+      action_noise_std: 0.5  # ours: Gaussian noise on the actor's [-1, 1] output (SB3 DDPG has none by default);
+                             # measured: random walks with std 0.2 covered 61 of 100 maze cells, 0.5 all 100
       wrapper:
         action_bound: 1.0  # the actor's tanh box is the table's [-1, 1]^d
     ddpg-prior: *ddpg      # prior work with a-priori features: the Maze's true displacements
