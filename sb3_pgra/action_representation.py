@@ -17,6 +17,8 @@ METRICS = ("euclidean", "dot")
 # Actions are scored in chunks of this many: no (batch, |A|) score matrix for 10^6 actions, and
 # each chunk's scores stay in cache (measured fastest of 4k-256k on 10^6 actions, benchmarks/speed.py).
 _MAPPING_CHUNK = 4096
+# Transitions of a minibatch on which a sampled-softmax step measures its (full) accuracy.
+_ACCURACY_ROWS = 32
 
 
 def flatten_observation(obs: th.Tensor | dict[str, th.Tensor], observation_space: spaces.Space) -> th.Tensor:
@@ -267,15 +269,33 @@ class ActionRepresentation(nn.Module):
         obs: th.Tensor | dict[str, th.Tensor],
         actions: th.Tensor,
         next_obs: th.Tensor | dict[str, th.Tensor],
+        negatives: th.Tensor | None = None,
     ) -> tuple[th.Tensor, th.Tensor]:
         """
+        :param obs: Observations s
+        :param actions: The actions taken
+        :param next_obs: Next observations s'
+        :param negatives: ``None`` for the paper's softmax over all actions; otherwise a sampled
+            softmax over each taken action and these action ids (drawn uniformly, so no
+            correction term: the same for every class), for action sets too large to score whole
         :return: The supervised loss ``-log P̂(a | s, s')`` (mean over the batch, differentiable)
-            and the top-1 accuracy of predicting ``a`` (a detached scalar in ``[0, 1]``).
+            and the top-1 accuracy of predicting ``a`` over all actions (a detached scalar in ``[0, 1]``;
+            with ``negatives``, on the batch's first 32 transitions)
         """
-        logits = self.action_logits(obs, next_obs)
         actions = actions.long().reshape(-1)
-        loss = F.cross_entropy(logits, actions)
-        accuracy = (logits.argmax(dim=1) == actions).float().mean().detach()
+        if negatives is None:
+            logits = self.action_logits(obs, next_obs)
+            accuracy = (logits.argmax(dim=1) == actions).float().mean().detach()
+            return F.cross_entropy(logits, actions), accuracy
+        encoded = self.encode_transitions(obs, next_obs)
+        query, table = self.query(encoded), self.action_embeddings()
+        positive = (query * self.score_matrix(table[actions]).T).sum(dim=1, keepdim=True)
+        negative = query @ self.score_matrix(table[negatives])
+        negative = negative.masked_fill(negatives[None, :] == actions[:, None], -th.inf)  # the taken action, drawn again
+        loss = F.cross_entropy(th.cat([positive, negative], dim=1), actions.new_zeros(len(actions)))
+        # Scoring every action is what the sampled loss avoids: the accuracy looks at a sub-batch.
+        head = slice(0, _ACCURACY_ROWS)
+        accuracy = (self.map_to_actions(encoded[head].detach()) == actions[head]).float().mean()
         return loss, accuracy
 
 

@@ -22,6 +22,18 @@ from sb3_pgra.vec_action_embedding import VecActionEmbedding
 TensorObs = th.Tensor | dict[str, th.Tensor]
 
 
+# Above this many actions the supervised loss scores a uniform sample of them, not all.
+SAMPLED_SOFTMAX_ABOVE = 8192
+
+
+def auto_negative_samples(n_actions: int) -> int | None:
+    """
+    Default of ``negative_samples``: the full softmax up to 8192 actions, 1024 sampled ones above
+    (measured on 2^16 actions: a step with 4096 took 4x as long, its cost in the (batch, K) scores).
+    """
+    return None if n_actions <= SAMPLED_SOFTMAX_ABOVE else 1024
+
+
 def auto_initial_phase_steps(n_actions: int) -> int:
     """
     Default size of the random-action phase: enough transitions to see every action ~50 times
@@ -61,6 +73,9 @@ class ActionRepresentationCallback(BaseCallback):
     :param max_initial_epochs: Cap on the initial phase's passes
     :param plateau_tolerance: Relative loss improvement below which an initial epoch counts as flat
     :param plateau_patience: Flat epochs in a row that end the initial phase
+    :param negative_samples: ``None``: the paper's softmax over all actions; an int ``K``: a sampled
+        softmax over the taken action and ``K`` uniformly drawn others per minibatch, whose cost
+        does not grow with |A|; ``"auto"``: :func:`auto_negative_samples`
     :param seed: Seed for the random actions and minibatches (default: the model's seed)
     :param verbose: 1 prints the initial phase's summary
     """
@@ -76,12 +91,15 @@ class ActionRepresentationCallback(BaseCallback):
         max_initial_epochs: int = 100,
         plateau_tolerance: float = 2e-3,
         plateau_patience: int = 3,
+        negative_samples: int | str | None = "auto",
         seed: int | None = None,
         verbose: int = 0,
     ):
         super().__init__(verbose)
         if initial_phase_steps != "auto" and (not isinstance(initial_phase_steps, int) or initial_phase_steps < 0):
             raise ValueError(f"initial_phase_steps must be 'auto' or an int >= 0, got {initial_phase_steps!r}.")
+        if negative_samples not in ("auto", None) and (not isinstance(negative_samples, int) or negative_samples < 1):
+            raise ValueError(f"negative_samples must be 'auto', None or an int >= 1, got {negative_samples!r}.")
         sizes = {"batch_size": batch_size, "replay_size": replay_size, "max_initial_epochs": max_initial_epochs}
         for name, value in sizes.items():
             if value < 1:
@@ -95,6 +113,7 @@ class ActionRepresentationCallback(BaseCallback):
         self.max_initial_epochs = max_initial_epochs
         self.plateau_tolerance = plateau_tolerance
         self.plateau_patience = plateau_patience
+        self.negative_samples = negative_samples
         self.seed = seed
         self.wrapper: VecActionEmbedding | None = None
         self.buffer = TransitionBuffer(replay_size)
@@ -262,9 +281,17 @@ class ActionRepresentationCallback(BaseCallback):
             accuracies.append(accuracy)
         return float(np.mean(losses)), float(np.mean(accuracies))
 
+    def _negatives(self) -> th.Tensor | None:
+        n_actions = self.representation.n_actions
+        k = auto_negative_samples(n_actions) if self.negative_samples == "auto" else self.negative_samples
+        if k is None or k >= n_actions:
+            return None
+        negatives = self._rng.choice(n_actions, size=k, replace=False)
+        return th.as_tensor(negatives, device=self.representation.raw_embeddings.device)
+
     def _gradient_step(self, obs: TensorObs, actions: th.Tensor, next_obs: TensorObs) -> tuple[float, float]:
         assert self._optimizer is not None
-        loss, accuracy = self.representation.loss_and_accuracy(obs, actions, next_obs)
+        loss, accuracy = self.representation.loss_and_accuracy(obs, actions, next_obs, self._negatives())
         self._optimizer.zero_grad()
         loss.backward()
         self._optimizer.step()

@@ -130,6 +130,30 @@ def test_supervised_loss_learns_which_action_caused_the_transition():
     th.testing.assert_close(th.log_softmax(logits, 1), th.log_softmax(neg_dist, 1), atol=1e-4, rtol=1e-4)
 
 
+def test_sampled_softmax_is_the_full_one_over_all_actions_and_learns_from_few():
+    th.manual_seed(0)
+    rng = np.random.default_rng(0)
+    moves = rng.normal(size=(64, 2)).astype(np.float32)
+    obs = rng.uniform(-1, 1, size=(2048, 2)).astype(np.float32)
+    actions = rng.integers(64, size=2048)
+    tensors = th.as_tensor(obs), th.as_tensor(actions), th.as_tensor(obs + 0.2 * moves[actions])
+    rep = ActionRepresentation(spaces.Box(-2, 2, shape=(2,), dtype=np.float32), 64, 2)
+    rep.fit_input_normalization(tensors[0], tensors[2])
+    full, _ = rep.loss_and_accuracy(*tensors)
+    every_action, _ = rep.loss_and_accuracy(*tensors, negatives=th.arange(64))  # the taken one is masked out
+    th.testing.assert_close(every_action, full)
+    optimizer = th.optim.Adam(rep.parameters(), lr=1e-2)
+    for _ in range(600):
+        loss, _ = rep.loss_and_accuracy(*tensors, negatives=th.as_tensor(rng.choice(64, 8, replace=False)))
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    full_after, full_accuracy = rep.loss_and_accuracy(*tensors)
+    assert full_after.item() < full.item() - 1.0 and full_accuracy.item() > 0.5
+    head = tuple(part[:32] for part in tensors)  # the sampled loss's accuracy is over all actions too
+    assert rep.loss_and_accuracy(*head, negatives=th.arange(5))[1] == rep.loss_and_accuracy(*head)[1]
+
+
 def test_writes_through_data_need_invalidate_cache():
     rep = ActionRepresentation(random_obs_space(), 2, 1, initial_embeddings=np.array([[0.5], [-0.5]], dtype=np.float32))
     query = np.array([[0.4]], dtype=np.float32)

@@ -7,7 +7,7 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.utils import set_random_seed
 
 from sb3_pgra import ActionRepresentationCallback, PGRAPolicy, VecActionEmbedding, structure_r2
-from sb3_pgra.callbacks import auto_initial_phase_steps
+from sb3_pgra.callbacks import auto_initial_phase_steps, auto_negative_samples
 from sb3_pgra.envs.maze import START
 
 
@@ -22,6 +22,8 @@ def test_rejects_bad_settings():
         ActionRepresentationCallback(initial_phase_steps=-5)
     with pytest.raises(ValueError, match="batch_size"):
         ActionRepresentationCallback(batch_size=0)
+    with pytest.raises(ValueError, match="negative_samples"):
+        ActionRepresentationCallback(negative_samples=0)
 
 
 def test_initial_phase_recovers_the_maze_structure():
@@ -81,6 +83,7 @@ def test_freeze_keeps_the_table_and_learning_moves_it(freeze):
 def test_auto_initial_phase_scales_with_the_action_set():
     assert auto_initial_phase_steps(16) == 20_000
     assert auto_initial_phase_steps(4096) == 204_800
+    assert auto_negative_samples(4096) is None and auto_negative_samples(65_536) == 1024
 
 
 def test_a_loaded_model_skips_the_initial_phase(tmp_path):
