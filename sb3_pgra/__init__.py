@@ -3,7 +3,7 @@
 from sb3_pgra.action_representation import ActionRepresentation
 from sb3_pgra.callbacks import ActionRepresentationCallback
 from sb3_pgra.diagnostics import structure_r2
-from sb3_pgra.envs import MazeEnv, register_envs
+from sb3_pgra.envs import MazeEnv, NGramRecommenderEnv, register_envs, synthetic_click_log
 from sb3_pgra.features import FourierFeaturesExtractor
 from sb3_pgra.policies import (
     EmbeddingActorCriticPolicy,
@@ -26,7 +26,9 @@ __all__ = [
     "MazeEnv",
     "MultiInputEmbeddingActorCriticPolicy",
     "MultiInputPGRAPolicy",
+    "NGramRecommenderEnv",
     "PGRAPolicy",
     "VecActionEmbedding",
     "structure_r2",
+    "synthetic_click_log",
 ]

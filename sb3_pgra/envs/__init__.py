@@ -2,13 +2,19 @@
 
 import gymnasium as gym
 
+from sb3_pgra.envs.click_logs import make_synthetic_recommender, synthetic_click_log
 from sb3_pgra.envs.maze import MazeEnv
+from sb3_pgra.envs.recommender import ClickModel, NGramModel, NGramRecommenderEnv, build_click_model
 
 MAZE_MAX_EPISODE_STEPS = 150
 
 
 def register_envs() -> None:
-    """Register ``sb3_pgra/Maze-v0`` (kwarg ``n_actuators``) and ``sb3_pgra/Maze{4,8,12,16}-v0``."""
+    """
+    Register ``sb3_pgra/Maze-v0`` (kwarg ``n_actuators``), ``sb3_pgra/Maze{4,8,12,16}-v0`` and the
+    synthetic recommender domains ``sb3_pgra/Tutorials-v0`` (1498 items) and
+    ``sb3_pgra/SoftwareTools-v0`` (1843 items). Idempotent.
+    """
     entry_point = "sb3_pgra.envs.maze:MazeEnv"
     if "sb3_pgra/Maze-v0" in gym.registry:
         return
@@ -20,6 +26,21 @@ def register_envs() -> None:
             max_episode_steps=MAZE_MAX_EPISODE_STEPS,
             kwargs={"n_actuators": n_actuators},
         )
+    for domain in ("Tutorials", "SoftwareTools"):  # the env truncates at its own max_steps
+        gym.register(
+            f"sb3_pgra/{domain}-v0",
+            entry_point="sb3_pgra.envs.click_logs:make_synthetic_recommender",
+            kwargs={"domain": domain},
+        )
 
 
-__all__ = ["MazeEnv", "register_envs"]
+__all__ = [
+    "ClickModel",
+    "MazeEnv",
+    "NGramModel",
+    "NGramRecommenderEnv",
+    "build_click_model",
+    "make_synthetic_recommender",
+    "register_envs",
+    "synthetic_click_log",
+]
