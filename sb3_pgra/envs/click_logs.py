@@ -124,6 +124,7 @@ def synthetic_click_model(domain: SyntheticDomain, n: int = 3, feature_dim: int 
         order_col="position",
         n=n,
         min_clicks=PAPER_MIN_CLICKS,
+        min_context_count=10,  # most 2-item contexts of 60k sessions are seen once or twice
         feature_dim=feature_dim,
         reward_fraction=PAPER_REWARD_FRACTION,
         max_reward=PAPER_MAX_REWARD,

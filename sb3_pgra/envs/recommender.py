@@ -146,6 +146,7 @@ def build_click_model(
     n: int = 3,
     *,
     min_clicks: int = PAPER_MIN_CLICKS,
+    min_context_count: int = 1,
     features: pd.DataFrame | Mapping[Any, Any] | None = None,
     feature_dim: int = 16,
     rewards: pd.Series | Mapping[Any, float] | None = None,
@@ -172,9 +173,9 @@ def build_click_model(
             f"n={n} is larger than the longest session ({lengths.max()} clicks after filtering): "
             f"no n-gram of n items occurs in the log. Use a smaller n."
         )
-    ngram = _count_ngrams(item_codes, starts, lengths, len(raw_ids), n)
+    ngram = _count_ngrams(item_codes, starts, lengths, len(raw_ids), n, min_context_count)
     if features is None:
-        item_features = transition_svd_features(ngram, feature_dim, seed)
+        item_features = transition_svd_features(transition_matrix(item_codes, sessions, len(raw_ids)), feature_dim, seed)
     else:
         item_features = _table_features(features, raw_ids)
     if rewards is None:
@@ -242,8 +243,13 @@ def _filter_items(items: np.ndarray, min_clicks: int):
     return np.asarray(uniques)[keep], clicks[keep], action_of_code[codes]
 
 
-def _count_ngrams(items: np.ndarray, starts: np.ndarray, lengths: np.ndarray, n_items: int, n: int) -> NGramModel:
-    """Count next events after every context of order 0 .. n-1 in one pass per order, vectorised."""
+def _count_ngrams(
+    items: np.ndarray, starts: np.ndarray, lengths: np.ndarray, n_items: int, n: int, min_context_count: int
+) -> NGramModel:
+    """
+    Count next events after every context of order 0 .. n-1 in one pass per order, vectorised;
+    contexts of order >= 1 seen fewer than ``min_context_count`` times get no row (they back off).
+    """
     base = n_items + 1
     if float(base) ** n >= 2**62:
         raise ValueError(f"n={n} with {n_items} items overflows the 64-bit context keys; use a smaller n.")
@@ -262,10 +268,14 @@ def _count_ngrams(items: np.ndarray, starts: np.ndarray, lengths: np.ndarray, n_
         if order:
             keys += padded[events - order] * base ** (order - 1)
         pairs, counts = np.unique(keys * base + next_tokens, return_counts=True)
-        contexts, first = np.unique(pairs // base, return_index=True)
+        contexts, first, row_lengths = np.unique(pairs // base, return_index=True, return_counts=True)
+        if order:
+            seen = np.add.reduceat(counts, first) >= min_context_count
+            kept = np.repeat(seen, row_lengths)
+            pairs, counts, contexts, row_lengths = pairs[kept], counts[kept], contexts[seen], row_lengths[seen]
         row_starts.append(len(indptr) - 1)
         context_keys.append(contexts)
-        indptr.extend((indptr[-1] + np.r_[first[1:], len(pairs)]).tolist())
+        indptr.extend((indptr[-1] + np.cumsum(row_lengths)).tolist())
         rows_tokens.append(pairs % base)
         rows_counts.append(counts)
     indptr = np.asarray(indptr, dtype=np.int64)
@@ -283,32 +293,30 @@ def _ranges(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
     return np.repeat(starts, lengths) + offsets
 
 
-def transition_svd_features(ngram: NGramModel, dim: int, seed: int = 0) -> np.ndarray:
+def transition_matrix(items: np.ndarray, sessions: np.ndarray, n_items: int) -> sparse.csr_matrix:
+    """:return: ``(K, K)`` counts of item i directly followed by item j within a session."""
+    same = sessions[1:] == sessions[:-1]
+    ones = np.ones(int(same.sum()))
+    return sparse.csr_matrix((ones, (items[:-1][same], items[1:][same])), shape=(n_items, n_items))
+
+
+def transition_svd_features(transitions: sparse.spmatrix, dim: int, seed: int = 0) -> np.ndarray:
     """
     Item features from the log alone: the top-``dim`` left singular vectors of the row-normalised
     item-to-next-item transition matrix, scaled by their singular values, so items followed by
     similar items get similar features; each dimension is then scaled to [-1, 1].
 
     :param dim: Feature dimension, at most the number of items
-    :param seed: Seeds ARPACK's start vector, so the features are reproducible
+    :param seed: Seeds ARPACK, so the features are reproducible
     """
-    n_items = ngram.n_items
+    n_items = transitions.shape[0]
     if not 1 <= dim <= n_items:
         raise ValueError(f"feature_dim must be between 1 and the number of items ({n_items}), got {dim}.")
-    first_row = ngram.row_starts[1]  # the order-1 rows: context = the last item alone
-    indptr = ngram.indptr[first_row : first_row + len(ngram.context_keys[1]) + 1]
-    lo, hi = indptr[0], indptr[-1]
-    rows, columns = np.repeat(ngram.context_keys[1], np.diff(indptr)), ngram.next_tokens[lo:hi]
-    item_to_item = (rows < n_items) & (columns < n_items)  # drop the start context and the end event
-    matrix = sparse.csr_matrix(
-        (ngram.counts[lo:hi][item_to_item].astype(float), (rows[item_to_item], columns[item_to_item])),
-        shape=(n_items, n_items),
-    )
-    out_degree = np.asarray(matrix.sum(axis=1)).ravel()
-    matrix = sparse.diags(1.0 / np.maximum(out_degree, 1.0)) @ matrix
+    out_degree = np.asarray(transitions.sum(axis=1)).ravel()
+    matrix = sparse.diags(1.0 / np.maximum(out_degree, 1.0)) @ transitions
     if dim < n_items - 1:
-        start = np.random.default_rng(seed).uniform(-1.0, 1.0, n_items)
-        left, singular, _ = svds(matrix, k=dim, v0=start)
+        rng = np.random.default_rng(seed)
+        left, singular, _ = svds(matrix, k=dim, v0=rng.uniform(-1.0, 1.0, n_items), rng=rng)
         order = np.argsort(singular)[::-1]
         left, singular = left[:, order], singular[order]
     else:  # ARPACK needs dim < K - 1; tiny item sets are cheap densely
@@ -434,6 +442,7 @@ class NGramRecommenderEnv(gym.Env):
         n: int = 3,
         *,
         min_clicks: int = PAPER_MIN_CLICKS,
+        min_context_count: int = 1,
         features: pd.DataFrame | Mapping[Any, Any] | None = None,
         feature_dim: int = 16,
         rewards: pd.Series | Mapping[Any, float] | None = None,
@@ -453,6 +462,8 @@ class NGramRecommenderEnv(gym.Env):
         :param n: n-gram order: the state is the last n-1 items
         :param min_clicks: Items with fewer clicks are dropped (paper: 100); their clicks vanish from
             the sessions, which close up around them
+        :param min_context_count: A context of 1 .. n-1 items seen fewer times backs off to a shorter
+            one, which sharpens the estimates of sparse logs (1: only unseen contexts back off)
         :param features: Item features: a DataFrame indexed by raw item id (one column per dimension)
             or a dict raw id → vector; ``None``: :func:`transition_svd_features` of dimension ``feature_dim``
         :param feature_dim: Dimension of the derived features
@@ -470,6 +481,7 @@ class NGramRecommenderEnv(gym.Env):
             order_col,
             n,
             min_clicks=min_clicks,
+            min_context_count=min_context_count,
             features=features,
             feature_dim=feature_dim,
             rewards=rewards,

@@ -1,0 +1,62 @@
+"""
+Cost of the recommender MDPs (``python -m benchmarks.recommender_speed``), in one process: seconds to
+build an env from a synthetic click log of ``--clicks`` clicks (log generation timed apart), and
+plain ``env.step`` steps/s with uniformly random actions, for that env and the two registered domains.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import gymnasium as gym
+import numpy as np
+import pandas as pd
+
+import sb3_pgra  # noqa: F401  (registers the ids)
+from sb3_pgra import NGramRecommenderEnv, synthetic_click_log
+
+
+def steps_per_second(env: gym.Env, steps: int, seed: int = 0) -> float:
+    actions = np.random.default_rng(seed).integers(env.action_space.n, size=steps).tolist()
+    env.reset(seed=seed)
+    start = time.perf_counter()
+    for action in actions:
+        _, _, terminated, truncated, _ = env.step(action)
+        if terminated or truncated:
+            env.reset()
+    return steps / (time.perf_counter() - start)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--clicks", type=float, default=1e7, help="size of the synthetic log")
+    parser.add_argument("--items", type=int, default=5000)
+    parser.add_argument("--steps", type=int, default=100_000, help="env steps per measurement")
+    args = parser.parse_args()
+    rows = []
+    start = time.perf_counter()
+    log = synthetic_click_log(args.items, n_sessions=int(args.clicks / 12), seed=0)
+    generated = time.perf_counter()
+    env = NGramRecommenderEnv.from_log(log, order_col="position", n=3)
+    built = time.perf_counter()
+    label = f"from_log: {len(log):,} clicks, {env.action_space.n} items, n=3"
+    rows.append(
+        {"env": label, "log s": generated - start, "build s": built - generated, "steps/s": steps_per_second(env, args.steps)}
+    )
+    for env_id in ("sb3_pgra/Tutorials-v0", "sb3_pgra/SoftwareTools-v0"):
+        start = time.perf_counter()
+        env = gym.make(env_id).unwrapped  # the plain env, as the spec says: no checker wrappers
+        rows.append(
+            {
+                "env": env_id,
+                "log s": np.nan,
+                "build s": time.perf_counter() - start,
+                "steps/s": steps_per_second(env, args.steps),
+            }
+        )
+    print(pd.DataFrame(rows).to_string(index=False, float_format=lambda x: f"{x:,.2f}"))
+
+
+if __name__ == "__main__":
+    main()

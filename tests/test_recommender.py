@@ -1,0 +1,186 @@
+import gymnasium as gym
+import numpy as np
+import pandas as pd
+import pytest
+from gymnasium.utils.env_checker import check_env as gym_check_env
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import SubprocVecEnv
+
+from sb3_pgra import NGramRecommenderEnv, synthetic_click_log
+from sb3_pgra.envs.recommender import build_click_model, sparse_rewards
+
+A, B, C = 0, 1, 2  # action ids of the items "a" < "b" < "c"
+
+
+def clicks(*sessions: str, shuffle: bool = False) -> pd.DataFrame:
+    """A log from strings of one-letter items, one string per session; ``shuffle`` mixes the rows."""
+    rows = [(f"s{i}", t, item) for i, session in enumerate(sessions) for t, item in enumerate(session)]
+    frame = pd.DataFrame(rows, columns=["session", "t", "item"])
+    return frame.sample(frac=1.0, random_state=0) if shuffle else frame
+
+
+def model_of(log: pd.DataFrame, **kwargs):
+    kwargs = {"order_col": "t", "n": 3, "min_clicks": 0, "feature_dim": 2, **kwargs}
+    return build_click_model(log, **kwargs)
+
+
+def test_ngram_probabilities_match_hand_counts_with_end_and_back_off():
+    model = model_of(clicks("abc", "ab", "bca", shuffle=True))  # rows out of order: sorted by session, t
+    ngram, start, end = model.ngram, model.ngram.end, model.ngram.end
+    np.testing.assert_allclose(ngram.distribution([start, start]), [2 / 3, 1 / 3, 0, 0])  # first clicks a, a, b
+    np.testing.assert_allclose(ngram.distribution([start, A]), [0, 1, 0, 0])
+    np.testing.assert_allclose(ngram.distribution([A, B]), [0, 0, 1 / 2, 1 / 2])  # "ab" -> c, then the end
+    assert ngram.distribution([C, A])[end] == 1.0
+    # (c, b) never occurs: back off to (b), followed by c, the end, c
+    np.testing.assert_allclose(ngram.distribution([C, B]), [0, 0, 2 / 3, 1 / 3])
+    # Every context is seen at most 3 times: with min_context_count=3, (b, a) (seen once) backs off
+    # to (a) -> b, b, end; with 4, everything backs off to the unigram a3 b3 c2 end3
+    log = clicks("abc", "ab", "bca")
+    np.testing.assert_allclose(model_of(log, min_context_count=3).ngram.distribution([B, A]), [0, 2 / 3, 0, 1 / 3])
+    pruned = model_of(log, min_context_count=4).ngram
+    for context in ([B, A], [start, start]):
+        np.testing.assert_allclose(pruned.distribution(context), np.array([3, 3, 2, 3]) / 11)
+
+
+def test_filtering_closes_sessions_and_maps_ids():
+    log = pd.DataFrame({"user": [7, 7, 7, 8, 8, 8], "item": [30, 99, 10, 30, 10, 30], "ts": [1, 2, 3, 1, 2, 3]})
+    env = NGramRecommenderEnv.from_log(log, "user", "item", "ts", n=2, min_clicks=2, feature_dim=1)
+    np.testing.assert_array_equal(env.item_ids, [10, 30])  # 99 (1 click) dropped; sorted raw ids
+    np.testing.assert_array_equal(env.model.item_clicks, [2, 3])
+    assert env.action_of(30) == 1 and env.action_space.n == 2
+    with pytest.raises(KeyError):
+        env.action_of(99)
+    # user 7 becomes 30 -> 10 -> end: 30 is followed by 10 twice and the end once
+    np.testing.assert_allclose(env.model.ngram.distribution([1]), [2 / 3, 0, 1 / 3])
+
+
+def test_episode_terminates_at_the_end_of_session_with_the_clicked_items_reward():
+    log = clicks("ab", "ab", "ab")
+    env = NGramRecommenderEnv.from_log(log, order_col="t", n=2, min_clicks=0, feature_dim=1, rewards={"a": 1.0, "b": 5.0})
+    env = NGramRecommenderEnv(env.model, acceptance_floor=0.0)  # never follows an unseen recommendation
+    env.reset(seed=0)
+    assert env.step(B)[1:4] == (1.0, False, False)  # b never starts a session: the user clicks a
+    _, reward, terminated, truncated, info = env.step(A)
+    assert (reward, terminated, truncated, info["clicked"]) == (5.0, False, False, B)
+    _, reward, terminated, truncated, info = env.step(A)
+    assert (reward, terminated, truncated, info["clicked"]) == (0.0, True, False, -1)
+
+
+def test_truncates_at_max_steps_and_observes_the_last_items_features():
+    features = pd.DataFrame({"x": [1.0, 2.0], "y": [-1.0, 0.5]}, index=["a", "b"])
+    model = model_of(clicks("abababab", "babababa"), features=features)
+    env = NGramRecommenderEnv(model, max_steps=3)
+    obs, _ = env.reset(seed=0)
+    np.testing.assert_array_equal(obs, np.zeros(4))  # start padding
+    for t in range(3):
+        obs, _, terminated, truncated, info = env.step(A)
+        assert not terminated and truncated == (t == 2)
+    last_two = [features.iloc[item].to_numpy() for item in env._context]
+    np.testing.assert_array_equal(obs, np.concatenate(last_two))
+    assert info["clicked"] == env._context[-1]
+
+
+def test_acceptance_frequency_matches_the_documented_formula():
+    # Sessions start with a (2), b (4) or c (2): P̂(a | start) = 1/4
+    env = NGramRecommenderEnv(model_of(clicks("aa", "aa", "bb", "bb", "bb", "bb", "cc", "cc"), n=2), 2.0, 0.1)
+    p = min(1.0, 0.1 + 2.0 * 0.25)
+    env.reset(seed=0)
+    assert env.acceptance_probability(A) == pytest.approx(p)
+    first = []
+    for _ in range(20_000):
+        env.reset()
+        first.append(env.step(A)[-1]["clicked"])
+    frequencies = np.bincount(first, minlength=3) / len(first)
+    # a with p; otherwise b and c in their logged ratio 4 : 2
+    expected = [p, (1 - p) * (4 / 8) / (1 - 1 / 4), (1 - p) * (2 / 8) / (1 - 1 / 4)]
+    np.testing.assert_allclose(frequencies, expected, atol=4 * np.sqrt(0.25 / len(first)))
+
+
+def test_derived_features_are_seeded_bounded_and_group_similar_items():
+    # Two groups whose items lead to every item of their own group alike: features separate them
+    log = clicks("abacbcab", "cbacabba", "defedfde", "fedfdeef")
+    model = model_of(log, n=2, feature_dim=2)
+    assert model.features.shape == (6, 2) and np.abs(model.features).max() <= 1.0
+    np.testing.assert_array_equal(model.features, model_of(log, n=2, feature_dim=2).features)
+    unit = model.features / np.linalg.norm(model.features, axis=1, keepdims=True)
+    similarity = unit @ unit.T
+    assert similarity[:3, :3].min() > similarity[:3, 3:].max()
+
+
+def test_reads_csv_like_a_dataframe(tmp_path):
+    log = clicks("abc", "ab", "bca", "cab")
+    log.to_csv(tmp_path / "log.csv", index=False)
+    from_csv = model_of(str(tmp_path / "log.csv"))
+    np.testing.assert_array_equal(from_csv.ngram.counts, model_of(log).ngram.counts)
+    with pytest.raises(KeyError, match=r"\['time'\].*\['session', 't', 'item'\]"):
+        model_of(tmp_path / "log.csv", order_col="time")
+
+
+@pytest.mark.parametrize(
+    ("log", "kwargs", "error", "message"),
+    [
+        (clicks("ab"), {"item_col": "product"}, KeyError, r"lacks the column\(s\) \['product'\].*item_col="),
+        (clicks("ab").iloc[:0], {}, ValueError, "empty"),
+        (clicks("ab").assign(item=["a", None]), {}, ValueError, "'item' has 1 missing"),
+        (clicks("abc", "ab"), {"n": 4}, ValueError, "n=4 is larger than the longest session"),
+        (clicks("abc", "ab"), {"rewards": {"a": 1.0, "z": 2.0}}, KeyError, r"never occur in the log, e\.g\. \['z'\]"),
+        (clicks("abc", "ab"), {"min_clicks": 3}, ValueError, "Only 0 of 3 items.*Lower min_clicks"),
+        (clicks("abc", "ab"), {"features": {"a": [1.0], "b": [2.0]}}, KeyError, r"no row for 1 kept item"),
+        (clicks("abc", "ab"), {"n": 1}, ValueError, "at least 2"),
+    ],
+)
+def test_bad_logs_get_clear_errors(log, kwargs, error, message):
+    with pytest.raises(error, match=message):
+        model_of(log, **kwargs)
+
+
+def test_ids_of_dropped_items_in_the_reward_table_are_ignored():
+    model = model_of(clicks("abab", "abc"), min_clicks=2, rewards={"b": 3.0, "c": 9.0})
+    np.testing.assert_array_equal(model.rewards, [0.0, 3.0])
+
+
+def test_sparse_rewards_scheme():
+    rewards = sparse_rewards(1000, 0.05, 100.0, seed=3)
+    assert (rewards > 0).sum() == 50 and rewards.max() == 100.0 and rewards.min() == 0.0
+    np.testing.assert_array_equal(rewards, sparse_rewards(1000, 0.05, 100.0, seed=3))
+
+
+def test_synthetic_log_is_seeded():
+    log = synthetic_click_log(100, 50, seed=1)
+    assert list(log.columns) == ["session", "position", "item"]
+    pd.testing.assert_frame_equal(log, synthetic_click_log(100, 50, seed=1))
+    assert not log.equals(synthetic_click_log(100, 50, seed=2))
+    assert set(log["item"]) <= set(range(100))
+
+
+def test_passes_gymnasium_and_sb3_env_checkers():
+    env = NGramRecommenderEnv.from_log(synthetic_click_log(60, 500, seed=0), order_col="position", min_clicks=5, feature_dim=4)
+    gym_check_env(env)
+    sb3_check_env(env, warn=True)
+
+
+@pytest.mark.parametrize(("env_id", "n_items"), [("sb3_pgra/Tutorials-v0", 1498), ("sb3_pgra/SoftwareTools-v0", 1843)])
+def test_registered_domains_are_sized_like_the_papers(env_id, n_items):
+    env = gym.make(env_id)
+    assert env.action_space.n == n_items
+    rewards = env.unwrapped.model.rewards
+    assert (rewards > 0).sum() == round(0.05 * n_items) and rewards.max() == 100.0
+    assert env.unwrapped.model.item_clicks.min() >= 100  # every item survives the paper's filter
+    env.reset(seed=0)
+    assert env.observation_space.contains(env.step(0)[0])
+    assert gym.make(env_id).unwrapped.model is env.unwrapped.model  # built once per process
+
+
+def test_registered_ids_in_vec_envs_and_subprocesses():
+    venv = make_vec_env("sb3_pgra:sb3_pgra/Tutorials-v0", n_envs=2, seed=0)
+    assert venv.action_space.n == 1498
+    venv.reset()
+    venv.step(np.array([0, 1]))
+    sub = make_vec_env("sb3_pgra:sb3_pgra/SoftwareTools-v0", n_envs=2, seed=0, vec_env_cls=SubprocVecEnv)
+    try:
+        assert sub.action_space.n == 1843
+        sub.reset()
+        assert sub.step(np.array([0, 1]))[0].shape == (2, 32)
+    finally:
+        sub.close()
