@@ -163,7 +163,7 @@ def build_click_model(
     n = int(n)
     frame = _read_log(log, [c for c in (session_col, item_col, order_col) if c is not None])
     sessions, items = _sorted_clicks(frame, session_col, item_col, order_col)
-    raw_ids, clicks_per_id, item_codes = _filter_items(items, min_clicks)
+    log_ids, raw_ids, clicks_per_id, item_codes = _filter_items(items, min_clicks)
     kept = item_codes >= 0
     sessions, item_codes = sessions[kept], item_codes[kept]
     starts = np.flatnonzero(np.r_[True, sessions[1:] != sessions[:-1]])
@@ -181,25 +181,27 @@ def build_click_model(
     if rewards is None:
         item_rewards = sparse_rewards(len(raw_ids), reward_fraction, max_reward, seed)
     else:
-        item_rewards = _table_rewards(rewards, raw_ids, np.unique(items))
+        item_rewards = _table_rewards(rewards, raw_ids, log_ids)
     for array in (item_features, item_rewards):
         array.setflags(write=False)
     return ClickModel(ngram, raw_ids, clicks_per_id, item_features, item_rewards, len(starts), int(lengths.max()))
 
 
 def _read_log(log: pd.DataFrame | str | os.PathLike, columns: list[str]) -> pd.DataFrame:
+    frame = None
     if isinstance(log, pd.DataFrame):
         frame = log
-    else:
-        path = os.fspath(log)
-        header = pd.read_parquet(path) if path.endswith(".parquet") else pd.read_csv(path, nrows=0)
-        missing = [c for c in columns if c not in header.columns]
-        if missing:
-            _raise_missing(missing, header.columns)
-        frame = header[columns] if path.endswith(".parquet") else pd.read_csv(path, usecols=columns)
-    missing = [c for c in columns if c not in frame.columns]
+    elif os.fspath(log).endswith(".parquet"):
+        frame = pd.read_parquet(log)
+    present = pd.read_csv(log, nrows=0).columns if frame is None else frame.columns
+    missing = [c for c in columns if c not in present]
     if missing:
-        _raise_missing(missing, frame.columns)
+        raise KeyError(
+            f"The click log lacks the column(s) {missing}; it has {list(present)}. "
+            "Name the right ones with session_col=, item_col= and order_col=."
+        )
+    if frame is None:  # a CSV: read only the columns needed
+        frame = pd.read_csv(log, usecols=columns)
     if len(frame) == 0:
         raise ValueError("The click log is empty: it has no rows.")
     for column in columns:
@@ -207,13 +209,6 @@ def _read_log(log: pd.DataFrame | str | os.PathLike, columns: list[str]) -> pd.D
         if n_missing:
             raise ValueError(f"Column {column!r} has {n_missing} missing (NaN) values; drop or fill those rows first.")
     return frame
-
-
-def _raise_missing(missing: list[str], present) -> None:
-    raise KeyError(
-        f"The click log lacks the column(s) {missing}; it has {list(present)}. "
-        "Name the right ones with session_col=, item_col= and order_col=."
-    )
 
 
 def _sorted_clicks(frame: pd.DataFrame, session_col: str, item_col: str, order_col: str | None):
@@ -230,7 +225,7 @@ def _sorted_clicks(frame: pd.DataFrame, session_col: str, item_col: str, order_c
 
 
 def _filter_items(items: np.ndarray, min_clicks: int):
-    """:return: (kept raw ids, sorted; their clicks; action id of every click, -1 where dropped)"""
+    """:return: (all raw ids of the log; the kept ones, sorted; their clicks; action id of every click, -1 if dropped)"""
     codes, uniques = pd.factorize(items, sort=True)
     clicks = np.bincount(codes, minlength=len(uniques))
     keep = clicks >= min_clicks
@@ -240,7 +235,7 @@ def _filter_items(items: np.ndarray, min_clicks: int):
             f"an MDP needs 2 or more. Lower min_clicks (the most clicked item has {clicks.max()})."
         )
     action_of_code = np.where(keep, np.cumsum(keep) - 1, -1)
-    return np.asarray(uniques)[keep], clicks[keep], action_of_code[codes]
+    return np.asarray(uniques), np.asarray(uniques)[keep], clicks[keep], action_of_code[codes]
 
 
 def _count_ngrams(
@@ -343,17 +338,9 @@ def sparse_rewards(n_items: int, fraction: float, max_reward: float, seed: int =
     return rewards
 
 
-def _lookup_table(table: pd.DataFrame | pd.Series | Mapping[Any, Any], what: str) -> pd.DataFrame | pd.Series:
-    if isinstance(table, pd.DataFrame | pd.Series):
-        return table
-    if what == "features":
-        return pd.DataFrame.from_dict(dict(table), orient="index")
-    return pd.Series(dict(table), dtype=float)
-
-
 def _table_features(table: pd.DataFrame | Mapping[Any, Any], raw_ids: np.ndarray) -> np.ndarray:
     """Rows of a user's feature table (indexed by raw item id), in action order."""
-    frame = _lookup_table(table, "features")
+    frame = table if isinstance(table, pd.DataFrame) else pd.DataFrame.from_dict(dict(table), orient="index")
     missing = pd.Index(raw_ids).difference(frame.index)
     if len(missing):
         raise KeyError(
@@ -365,7 +352,7 @@ def _table_features(table: pd.DataFrame | Mapping[Any, Any], raw_ids: np.ndarray
 
 def _table_rewards(table: pd.Series | Mapping[Any, float], raw_ids: np.ndarray, log_ids: np.ndarray) -> np.ndarray:
     """A user's reward per raw item id, in action order; items the log lacks are an error, dropped ones are ignored."""
-    series = _lookup_table(table, "rewards")
+    series = table if isinstance(table, pd.Series) else pd.Series(dict(table), dtype=float)
     unknown = series.index.difference(pd.Index(log_ids))
     if len(unknown):
         raise KeyError(
@@ -383,7 +370,7 @@ class NGramRecommenderEnv(gym.Env):
     for the start padding of a fresh session). Action ``a``: recommend item ``a``. Each episode
     starts at a session's start (context all "start").
 
-    Acceptance model, after Shani et al. (2005, Sec. 4), who raise the predicted probability of
+    Acceptance model, after Shani et al. (2005), who raise the predicted probability of
     the recommended item by a constant factor and scale the others down so they still sum to one:
     in context c, recommending r makes the user click r with probability
     ``p = min(1, ε + α·P̂(r|c))`` (``α = acceptance_boost`` ≥ 1, so a recommendation never makes
