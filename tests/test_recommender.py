@@ -81,6 +81,17 @@ def test_truncates_at_max_steps_and_observes_the_last_items_features():
     assert info["clicked"] == env._context[-1]
 
 
+def test_followed_recommendations_reach_unseen_contexts_which_back_off():
+    env = NGramRecommenderEnv(model_of(clicks("abc", "abc", "cab")), acceptance_floor=1.0)  # always followed
+    env.reset(seed=0)
+    for action in (C, C):  # (start, c) is seen; (c, c) is not: it backs off to (c) -> a, end
+        info = env.step(action)[-1]
+        assert info["accepted"] and info["clicked"] == action
+    ngram = env.model.ngram
+    assert ngram.row_starts[1] <= env._row < ngram.row_starts[2]  # an order-1 row ...
+    np.testing.assert_allclose(ngram.distribution([C, C]), [1 / 3, 0, 0, 2 / 3])  # ... that of (c)
+
+
 def test_acceptance_frequency_matches_the_documented_formula():
     # Sessions start with a (2), b (4) or c (2): P̂(a | start) = 1/4
     env = NGramRecommenderEnv(model_of(clicks("aa", "aa", "bb", "bb", "bb", "bb", "cc", "cc"), n=2), 2.0, 0.1)
@@ -154,6 +165,7 @@ def test_synthetic_log_is_seeded():
     assert set(log["item"]) <= set(range(100))
 
 
+@pytest.mark.filterwarnings("ignore:.*render modes")  # the env has none
 def test_passes_gymnasium_and_sb3_env_checkers():
     env = NGramRecommenderEnv.from_log(synthetic_click_log(60, 500, seed=0), order_col="position", min_clicks=5, feature_dim=4)
     gym_check_env(env)
