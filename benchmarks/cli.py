@@ -71,7 +71,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
         print(f"Results: {write_report(args.output, results)}")
         return results
     args.output.mkdir(parents=True, exist_ok=True)
-    jobs = [(config, seed) for config in args.configs for seed in args.seeds]
+    # Seed-major: a grid stopped early has every algorithm on its first seeds, comparable.
+    jobs = [(config, seed) for seed in args.seeds for config in args.configs]
     results = []
     with ProcessPoolExecutor(max_workers=min(args.workers, len(jobs)), mp_context=get_context("spawn")) as pool:
         futures = {
