@@ -28,7 +28,9 @@ QUICK = dict(
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__)
     parser.add_argument("--quick", action="store_true", help="the README's main job: maze8, 4 algorithms, 2 seeds, 100k steps")
-    parser.add_argument("--envs", nargs="+", default=["maze4", "maze8", "maze12"], help="maze4/8/12/16 or gymnasium ids")
+    parser.add_argument(
+        "--envs", nargs="+", default=["maze4", "maze8", "maze12"], help="maze4/8/12/16, tutorials, software or gymnasium ids"
+    )
     parser.add_argument("--algos", nargs="+", default=list(ALGORITHMS), choices=ALGORITHMS)
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
     parser.add_argument("--steps", type=int, default=1_000_000, help="RL env steps per run (the initial phase is extra)")

@@ -23,6 +23,7 @@ ALGORITHMS = {
 }
 FIXED_EMBEDDINGS = {"ddpg": "random", "ddpg-prior": "prior"}
 MAZES = {"maze4": 4, "maze8": 8, "maze12": 12, "maze16": 16}
+RECOMMENDERS = {"tutorials": "Tutorials", "software": "SoftwareTools"}
 
 
 @dataclass
@@ -62,15 +63,25 @@ class RunConfig:
 
 
 def env_id_for(env: str) -> str:
-    """:return: The gymnasium id of a benchmark env name (``maze8``) or the name itself (any id)."""
+    """:return: The gymnasium id of a benchmark env name (``maze8``, ``tutorials``) or the name itself (any id)."""
+    # "module:" so that subprocesses register the built-in envs
     if env in MAZES:
-        return f"sb3_pgra:sb3_pgra/Maze{MAZES[env]}-v0"  # "module:" so subprocesses register the Maze
+        return f"sb3_pgra:sb3_pgra/Maze{MAZES[env]}-v0"
+    if env in RECOMMENDERS:
+        return f"sb3_pgra:sb3_pgra/{RECOMMENDERS[env]}-v0"
     return env
+
+
+def family_of(env: str) -> str:
+    """:return: The section of ``hyperparams.yml`` that holds an env's defaults."""
+    if env in MAZES:
+        return "maze"
+    return "recommender" if env in RECOMMENDERS else "default"
 
 
 def resolve(env: str, algorithm: str, overrides: dict[str, Any] | None = None, path: Path = CONFIG_PATH) -> RunConfig:
     """
-    :param env: Benchmark env name or gymnasium id
+    :param env: Benchmark env name (``MAZES``, ``RECOMMENDERS``) or gymnasium id
     :param algorithm: One of ``ALGORITHMS``
     :param overrides: Dotted keys, e.g. ``{"hyperparams.learning_rate": 3e-4, "embedding_dim": 4}``
     :param path: The YAML file
@@ -79,7 +90,7 @@ def resolve(env: str, algorithm: str, overrides: dict[str, Any] | None = None, p
         raise ValueError(f"Unknown algorithm {algorithm!r}: choose from {', '.join(ALGORITHMS)}.")
     with open(path) as file:
         table = yaml.safe_load(file)
-    family = copy.deepcopy(table["maze" if env in MAZES else "default"])
+    family = copy.deepcopy(table[family_of(env)])
     algo = family.pop("algorithms")[algorithm]
     merged: dict[str, Any] = {
         "n_envs": family["n_envs"],

@@ -44,6 +44,31 @@ maze:                      # maze4, maze8, maze12, maze16 (sb3_pgra/Maze{n}-v0)
       pgra:
         freeze: true       # as a2c-pgra
 
+recommender:               # tutorials, software (sb3_pgra/Tutorials-v0, SoftwareTools-v0)
+  n_envs: 8
+  features: none           # the state is already item features (SVD of the transition matrix)
+  embedding_dim: 16        # paper, Appendix D: {16, 32, 64} on the real domains
+  algorithms:
+    a2c:
+      hyperparams: &recommender {gamma: 0.9}   # paper, Appendix D: gamma 0.9
+    ppo:
+      hyperparams: *recommender
+    a2c-pgra:
+      hyperparams: *recommender
+      policy_kwargs: {squash_mean: true}
+      pgra: {freeze: false}   # paper, Appendix D: the representation keeps learning on these domains
+    ppo-pgra:
+      hyperparams: *recommender
+      policy_kwargs: {squash_mean: true}
+      pgra: {freeze: false}
+    ddpg: &ddpg_recommender
+      <<: *ddpg
+      hyperparams: {gamma: 0.9, tau: 0.001, learning_starts: 10000, batch_size: 256}   # as on the Maze, paper's gamma
+    ddpg-prior: *ddpg_recommender   # the a-priori item features the state is made of
+    ddpg-pgra:
+      <<: *ddpg_recommender
+      pgra: {freeze: false}
+
 default:                   # any other gymnasium id with a Discrete action space
   n_envs: 8
   features: none

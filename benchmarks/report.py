@@ -28,8 +28,16 @@ def _save(fig: plt.Figure, path: Path) -> Path:
     return path
 
 
+def score_metric(runs: list[dict]) -> str:
+    """
+    :return: ``"success_rate"`` for an env whose episodes report ``is_success`` (the Maze), else
+        ``"mean_return"`` (e.g. the recommender domains), for the given runs of one env
+    """
+    return "success_rate" if all(np.isfinite(run["final_success_rate"]) for run in runs) else "mean_return"
+
+
 def plot_learning_curves(out_dir: Path, results: list[dict]) -> list[Path]:
-    """One figure per env: evaluation success rate over env steps, mean ± std over seeds."""
+    """One figure per env: evaluation success rate (or return) over env steps, mean ± std over seeds."""
     by_env: dict[str, dict[str, list[pd.DataFrame]]] = defaultdict(lambda: defaultdict(list))
     for result in results:
         curve = _run_dir(out_dir, result) / "eval.csv"
@@ -37,15 +45,20 @@ def plot_learning_curves(out_dir: Path, results: list[dict]) -> list[Path]:
             by_env[result["env"]][result["algorithm"]].append(pd.read_csv(curve))
     paths = []
     for env, per_algo in sorted(by_env.items()):
+        metric = score_metric([result for result in results if result["env"] == env])
+        success = metric == "success_rate"
         fig, ax = plt.subplots(figsize=(6, 4))
         for algorithm, curves in sorted(per_algo.items()):
             length = min(len(curve) for curve in curves)
             steps = curves[0]["timesteps"].to_numpy()[:length]
-            values = np.stack([curve["success_rate"].to_numpy()[:length] for curve in curves])
+            values = np.stack([curve[metric].to_numpy()[:length] for curve in curves])
             mean, std = values.mean(axis=0), values.std(axis=0)
+            low, high = (np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1)) if success else (mean - std, mean + std)
             ax.plot(steps, mean, label=f"{algorithm} ({len(curves)} seeds)")
-            ax.fill_between(steps, np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1), alpha=0.2)
-        ax.set(xlabel="env steps", ylabel="evaluation success rate", title=env, ylim=(-0.02, 1.02))
+            ax.fill_between(steps, low, high, alpha=0.2)
+        ax.set(xlabel="env steps", ylabel=f"evaluation {metric.replace('_', ' ')}", title=env)
+        if success:
+            ax.set_ylim(-0.02, 1.02)
         ax.legend(loc="best", fontsize=8)
         paths.append(_save(fig, out_dir / f"curves_{env}.png"))
     return paths
@@ -78,15 +91,22 @@ def plot_embeddings(out_dir: Path, results: list[dict]) -> list[Path]:
 
 
 def aggregate_table(results: list[dict], reps: int = 2000) -> pd.DataFrame:
-    """Final success rate per (env, algorithm): IQM with a 95% stratified-bootstrap CI (rliable)."""
+    """
+    Final score per (env, algorithm): success rate, or return where the env has no success
+    signal (:func:`score_metric`); IQM with a 95% stratified-bootstrap CI (rliable).
+    """
     rows = []
     groups: dict[tuple[str, str], list[dict]] = defaultdict(list)
     for result in results:
         groups[(result["env"], result["algorithm"])].append(result)
     for (env, algorithm), runs in sorted(groups.items()):
-        scores = {algorithm: np.array([[run["final_success_rate"]] for run in runs])}
+        metric = score_metric([result for result in results if result["env"] == env])
+        final = [run[f"final_{metric}"] for run in runs]
         point, interval = rly.get_interval_estimates(
-            scores, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps, confidence_interval_size=0.95
+            {algorithm: np.array(final)[:, None]},
+            lambda x: np.array([metrics.aggregate_iqm(x)]),
+            reps=reps,
+            confidence_interval_size=0.95,
         )
         r2 = [run["table_r2"] for run in runs if "table_r2" in run]
         rows.append(
@@ -94,9 +114,10 @@ def aggregate_table(results: list[dict], reps: int = 2000) -> pd.DataFrame:
                 "env": env,
                 "algorithm": algorithm,
                 "seeds": len(runs),
-                "success IQM": float(point[algorithm][0]),
+                "score": metric.replace("_", " "),
+                "IQM": float(point[algorithm][0]),
                 "95% CI": f"[{interval[algorithm][0, 0]:.2f}, {interval[algorithm][1, 0]:.2f}]",
-                "success median": float(np.median([run["final_success_rate"] for run in runs])),
+                "median": float(np.median(final)),
                 "final return (mean)": float(np.mean([run["final_mean_return"] for run in runs])),
                 "table R² (mean)": float(np.mean(r2)) if r2 else float("nan"),
                 "RL steps": int(np.median([run["timesteps"] for run in runs])),
@@ -108,18 +129,25 @@ def aggregate_table(results: list[dict], reps: int = 2000) -> pd.DataFrame:
 
 
 def runs_table(out_dir: Path, results: list[dict], threshold: float = 0.8) -> pd.DataFrame:
-    """One row per run: final success and the first evaluation at which success reached ``threshold``."""
+    """
+    One row per run: final success (or return) and the first evaluation at which success reached
+    ``threshold`` (envs with a success signal only).
+    """
     rows = []
     for result in sorted(results, key=lambda r: (r["env"], r["algorithm"], r["seed"])):
         curve = pd.read_csv(_run_dir(out_dir, result) / "eval.csv")
         reached = curve.loc[curve["success_rate"] >= threshold, "timesteps"]
+        has_success = np.isfinite(result["final_success_rate"])
         rows.append(
             {
                 "env": result["env"],
                 "algorithm": result["algorithm"],
                 "seed": result["seed"],
                 "final success": result["final_success_rate"],
-                f"first eval with success >= {threshold:g}": int(reached.iloc[0]) if len(reached) else "never",
+                "final return": result["final_mean_return"],
+                f"first eval with success >= {threshold:g}": (int(reached.iloc[0]) if len(reached) else "never")
+                if has_success
+                else "n/a",
                 "table R²": result.get("table_r2", float("nan")),
                 "wall time s": result["wall_time_s"],
             }
@@ -136,7 +164,8 @@ def write_report(out_dir: Path, results: list[dict]) -> Path:
     lines = [
         "# Benchmark results",
         "",
-        "Final deterministic-evaluation success rate; IQM and 95% stratified-bootstrap CI over seeds (rliable).",
+        "Final deterministic evaluation: success rate (return for envs without a success signal); "
+        "IQM and 95% stratified-bootstrap CI over seeds (rliable).",
         "",
         table.to_markdown(index=False, floatfmt=".2f"),
         "",

@@ -41,7 +41,8 @@ class EvaluationCurve(BaseCallback):
     """
     Every ``eval_freq`` env steps, ``n_episodes`` deterministic episodes on a fresh, un-wrapped
     env: discrete actions from ``predict_discrete`` for PG-RA (how the agent is deployed), from
-    ``predict`` otherwise. Logs ``eval/...`` and appends a row to a CSV file.
+    ``predict`` otherwise. Success is the last step's ``info["is_success"]`` (NaN for envs that
+    report none). Logs ``eval/...`` and appends a row to a CSV file.
 
     :param env_id: Gymnasium id of the evaluation env
     :param eval_freq: Env steps between evaluations
@@ -71,12 +72,12 @@ class EvaluationCurve(BaseCallback):
         successes, returns = [], []
         for episode in range(self.n_episodes):
             obs, _ = self.eval_env.reset(seed=self.seed * 100_003 + episode)
-            total, done, terminated, info = 0.0, False, False, {}
+            total, done, info = 0.0, False, {}
             while not done:
                 obs, reward, terminated, truncated, info = self.eval_env.step(self._act(obs))
                 total += float(reward)
                 done = terminated or truncated
-            successes.append(float(info.get("is_success", terminated)))
+            successes.append(float(info.get("is_success", np.nan)))  # NaN: the env has no success signal
             returns.append(total)
         row = {
             "timesteps": float(self.num_timesteps),
@@ -122,9 +123,6 @@ def build_model(config: RunConfig, seed: int, tensorboard_dir: Path) -> tuple[Ba
         policy_kwargs["features_extractor_class"] = FourierFeaturesExtractor
     algorithm = ALGORITHM_CLASSES[config.base_algorithm]
     common = dict(seed=seed, tensorboard_log=str(tensorboard_dir), policy_kwargs=policy_kwargs, **config.hyperparams)
-    if config.action_noise_std is not None:
-        noise = np.full(config.embedding_dim, config.action_noise_std)
-        common["action_noise"] = NormalActionNoise(np.zeros_like(noise), noise)
     if not config.uses_embeddings:
         return algorithm("MlpPolicy", venv, **common), []
     if config.fixed_embeddings == "prior":
@@ -132,6 +130,9 @@ def build_model(config: RunConfig, seed: int, tensorboard_dir: Path) -> tuple[Ba
         env = VecActionEmbedding(venv, embedding_dim=table.shape[1], initial_embeddings=table, **config.wrapper)
     else:
         env = VecActionEmbedding(venv, embedding_dim=config.embedding_dim, **config.wrapper)
+    if config.action_noise_std is not None:
+        noise = np.full(env.embedding_dim, config.action_noise_std)
+        common["action_noise"] = NormalActionNoise(np.zeros_like(noise), noise)
     policy = PGRATD3Policy if config.base_algorithm == "ddpg" else PGRAPolicy
     model = algorithm(policy, env, **common)
     return model, [ActionRepresentationCallback(seed=seed, **config.pgra)] if config.uses_pgra else []

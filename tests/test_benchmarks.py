@@ -69,3 +69,14 @@ def test_tiny_grid_writes_reports_and_resumes(tmp_path):
     assert (tmp_path / "results.md").exists() and (run / "result.json").stat().st_mtime_ns == stamp
     with pytest.raises(SystemExit, match="No finished runs"):
         cli.main(["--report-only", "--output", str(tmp_path / "empty")])
+
+
+def test_recommenders_use_the_paper_gamma_and_are_scored_by_return(tmp_path):
+    assert resolve("software", "a2c-pgra").hyperparams["gamma"] == 0.9
+    assert resolve("tutorials", "ddpg-pgra").hyperparams["gamma"] == 0.9
+    argv = ["--envs", "tutorials", "--algos", "a2c", "ddpg-prior", "--seeds", "0", "--steps", "200",
+            "--eval-freq", "200", "--eval-episodes", "2", "--workers", "2", "--output", str(tmp_path)]  # fmt: skip
+    results = cli.main(argv)
+    assert all(np.isnan(result["final_success_rate"]) for result in results)  # no is_success in its infos
+    report = (tmp_path / "results.md").read_text()
+    assert "| tutorials | ddpg-prior" in report and "mean return" in report and "n/a" in report

@@ -483,6 +483,11 @@ class NGramRecommenderEnv(gym.Env):
         """Raw item id of every action id."""
         return self.model.item_ids
 
+    @property
+    def action_features(self) -> np.ndarray:
+        """The items' feature descriptors, one row per action: a-priori action features (Dulac-Arnold et al.)."""
+        return self.model.features
+
     def action_of(self, raw_id: Any) -> int:
         """:return: The action id of a raw item id (``KeyError`` if it was dropped or never in the log)."""
         return self._action_of[raw_id]
