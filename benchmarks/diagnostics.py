@@ -1,5 +1,5 @@
 """
-Measurements behind the defaults (``python -m benchmarks.diagnostics table|exploration``):
+Measurements behind the defaults (``python -m benchmarks.diagnostics table|exploration|box``):
 
 - ``table``: quality of the table after the initial phase alone (R² against the Maze's true
   displacements), loss, epochs and time, per Maze size and seed.
@@ -7,11 +7,14 @@ Measurements behind the defaults (``python -m benchmarks.diagnostics table|explo
   10k steps and goals reached, with raw positions vs the Fourier basis as state features; and
   how often undirected exploration (uniform actions, a zero-mean Gaussian in the embedding
   space) reaches the goal.
+- ``box``: DDPG's uniform warm-up in the table's box, through the learned table vs the true
+  displacements: the size of the actions it picks and how often such a random walk reaches the goal.
 """
 
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable
 
 import gymnasium as gym
 import numpy as np
@@ -21,7 +24,14 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.utils import set_random_seed
 
-from sb3_pgra import ActionRepresentationCallback, FourierFeaturesExtractor, PGRAPolicy, VecActionEmbedding, structure_r2
+from sb3_pgra import (
+    ActionRepresentation,
+    ActionRepresentationCallback,
+    FourierFeaturesExtractor,
+    PGRAPolicy,
+    VecActionEmbedding,
+    structure_r2,
+)
 
 
 def fitted_model(n_actuators: int, seed: int, transitions: int | str = "auto") -> tuple[A2C, ActionRepresentationCallback]:
@@ -70,6 +80,19 @@ class CoverageProbe(BaseCallback):
         return True
 
 
+def random_walk_success(n_actuators: int, sample_action: Callable[[], int], episodes: int) -> float:
+    """:return: The fraction of Maze episodes in which i.i.d. actions from ``sample_action`` reach the goal."""
+    env = gym.make(f"sb3_pgra/Maze{n_actuators}-v0")
+    successes = 0
+    for episode in range(episodes):
+        env.reset(seed=episode)
+        terminated = truncated = False
+        while not (terminated or truncated):
+            _, _, terminated, truncated, _ = env.step(sample_action())
+        successes += terminated
+    return successes / episodes
+
+
 def undirected_success(n_actuators: int, sampler_name: str, episodes: int, seed: int) -> float:
     model, _ = fitted_model(n_actuators, seed)
     representation = model.policy.action_representation
@@ -78,15 +101,32 @@ def undirected_success(n_actuators: int, sampler_name: str, episodes: int, seed:
         "uniform actions": lambda: int(rng.integers(2**n_actuators)),
         "N(0, 1.27²) embeddings": lambda: int(representation.map_to_actions(rng.normal(0, 1.27, (1, 2)))[0]),
     }
-    env = gym.make(f"sb3_pgra/Maze{n_actuators}-v0")
-    successes = 0
-    for episode in range(episodes):
-        env.reset(seed=episode)
-        terminated = truncated = False
-        while not (terminated or truncated):
-            _, _, terminated, truncated, _ = env.step(samplers[sampler_name]())
-        successes += terminated
-    return successes / episodes
+    return random_walk_success(n_actuators, samplers[sampler_name], episodes)
+
+
+def box_report(mazes: list[int], seeds: list[int], episodes: int) -> None:
+    """
+    DDPG's warm-up explores uniformly in the table's box ``[-1, 1]^2``: which actions does that
+    reach through the learned table (after the initial phase) and through the true-displacement
+    table (the ``ddpg-prior`` baseline)?
+    """
+    print("| actions | table | seed | mean displacement of the chosen action | random-walk success |")
+    print("|---|---|---|---|---|")
+    for n in mazes:
+        for seed in seeds:
+            model, _ = fitted_model(n, seed)
+            truth = model.get_env().get_attr("action_displacements", [0])[0]
+            learned = model.policy.action_representation
+            prior = ActionRepresentation(learned.observation_space, 2**n, 2, initial_embeddings=truth / np.abs(truth).max())
+            for name, table in (("learned", learned), ("true displacements", prior)):
+                rng = np.random.default_rng(seed)
+                chosen = table.map_to_actions(rng.uniform(-1, 1, (20_000, 2))).numpy()
+                displacement = np.linalg.norm(truth[chosen], axis=1).mean()
+                def sample(table: ActionRepresentation = table, rng: np.random.Generator = rng) -> int:
+                    return int(table.map_to_actions(rng.uniform(-1, 1, (1, 2)))[0])
+
+                success = random_walk_success(n, sample, episodes)
+                print(f"| 2^{n} | {name} | {seed} | {displacement:.2f} | {success:.3f} |", flush=True)
 
 
 def exploration_report(n_actuators: int, steps: int, seeds: list[int], episodes: int) -> None:
@@ -118,10 +158,16 @@ def main(argv: list[str] | None = None) -> None:
     exploration.add_argument("--steps", type=int, default=60_000)
     exploration.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
     exploration.add_argument("--episodes", type=int, default=200)
+    box = sub.add_parser("box")
+    box.add_argument("--mazes", nargs="+", type=int, default=[8, 12])
+    box.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
+    box.add_argument("--episodes", type=int, default=300)
     args = parser.parse_args(argv)
     th.set_num_threads(1)
     if args.command == "table":
         table_report(args.mazes, args.seeds, args.transitions or "auto")
+    elif args.command == "box":
+        box_report(args.mazes, args.seeds, args.episodes)
     else:
         exploration_report(args.maze, args.steps, args.seeds, args.episodes)
 
