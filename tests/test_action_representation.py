@@ -102,18 +102,21 @@ def test_mapping_follows_table_updates():
     assert rep.map_to_actions(query).item() == 3  # the cached table was refreshed
 
 
-def test_supervised_loss_learns_which_action_caused_the_transition():
-    # Discrete-state toy: action a moves the state by a fixed vector; the module must recover a.
+def toy_problem(n_actions: int, size: int = 2048) -> tuple[ActionRepresentation, tuple[th.Tensor, ...], np.random.Generator]:
+    """Action a moves a 2-D state by a fixed random vector; the module must recover a from (s, s')."""
     th.manual_seed(0)
     rng = np.random.default_rng(0)
-    moves = rng.normal(size=(8, 2)).astype(np.float32)
-    obs = rng.uniform(-1, 1, size=(2048, 2)).astype(np.float32)
-    actions = rng.integers(8, size=2048)
-    next_obs = obs + 0.2 * moves[actions]
-    space = spaces.Box(-2, 2, shape=(2,), dtype=np.float32)
-    rep = ActionRepresentation(space, 8, 2)
-    tensors = th.as_tensor(obs), th.as_tensor(actions), th.as_tensor(next_obs)
+    moves = rng.normal(size=(n_actions, 2)).astype(np.float32)
+    obs = rng.uniform(-1, 1, size=(size, 2)).astype(np.float32)
+    actions = rng.integers(n_actions, size=size)
+    tensors = th.as_tensor(obs), th.as_tensor(actions), th.as_tensor(obs + 0.2 * moves[actions])
+    rep = ActionRepresentation(spaces.Box(-2, 2, shape=(2,), dtype=np.float32), n_actions, 2)
     rep.fit_input_normalization(tensors[0], tensors[2])
+    return rep, tensors, rng
+
+
+def test_supervised_loss_learns_which_action_caused_the_transition():
+    rep, tensors, _ = toy_problem(8)
     optimizer = th.optim.Adam(rep.parameters(), lr=1e-2)
     first_loss, _ = rep.loss_and_accuracy(*tensors)
     for _ in range(400):
@@ -131,14 +134,7 @@ def test_supervised_loss_learns_which_action_caused_the_transition():
 
 
 def test_sampled_softmax_is_the_full_one_over_all_actions_and_learns_from_few():
-    th.manual_seed(0)
-    rng = np.random.default_rng(0)
-    moves = rng.normal(size=(64, 2)).astype(np.float32)
-    obs = rng.uniform(-1, 1, size=(2048, 2)).astype(np.float32)
-    actions = rng.integers(64, size=2048)
-    tensors = th.as_tensor(obs), th.as_tensor(actions), th.as_tensor(obs + 0.2 * moves[actions])
-    rep = ActionRepresentation(spaces.Box(-2, 2, shape=(2,), dtype=np.float32), 64, 2)
-    rep.fit_input_normalization(tensors[0], tensors[2])
+    rep, tensors, rng = toy_problem(64)
     full, _ = rep.loss_and_accuracy(*tensors)
     every_action, _ = rep.loss_and_accuracy(*tensors, negatives=th.arange(64))  # the taken one is masked out
     th.testing.assert_close(every_action, full)

@@ -155,8 +155,27 @@ def build_click_model(
     seed: int = 0,
 ) -> ClickModel:
     """
-    Estimate a :class:`ClickModel` from a click log (the arguments of
-    :meth:`NGramRecommenderEnv.from_log`, which documents them).
+    Estimate a :class:`ClickModel` from a click log (:meth:`NGramRecommenderEnv.from_log` builds
+    the env on it).
+
+    :param log: A DataFrame, or the path of a CSV (any ``read_csv`` can open) or ``.parquet`` file
+    :param session_col: Column of the session (or user) id
+    :param item_col: Column of the item id (any hashable, sortable type)
+    :param order_col: Column that orders a session's clicks (timestamp or position); ``None``:
+        the rows are already in click order within each session
+    :param n: n-gram order: the state is the last n-1 items
+    :param min_clicks: Items with fewer clicks are dropped (paper: 100); their clicks vanish from
+        the sessions, which close up around them
+    :param min_context_count: A context of 1 .. n-1 items seen fewer times backs off to a shorter
+        one, which sharpens the estimates of sparse logs (1: only unseen contexts back off)
+    :param features: Item features: a DataFrame indexed by raw item id (one column per dimension)
+        or a dict raw id → vector; ``None``: :func:`transition_svd_features` of dimension ``feature_dim``
+    :param feature_dim: Dimension of the derived features
+    :param rewards: Reward per raw item id (Series or dict; missing items get 0, ids of dropped
+        items are ignored, ids the log lacks are an error); ``None``: :func:`sparse_rewards`
+    :param reward_fraction: Fraction of rewarded items in the sparse scheme (paper: 5%)
+    :param max_reward: Largest reward in the sparse scheme (paper: 100)
+    :param seed: Seeds the sparse rewards and the SVD
     """
     if int(n) < 2:
         raise ValueError(f"n must be at least 2 (n-1 items of context make the state), got {n}.")
@@ -428,55 +447,21 @@ class NGramRecommenderEnv(gym.Env):
         order_col: str | None = None,
         n: int = 3,
         *,
-        min_clicks: int = PAPER_MIN_CLICKS,
-        min_context_count: int = 1,
-        features: pd.DataFrame | Mapping[Any, Any] | None = None,
-        feature_dim: int = 16,
-        rewards: pd.Series | Mapping[Any, float] | None = None,
-        reward_fraction: float = PAPER_REWARD_FRACTION,
-        max_reward: float = PAPER_MAX_REWARD,
-        seed: int = 0,
-        **env_kwargs: Any,
+        acceptance_boost: float = 3.0,
+        acceptance_floor: float = 0.02,
+        max_steps: int = 50,
+        **model_kwargs: Any,
     ) -> NGramRecommenderEnv:
         """
-        Build the env from a click log.
+        Build the env from a click log: :func:`build_click_model`, which documents the log's
+        arguments and ``model_kwargs`` (``min_clicks``, ``features``, ``rewards``...), then the env.
 
-        :param log: A DataFrame, or the path of a CSV (any ``read_csv`` can open) or ``.parquet`` file
-        :param session_col: Column of the session (or user) id
-        :param item_col: Column of the item id (any hashable, sortable type)
-        :param order_col: Column that orders a session's clicks (timestamp or position); ``None``:
-            the rows are already in click order within each session
-        :param n: n-gram order: the state is the last n-1 items
-        :param min_clicks: Items with fewer clicks are dropped (paper: 100); their clicks vanish from
-            the sessions, which close up around them
-        :param min_context_count: A context of 1 .. n-1 items seen fewer times backs off to a shorter
-            one, which sharpens the estimates of sparse logs (1: only unseen contexts back off)
-        :param features: Item features: a DataFrame indexed by raw item id (one column per dimension)
-            or a dict raw id → vector; ``None``: :func:`transition_svd_features` of dimension ``feature_dim``
-        :param feature_dim: Dimension of the derived features
-        :param rewards: Reward per raw item id (Series or dict; missing items get 0, ids of dropped
-            items are ignored, ids the log lacks are an error); ``None``: :func:`sparse_rewards`
-        :param reward_fraction: Fraction of rewarded items in the sparse scheme (paper: 5%)
-        :param max_reward: Largest reward in the sparse scheme (paper: 100)
-        :param seed: Seeds the sparse rewards and the SVD
-        :param env_kwargs: ``acceptance_boost``, ``acceptance_floor``, ``max_steps``
+        :param acceptance_boost: α (see the class)
+        :param acceptance_floor: ε (see the class)
+        :param max_steps: Session-length limit
         """
-        model = build_click_model(
-            log,
-            session_col,
-            item_col,
-            order_col,
-            n,
-            min_clicks=min_clicks,
-            min_context_count=min_context_count,
-            features=features,
-            feature_dim=feature_dim,
-            rewards=rewards,
-            reward_fraction=reward_fraction,
-            max_reward=max_reward,
-            seed=seed,
-        )
-        return cls(model, **env_kwargs)
+        model = build_click_model(log, session_col, item_col, order_col, n, **model_kwargs)
+        return cls(model, acceptance_boost, acceptance_floor, max_steps)
 
     @property
     def item_ids(self) -> np.ndarray:
