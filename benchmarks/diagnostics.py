@@ -1,5 +1,5 @@
 """
-Measurements behind the defaults (``python -m benchmarks.diagnostics table|exploration|box``):
+Measurements behind the defaults (``python -m benchmarks.diagnostics table|exploration|box|recommender``):
 
 - ``table``: quality of the table after the initial phase alone (R² against the Maze's true
   displacements), loss, epochs and time, per Maze size and seed.
@@ -9,6 +9,8 @@ Measurements behind the defaults (``python -m benchmarks.diagnostics table|explo
   space) reaches the goal.
 - ``box``: DDPG's uniform warm-up in the table's box, through the learned table vs the true
   displacements: the size of the actions it picks and how often such a random walk reaches the goal.
+- ``recommender``: returns of reference policies that read the user model (random, most likely
+  next item, one-step greedy) on the recommender domains, to place the learners' returns.
 """
 
 from __future__ import annotations
@@ -145,6 +147,49 @@ def exploration_report(n_actuators: int, steps: int, seeds: list[int], episodes:
             print(f"- {name}, seed {seed}: " + " ".join(f"{cells}/{goals}" for cells, goals in probe.windows), flush=True)
 
 
+def recommender_reference_returns(env_id: str, episodes: int, seed: int) -> dict[str, float]:
+    """
+    Undiscounted returns (as the benchmark's evaluation counts them) of policies that read the
+    user model itself, to place the learners' returns: uniformly random, the most likely next
+    item, and one-step greedy (largest acceptance probability × reward).
+    """
+    env = gym.make(env_id).unwrapped
+    rng = np.random.default_rng(seed)
+    n_items = env.action_space.n
+
+    def greedy() -> int:
+        likely = env.next_event_distribution()[:n_items]
+        accept = np.minimum(1.0, env.acceptance_floor + env.acceptance_boost * likely)
+        return int(np.argmax(accept * env.model.rewards))
+
+    policies = {
+        "uniformly random": lambda: int(rng.integers(n_items)),
+        "most likely next item": lambda: int(np.argmax(env.next_event_distribution()[:n_items])),
+        "one-step greedy": greedy,
+    }
+    returns = {}
+    for name, policy in policies.items():
+        totals = []
+        for episode in range(episodes):
+            env.reset(seed=seed * 100_003 + episode)
+            total, done = 0.0, False
+            while not done:
+                _, reward, terminated, truncated, _ = env.step(policy())
+                total += reward
+                done = terminated or truncated
+            totals.append(total)
+        returns[name] = float(np.mean(totals))
+    return returns
+
+
+def recommender_report(env_ids: list[str], episodes: int, seed: int) -> None:
+    print(f"| env | policy | mean return ({episodes} episodes) |")
+    print("|---|---|---|")
+    for env_id in env_ids:
+        for name, value in recommender_reference_returns(env_id, episodes, seed).items():
+            print(f"| {env_id} | {name} | {value:.1f} |", flush=True)
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.diagnostics", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
@@ -162,12 +207,18 @@ def main(argv: list[str] | None = None) -> None:
     box.add_argument("--mazes", nargs="+", type=int, default=[8, 12])
     box.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
     box.add_argument("--episodes", type=int, default=300)
+    recommender = sub.add_parser("recommender")
+    recommender.add_argument("--envs", nargs="+", default=["sb3_pgra/Tutorials-v0", "sb3_pgra/SoftwareTools-v0"])
+    recommender.add_argument("--episodes", type=int, default=1000)
+    recommender.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     th.set_num_threads(1)
     if args.command == "table":
         table_report(args.mazes, args.seeds, args.transitions or "auto")
     elif args.command == "box":
         box_report(args.mazes, args.seeds, args.episodes)
+    elif args.command == "recommender":
+        recommender_report(args.envs, args.episodes, args.seed)
     else:
         exploration_report(args.maze, args.steps, args.seeds, args.episodes)
 

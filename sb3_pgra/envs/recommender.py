@@ -477,6 +477,10 @@ class NGramRecommenderEnv(gym.Env):
         """:return: The action id of a raw item id (``KeyError`` if it was dropped or never in the log)."""
         return self._action_of[raw_id]
 
+    def next_event_distribution(self) -> np.ndarray:
+        """:return: P̂(· | current context) from the log, ``(K + 1,)``, the end of the session last."""
+        return self.model.ngram.distribution(self._context)
+
     def acceptance_probability(self, action: int) -> float:
         """:return: The chance that the user clicks ``action`` if it is recommended now."""
         ngram = self.model.ngram
