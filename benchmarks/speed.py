@@ -19,7 +19,7 @@ from stable_baselines3 import A2C
 from stable_baselines3.common.env_util import make_vec_env
 
 from sb3_pgra import ActionRepresentation, ActionRepresentationCallback, PGRAPolicy, VecActionEmbedding
-from sb3_pgra.action_representation import _MAPPING_CHUNK
+from sb3_pgra.action_representation import mapping_chunk
 
 
 class TimedMapping:
@@ -87,7 +87,7 @@ def mapping_cost(action_counts: list[int], dims: list[int], batch: int, calls: i
             representation.map_to_actions(queries[0])
             refresh = time.perf_counter() - start
             table_bytes = (2 * d + 1) * n * 4  # W and the cached [tanh(W)ᵀ; -‖tanh(W)‖²], float32
-            scratch_bytes = 2 * batch * min(n, _MAPPING_CHUNK) * 4
+            scratch_bytes = 2 * batch * min(n, mapping_chunk(batch)) * 4
             rows.append(
                 {
                     "actions": n,

@@ -14,9 +14,17 @@ from torch import nn
 from torch.nn import functional as F
 
 METRICS = ("euclidean", "dot")
-# Actions are scored in chunks of this many: no (batch, |A|) score matrix for 10^6 actions, and
-# each chunk's scores stay in cache (measured fastest of 4k-256k on 10^6 actions, benchmarks/speed.py).
+# Actions are scored in chunks, so no (batch, |A|) score matrix exists for 10^6 actions: each chunk
+# holds about _SCRATCH_SCORES scores (16 MiB of float32), at least _MAPPING_CHUNK actions. Measured on
+# 10^6 x 16 with 16 envs on 2 idle cores: 4,096-action chunks took 14.9 ms a call, 262,144 took 8.5 ms
+# (per-chunk overhead), so a small batch gets large chunks and a large batch small ones.
 _MAPPING_CHUNK = 4096
+_SCRATCH_SCORES = 2**22
+
+
+def mapping_chunk(batch: int) -> int:
+    """:return: Actions scored at once when mapping ``batch`` embeddings."""
+    return max(_MAPPING_CHUNK, _SCRATCH_SCORES // max(batch, 1))
 # Transitions of a minibatch on which a sampled-softmax step measures its (full) accuracy.
 _ACCURACY_ROWS = 32
 
@@ -173,12 +181,13 @@ class ActionRepresentation(nn.Module):
         emb = self._checked_embeddings(embeddings)
         matrix = self._mapping_matrix()
         query = self.query(emb)
-        if self.n_actions <= _MAPPING_CHUNK:
+        chunk = mapping_chunk(len(emb))
+        if self.n_actions <= chunk:
             return (query @ matrix).argmax(dim=1)
         best_score = th.full((emb.shape[0],), -th.inf, device=emb.device)
         best_index = th.zeros(emb.shape[0], dtype=th.long, device=emb.device)
-        for start in range(0, self.n_actions, _MAPPING_CHUNK):
-            chunk_score, chunk_index = (query @ matrix[:, start : start + _MAPPING_CHUNK]).max(dim=1)
+        for start in range(0, self.n_actions, chunk):
+            chunk_score, chunk_index = (query @ matrix[:, start : start + chunk]).max(dim=1)
             better = chunk_score > best_score  # strict: an earlier chunk keeps its tie
             best_score = th.where(better, chunk_score, best_score)
             best_index = th.where(better, chunk_index + start, best_index)
@@ -201,8 +210,9 @@ class ActionRepresentation(nn.Module):
         query = self.query(emb)
         best_score = th.empty(emb.shape[0], 0, device=emb.device)
         best_index = th.empty(emb.shape[0], 0, dtype=th.long, device=emb.device)
-        for start in range(0, self.n_actions, _MAPPING_CHUNK):
-            chunk = query @ matrix[:, start : start + _MAPPING_CHUNK]
+        size = mapping_chunk(len(emb))
+        for start in range(0, self.n_actions, size):
+            chunk = query @ matrix[:, start : start + size]
             chunk_score, chunk_index = chunk.topk(min(k, chunk.shape[1]), dim=1)
             # Keep the k best of (the best so far, this chunk's best): memory O(batch * k).
             scores = th.cat([best_score, chunk_score], dim=1)

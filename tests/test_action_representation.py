@@ -16,11 +16,22 @@ def brute_force_nearest(embeddings: np.ndarray, table: np.ndarray, metric: str) 
     return np.argmin(distances, axis=1)  # first minimum: lowest id on ties
 
 
+def use_chunks(monkeypatch, chunk: int) -> None:
+    """Score ``chunk`` actions at a time whatever the batch, to exercise the chunked path."""
+    monkeypatch.setattr(ar_module, "_MAPPING_CHUNK", chunk)
+    monkeypatch.setattr(ar_module, "_SCRATCH_SCORES", 0)
+
+
+def test_chunks_shrink_as_the_batch_grows():
+    assert ar_module.mapping_chunk(16) == 2**18 and ar_module.mapping_chunk(1) == 2**22
+    assert ar_module.mapping_chunk(10_000) == ar_module._MAPPING_CHUNK  # bounded scratch, never below the floor
+
+
 @pytest.mark.parametrize("metric", ["euclidean", "dot"])
 @pytest.mark.parametrize("chunk", [None, 7])
 def test_mapping_matches_brute_force(metric, chunk, monkeypatch):
     if chunk is not None:  # exercise the chunked path (used for very large action sets)
-        monkeypatch.setattr(ar_module, "_MAPPING_CHUNK", chunk)
+        use_chunks(monkeypatch, chunk)
     th.manual_seed(0)
     rep = ActionRepresentation(random_obs_space(), n_actions=300, embedding_dim=3, metric=metric)
     embeddings = np.random.default_rng(0).normal(scale=1.5, size=(500, 3)).astype(np.float32)
@@ -32,7 +43,7 @@ def test_mapping_matches_brute_force(metric, chunk, monkeypatch):
 @pytest.mark.parametrize("chunk", [None, 7])
 def test_k_nearest_actions_match_brute_force(metric, chunk, monkeypatch):
     if chunk is not None:
-        monkeypatch.setattr(ar_module, "_MAPPING_CHUNK", chunk)
+        use_chunks(monkeypatch, chunk)
     th.manual_seed(1)
     rep = ActionRepresentation(random_obs_space(), n_actions=300, embedding_dim=3, metric=metric)
     embeddings = np.random.default_rng(1).normal(scale=1.5, size=(200, 3)).astype(np.float32)
@@ -52,7 +63,7 @@ def test_k_nearest_actions_match_brute_force(metric, chunk, monkeypatch):
 @pytest.mark.parametrize("chunk", [None, 2])
 def test_ties_go_to_lowest_action_id(chunk, monkeypatch):
     if chunk is not None:
-        monkeypatch.setattr(ar_module, "_MAPPING_CHUNK", chunk)
+        use_chunks(monkeypatch, chunk)
     table = np.array([[0.5, 0.5], [0.1, 0.1], [0.1, 0.1], [-0.5, 0.0], [0.1, 0.1]], dtype=np.float32)
     rep = ActionRepresentation(random_obs_space(), 5, 2, initial_embeddings=table)
     stored = rep.action_embeddings().detach().numpy()
