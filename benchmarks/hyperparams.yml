@@ -63,7 +63,8 @@ recommender:               # tutorials, software (sb3_pgra/Tutorials-v0, Softwar
       pgra: {freeze: false}
     ddpg: &ddpg_recommender
       <<: *ddpg
-      hyperparams: {gamma: 0.9, tau: 0.001, learning_starts: 10000, batch_size: 256}   # as on the Maze, paper's gamma
+      # the paper's gamma; tau and batch as on the Maze; a shorter warm-up (no sparse goal to find)
+      hyperparams: {gamma: 0.9, tau: 0.001, learning_starts: 10000, batch_size: 256}
     ddpg-prior: *ddpg_recommender   # the a-priori item features the state is made of
     ddpg-pgra:
       <<: *ddpg_recommender

@@ -41,8 +41,8 @@ class EvaluationCurve(BaseCallback):
     """
     Every ``eval_freq`` env steps, ``n_episodes`` deterministic episodes on a fresh, un-wrapped
     env: discrete actions from ``predict_discrete`` for PG-RA (how the agent is deployed), from
-    ``predict`` otherwise. Success is the last step's ``info["is_success"]`` (NaN for envs that
-    report none). Logs ``eval/...`` and appends a row to a CSV file.
+    ``predict`` otherwise. Success is the last step's ``info["is_success"]`` (missing: a failure;
+    NaN if no episode reports it). Logs ``eval/...`` and appends a row to a CSV file.
 
     :param env_id: Gymnasium id of the evaluation env
     :param eval_freq: Env steps between evaluations
@@ -77,11 +77,13 @@ class EvaluationCurve(BaseCallback):
                 obs, reward, terminated, truncated, info = self.eval_env.step(self._act(obs))
                 total += float(reward)
                 done = terminated or truncated
-            successes.append(float(info.get("is_success", np.nan)))  # NaN: the env has no success signal
+            successes.append(info.get("is_success"))
             returns.append(total)
+        reported = [float(success) for success in successes if success is not None]
         row = {
             "timesteps": float(self.num_timesteps),
-            "success_rate": float(np.mean(successes)),
+            # NaN only for an env that never reports success; an unreported episode end is a failure
+            "success_rate": float(np.sum(reported) / len(successes)) if reported else float("nan"),
             "mean_return": float(np.mean(returns)),
             "wall_time_s": time.perf_counter() - self._start,
         }

@@ -74,8 +74,10 @@ class ActionRepresentationCallback(BaseCallback):
     :param plateau_tolerance: Relative loss improvement below which an initial epoch counts as flat
     :param plateau_patience: Flat epochs in a row that end the initial phase
     :param negative_samples: ``None``: the paper's softmax over all actions; an int ``K``: a sampled
-        softmax over the taken action and ``K`` uniformly drawn others per minibatch, whose cost
-        does not grow with |A|; ``"auto"``: :func:`auto_negative_samples`
+        softmax over the taken action and ``K`` uniformly drawn others per minibatch, so no
+        (batch, |A|) score matrix (the table's ``tanh``, Adam's update and the logged accuracy
+        still touch every row); ``"auto"``: :func:`auto_negative_samples`. With it, the loss is
+        over K + 1 classes: its uniform value is ln(K + 1), not ln |A|
     :param seed: Seed for the random actions and minibatches (default: the model's seed)
     :param verbose: 1 prints the initial phase's summary
     """
@@ -228,6 +230,7 @@ class ActionRepresentationCallback(BaseCallback):
             "transitions": float(data.size),
             "epochs": float(epochs),
             "loss": loss,
+            "uniform_loss": float(np.log(self._loss_classes())),  # an unlearned table's loss, to compare with
             "accuracy": accuracy,
             "collect_time_s": collect_time,
             "fit_time_s": time.perf_counter() - start - collect_time,
@@ -238,7 +241,7 @@ class ActionRepresentationCallback(BaseCallback):
         if self.verbose >= 1:
             print(
                 f"PG-RA initial phase: {data.size} random transitions, {epochs} epochs, loss {loss:.3f} "
-                f"(uniform: {np.log(self.representation.n_actions):.3f}), accuracy {accuracy:.3f}, "
+                f"(uniform: {self.initial_phase_stats['uniform_loss']:.3f}), accuracy {accuracy:.3f}, "
                 f"{collect_time:.1f}s collecting, {self.initial_phase_stats['fit_time_s']:.1f}s fitting"
             )
         return self.initial_phase_stats
@@ -281,12 +284,21 @@ class ActionRepresentationCallback(BaseCallback):
             accuracies.append(accuracy)
         return float(np.mean(losses)), float(np.mean(accuracies))
 
-    def _negatives(self) -> th.Tensor | None:
+    def _negative_count(self) -> int | None:
+        """:return: K of the sampled softmax, or ``None`` for the full one."""
         n_actions = self.representation.n_actions
         k = auto_negative_samples(n_actions) if self.negative_samples == "auto" else self.negative_samples
-        if k is None or k >= n_actions:
+        return None if k is None or k >= n_actions else int(k)
+
+    def _loss_classes(self) -> int:
+        k = self._negative_count()
+        return self.representation.n_actions if k is None else k + 1
+
+    def _negatives(self) -> th.Tensor | None:
+        k = self._negative_count()
+        if k is None:
             return None
-        negatives = self._rng.choice(n_actions, size=k, replace=False)
+        negatives = self._rng.choice(self.representation.n_actions, size=k, replace=False)
         return th.as_tensor(negatives, device=self.representation.raw_embeddings.device)
 
     def _gradient_step(self, obs: TensorObs, actions: th.Tensor, next_obs: TensorObs) -> tuple[float, float]:
