@@ -104,12 +104,9 @@ class EvaluationCurve(BaseCallback):
 
 
 def prior_embeddings(env_id: str) -> np.ndarray:
-    """
-    The env's a-priori action features (``action_features``, or the Maze's
-    ``action_displacements``), scaled into the table's ``[-1, 1]``.
-    """
+    """The env's a-priori ``action_features`` (one row per action), scaled into the table's ``[-1, 1]``."""
     env = gym.make(env_id).unwrapped
-    features = getattr(env, "action_features", getattr(env, "action_displacements", None))
+    features = getattr(env, "action_features", None)
     if features is None:
         raise ValueError(f"{env_id} exposes no a-priori action features (action_features): use 'ddpg' (random) instead.")
     features = np.asarray(features, dtype=np.float32)

@@ -20,13 +20,13 @@ METRICS = ("euclidean", "dot")
 # (per-chunk overhead), so a small batch gets large chunks and a large batch small ones.
 _MAPPING_CHUNK = 4096
 _SCRATCH_SCORES = 2**22
+# Transitions of a minibatch on which a sampled-softmax step measures its (full) accuracy.
+_ACCURACY_ROWS = 32
 
 
 def mapping_chunk(batch: int) -> int:
     """:return: Actions scored at once when mapping ``batch`` embeddings."""
     return max(_MAPPING_CHUNK, _SCRATCH_SCORES // max(batch, 1))
-# Transitions of a minibatch on which a sampled-softmax step measures its (full) accuracy.
-_ACCURACY_ROWS = 32
 
 
 def flatten_observation(obs: th.Tensor | dict[str, th.Tensor], observation_space: spaces.Space) -> th.Tensor:

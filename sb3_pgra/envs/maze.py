@@ -74,6 +74,11 @@ class MazeEnv(gym.Env):
         self.observation_space = spaces.Box(0.0, 1.0, shape=(2,), dtype=np.float32)
         self._position = np.array(START, dtype=np.float64)
 
+    @property
+    def action_features(self) -> np.ndarray:
+        """A-priori action features (the fixed-table baseline's table): the true displacements."""
+        return self.action_displacements
+
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         self._position = np.array(START, dtype=np.float64)
