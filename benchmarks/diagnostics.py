@@ -124,6 +124,7 @@ def box_report(mazes: list[int], seeds: list[int], episodes: int) -> None:
                 rng = np.random.default_rng(seed)
                 chosen = table.map_to_actions(rng.uniform(-1, 1, (20_000, 2))).numpy()
                 displacement = np.linalg.norm(truth[chosen], axis=1).mean()
+
                 def sample(table: ActionRepresentation = table, rng: np.random.Generator = rng) -> int:
                     return int(table.map_to_actions(rng.uniform(-1, 1, (1, 2)))[0])
 
@@ -147,11 +148,14 @@ def exploration_report(n_actuators: int, steps: int, seeds: list[int], episodes:
             print(f"- {name}, seed {seed}: " + " ".join(f"{cells}/{goals}" for cells, goals in probe.windows), flush=True)
 
 
-def recommender_reference_returns(env_id: str, episodes: int, seed: int) -> dict[str, float]:
+def recommender_reference_returns(env_id: str, episodes: int, seed: int) -> dict[str, dict[str, float]]:
     """
     Undiscounted returns (as the benchmark's evaluation counts them) of policies that read the
     user model itself, to place the learners' returns: uniformly random, the most likely next
     item, and one-step greedy (largest acceptance probability × reward).
+
+    :return: Per policy: mean ``return``, the fraction of recommendations ``followed`` and the mean
+        episode ``length``
     """
     env = gym.make(env_id).unwrapped
     rng = np.random.default_rng(seed)
@@ -167,27 +171,32 @@ def recommender_reference_returns(env_id: str, episodes: int, seed: int) -> dict
         "most likely next item": lambda: int(np.argmax(env.next_event_distribution()[:n_items])),
         "one-step greedy": greedy,
     }
-    returns = {}
+    stats = {}
     for name, policy in policies.items():
-        totals = []
+        totals, followed = [], []
         for episode in range(episodes):
             env.reset(seed=seed * 100_003 + episode)
             total, done = 0.0, False
             while not done:
-                _, reward, terminated, truncated, _ = env.step(policy())
+                _, reward, terminated, truncated, info = env.step(policy())
                 total += reward
+                followed.append(info["accepted"])
                 done = terminated or truncated
             totals.append(total)
-        returns[name] = float(np.mean(totals))
-    return returns
+        stats[name] = {
+            "return": float(np.mean(totals)),
+            "followed": float(np.mean(followed)),
+            "length": len(followed) / episodes,
+        }
+    return stats
 
 
 def recommender_report(env_ids: list[str], episodes: int, seed: int) -> None:
-    print(f"| env | policy | mean return ({episodes} episodes) |")
-    print("|---|---|---|")
+    print(f"| env | policy | mean return ({episodes} episodes) | recommendations followed | mean episode length |")
+    print("|---|---|---|---|---|")
     for env_id in env_ids:
-        for name, value in recommender_reference_returns(env_id, episodes, seed).items():
-            print(f"| {env_id} | {name} | {value:.1f} |", flush=True)
+        for name, row in recommender_reference_returns(env_id, episodes, seed).items():
+            print(f"| {env_id} | {name} | {row['return']:.1f} | {row['followed']:.3f} | {row['length']:.1f} |", flush=True)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -17,4 +17,4 @@ def test_structure_r2_is_one_for_any_affine_image_and_low_for_noise():
 
 def test_the_recommender_rewards_a_policy_that_reads_the_user_model():
     returns = recommender_reference_returns("sb3_pgra/Tutorials-v0", episodes=100, seed=0)
-    assert returns["most likely next item"] > 2 * returns["uniformly random"]  # measured 103.5 vs 24.5 over 500
+    assert returns["most likely next item"]["return"] > 2 * returns["uniformly random"]["return"]  # 103.5 vs 24.5 (500)
