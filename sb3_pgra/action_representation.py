@@ -20,8 +20,6 @@ METRICS = ("euclidean", "dot")
 # (per-chunk overhead), so a small batch gets large chunks and a large batch small ones.
 _MAPPING_CHUNK = 4096
 _SCRATCH_SCORES = 2**22
-# Transitions of a minibatch on which a sampled-softmax step measures its (full) accuracy.
-_ACCURACY_ROWS = 32
 
 
 def mapping_chunk(batch: int) -> int:
@@ -274,39 +272,48 @@ class ActionRepresentation(nn.Module):
         """:return: Logits of P̂(a | s, s') over all actions (τ = 1), shape ``(batch, n_actions)``."""
         return self.query(self.encode_transitions(obs, next_obs)) @ self.score_matrix(self.action_embeddings())
 
-    def loss_and_accuracy(
+    def loss(
         self,
         obs: th.Tensor | dict[str, th.Tensor],
         actions: th.Tensor,
         next_obs: th.Tensor | dict[str, th.Tensor],
         negatives: th.Tensor | None = None,
-    ) -> tuple[th.Tensor, th.Tensor]:
+    ) -> th.Tensor:
         """
+        The supervised loss ``-log P̂(a | s, s')``, mean over the batch, differentiable.
+
         :param obs: Observations s
         :param actions: The actions taken
         :param next_obs: Next observations s'
         :param negatives: ``None`` for the paper's softmax over all actions; otherwise a sampled
             softmax over each taken action and these action ids (drawn uniformly, so no
             correction term: the same for every class), for action sets too large to score whole
-        :return: The supervised loss ``-log P̂(a | s, s')`` (mean over the batch, differentiable)
-            and the top-1 accuracy of predicting ``a`` over all actions (a detached scalar in ``[0, 1]``;
-            with ``negatives``, on the batch's first 32 transitions)
         """
         actions = actions.long().reshape(-1)
         if negatives is None:
-            logits = self.action_logits(obs, next_obs)
-            accuracy = (logits.argmax(dim=1) == actions).float().mean().detach()
-            return F.cross_entropy(logits, actions), accuracy
-        encoded = self.encode_transitions(obs, next_obs)
-        query, table = self.query(encoded), self.action_embeddings()
+            return F.cross_entropy(self.action_logits(obs, next_obs), actions)
+        query, table = self.query(self.encode_transitions(obs, next_obs)), self.action_embeddings()
         positive = (query * self.score_matrix(table[actions]).T).sum(dim=1, keepdim=True)
         negative = query @ self.score_matrix(table[negatives])
         negative = negative.masked_fill(negatives[None, :] == actions[:, None], -th.inf)  # the taken action, drawn again
-        loss = F.cross_entropy(th.cat([positive, negative], dim=1), actions.new_zeros(len(actions)))
-        # Scoring every action is what the sampled loss avoids: the accuracy looks at a sub-batch.
-        head = slice(0, _ACCURACY_ROWS)
-        accuracy = (self.map_to_actions(encoded[head].detach()) == actions[head]).float().mean()
-        return loss, accuracy
+        return F.cross_entropy(th.cat([positive, negative], dim=1), actions.new_zeros(len(actions)))
+
+    @th.no_grad()
+    def accuracy(
+        self, obs: th.Tensor | dict[str, th.Tensor], actions: th.Tensor, next_obs: th.Tensor | dict[str, th.Tensor]
+    ) -> float:
+        """
+        Top-1 accuracy of predicting the taken action over *all* actions: ĝ(s, s') mapped through
+        the table, chunked like :meth:`map_to_actions`. Its cost is a rebuild of the mapping's
+        cache after every table update, so callers measure it once per epoch or update, not per step.
+
+        :param obs: Observations s
+        :param actions: The actions taken
+        :param next_obs: Next observations s'
+        :return: The share of transitions whose action is recovered, in ``[0, 1]``
+        """
+        predicted = self.map_to_actions(self.encode_transitions(obs, next_obs))
+        return (predicted == actions.long().reshape(-1)).float().mean().item()
 
 
 def validate_table_spec(n_actions: int, embedding_dim: int, metric: str) -> None:

@@ -21,6 +21,14 @@ from sb3_pgra.vec_action_embedding import VecActionEmbedding
 
 TensorObs = th.Tensor | dict[str, th.Tensor]
 
+# Initial transitions on which the fitted table's accuracy is measured (over all actions).
+_ACCURACY_SAMPLE = 4096
+
+
+def _select(tensors: tuple, index: th.Tensor) -> tuple:
+    """:return: The rows ``index`` of every part of an (obs, actions, next_obs) tuple."""
+    return tuple(map_observation(lambda value: value[index], part) for part in tensors)
+
 
 # Above this many actions the supervised loss scores a uniform sample of them, not all.
 SAMPLED_SOFTMAX_ABOVE = 8192
@@ -61,7 +69,9 @@ class ActionRepresentationCallback(BaseCallback):
     frequency is one gradient step per ``batch_size / n_epochs`` new transitions either way.
 
     Logs ``pgra/...`` metrics (loss, action-prediction accuracy, table and exploration statistics,
-    time spent) through the SB3 logger.
+    time spent) through the SB3 logger. The accuracy is over all actions, measured after the
+    updates: on up to 4,096 initial transitions after the initial phase, on the last minibatch
+    after each later update.
 
     :param initial_phase_steps: Random-action transitions for the initial phase; ``"auto"``
         scales with |A| (:func:`auto_initial_phase_steps`); 0 skips the phase
@@ -75,8 +85,8 @@ class ActionRepresentationCallback(BaseCallback):
     :param plateau_patience: Flat epochs in a row that end the initial phase
     :param negative_samples: ``None``: the paper's softmax over all actions; an int ``K``: a sampled
         softmax over the taken action and ``K`` uniformly drawn others per minibatch, so no
-        (batch, |A|) score matrix (the table's ``tanh``, Adam's update and the logged accuracy
-        still touch every row); ``"auto"``: :func:`auto_negative_samples`. With it, the loss is
+        (batch, |A|) score matrix (the table's ``tanh`` and Adam's update still touch every row);
+        ``"auto"``: :func:`auto_negative_samples`. With it, the loss is
         over K + 1 classes: its uniform value is ln(K + 1), not ln |A|
     :param seed: Seed for the random actions and minibatches (default: the model's seed)
     :param verbose: 1 prints the initial phase's summary
@@ -249,22 +259,15 @@ class ActionRepresentationCallback(BaseCallback):
     def _fit_until_plateau(self, data: Transitions) -> tuple[int, float, float]:
         tensors = self._to_tensors(data)
         best, flat_epochs = np.inf, 0
-        loss = accuracy = float("nan")
-        for epoch in range(1, self.max_initial_epochs + 1):
+        epochs, loss = 0, float("nan")
+        while epochs < self.max_initial_epochs and flat_epochs < self.plateau_patience:
             order = th.as_tensor(self._rng.permutation(data.size))
-            losses, accuracies = [], []
-            for batch in th.split(order, self.batch_size):
-                batch_loss, batch_accuracy = self._gradient_step(
-                    *(map_observation(lambda value, index=batch: value[index], part) for part in tensors)
-                )
-                losses.append(batch_loss)
-                accuracies.append(batch_accuracy)
-            loss, accuracy = float(np.mean(losses)), float(np.mean(accuracies))
+            loss = float(np.mean([self._gradient_step(*_select(tensors, rows)) for rows in th.split(order, self.batch_size)]))
+            epochs += 1
             flat_epochs = flat_epochs + 1 if loss > best - self.plateau_tolerance * abs(best) else 0
             best = min(best, loss)
-            if flat_epochs >= self.plateau_patience:
-                return epoch, loss, accuracy
-        return self.max_initial_epochs, loss, accuracy
+        sample = th.as_tensor(self._rng.permutation(data.size)[:_ACCURACY_SAMPLE])
+        return epochs, loss, self.representation.accuracy(*_select(tensors, sample))
 
     def _restart_episodes(self) -> None:
         # The random phase stepped the envs: start RL from a fresh reset, through every wrapper.
@@ -276,13 +279,11 @@ class ActionRepresentationCallback(BaseCallback):
 
     # --- updates ---------------------------------------------------------------------------------
     def _train_steps(self, n_steps: int) -> tuple[float, float]:
-        losses, accuracies = [], []
+        losses = []
         for _ in range(n_steps):
-            batch = self.buffer.sample(self.batch_size, self._rng)
-            loss, accuracy = self._gradient_step(*self._to_tensors(batch))
-            losses.append(loss)
-            accuracies.append(accuracy)
-        return float(np.mean(losses)), float(np.mean(accuracies))
+            batch = self._to_tensors(self.buffer.sample(self.batch_size, self._rng))
+            losses.append(self._gradient_step(*batch))
+        return float(np.mean(losses)), self.representation.accuracy(*batch)
 
     def _negative_count(self) -> int | None:
         """:return: K of the sampled softmax, or ``None`` for the full one."""
@@ -301,13 +302,13 @@ class ActionRepresentationCallback(BaseCallback):
         negatives = self._rng.choice(self.representation.n_actions, size=k, replace=False)
         return th.as_tensor(negatives, device=self.representation.raw_embeddings.device)
 
-    def _gradient_step(self, obs: TensorObs, actions: th.Tensor, next_obs: TensorObs) -> tuple[float, float]:
+    def _gradient_step(self, obs: TensorObs, actions: th.Tensor, next_obs: TensorObs) -> float:
         assert self._optimizer is not None
-        loss, accuracy = self.representation.loss_and_accuracy(obs, actions, next_obs, self._negatives())
+        loss = self.representation.loss(obs, actions, next_obs, self._negatives())
         self._optimizer.zero_grad()
         loss.backward()
         self._optimizer.step()
-        return loss.item(), accuracy.item()
+        return loss.item()
 
     def _to_tensors(self, data: Transitions) -> tuple:
         device = self.representation.raw_embeddings.device

@@ -129,14 +129,14 @@ def toy_problem(n_actions: int, size: int = 2048) -> tuple[ActionRepresentation,
 def test_supervised_loss_learns_which_action_caused_the_transition():
     rep, tensors, _ = toy_problem(8)
     optimizer = th.optim.Adam(rep.parameters(), lr=1e-2)
-    first_loss, _ = rep.loss_and_accuracy(*tensors)
+    first_loss, first_accuracy = rep.loss(*tensors), rep.accuracy(*tensors)
     for _ in range(400):
-        loss, accuracy = rep.loss_and_accuracy(*tensors)
+        loss = rep.loss(*tensors)
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
-    assert first_loss.item() > np.log(8) - 0.3
-    assert accuracy.item() > 0.9
+    assert first_loss.item() > np.log(8) - 0.3 and first_accuracy < 0.5
+    assert rep.accuracy(*tensors) > 0.9
     # P̂ is a softmax over negative squared distances: the logits agree with that definition.
     logits = rep.action_logits(tensors[0][:5], tensors[2][:5])
     g = rep.encode_transitions(tensors[0][:5], tensors[2][:5])
@@ -146,19 +146,16 @@ def test_supervised_loss_learns_which_action_caused_the_transition():
 
 def test_sampled_softmax_is_the_full_one_over_all_actions_and_learns_from_few():
     rep, tensors, rng = toy_problem(64)
-    full, _ = rep.loss_and_accuracy(*tensors)
-    every_action, _ = rep.loss_and_accuracy(*tensors, negatives=th.arange(64))  # the taken one is masked out
+    full = rep.loss(*tensors)
+    every_action = rep.loss(*tensors, negatives=th.arange(64))  # the taken one is masked out
     th.testing.assert_close(every_action, full)
     optimizer = th.optim.Adam(rep.parameters(), lr=1e-2)
     for _ in range(600):
-        loss, _ = rep.loss_and_accuracy(*tensors, negatives=th.as_tensor(rng.choice(64, 8, replace=False)))
+        loss = rep.loss(*tensors, negatives=th.as_tensor(rng.choice(64, 8, replace=False)))
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
-    full_after, full_accuracy = rep.loss_and_accuracy(*tensors)
-    assert full_after.item() < full.item() - 1.0 and full_accuracy.item() > 0.5
-    head = tuple(part[:32] for part in tensors)  # the sampled loss's accuracy is over all actions too
-    assert rep.loss_and_accuracy(*head, negatives=th.arange(5))[1] == rep.loss_and_accuracy(*head)[1]
+    assert rep.loss(*tensors).item() < full.item() - 1.0 and rep.accuracy(*tensors) > 0.5
 
 
 def test_writes_through_data_need_invalidate_cache():
