@@ -7,8 +7,9 @@ Measurements behind the defaults (``python -m benchmarks.diagnostics table|explo
   10k steps and goals reached, with raw positions vs the Fourier basis as state features; and
   how often undirected exploration (uniform actions, a zero-mean Gaussian in the embedding
   space) reaches the goal.
-- ``box``: DDPG's uniform warm-up in the table's box, through the learned table vs the true
-  displacements: the size of the actions it picks and how often such a random walk reaches the goal.
+- ``box``: DDPG's exploration in the table's box (uniform warm-up, then clipped Gaussian noise),
+  through the learned table vs the true displacements: the size of the actions it picks, how often
+  such a random walk reaches the goal and how many Maze cells it visits.
 - ``recommender``: returns of reference policies that read the user model (random, most likely
   next item, one-step greedy) on the recommender domains, to place the learners' returns.
 """
@@ -82,17 +83,21 @@ class CoverageProbe(BaseCallback):
         return True
 
 
-def random_walk_success(n_actuators: int, sample_action: Callable[[], int], episodes: int) -> float:
-    """:return: The fraction of Maze episodes in which i.i.d. actions from ``sample_action`` reach the goal."""
+def random_walk(n_actuators: int, sample_action: Callable[[], int], episodes: int) -> tuple[float, int]:
+    """
+    :return: The fraction of Maze episodes in which i.i.d. actions from ``sample_action`` reach the
+        goal, and the number of distinct 0.1 × 0.1 cells (of 100) the episodes visit together
+    """
     env = gym.make(f"sb3_pgra/Maze{n_actuators}-v0")
-    successes = 0
+    successes, cells = 0, set()
     for episode in range(episodes):
         env.reset(seed=episode)
         terminated = truncated = False
         while not (terminated or truncated):
-            _, _, terminated, truncated, _ = env.step(sample_action())
+            (x, y), _, terminated, truncated, _ = env.step(sample_action())
+            cells.add((int(x * 10), int(y * 10)))
         successes += terminated
-    return successes / episodes
+    return successes / episodes, len(cells)
 
 
 def undirected_success(n_actuators: int, sampler_name: str, episodes: int, seed: int) -> float:
@@ -103,17 +108,40 @@ def undirected_success(n_actuators: int, sampler_name: str, episodes: int, seed:
         "uniform actions": lambda: int(rng.integers(2**n_actuators)),
         "N(0, 1.27²) embeddings": lambda: int(representation.map_to_actions(rng.normal(0, 1.27, (1, 2)))[0]),
     }
-    return random_walk_success(n_actuators, samplers[sampler_name], episodes)
+    return random_walk(n_actuators, samplers[sampler_name], episodes)[0]
+
+
+def walk_through_table(
+    table: ActionRepresentation, truth: np.ndarray, draw: Callable[[np.random.Generator], np.ndarray], seed: int, episodes: int
+) -> tuple[float, float, int]:
+    """
+    :param table: The table embeddings are mapped through
+    :param truth: The Maze's true displacements, one row per action
+    :param draw: Draws one ``(1, 2)`` embedding
+    :return: The mean true displacement of the actions that ``draw``'s embeddings pick, and
+        :func:`random_walk`'s success and cells for episodes of them
+    """
+    n_actuators = int(np.log2(len(truth)))
+    rng = np.random.default_rng(seed)
+    chosen = table.map_to_actions(np.concatenate([draw(rng) for _ in range(5_000)])).numpy()
+    success, cells = random_walk(n_actuators, lambda: int(table.map_to_actions(draw(rng))[0]), episodes)
+    return float(np.linalg.norm(truth[chosen], axis=1).mean()), success, cells
 
 
 def box_report(mazes: list[int], seeds: list[int], episodes: int) -> None:
     """
-    DDPG's warm-up explores uniformly in the table's box ``[-1, 1]^2``: which actions does that
-    reach through the learned table (after the initial phase) and through the true-displacement
-    table (the ``ddpg-prior`` baseline)?
+    DDPG explores inside the table's box ``[-1, 1]^2``: uniformly during its warm-up, then with
+    Gaussian noise around the actor's output (near 0 at first), clipped to the box. Which actions
+    does that reach through the learned table (after the initial phase) and through the
+    true-displacement table (the ``ddpg-prior`` baseline), and how far do such random walks go?
     """
-    print("| actions | table | seed | mean displacement of the chosen action | random-walk success |")
-    print("|---|---|---|---|---|")
+    samplers = {
+        "uniform in the box": lambda rng: rng.uniform(-1, 1, (1, 2)),
+        "N(0, 0.2²), clipped": lambda rng: np.clip(rng.normal(0, 0.2, (1, 2)), -1, 1),
+        "N(0, 0.5²), clipped": lambda rng: np.clip(rng.normal(0, 0.5, (1, 2)), -1, 1),
+    }
+    print("| actions | table | seed | embeddings | mean displacement of the actions | random-walk success | cells (of 100) |")
+    print("|---|---|---|---|---|---|---|")
     for n in mazes:
         for seed in seeds:
             model, _ = fitted_model(n, seed)
@@ -121,15 +149,10 @@ def box_report(mazes: list[int], seeds: list[int], episodes: int) -> None:
             learned = model.policy.action_representation
             prior = ActionRepresentation(learned.observation_space, 2**n, 2, initial_embeddings=truth / np.abs(truth).max())
             for name, table in (("learned", learned), ("true displacements", prior)):
-                rng = np.random.default_rng(seed)
-                chosen = table.map_to_actions(rng.uniform(-1, 1, (20_000, 2))).numpy()
-                displacement = np.linalg.norm(truth[chosen], axis=1).mean()
-
-                def sample(table: ActionRepresentation = table, rng: np.random.Generator = rng) -> int:
-                    return int(table.map_to_actions(rng.uniform(-1, 1, (1, 2)))[0])
-
-                success = random_walk_success(n, sample, episodes)
-                print(f"| 2^{n} | {name} | {seed} | {displacement:.2f} | {success:.3f} |", flush=True)
+                for embeddings, draw in samplers.items():
+                    displacement, success, cells = walk_through_table(table, truth, draw, seed, episodes)
+                    row = f"| 2^{n} | {name} | {seed} | {embeddings} | {displacement:.2f} | {success:.3f} | {cells} |"
+                    print(row, flush=True)
 
 
 def exploration_report(n_actuators: int, steps: int, seeds: list[int], episodes: int) -> None:

@@ -4,7 +4,9 @@ Speed and scale (``python -m benchmarks.speed``), in one process:
 1. env steps/s of vanilla A2C and of A2C + PG-RA (table frozen, and table learning after every
    rollout) on the same Maze and number of envs, with the ratio to vanilla and the share of time
    spent mapping embeddings to actions and updating the representation;
-2. the mapping's cost per call and its memory as |A| grows, for each embedding dimension.
+2. the mapping's cost per call and its memory as |A| grows, for each embedding dimension;
+3. the cost of one supervised update of f̂ and ĝ (an Adam step on a 512-transition minibatch) as
+   |A| grows: the paper's softmax over all actions against the sampled softmax.
 """
 
 from __future__ import annotations
@@ -20,6 +22,8 @@ from stable_baselines3.common.env_util import make_vec_env
 
 from sb3_pgra import ActionRepresentation, ActionRepresentationCallback, PGRAPolicy, VecActionEmbedding
 from sb3_pgra.action_representation import mapping_chunk
+
+SECTIONS = ("throughput", "mapping", "update")
 
 
 class TimedMapping:
@@ -103,6 +107,40 @@ def mapping_cost(action_counts: list[int], dims: list[int], batch: int, calls: i
     return rows
 
 
+def median_step_ms(representation: ActionRepresentation, negatives: int | None, batch: int, steps: int) -> float:
+    """:return: Median ms of one supervised Adam step, negatives drawn as the callback draws them."""
+    n = representation.n_actions
+    rng = np.random.default_rng(0)
+    optimizer = th.optim.Adam(representation.parameters(), lr=1e-2)
+    obs, next_obs = th.rand(batch, 2), th.rand(batch, 2)
+    actions = th.as_tensor(rng.integers(n, size=batch))
+    times = []
+    for _ in range(steps):
+        start = time.perf_counter()
+        drawn = None if negatives is None else th.as_tensor(rng.choice(n, size=negatives, replace=False))
+        loss = representation.loss(obs, actions, next_obs, drawn)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        times.append(time.perf_counter() - start)
+    return 1e3 * float(np.median(times))
+
+
+def update_cost(action_counts: list[int], dims: list[int], batch: int, steps: int, negatives: int) -> list[dict]:
+    rows = []
+    space = spaces.Box(0, 1, shape=(2,), dtype=np.float32)
+    for n in action_counts:
+        for d in dims:
+            # Above 2^16 the full softmax's (batch, |A|) scores and gradient alone take GiBs: not run.
+            losses = {"full softmax": None} if n <= 2**16 else {}
+            if negatives < n:
+                losses[f"sampled, {negatives} negatives"] = negatives
+            for name, k in losses.items():
+                ms = median_step_ms(ActionRepresentation(space, n, d), k, batch, steps)
+                rows.append({"actions": n, "d": d, "loss": name, "batch": batch, "median ms/step": ms})
+    return rows
+
+
 def markdown(rows: list[dict]) -> str:
     keys = list(rows[0])
     lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
@@ -122,13 +160,23 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--batch", type=int, default=16, help="embeddings per mapping call (= n_envs)")
     parser.add_argument("--calls", type=int, default=200)
     parser.add_argument("--threads", type=int, default=2, help="torch threads for the mapping benchmark")
+    parser.add_argument("--update-actions", nargs="+", type=int, default=[2**12, 2**16, 10**6])
+    parser.add_argument("--update-steps", type=int, default=20, help="Adam steps timed per setting")
+    parser.add_argument("--negatives", type=int, default=1024, help="the sampled softmax's negatives")
+    parser.add_argument("--sections", nargs="+", choices=SECTIONS, default=list(SECTIONS))
     args = parser.parse_args(argv)
-    th.set_num_threads(1)
-    print(f"## Throughput: Maze 2^{args.maze}, {args.n_envs} envs, {args.steps} steps, 1 torch thread\n")
-    print(markdown(throughput(args.maze, args.n_envs, args.steps)), flush=True)
-    th.set_num_threads(args.threads)
-    print(f"\n## Mapping cost, {args.threads} torch threads\n")
-    print(markdown(mapping_cost(args.actions, args.dims, args.batch, args.calls)))
+    if "throughput" in args.sections:
+        th.set_num_threads(1)
+        print(f"## Throughput: Maze 2^{args.maze}, {args.n_envs} envs, {args.steps} steps, 1 torch thread\n")
+        print(markdown(throughput(args.maze, args.n_envs, args.steps)), flush=True)
+    if "mapping" in args.sections:
+        th.set_num_threads(args.threads)
+        print(f"\n## Mapping cost, {args.threads} torch threads\n")
+        print(markdown(mapping_cost(args.actions, args.dims, args.batch, args.calls)), flush=True)
+    if "update" in args.sections:
+        th.set_num_threads(1)
+        print("\n## Supervised update cost, 1 torch thread (as in a benchmark run)\n")
+        print(markdown(update_cost(args.update_actions, args.dims, 512, args.update_steps, args.negatives)))
 
 
 if __name__ == "__main__":

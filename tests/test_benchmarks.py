@@ -3,7 +3,7 @@ import json
 import numpy as np
 import pytest
 
-from benchmarks import cli
+from benchmarks import cli, speed
 from benchmarks.config import resolve
 from benchmarks.runner import build_model, prior_embeddings
 from sb3_pgra import PGRATD3Policy
@@ -80,3 +80,13 @@ def test_recommenders_use_the_paper_gamma_and_are_scored_by_return(tmp_path):
     assert all(np.isnan(result["final_success_rate"]) for result in results)  # no is_success in its infos
     report = (tmp_path / "results.md").read_text()
     assert "| tutorials | ddpg-prior" in report and "mean return" in report and "n/a" in report
+
+
+def test_speed_update_cost_compares_the_full_and_sampled_softmax_where_both_fit():
+    rows = speed.update_cost([64, 2**17], dims=[2], batch=16, steps=2, negatives=8)
+    assert [(row["actions"], row["loss"]) for row in rows] == [
+        (64, "full softmax"),
+        (64, "sampled, 8 negatives"),
+        (2**17, "sampled, 8 negatives"),  # no (batch, |A|) scores above 2^16
+    ]
+    assert all(row["median ms/step"] > 0 for row in rows)
