@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import weakref
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -167,6 +167,14 @@ class ActionRepresentation(nn.Module):
         assert self._cached_matrix is not None
         return self._cached_matrix
 
+    def _chunk_scores(self, emb: th.Tensor) -> Iterator[tuple[int, th.Tensor]]:
+        """:return: ``(first action id, scores of the chunk's actions)`` per chunk of the table, in order."""
+        matrix = self._mapping_matrix()
+        query = self.query(emb)
+        size = mapping_chunk(len(emb))
+        for start in range(0, self.n_actions, size):
+            yield start, query @ matrix[:, start : start + size]
+
     @th.no_grad()
     def map_to_actions(self, embeddings: th.Tensor | np.ndarray) -> th.Tensor:
         """
@@ -176,19 +184,16 @@ class ActionRepresentation(nn.Module):
         :param embeddings: Shape ``(batch, embedding_dim)``
         :return: Long tensor of shape ``(batch,)``
         """
-        emb = self._checked_embeddings(embeddings)
-        matrix = self._mapping_matrix()
-        query = self.query(emb)
-        chunk = mapping_chunk(len(emb))
-        if self.n_actions <= chunk:
-            return (query @ matrix).argmax(dim=1)
-        best_score = th.full((emb.shape[0],), -th.inf, device=emb.device)
-        best_index = th.zeros(emb.shape[0], dtype=th.long, device=emb.device)
-        for start in range(0, self.n_actions, chunk):
-            chunk_score, chunk_index = (query @ matrix[:, start : start + chunk]).max(dim=1)
+        best_score = best_index = None
+        for start, scores in self._chunk_scores(self._checked_embeddings(embeddings)):
+            chunk_score, chunk_index = scores.max(dim=1)
+            if best_score is None:
+                best_score, best_index = chunk_score, chunk_index
+                continue
             better = chunk_score > best_score  # strict: an earlier chunk keeps its tie
             best_score = th.where(better, chunk_score, best_score)
             best_index = th.where(better, chunk_index + start, best_index)
+        assert best_index is not None
         return best_index
 
     @th.no_grad()
@@ -204,13 +209,9 @@ class ActionRepresentation(nn.Module):
         if not 1 <= k <= self.n_actions:
             raise ValueError(f"k must be between 1 and the number of actions ({self.n_actions}), got {k}.")
         emb = self._checked_embeddings(embeddings)
-        matrix = self._mapping_matrix()
-        query = self.query(emb)
         best_score = th.empty(emb.shape[0], 0, device=emb.device)
         best_index = th.empty(emb.shape[0], 0, dtype=th.long, device=emb.device)
-        size = mapping_chunk(len(emb))
-        for start in range(0, self.n_actions, size):
-            chunk = query @ matrix[:, start : start + size]
+        for start, chunk in self._chunk_scores(emb):
             chunk_score, chunk_index = chunk.topk(min(k, chunk.shape[1]), dim=1)
             # Keep the k best of (the best so far, this chunk's best): memory O(batch * k).
             scores = th.cat([best_score, chunk_score], dim=1)
