@@ -35,7 +35,8 @@ maze:                      # maze4, maze8, maze12, maze16 (sb3_pgra/Maze{n}-v0)
       policy_kwargs:
         net_arch: [64, 64] # paper, Appendix D: hidden layers searched in {64, 128, 256}
       action_noise_std: 0.5  # ours: Gaussian noise on the actor's [-1, 1] output (SB3 DDPG has none by default);
-                             # measured: random walks with std 0.2 covered 61 of 100 maze cells, 0.5 all 100
+                             # measured (diagnostics box): noise walks through the true displacements
+                             # visited 53-73 of 100 maze cells with std 0.2, 98-100 with 0.5
       wrapper:
         action_bound: 1.0  # the actor's tanh box is the table's [-1, 1]^d
     ddpg-prior: *ddpg      # prior work with a-priori features: the Maze's true displacements
