@@ -288,14 +288,17 @@ class ActionRepresentation(nn.Module):
         :param next_obs: Next observations s'
         :param negatives: ``None`` for the paper's softmax over all actions; otherwise a sampled
             softmax over each taken action and these action ids (drawn uniformly, so no
-            correction term: the same for every class), for action sets too large to score whole
+            correction term: the same for every class), for action sets too large to score whole.
+            Its gradient for the table is then sparse (only the rows scored): train the table
+            with ``torch.optim.SparseAdam``
         """
         actions = actions.long().reshape(-1)
         if negatives is None:
             return F.cross_entropy(self.action_logits(obs, next_obs), actions)
-        query, table = self.query(self.encode_transitions(obs, next_obs)), self.action_embeddings()
-        positive = (query * self.score_matrix(table[actions]).T).sum(dim=1, keepdim=True)
-        negative = query @ self.score_matrix(table[negatives])
+        query = self.query(self.encode_transitions(obs, next_obs))
+        rows = th.tanh(F.embedding(th.cat([actions, negatives]), self.raw_embeddings, sparse=True))
+        positive = (query * self.score_matrix(rows[: len(actions)]).T).sum(dim=1, keepdim=True)
+        negative = query @ self.score_matrix(rows[len(actions) :])
         negative = negative.masked_fill(negatives[None, :] == actions[:, None], -th.inf)  # the taken action, drawn again
         return F.cross_entropy(th.cat([positive, negative], dim=1), actions.new_zeros(len(actions)))
 

@@ -50,6 +50,42 @@ def auto_initial_phase_steps(n_actions: int) -> int:
     return max(20_000, 50 * int(n_actions))
 
 
+def representation_optimizers(
+    representation: ActionRepresentation, learning_rate: float, sampled: bool
+) -> list[th.optim.Optimizer]:
+    """
+    The optimisers of f̂ and ĝ: Adam, or with the sampled softmax, ``SparseAdam`` for the table
+    (lazy Adam: only the rows a step scored move, so it costs O(K·d), not O(|A|·d); measured by
+    ``python -m benchmarks.speed --sections update``) and Adam for ĝ.
+
+    :param representation: The module to train
+    :param learning_rate: Learning rate of both
+    :param sampled: Whether the loss is the sampled softmax (its table gradient is sparse)
+    """
+    if not sampled:
+        return [th.optim.Adam(representation.parameters(), lr=learning_rate)]
+    table = representation.raw_embeddings
+    encoder = [param for param in representation.parameters() if param is not table]
+    return [th.optim.SparseAdam([table], lr=learning_rate), th.optim.Adam(encoder, lr=learning_rate)]
+
+
+def minimize(optimizers: list[th.optim.Optimizer], loss: th.Tensor) -> float:
+    """
+    One gradient step of ``loss`` with every optimiser, leaving no gradient behind: f̂ and ĝ sit
+    inside the policy, whose RL update clips the norm of all its parameters' gradients (and could
+    not take the norm of a sparse one).
+
+    :return: The loss's value
+    """
+    for optimizer in optimizers:
+        optimizer.zero_grad()
+    loss.backward()
+    for optimizer in optimizers:
+        optimizer.step()
+        optimizer.zero_grad()
+    return loss.item()
+
+
 class ActionRepresentationCallback(BaseCallback):
     """
     PG-RA's supervised learning of the action representation (f̂ and ĝ), for any SB3 algorithm
@@ -85,9 +121,9 @@ class ActionRepresentationCallback(BaseCallback):
     :param plateau_patience: Flat epochs in a row that end the initial phase
     :param negative_samples: ``None``: the paper's softmax over all actions; an int ``K``: a sampled
         softmax over the taken action and ``K`` uniformly drawn others per minibatch, so no
-        (batch, |A|) score matrix (the table's ``tanh`` and Adam's update still touch every row);
-        ``"auto"``: :func:`auto_negative_samples`. With it, the loss is
-        over K + 1 classes: its uniform value is ln(K + 1), not ln |A|
+        (batch, |A|) score matrix, and the table is trained by ``SparseAdam`` (lazy Adam: only the
+        rows scored move); ``"auto"``: :func:`auto_negative_samples`. With it, the loss is over
+        K + 1 classes: its uniform value is ln(K + 1), not ln |A|
     :param seed: Seed for the random actions and minibatches (default: the model's seed)
     :param verbose: 1 prints the initial phase's summary
     """
@@ -132,7 +168,8 @@ class ActionRepresentationCallback(BaseCallback):
         self.initial_phase_stats: dict[str, float] = {}
         self.update_seconds = 0.0  # total time in post-initial representation updates
         self._pending_steps = 0.0
-        self._optimizer: th.optim.Optimizer | None = None
+        self._optimizers: list[th.optim.Optimizer] = []
+        self._optimized_table: th.Tensor | None = None
         self._rng = np.random.default_rng(seed)
         self._rng_from_model = False
 
@@ -160,8 +197,11 @@ class ActionRepresentationCallback(BaseCallback):
         if self.seed is None and self.model.seed is not None and not self._rng_from_model:
             self._rng = np.random.default_rng(self.model.seed)  # once: later learn() calls go on with it
             self._rng_from_model = True
-        if self._optimizer is None or self._optimizer.param_groups[0]["params"][0] is not self.representation.raw_embeddings:
-            self._optimizer = th.optim.Adam(self.representation.parameters(), lr=self.learning_rate)
+        if self._optimized_table is not self.representation.raw_embeddings:
+            self._optimizers = representation_optimizers(
+                self.representation, self.learning_rate, sampled=self._negative_count() is not None
+            )
+            self._optimized_table = self.representation.raw_embeddings
 
     def _on_training_start(self) -> None:
         # A module loaded from a trained model is already fitted (the flag is saved with it).
@@ -303,12 +343,7 @@ class ActionRepresentationCallback(BaseCallback):
         return th.as_tensor(negatives, device=self.representation.raw_embeddings.device)
 
     def _gradient_step(self, obs: TensorObs, actions: th.Tensor, next_obs: TensorObs) -> float:
-        assert self._optimizer is not None
-        loss = self.representation.loss(obs, actions, next_obs, self._negatives())
-        self._optimizer.zero_grad()
-        loss.backward()
-        self._optimizer.step()
-        return loss.item()
+        return minimize(self._optimizers, self.representation.loss(obs, actions, next_obs, self._negatives()))
 
     def _to_tensors(self, data: Transitions) -> tuple:
         device = self.representation.raw_embeddings.device

@@ -6,6 +6,7 @@ from gymnasium import spaces
 
 from sb3_pgra import ActionRepresentation
 from sb3_pgra import action_representation as ar_module
+from sb3_pgra.callbacks import minimize, representation_optimizers
 
 
 def brute_force_nearest(embeddings: np.ndarray, table: np.ndarray, metric: str) -> np.ndarray:
@@ -149,13 +150,20 @@ def test_sampled_softmax_is_the_full_one_over_all_actions_and_learns_from_few():
     full = rep.loss(*tensors)
     every_action = rep.loss(*tensors, negatives=th.arange(64))  # the taken one is masked out
     th.testing.assert_close(every_action, full)
-    optimizer = th.optim.Adam(rep.parameters(), lr=1e-2)
+    optimizers = representation_optimizers(rep, 1e-2, sampled=True)
     for _ in range(600):
-        loss = rep.loss(*tensors, negatives=th.as_tensor(rng.choice(64, 8, replace=False)))
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
+        minimize(optimizers, rep.loss(*tensors, negatives=th.as_tensor(rng.choice(64, 8, replace=False))))
     assert rep.loss(*tensors).item() < full.item() - 1.0 and rep.accuracy(*tensors) > 0.5
+
+
+def test_a_sampled_step_moves_only_the_rows_it_scored():
+    rep, tensors, _ = toy_problem(64)
+    optimizers = representation_optimizers(rep, 1e-2, sampled=True)
+    before = rep.raw_embeddings.detach().clone()
+    negatives = th.tensor([3, 5])
+    minimize(optimizers, rep.loss(*(part[:4] for part in tensors), negatives=negatives))
+    moved = th.nonzero((rep.raw_embeddings.detach() != before).any(dim=1)).flatten()
+    assert set(moved.tolist()) == set(tensors[1][:4].tolist()) | {3, 5}
 
 
 def test_writes_through_data_need_invalidate_cache():

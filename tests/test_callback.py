@@ -26,18 +26,25 @@ def test_rejects_bad_settings():
         ActionRepresentationCallback(negative_samples=0)
 
 
-def test_initial_phase_recovers_the_maze_structure():
+@pytest.mark.parametrize("negative_samples", ["auto", 32])  # the full softmax at 2^8; sampled, with SparseAdam
+def test_initial_phase_recovers_the_maze_structure(negative_samples):
     """The paper's Fig. 3 as a number: after the initial phase alone, on 2^8 actions."""
     set_random_seed(3)  # the initial table too (measured R² 0.805-0.821 over seeds 0-6)
     venv = maze_venv(8, n_envs=8, seed=3)
     env = VecActionEmbedding(venv, embedding_dim=2)
     model = A2C(PGRAPolicy, env, n_steps=5, seed=3)
-    callback = ActionRepresentationCallback(initial_phase_steps=auto_initial_phase_steps(256), freeze=True)
+    callback = ActionRepresentationCallback(
+        initial_phase_steps=auto_initial_phase_steps(256), negative_samples=negative_samples
+    )
     model.learn(1, callback=callback)
     table = model.policy.action_representation.action_embeddings().detach().numpy()
     r2 = structure_r2(table, venv.envs[0].unwrapped.action_displacements)
     assert r2 >= 0.8, f"R² {r2:.3f}, initial phase {callback.initial_phase_stats}"
-    assert callback.initial_phase_stats["loss"] < np.log(256) - 0.5
+    stats = callback.initial_phase_stats
+    assert stats["loss"] < stats["uniform_loss"] - 0.5 and stats["accuracy"] > 4 / 256
+    # Later updates leave no gradient in the policy, whose RL step clips every parameter's gradient.
+    model.learn(400, callback=callback, reset_num_timesteps=False)
+    assert all(param.grad is None for param in model.policy.action_representation.parameters())
 
 
 def test_rl_starts_from_a_fresh_reset_after_the_initial_phase():
