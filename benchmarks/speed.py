@@ -5,7 +5,7 @@ Speed and scale (``python -m benchmarks.speed``), in one process:
    rollout) on the same Maze and number of envs, with the ratio to vanilla and the share of time
    spent mapping embeddings to actions and updating the representation;
 2. the mapping's cost per call and its memory as |A| grows, for each embedding dimension;
-3. the cost of one supervised update of f̂ and ĝ (an Adam step on a 512-transition minibatch) as
+3. the cost of one supervised update of f̂ and ĝ (an optimiser step on a 512-transition minibatch) as
    |A| grows: the paper's softmax over all actions against the sampled softmax.
 """
 
@@ -159,7 +159,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--calls", type=int, default=200)
     parser.add_argument("--threads", type=int, default=2, help="torch threads for the mapping benchmark")
     parser.add_argument("--update-actions", nargs="+", type=int, default=[2**12, 2**16, 10**6])
-    parser.add_argument("--update-steps", type=int, default=20, help="Adam steps timed per setting")
+    parser.add_argument("--update-steps", type=int, default=20, help="optimiser steps timed per setting")
     parser.add_argument("--negatives", type=int, default=1024, help="the sampled softmax's negatives")
     parser.add_argument("--sections", nargs="+", choices=SECTIONS, default=list(SECTIONS))
     args = parser.parse_args(argv)

@@ -309,7 +309,7 @@ class ActionRepresentation(nn.Module):
         """
         Top-1 accuracy of predicting the taken action over *all* actions: ĝ(s, s') mapped through
         the table, chunked like :meth:`map_to_actions`. Its cost is a rebuild of the mapping's
-        cache after every table update, so callers measure it once per epoch or update, not per step.
+        cache after every table update, so callers measure it once per phase or update, not per step.
 
         :param obs: Observations s
         :param actions: The actions taken

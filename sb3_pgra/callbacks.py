@@ -21,11 +21,14 @@ from sb3_pgra.vec_action_embedding import VecActionEmbedding
 
 TensorObs = th.Tensor | dict[str, th.Tensor]
 
-# Initial transitions on which the fitted table's accuracy is measured (over all actions).
+# Transitions on which the accuracy (over all actions) is measured: of the initial phase's data once
+# it is fitted, and of the last minibatch of each later update (there it costs a mapping of 64
+# embeddings, about a sampled step's time at 2^16 x 16, not the 512 of a whole minibatch).
 _ACCURACY_SAMPLE = 4096
+_ACCURACY_ROWS = 64
 
 
-def _select(tensors: tuple, index: th.Tensor) -> tuple:
+def _select(tensors: tuple, index: th.Tensor | slice) -> tuple:
     """:return: The rows ``index`` of every part of an (obs, actions, next_obs) tuple."""
     return tuple(map_observation(lambda value: value[index], part) for part in tensors)
 
@@ -106,13 +109,13 @@ class ActionRepresentationCallback(BaseCallback):
 
     Logs ``pgra/...`` metrics (loss, action-prediction accuracy, table and exploration statistics,
     time spent) through the SB3 logger. The accuracy is over all actions, measured after the
-    updates: on up to 4,096 initial transitions after the initial phase, on the last minibatch
-    after each later update.
+    updates: on up to 4,096 initial transitions after the initial phase, on 64 transitions of
+    the last minibatch after each later update.
 
     :param initial_phase_steps: Random-action transitions for the initial phase; ``"auto"``
         scales with |A| (:func:`auto_initial_phase_steps`); 0 skips the phase
     :param freeze: Keep the table fixed after the initial phase (the paper on the Maze)
-    :param learning_rate: Adam learning rate for f̂ and ĝ
+    :param learning_rate: Learning rate of f̂ and ĝ (Adam; the table's is SparseAdam with the sampled softmax)
     :param batch_size: Minibatch size
     :param n_epochs: Gradient steps per ``batch_size`` new transitions after the initial phase
     :param replay_size: How many recent transitions the post-initial updates sample from
@@ -148,7 +151,12 @@ class ActionRepresentationCallback(BaseCallback):
             raise ValueError(f"initial_phase_steps must be 'auto' or an int >= 0, got {initial_phase_steps!r}.")
         if negative_samples not in ("auto", None) and (not isinstance(negative_samples, int) or negative_samples < 1):
             raise ValueError(f"negative_samples must be 'auto', None or an int >= 1, got {negative_samples!r}.")
-        sizes = {"batch_size": batch_size, "replay_size": replay_size, "max_initial_epochs": max_initial_epochs}
+        sizes = {
+            "batch_size": batch_size,
+            "replay_size": replay_size,
+            "max_initial_epochs": max_initial_epochs,
+            "plateau_patience": plateau_patience,
+        }
         for name, value in sizes.items():
             if value < 1:
                 raise ValueError(f"{name} must be at least 1, got {value}.")
@@ -169,7 +177,7 @@ class ActionRepresentationCallback(BaseCallback):
         self.update_seconds = 0.0  # total time in post-initial representation updates
         self._pending_steps = 0.0
         self._optimizers: list[th.optim.Optimizer] = []
-        self._optimized_table: th.Tensor | None = None
+        self._optimized: tuple[th.Tensor, bool] | None = None  # (table, sampled) the optimisers were built for
         self._rng = np.random.default_rng(seed)
         self._rng_from_model = False
 
@@ -197,11 +205,11 @@ class ActionRepresentationCallback(BaseCallback):
         if self.seed is None and self.model.seed is not None and not self._rng_from_model:
             self._rng = np.random.default_rng(self.model.seed)  # once: later learn() calls go on with it
             self._rng_from_model = True
-        if self._optimized_table is not self.representation.raw_embeddings:
-            self._optimizers = representation_optimizers(
-                self.representation, self.learning_rate, sampled=self._negative_count() is not None
-            )
-            self._optimized_table = self.representation.raw_embeddings
+        # A new table (a loaded model) or a new loss (negative_samples changed) needs new optimisers.
+        optimized = (self.representation.raw_embeddings, self._negative_count() is not None)
+        if self._optimized is None or self._optimized[0] is not optimized[0] or self._optimized[1] != optimized[1]:
+            self._optimizers = representation_optimizers(self.representation, self.learning_rate, sampled=optimized[1])
+            self._optimized = optimized
 
     def _on_training_start(self) -> None:
         # A module loaded from a trained model is already fitted (the flag is saved with it).
@@ -323,7 +331,7 @@ class ActionRepresentationCallback(BaseCallback):
         for _ in range(n_steps):
             batch = self._to_tensors(self.buffer.sample(self.batch_size, self._rng))
             losses.append(self._gradient_step(*batch))
-        return float(np.mean(losses)), self.representation.accuracy(*batch)
+        return float(np.mean(losses)), self.representation.accuracy(*_select(batch, slice(_ACCURACY_ROWS)))
 
     def _negative_count(self) -> int | None:
         """:return: K of the sampled softmax, or ``None`` for the full one."""

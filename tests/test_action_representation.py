@@ -158,12 +158,18 @@ def test_sampled_softmax_is_the_full_one_over_all_actions_and_learns_from_few():
 
 def test_a_sampled_step_moves_only_the_rows_it_scored():
     rep, tensors, _ = toy_problem(64)
+    head = tuple(part[:4] for part in tensors)
+    rep.loss(*head, negatives=th.tensor([3, 5])).backward()
+    assert rep.raw_embeddings.grad.is_sparse
+    rep.raw_embeddings.grad = None
     optimizers = representation_optimizers(rep, 1e-2, sampled=True)
+    minimize(optimizers, rep.loss(*head, negatives=th.tensor([3, 5])))
     before = rep.raw_embeddings.detach().clone()
-    negatives = th.tensor([3, 5])
-    minimize(optimizers, rep.loss(*(part[:4] for part in tensors), negatives=negatives))
+    # A second step scores other rows: lazy Adam leaves 3 and 5 alone (dense Adam's momentum would not).
+    others = th.as_tensor(sorted(set(range(64)) - set(head[1].tolist()) - {3, 5})[:2])
+    minimize(optimizers, rep.loss(*head, negatives=others))
     moved = th.nonzero((rep.raw_embeddings.detach() != before).any(dim=1)).flatten()
-    assert set(moved.tolist()) == set(tensors[1][:4].tolist()) | {3, 5}
+    assert set(moved.tolist()) == set(head[1].tolist()) | set(others.tolist())
 
 
 def test_writes_through_data_need_invalidate_cache():

@@ -43,7 +43,8 @@ def test_initial_phase_recovers_the_maze_structure(negative_samples):
     stats = callback.initial_phase_stats
     assert stats["loss"] < stats["uniform_loss"] - 0.5 and stats["accuracy"] > 4 / 256
     # Later updates leave no gradient in the policy, whose RL step clips every parameter's gradient.
-    model.learn(400, callback=callback, reset_num_timesteps=False)
+    model.learn(1200, callback=callback, reset_num_timesteps=False)
+    assert callback.update_seconds > 0
     assert all(param.grad is None for param in model.policy.action_representation.parameters())
 
 
@@ -85,6 +86,16 @@ def test_freeze_keeps_the_table_and_learning_moves_it(freeze):
     logged = model.logger.name_to_value
     assert "pgra/distinct_actions" in logged
     assert ("pgra/loss" in logged) != freeze
+
+
+def test_switching_to_the_sampled_softmax_between_learn_calls_rebuilds_the_optimisers():
+    model = A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4), embedding_dim=2), n_steps=8)
+    callback = ActionRepresentationCallback(initial_phase_steps=1_000, batch_size=64)
+    model.learn(320, callback=callback)  # 16 actions: the full softmax, Adam
+    callback.negative_samples = 4  # SparseAdam for the table from now on
+    before = model.policy.action_representation.action_embeddings().detach().clone()
+    model.learn(320, callback=callback, reset_num_timesteps=False)
+    assert not th.allclose(model.policy.action_representation.action_embeddings(), before)
 
 
 def test_auto_initial_phase_scales_with_the_action_set():
