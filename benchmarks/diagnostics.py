@@ -58,7 +58,7 @@ def table_report(mazes: list[int], seeds: list[int], transitions: int | str) -> 
             truth = model.get_env().get_attr("action_displacements", [0])[0]
             print(
                 f"| 2^{n} | {seed} | {int(stats['transitions'])} | {int(stats['epochs'])} | "
-                f"{stats['loss']:.3f} ({np.log(2**n):.3f}) | {structure_r2(table, truth):.3f} | "
+                f"{stats['loss']:.3f} ({stats['uniform_loss']:.3f}) | {structure_r2(table, truth):.3f} | "
                 f"{stats['collect_time_s']:.1f} | {stats['fit_time_s']:.1f} |",
                 flush=True,
             )
