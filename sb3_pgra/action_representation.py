@@ -184,16 +184,13 @@ class ActionRepresentation(nn.Module):
         :param embeddings: Shape ``(batch, embedding_dim)``
         :return: Long tensor of shape ``(batch,)``
         """
-        best_score = best_index = None
-        for start, scores in self._chunk_scores(self._checked_embeddings(embeddings)):
+        chunks = self._chunk_scores(self._checked_embeddings(embeddings))
+        best_score, best_index = next(chunks)[1].max(dim=1)
+        for start, scores in chunks:
             chunk_score, chunk_index = scores.max(dim=1)
-            if best_score is None:
-                best_score, best_index = chunk_score, chunk_index
-                continue
             better = chunk_score > best_score  # strict: an earlier chunk keeps its tie
             best_score = th.where(better, chunk_score, best_score)
             best_index = th.where(better, chunk_index + start, best_index)
-        assert best_index is not None
         return best_index
 
     @th.no_grad()

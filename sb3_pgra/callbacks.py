@@ -14,8 +14,8 @@ from sb3_pgra.transitions import (
     TransitionBuffer,
     Transitions,
     collect_random_transitions,
-    map_observation,
     observation_to_tensor,
+    select_rows,
 )
 from sb3_pgra.vec_action_embedding import VecActionEmbedding
 
@@ -26,11 +26,6 @@ TensorObs = th.Tensor | dict[str, th.Tensor]
 # embeddings, about a sampled step's time at 2^16 x 16, not the 512 of a whole minibatch).
 _ACCURACY_SAMPLE = 4096
 _ACCURACY_ROWS = 64
-
-
-def _select(tensors: tuple, index: th.Tensor | slice) -> tuple:
-    """:return: The rows ``index`` of every part of an (obs, actions, next_obs) tuple."""
-    return tuple(map_observation(lambda value: value[index], part) for part in tensors)
 
 
 # Above this many actions the supervised loss scores a uniform sample of them, not all.
@@ -177,7 +172,8 @@ class ActionRepresentationCallback(BaseCallback):
         self.update_seconds = 0.0  # total time in post-initial representation updates
         self._pending_steps = 0.0
         self._optimizers: list[th.optim.Optimizer] = []
-        self._optimized: tuple[th.Tensor, bool] | None = None  # (table, sampled) the optimisers were built for
+        self._optimized_table: th.Tensor | None = None  # the table and loss the optimisers were built for
+        self._optimized_sampled = False
         self._rng = np.random.default_rng(seed)
         self._rng_from_model = False
 
@@ -206,10 +202,10 @@ class ActionRepresentationCallback(BaseCallback):
             self._rng = np.random.default_rng(self.model.seed)  # once: later learn() calls go on with it
             self._rng_from_model = True
         # A new table (a loaded model) or a new loss (negative_samples changed) needs new optimisers.
-        optimized = (self.representation.raw_embeddings, self._negative_count() is not None)
-        if self._optimized is None or self._optimized[0] is not optimized[0] or self._optimized[1] != optimized[1]:
-            self._optimizers = representation_optimizers(self.representation, self.learning_rate, sampled=optimized[1])
-            self._optimized = optimized
+        table, sampled = self.representation.raw_embeddings, self._negative_count() is not None
+        if self._optimized_table is not table or self._optimized_sampled != sampled:
+            self._optimizers = representation_optimizers(self.representation, self.learning_rate, sampled=sampled)
+            self._optimized_table, self._optimized_sampled = table, sampled
 
     def _on_training_start(self) -> None:
         # A module loaded from a trained model is already fitted (the flag is saved with it).
@@ -310,12 +306,13 @@ class ActionRepresentationCallback(BaseCallback):
         epochs, loss = 0, float("nan")
         while epochs < self.max_initial_epochs and flat_epochs < self.plateau_patience:
             order = th.as_tensor(self._rng.permutation(data.size))
-            loss = float(np.mean([self._gradient_step(*_select(tensors, rows)) for rows in th.split(order, self.batch_size)]))
+            losses = [self._gradient_step(*select_rows(tensors, rows)) for rows in th.split(order, self.batch_size)]
+            loss = float(np.mean(losses))
             epochs += 1
             flat_epochs = flat_epochs + 1 if loss > best - self.plateau_tolerance * abs(best) else 0
             best = min(best, loss)
-        sample = th.as_tensor(self._rng.permutation(data.size)[:_ACCURACY_SAMPLE])
-        return epochs, loss, self.representation.accuracy(*_select(tensors, sample))
+        # The last epoch's shuffle doubles as the accuracy's random sample.
+        return epochs, loss, self.representation.accuracy(*select_rows(tensors, order[:_ACCURACY_SAMPLE]))
 
     def _restart_episodes(self) -> None:
         # The random phase stepped the envs: start RL from a fresh reset, through every wrapper.
@@ -331,7 +328,7 @@ class ActionRepresentationCallback(BaseCallback):
         for _ in range(n_steps):
             batch = self._to_tensors(self.buffer.sample(self.batch_size, self._rng))
             losses.append(self._gradient_step(*batch))
-        return float(np.mean(losses)), self.representation.accuracy(*_select(batch, slice(_ACCURACY_ROWS)))
+        return float(np.mean(losses)), self.representation.accuracy(*select_rows(batch, slice(_ACCURACY_ROWS)))
 
     def _negative_count(self) -> int | None:
         """:return: K of the sampled softmax, or ``None`` for the full one."""

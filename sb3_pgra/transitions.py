@@ -45,6 +45,11 @@ def observation_to_tensor(obs: Observation, device: th.device | str = "cpu") -> 
     return map_observation(lambda value: th.as_tensor(value, device=device), obs)
 
 
+def select_rows(parts: tuple, index: slice | np.ndarray | th.Tensor) -> tuple:
+    """:return: The rows ``index`` of every part of an (observations, actions, next observations) tuple."""
+    return tuple(map_observation(lambda value: value[index], part) for part in parts)
+
+
 def next_observations_with_terminals(new_obs: VecEnvObs, dones: np.ndarray, infos: list[dict]) -> Observation:
     """
     The true s' of every sub-env. A VecEnv resets finished sub-envs at once and returns the next
@@ -143,4 +148,4 @@ class TransitionBuffer:
 
     @staticmethod
     def _select(data: Transitions, index: slice | np.ndarray) -> Transitions:
-        return Transitions(*(map_observation(lambda value: value[index], part) for part in data))
+        return Transitions(*select_rows(data, index))
