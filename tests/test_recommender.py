@@ -8,7 +8,8 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import SubprocVecEnv
 
 from sb3_pgra import NGramRecommenderEnv, synthetic_click_log
-from sb3_pgra.envs.recommender import build_click_model, sparse_rewards
+from sb3_pgra.envs.click_logs import DOMAINS, synthetic_item_structure
+from sb3_pgra.envs.recommender import build_click_model, ranked_rewards, sparse_rewards
 
 A, B, C = 0, 1, 2  # action ids of the items "a" < "b" < "c"
 
@@ -157,6 +158,55 @@ def test_sparse_rewards_scheme():
     np.testing.assert_array_equal(rewards, sparse_rewards(1000, 0.05, 100.0, seed=3))
 
 
+def test_reward_rules_by_hand():
+    log = clicks("abc", "ab", "bca", "cb")
+    # Sessions end on c, b, a, b: b ends two, a and c one each.
+    np.testing.assert_allclose(model_of(log, rewards="session_end", reward_fraction=1.0).rewards, [50.0, 100.0, 50.0])
+    np.testing.assert_allclose(model_of(log, rewards="session_end", reward_fraction=0.34).rewards, [0.0, 100.0, 0.0])
+    # Mean click positions within sessions: a (0, 0, 2) -> 2/3, b (1, 1, 0, 1) -> 3/4, c (2, 1, 0) -> 1.
+    np.testing.assert_allclose(model_of(log, rewards="session_depth", reward_fraction=1.0).rewards, [200 / 3, 75.0, 100.0])
+    np.testing.assert_allclose(model_of(log, rewards="session_depth", reward_fraction=0.5).rewards, [0.0, 75.0, 100.0])
+    with pytest.raises(ValueError, match="Unknown reward rule 'popular'"):
+        model_of(log, rewards="popular")
+
+
+def test_ranked_rewards_keep_the_top_fraction_in_proportion():
+    np.testing.assert_allclose(ranked_rewards(np.array([1.0, 4.0, 2.0, 4.0]), 0.5, 10.0), [0.0, 10.0, 0.0, 10.0])
+    np.testing.assert_allclose(ranked_rewards(np.array([0.0, 3.0, 0.0]), 1.0, 6.0), [0.0, 6.0, 0.0])
+    with pytest.raises(ValueError, match="at least one of them positive"):
+        ranked_rewards(np.zeros(3), 0.5, 1.0)
+
+
+def test_logged_transitions_are_the_env_transitions_of_followed_recommendations():
+    features = {"a": [1.0], "b": [2.0], "c": [3.0]}
+    model = model_of(clicks("abc", "ab"), features=features)
+    data = model.logged_transitions()
+    # Contexts of n-1 = 2 tokens, start padding = 0: (S,S)->a, (S,a)->b, (a,b)->c; then (S,S)->a, (S,a)->b.
+    np.testing.assert_array_equal(data.observations, [[0, 0], [0, 1], [1, 2], [0, 0], [0, 1]])
+    np.testing.assert_array_equal(data.actions, [A, B, C, A, B])
+    np.testing.assert_array_equal(data.next_observations, [[0, 1], [1, 2], [2, 3], [0, 1], [1, 2]])
+    env = NGramRecommenderEnv(model, acceptance_floor=1.0)  # every recommendation is followed
+    obs, _ = env.reset(seed=0)
+    for s, a, next_s in zip(*data[:3]):
+        np.testing.assert_array_equal(obs, s)
+        obs = env.step(a)[0]
+        np.testing.assert_array_equal(obs, next_s)
+        if a == C:
+            break
+    subset = model.logged_transitions(max_transitions=3, seed=1)
+    assert subset.size == 3 and set(map(tuple, subset.observations)) <= set(map(tuple, data.observations))
+
+
+def test_synthetic_structure_names_the_items_of_the_log():
+    structure = synthetic_item_structure(100, 5, seed=1)
+    assert list(structure.index) == list(range(100)) and set(structure["depth"]) == set(range(20))
+    log = synthetic_click_log(100, 400, n_groups=5, seed=1)
+    # A session's clicks mostly step forward in their progression: depth + 1, same group.
+    ordered = log.join(structure, on="item")
+    forward = (ordered["depth"].diff() == 1) & (ordered["group"].diff() == 0) & (ordered["session"].diff() == 0)
+    assert forward.sum() / (ordered["session"].diff() == 0).sum() > 0.5  # p_forward = 0.6
+
+
 def test_synthetic_log_is_seeded():
     log = synthetic_click_log(100, 50, seed=1)
     assert list(log.columns) == ["session", "position", "item"]
@@ -196,3 +246,12 @@ def test_registered_ids_in_vec_envs_and_subprocesses():
         assert sub.step(np.array([0, 1]))[0].shape == (2, 32)
     finally:
         sub.close()
+
+
+def test_tutorials_reward_the_deepest_items_and_software_the_session_ends():
+    tutorials = gym.make("sb3_pgra/Tutorials-v0").unwrapped.model
+    depth = synthetic_item_structure(1498, 75, DOMAINS["Tutorials"].seed)["depth"].to_numpy()
+    assert depth[tutorials.rewards > 0].min() >= np.sort(depth)[-75] and tutorials.rewards[depth == depth.max()].min() == 100.0
+    software = gym.make("sb3_pgra/SoftwareTools-v0").unwrapped.model
+    ends = np.bincount(software.clicks[np.r_[software.session_starts[1:], len(software.clicks)] - 1], minlength=1843)
+    assert software.rewards.argmax() == ends.argmax() and ends[software.rewards > 0].min() >= np.sort(ends)[-92]

@@ -19,6 +19,7 @@ from sb3_pgra.envs.recommender import (
     ClickModel,
     NGramRecommenderEnv,
     build_click_model,
+    ranked_rewards,
 )
 
 
@@ -43,7 +44,8 @@ def synthetic_click_log(
     neighbouring group with ``p_related``, and otherwise to a uniformly random item. Sessions have
     geometric lengths with mean ``mean_session_length``, at most ``max_session_length``. Items in
     the same place of the structure lead to similar next items: the structure PG-RA should find.
-    Raw item ids are a random permutation of ``0 .. n_items-1``, so they reveal nothing.
+    Raw item ids are a random permutation of ``0 .. n_items-1``, so they reveal nothing
+    (:func:`synthetic_item_structure` gives the structure behind them).
 
     :param n_items: Number of items
     :param n_sessions: Number of sessions
@@ -57,8 +59,7 @@ def synthetic_click_log(
     if p_forward + p_repeat + p_related > 1.0:
         raise ValueError("p_forward + p_repeat + p_related must be at most 1 (the rest is uniform jumps).")
     rng = np.random.default_rng(seed)
-    group_starts = np.linspace(0, n_items, n_groups + 1).astype(np.int64)
-    group_of = np.repeat(np.arange(n_groups), np.diff(group_starts))
+    group_starts, group_of = _groups(n_items, n_groups)
     popularity = 1.0 / np.sqrt(np.arange(1, n_groups + 1))
     lengths = np.minimum(rng.geometric(1.0 / mean_session_length, n_sessions), max_session_length)
     lengths[::-1].sort()  # longest first: the sessions still running at step t are a prefix
@@ -74,8 +75,34 @@ def synthetic_click_log(
         current = _next_items(current, rng, group_of, group_starts, p_forward, p_repeat, p_related)
     sessions = np.repeat(np.arange(n_sessions), lengths)
     positions = np.arange(len(clicks)) - np.repeat(session_starts, lengths)
-    raw_ids = rng.permutation(n_items)
-    return pd.DataFrame({"session": sessions, "position": positions, "item": raw_ids[clicks]})
+    return pd.DataFrame({"session": sessions, "position": positions, "item": _raw_ids(n_items, seed)[clicks]})
+
+
+def _raw_ids(n_items: int, seed: int) -> np.ndarray:
+    """Raw id of every latent item: a permutation from its own stream, so the structure needs no log."""
+    return np.random.default_rng([seed, 1]).permutation(n_items)
+
+
+def synthetic_item_structure(n_items: int, n_groups: int | None = None, seed: int = 0) -> pd.DataFrame:
+    """
+    The latent structure behind the item ids of a :func:`synthetic_click_log` with the same
+    arguments: what a learned action table should recover, and the difficulty behind the
+    Tutorials domain's rewards.
+
+    :return: Indexed by raw item id, sorted (so in action-id order when every item is kept): each
+        item's ``group`` (its progression; groups lie on a ring, ``g`` next to ``g ± 1``) and
+        ``depth`` (0 at the start of its progression)
+    """
+    group_starts, group_of = _groups(n_items, n_groups or max(1, n_items // 20))
+    depth = np.arange(n_items) - group_starts[group_of]
+    frame = pd.DataFrame({"group": group_of, "depth": depth}, index=pd.Index(_raw_ids(n_items, seed), name="item"))
+    return frame.sort_index()
+
+
+def _groups(n_items: int, n_groups: int) -> tuple[np.ndarray, np.ndarray]:
+    """:return: (first latent item of every group and one past the last, group of every latent item)"""
+    group_starts = np.linspace(0, n_items, n_groups + 1).astype(np.int64)
+    return group_starts, np.repeat(np.arange(n_groups), np.diff(group_starts))
 
 
 def _next_items(current, rng, group_of, group_starts, p_forward, p_repeat, p_related) -> np.ndarray:
@@ -95,7 +122,11 @@ def _next_items(current, rng, group_of, group_starts, p_forward, p_repeat, p_rel
 
 @dataclass(frozen=True)
 class SyntheticDomain:
-    """Arguments of :func:`synthetic_click_log` for a registered domain."""
+    """
+    Arguments of :func:`synthetic_click_log` for a registered domain, and its reward rule:
+    ``"depth"`` (the items deepest in their progression, :func:`depth_rewards`) or a rule of
+    :func:`~sb3_pgra.envs.recommender.build_click_model` (e.g. ``"session_end"``).
+    """
 
     n_items: int
     n_sessions: int
@@ -105,35 +136,50 @@ class SyntheticDomain:
     p_repeat: float
     p_related: float
     seed: int
+    rewards: str
 
 
-# Tutorials: long progressions through one software's tutorials, few repeats. Software tools:
-# shorter tool workflows, used repeatedly, with more switching between related tools. Sized so
-# that every item keeps at least the paper's 100 clicks (tested).
+# Tutorials: long progressions through one software's tutorials, few repeats; rewarded by
+# difficulty, the paper's "surrogate measure for difficulty level of tutorials": the 5% deepest
+# items of their progression, which only a run of followed recommendations reaches. Software
+# tools: shorter tool workflows, used repeatedly, with more switching between related tools;
+# rewarded by the paper's "popularity of final outcomes of user interactions": the 5% of items
+# that end the most sessions. Sized so that every item keeps at least the paper's 100 clicks (tested).
 DOMAINS = {
-    "Tutorials": SyntheticDomain(1498, 60_000, 75, 12.0, 0.65, 0.05, 0.2, seed=1498),
-    "SoftwareTools": SyntheticDomain(1843, 60_000, 150, 15.0, 0.45, 0.25, 0.2, seed=1843),
+    "Tutorials": SyntheticDomain(1498, 60_000, 75, 12.0, 0.65, 0.05, 0.2, seed=1498, rewards="depth"),
+    "SoftwareTools": SyntheticDomain(1843, 60_000, 150, 15.0, 0.45, 0.25, 0.2, seed=1843, rewards="session_end"),
 }
 
 
+def depth_rewards(domain: SyntheticDomain) -> pd.Series:
+    """
+    Rewards by difficulty: :func:`~sb3_pgra.envs.recommender.ranked_rewards` of every item's depth
+    in its progression (the paper's 5%, max 100), per raw item id.
+    """
+    structure = synthetic_item_structure(domain.n_items, domain.n_groups, domain.seed)
+    values = ranked_rewards(structure["depth"].to_numpy(), PAPER_REWARD_FRACTION, PAPER_MAX_REWARD)
+    return pd.Series(values, index=structure.index)
+
+
 @lru_cache(maxsize=8)
-def synthetic_click_model(domain: SyntheticDomain, n: int = 3, feature_dim: int = 16, reward_seed: int = 0) -> ClickModel:
+def synthetic_click_model(domain: SyntheticDomain, n: int = 3, feature_dim: int = 16) -> ClickModel:
     """One :class:`ClickModel` per process and argument set, shared by all envs built from it."""
+    log_kwargs = {key: value for key, value in asdict(domain).items() if key != "rewards"}
     return build_click_model(
-        synthetic_click_log(**asdict(domain)),
+        synthetic_click_log(**log_kwargs),
         order_col="position",
         n=n,
         min_clicks=PAPER_MIN_CLICKS,
         min_context_count=10,  # most 2-item contexts of 60k sessions are seen once or twice
         feature_dim=feature_dim,
+        rewards=depth_rewards(domain) if domain.rewards == "depth" else domain.rewards,
         reward_fraction=PAPER_REWARD_FRACTION,
         max_reward=PAPER_MAX_REWARD,
-        seed=reward_seed,
     )
 
 
 def make_synthetic_recommender(
-    domain: str = "Tutorials", n: int = 3, feature_dim: int = 16, reward_seed: int = 0, **env_kwargs: Any
+    domain: str = "Tutorials", n: int = 3, feature_dim: int = 16, **env_kwargs: Any
 ) -> NGramRecommenderEnv:
     """
     Entry point of ``sb3_pgra/Tutorials-v0`` and ``sb3_pgra/SoftwareTools-v0``.
@@ -141,9 +187,8 @@ def make_synthetic_recommender(
     :param domain: A key of ``DOMAINS``
     :param n: n-gram order
     :param feature_dim: Dimension of the SVD item features
-    :param reward_seed: Which 5% of the items are rewarded, and how much
     :param env_kwargs: Passed to :class:`NGramRecommenderEnv`
     """
     if domain not in DOMAINS:
         raise KeyError(f"Unknown domain {domain!r}; choose one of {sorted(DOMAINS)}.")
-    return NGramRecommenderEnv(synthetic_click_model(DOMAINS[domain], n, feature_dim, reward_seed), **env_kwargs)
+    return NGramRecommenderEnv(synthetic_click_model(DOMAINS[domain], n, feature_dim), **env_kwargs)

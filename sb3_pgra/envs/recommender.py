@@ -13,6 +13,7 @@ from __future__ import annotations
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any, ClassVar
 
 import gymnasium as gym
@@ -26,6 +27,7 @@ PAPER_GAMMA = 0.9  # Chandak et al. (2019), appendix: γ of the recommender doma
 PAPER_MIN_CLICKS = 100  # items with fewer clicks were discarded
 PAPER_REWARD_FRACTION = 0.05  # 5% of the items carry a reward ...
 PAPER_MAX_REWARD = 100.0  # ... of at most 100
+REWARD_RULES = ("random", "session_end", "session_depth")
 
 
 @dataclass(frozen=True)
@@ -125,8 +127,8 @@ class ClickModel:
     :param item_clicks: Clicks of every kept item in the log
     :param features: ``(K, d)`` feature vector of every item
     :param rewards: ``(K,)`` reward for a click on every item
-    :param n_sessions: Sessions of the filtered log
-    :param longest_session: Clicks in its longest session
+    :param clicks: Action id of every click of the filtered log, sessions contiguous, in click order
+    :param session_starts: Index in ``clicks`` of every session's first click
     """
 
     ngram: NGramModel
@@ -134,8 +136,64 @@ class ClickModel:
     item_clicks: np.ndarray
     features: np.ndarray
     rewards: np.ndarray
-    n_sessions: int
-    longest_session: int
+    clicks: np.ndarray
+    session_starts: np.ndarray
+
+    @property
+    def n_sessions(self) -> int:
+        """Sessions of the filtered log."""
+        return len(self.session_starts)
+
+    @property
+    def longest_session(self) -> int:
+        """Clicks in the filtered log's longest session."""
+        return int(self._session_lengths().max())
+
+    def _session_lengths(self) -> np.ndarray:
+        return np.diff(np.r_[self.session_starts, len(self.clicks)])
+
+    @cached_property
+    def _token_features(self) -> np.ndarray:
+        # Row K is the start token's all-zero features, so one fancy index builds an observation.
+        return np.vstack([self.features, np.zeros((1, self.features.shape[1]), dtype=np.float32)])
+
+    def observations(self, contexts: np.ndarray | list[int]) -> np.ndarray:
+        """
+        The env's state encoding: the feature vectors of a context's n-1 tokens, oldest first,
+        concatenated; the "start" token (``K``) is all zeros.
+
+        :param contexts: ``(..., n-1)`` tokens
+        :return: ``(..., (n-1) * feature_dim)`` float32
+        """
+        contexts = np.asarray(contexts)
+        return self._token_features[contexts].reshape(*contexts.shape[:-1], -1)
+
+    def logged_transitions(self, max_transitions: int | None = None, seed: int = 0):
+        """
+        Every logged click as the (s, a, s') transition that "recommend that item, accepted" would
+        cause in :class:`NGramRecommenderEnv`: s encodes the n-1 tokens before the click (start
+        padding at a session's start), a is the clicked item, s' the context that ends with it.
+        What a real recommender has before any RL: PG-RA's initial phase can fit on it
+        (``ActionRepresentationCallback(initial_transitions=...)``) instead of on random actions.
+
+        :param max_transitions: Keep a uniform random subset of this many (``None``: all)
+        :param seed: Seeds the subset
+        :return: :class:`sb3_pgra.transitions.Transitions`
+        """
+        from sb3_pgra.transitions import Transitions  # the envs do not depend on torch otherwise
+
+        pad = self.ngram.n - 1
+        lengths = self._session_lengths()
+        padded_starts = np.r_[0, np.cumsum(lengths + pad)[:-1]]
+        padded = np.full(int((lengths + pad).sum()), self.ngram.end, dtype=np.int64)
+        click_positions = _ranges(padded_starts + pad, lengths)
+        padded[click_positions] = self.clicks
+        if max_transitions is not None and max_transitions < len(click_positions):
+            rng = np.random.default_rng(seed)
+            click_positions = np.sort(rng.choice(click_positions, size=max_transitions, replace=False))
+        # Context of the click at p: padded[p - pad : p]; the next context: padded[p - pad + 1 : p + 1].
+        windows = padded[click_positions[:, None] + np.arange(-pad, 1)]
+        return Transitions(self.observations(windows[:, :-1]), padded[click_positions], self.observations(windows[:, 1:]))
 
 
 def build_click_model(
@@ -149,7 +207,7 @@ def build_click_model(
     min_context_count: int = 1,
     features: pd.DataFrame | Mapping[Any, Any] | None = None,
     feature_dim: int = 16,
-    rewards: pd.Series | Mapping[Any, float] | None = None,
+    rewards: pd.Series | Mapping[Any, float] | str | None = None,
     reward_fraction: float = PAPER_REWARD_FRACTION,
     max_reward: float = PAPER_MAX_REWARD,
     seed: int = 0,
@@ -172,9 +230,16 @@ def build_click_model(
         or a dict raw id → vector; ``None``: :func:`transition_svd_features` of dimension ``feature_dim``
     :param feature_dim: Dimension of the derived features
     :param rewards: Reward per raw item id (Series or dict; missing items get 0, ids of dropped
-        items are ignored, ids the log lacks are an error); ``None``: :func:`sparse_rewards`
-    :param reward_fraction: Fraction of rewarded items in the sparse scheme (paper: 5%)
-    :param max_reward: Largest reward in the sparse scheme (paper: 100)
+        items are ignored, ids the log lacks are an error), or a rule of the paper's sparse scheme
+        (``reward_fraction`` of the items rewarded, the largest reward ``max_reward``; Chandak et
+        al. 2019, Sec. 6.1): ``"session_end"`` (the paper's Software domain, "popularity of final
+        outcomes of user interactions": the items that end the most sessions, rewarded in
+        proportion to how many, :func:`ranked_rewards` of the session-end counts);
+        ``"session_depth"`` (a log-only surrogate for the Tutorial domain's "difficulty level":
+        the items clicked furthest into sessions on average, rewarded in proportion to that mean
+        position); ``"random"`` or ``None``: :func:`sparse_rewards`, items drawn at random
+    :param reward_fraction: Fraction of rewarded items in the sparse schemes (paper: 5%)
+    :param max_reward: Largest reward in the sparse schemes (paper: 100)
     :param seed: Seeds the sparse rewards and the SVD
     """
     if int(n) < 2:
@@ -197,13 +262,16 @@ def build_click_model(
         item_features = transition_svd_features(transition_matrix(item_codes, sessions, len(raw_ids)), feature_dim, seed)
     else:
         item_features = _table_features(features, raw_ids)
-    if rewards is None:
-        item_rewards = sparse_rewards(len(raw_ids), reward_fraction, max_reward, seed)
+    if rewards is None or isinstance(rewards, str):
+        item_rewards = _rule_rewards(
+            rewards or "random", item_codes, starts, lengths, len(raw_ids), reward_fraction, max_reward, seed
+        )
     else:
         item_rewards = _table_rewards(rewards, raw_ids, log_ids)
-    for array in (item_features, item_rewards):
+    clicks = item_codes.astype(np.int32)
+    for array in (item_features, item_rewards, clicks, starts):
         array.setflags(write=False)
-    return ClickModel(ngram, raw_ids, clicks_per_id, item_features, item_rewards, len(starts), int(lengths.max()))
+    return ClickModel(ngram, raw_ids, clicks_per_id, item_features, item_rewards, clicks, starts)
 
 
 def _read_log(log: pd.DataFrame | str | os.PathLike, columns: list[str]) -> pd.DataFrame:
@@ -357,6 +425,47 @@ def sparse_rewards(n_items: int, fraction: float, max_reward: float, seed: int =
     return rewards
 
 
+def ranked_rewards(scores: np.ndarray, fraction: float, max_reward: float) -> np.ndarray:
+    """
+    The paper's sparse scheme over a score: the ``round(fraction * K)`` items (at least one) with
+    the highest positive scores (ties: the lower action id) are rewarded in proportion to their
+    score, the highest exactly ``max_reward``; all other items give 0.
+
+    :param scores: ``(K,)`` a score per item (e.g. how many sessions it ends, or its difficulty)
+    """
+    if not 0.0 < fraction <= 1.0:
+        raise ValueError(f"reward_fraction must be in (0, 1], got {fraction}.")
+    scores = np.asarray(scores, dtype=np.float64)
+    if not np.isfinite(scores).all() or scores.max() <= 0:
+        raise ValueError("ranked_rewards needs finite scores, at least one of them positive.")
+    top = np.argsort(-scores, kind="stable")[: max(1, round(fraction * len(scores)))]
+    rewards = np.zeros(len(scores))
+    rewards[top] = max_reward * np.maximum(scores[top], 0.0) / scores.max()
+    return rewards
+
+
+def _rule_rewards(
+    rule: str,
+    items: np.ndarray,
+    starts: np.ndarray,
+    lengths: np.ndarray,
+    n_items: int,
+    fraction: float,
+    max_reward: float,
+    seed: int,
+) -> np.ndarray:
+    """The rewards of a named rule (see :func:`build_click_model`) on the filtered log."""
+    if rule == "random":
+        return sparse_rewards(n_items, fraction, max_reward, seed)
+    if rule == "session_end":
+        return ranked_rewards(np.bincount(items[starts + lengths - 1], minlength=n_items), fraction, max_reward)
+    if rule == "session_depth":
+        positions = np.arange(len(items)) - np.repeat(starts, lengths)
+        sums = np.bincount(items, weights=positions, minlength=n_items)
+        return ranked_rewards(sums / np.maximum(np.bincount(items, minlength=n_items), 1), fraction, max_reward)
+    raise ValueError(f"Unknown reward rule {rule!r}: use one of {list(REWARD_RULES)}, a mapping item id -> reward, or None.")
+
+
 def _table_features(table: pd.DataFrame | Mapping[Any, Any], raw_ids: np.ndarray) -> np.ndarray:
     """Rows of a user's feature table (indexed by raw item id), in action order."""
     frame = table if isinstance(table, pd.DataFrame) else pd.DataFrame.from_dict(dict(table), orient="index")
@@ -425,12 +534,10 @@ class NGramRecommenderEnv(gym.Env):
         self.acceptance_boost = float(acceptance_boost)
         self.acceptance_floor = float(acceptance_floor)
         self.max_steps = int(max_steps)
-        n_items, dim = model.features.shape
+        n_items = model.features.shape[0]
         context = model.ngram.n - 1
-        # Row K is the start token's all-zero features, so one fancy index builds an observation.
-        self._token_features = np.vstack([model.features, np.zeros((1, dim), dtype=np.float32)])
-        low = np.minimum(self._token_features.min(axis=0), 0.0)
-        high = np.maximum(self._token_features.max(axis=0), 0.0)
+        low = np.minimum(model.features.min(axis=0), 0.0)  # the start token's features are zeros
+        high = np.maximum(model.features.max(axis=0), 0.0)
         self.action_space = spaces.Discrete(n_items)
         self.observation_space = spaces.Box(np.tile(low, context), np.tile(high, context), dtype=np.float32)
         self._action_of = {raw: action for action, raw in enumerate(model.item_ids.tolist())}
@@ -510,4 +617,4 @@ class NGramRecommenderEnv(gym.Env):
         return self._observation(), float(self.model.rewards[clicked]), False, self._steps >= self.max_steps, info
 
     def _observation(self) -> np.ndarray:
-        return self._token_features[self._context].ravel()
+        return self.model.observations(self._context)
