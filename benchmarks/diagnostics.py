@@ -12,6 +12,10 @@ Measurements behind the defaults (``python -m benchmarks.diagnostics table|explo
   such a random walk reaches the goal and how many Maze cells it visits.
 - ``recommender``: returns of reference policies that read the user model (random, most likely
   next item, one-step greedy) on the recommender domains, to place the learners' returns.
+- ``recommender-table``: the recommender table after the initial phase, from random actions (all
+  transitions, or only the followed recommendations) or from the click log's transitions, and
+  after online updates on all transitions vs the followed ones: loss, accuracy on held-out
+  logged transitions, and how well the rows recover the synthetic items' structure.
 """
 
 from __future__ import annotations
@@ -33,8 +37,11 @@ from sb3_pgra import (
     FourierFeaturesExtractor,
     PGRAPolicy,
     VecActionEmbedding,
+    neighbour_agreement,
     structure_r2,
 )
+from sb3_pgra.envs.click_logs import DOMAINS, synthetic_item_structure
+from sb3_pgra.transitions import observation_to_tensor
 
 
 def fitted_model(n_actuators: int, seed: int, transitions: int | str = "auto") -> tuple[A2C, ActionRepresentationCallback]:
@@ -222,6 +229,67 @@ def recommender_report(env_ids: list[str], episodes: int, seed: int) -> None:
             print(f"| {env_id} | {name} | {row['return']:.1f} | {row['followed']:.3f} | {row['length']:.1f} |", flush=True)
 
 
+RECOMMENDER_DOMAINS = {"sb3_pgra/Tutorials-v0": "Tutorials", "sb3_pgra/SoftwareTools-v0": "SoftwareTools"}
+
+
+def table_structure(model: A2C, env_id: str, held_out) -> dict[str, float]:
+    """
+    :return: A recommender table's ``accuracy`` on held-out logged transitions, its rows' R² against
+        the items' latent (depth, position of the group on its ring) and their progression
+        neighbour agreement (10 nearest rows)
+    """
+    domain = DOMAINS[RECOMMENDER_DOMAINS[env_id]]
+    structure = synthetic_item_structure(domain.n_items, domain.n_groups, domain.seed)
+    angle = 2 * np.pi * structure["group"].to_numpy() / domain.n_groups
+    reference = np.column_stack([structure["depth"].to_numpy() / structure["depth"].max(), np.cos(angle), np.sin(angle)])
+    representation = model.policy.action_representation
+    table = representation.action_embeddings().detach().numpy()
+    obs, actions, next_obs = held_out
+    accuracy = representation.accuracy(observation_to_tensor(obs), th.as_tensor(actions), observation_to_tensor(next_obs))
+    return {
+        "accuracy": accuracy,
+        "r2": structure_r2(table, reference),
+        "agreement": neighbour_agreement(table, structure["group"].to_numpy()),
+    }
+
+
+def recommender_table_report(env_ids: list[str], seeds: list[int], logged: int, online_steps: int) -> None:
+    """The table from each initial-phase source, then after online updates on all vs followed transitions."""
+    sources = {
+        "random actions, all transitions": dict(initial_phase_steps="auto", transition_filter=None),
+        "random actions, followed only": dict(initial_phase_steps="auto", transition_filter="accepted"),
+        f"click log ({logged} transitions)": dict(initial_phase_steps=0, logged=logged),
+    }
+    print("| env | seed | initial phase | online updates | transitions fitted | epochs | loss (uniform) "
+          "| held-out accuracy | R² (depth, ring) | neighbour agreement | fit s |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for env_id in env_ids:
+        for seed in seeds:
+            for source, options in sources.items():
+                filters = ("all", "followed only") if options.get("logged") and online_steps else ("none",)
+                for online in filters:
+                    set_random_seed(seed)
+                    venv = make_vec_env(env_id, n_envs=8, seed=seed)
+                    click_model = venv.get_attr("model", [0])[0]
+                    held_out = click_model.logged_transitions(max_transitions=4096, seed=seed + 1000)
+                    kwargs = dict(options)
+                    if kwargs.pop("logged", None):
+                        kwargs["initial_transitions"] = click_model.logged_transitions(max_transitions=logged, seed=seed)
+                    if online != "none":
+                        kwargs["transition_filter"] = None if online == "all" else "accepted"
+                    model = A2C(PGRAPolicy, VecActionEmbedding(venv, embedding_dim=16), gamma=0.9, seed=seed,
+                                policy_kwargs=dict(squash_mean=True))  # fmt: skip
+                    callback = ActionRepresentationCallback(seed=seed, **kwargs)
+                    model.learn(online_steps if online != "none" else 1, callback=callback)
+                    stats, quality = callback.initial_phase_stats, table_structure(model, env_id, held_out)
+                    print(
+                        f"| {env_id} | {seed} | {source} | {online if online == 'none' else f'{online_steps} steps, {online}'} "
+                        f"| {int(stats['transitions'])} | {int(stats['epochs'])} | {stats['loss']:.3f} ({stats['uniform_loss']:.3f}) "
+                        f"| {quality['accuracy']:.3f} | {quality['r2']:.3f} | {quality['agreement']:.3f} | {stats['fit_time_s']:.1f} |",
+                        flush=True,
+                    )
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.diagnostics", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
@@ -243,6 +311,11 @@ def main(argv: list[str] | None = None) -> None:
     recommender.add_argument("--envs", nargs="+", default=["sb3_pgra/Tutorials-v0", "sb3_pgra/SoftwareTools-v0"])
     recommender.add_argument("--episodes", type=int, default=1000)
     recommender.add_argument("--seed", type=int, default=0)
+    recommender_table = sub.add_parser("recommender-table")
+    recommender_table.add_argument("--envs", nargs="+", default=list(RECOMMENDER_DOMAINS))
+    recommender_table.add_argument("--seeds", nargs="+", type=int, default=[0])
+    recommender_table.add_argument("--logged", type=int, default=100_000, help="logged transitions in the initial phase")
+    recommender_table.add_argument("--online-steps", type=int, default=50_000, help="A2C steps of online updates")
     args = parser.parse_args(argv)
     th.set_num_threads(1)
     if args.command == "table":
@@ -251,6 +324,8 @@ def main(argv: list[str] | None = None) -> None:
         box_report(args.mazes, args.seeds, args.episodes)
     elif args.command == "recommender":
         recommender_report(args.envs, args.episodes, args.seed)
+    elif args.command == "recommender-table":
+        recommender_table_report(args.envs, args.seeds, args.logged, args.online_steps)
     else:
         exploration_report(args.maze, args.steps, args.seeds, args.episodes)
 

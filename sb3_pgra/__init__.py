@@ -2,7 +2,7 @@
 
 from sb3_pgra.action_representation import ActionRepresentation
 from sb3_pgra.callbacks import ActionRepresentationCallback
-from sb3_pgra.diagnostics import structure_r2
+from sb3_pgra.diagnostics import neighbour_agreement, structure_r2
 from sb3_pgra.envs import MazeEnv, NGramRecommenderEnv, register_envs, synthetic_click_log
 from sb3_pgra.features import FourierFeaturesExtractor
 from sb3_pgra.policies import (
@@ -17,6 +17,7 @@ from sb3_pgra.td3_policies import (
     MultiInputPGRATD3Policy,
     PGRATD3Policy,
 )
+from sb3_pgra.transitions import Transitions
 from sb3_pgra.vec_action_embedding import EmbeddingSpace, VecActionEmbedding
 
 register_envs()
@@ -38,7 +39,9 @@ __all__ = [
     "NGramRecommenderEnv",
     "PGRAPolicy",
     "PGRATD3Policy",
+    "Transitions",
     "VecActionEmbedding",
+    "neighbour_agreement",
     "structure_r2",
     "synthetic_click_log",
 ]

@@ -14,6 +14,7 @@ from sb3_pgra.transitions import (
     TransitionBuffer,
     Transitions,
     collect_random_transitions,
+    concatenate_observations,
     observation_to_tensor,
     select_rows,
 )
@@ -27,6 +28,9 @@ TensorObs = th.Tensor | dict[str, th.Tensor]
 _ACCURACY_SAMPLE = 4096
 _ACCURACY_ROWS = 64
 
+
+# An env attribute naming the info entry that marks its informative transitions (transition_filter="auto").
+INFORMATIVE_TRANSITION_ATTR = "informative_transition_key"
 
 # Above this many actions the supervised loss scores a uniform sample of them, not all.
 SAMPLED_SOFTMAX_ABOVE = 8192
@@ -90,12 +94,18 @@ class ActionRepresentationCallback(BaseCallback):
     trained on a :class:`~sb3_pgra.VecActionEmbedding`-wrapped env.
 
     1. Initial phase, unless the module is already fitted (e.g. loaded from a trained model):
-       ``initial_phase_steps`` uniformly random discrete actions,
-       then full passes over those transitions until the loss plateaus; the env is then reset so
-       the algorithm's first observation is valid.
+       ``initial_phase_steps`` uniformly random discrete actions and/or the ``initial_transitions``
+       given (e.g. a recommender's click log,
+       :meth:`~sb3_pgra.envs.recommender.ClickModel.logged_transitions`), then full passes over
+       those transitions until the loss plateaus; the env is then reset so the algorithm's first
+       observation is valid.
     2. Afterwards, unless ``freeze``: after every rollout, the new (s, a, s') tuples join a buffer
        of the ``replay_size`` most recent ones, and the module takes ``n_epochs * new / batch_size``
        gradient steps (the fraction carried over to the next rollout) on minibatches drawn from it.
+
+    Only the transitions that reveal their action train f̂/ĝ when the env says which do
+    (``transition_filter``): in a recommender, a recommendation the user ignored leaves s' as it
+    would have been without it.
 
     The same holds for off-policy algorithms (DDPG/TD3 with :class:`~sb3_pgra.PGRATD3Policy`),
     whose "rollouts" are ``train_freq`` steps: the tuples come from the wrapper, not the replay
@@ -107,8 +117,15 @@ class ActionRepresentationCallback(BaseCallback):
     updates: on up to 4,096 initial transitions after the initial phase, on 64 transitions of
     the last minibatch after each later update.
 
-    :param initial_phase_steps: Random-action transitions for the initial phase; ``"auto"``
-        scales with |A| (:func:`auto_initial_phase_steps`); 0 skips the phase
+    :param initial_phase_steps: Random-action env steps for the initial phase; ``"auto"``
+        scales with |A| (:func:`auto_initial_phase_steps`), or is 0 when ``initial_transitions``
+        are given; 0 and no ``initial_transitions`` skips the phase
+    :param initial_transitions: (s, a, s') transitions to fit the initial phase on, in the
+        env's own observation encoding, besides (or instead of) random ones
+    :param transition_filter: Name of a boolean ``info`` entry: only transitions where it is true
+        train f̂/ĝ (random ones of the initial phase included), e.g. ``"accepted"`` for
+        :class:`~sb3_pgra.NGramRecommenderEnv`; ``None``: all; ``"auto"``: the env's
+        ``informative_transition_key`` attribute if it has one, else ``None``
     :param freeze: Keep the table fixed after the initial phase (the paper on the Maze)
     :param learning_rate: Learning rate of f̂ and ĝ (Adam; the table's is SparseAdam with the sampled softmax)
     :param batch_size: Minibatch size
@@ -129,6 +146,8 @@ class ActionRepresentationCallback(BaseCallback):
     def __init__(
         self,
         initial_phase_steps: int | str = "auto",
+        initial_transitions: Transitions | None = None,
+        transition_filter: str | None = "auto",
         freeze: bool = False,
         learning_rate: float = 1e-2,
         batch_size: int = 512,
@@ -155,7 +174,14 @@ class ActionRepresentationCallback(BaseCallback):
         for name, value in sizes.items():
             if value < 1:
                 raise ValueError(f"{name} must be at least 1, got {value}.")
+        if initial_transitions is not None and not isinstance(initial_transitions, Transitions):
+            raise TypeError(
+                f"initial_transitions must be sb3_pgra.Transitions(observations, actions, next_observations), "
+                f"got {type(initial_transitions).__name__}."
+            )
         self.initial_phase_steps = initial_phase_steps
+        self.initial_transitions = initial_transitions
+        self.transition_filter = transition_filter
         self.freeze = freeze
         self.learning_rate = learning_rate
         self.batch_size = batch_size
@@ -198,6 +224,7 @@ class ActionRepresentationCallback(BaseCallback):
         if wrapper.action_representation is not self.representation:
             wrapper.set_action_representation(self.representation)
         self.wrapper = wrapper
+        wrapper.informative_key = self._informative_key()
         if self.seed is None and self.model.seed is not None and not self._rng_from_model:
             self._rng = np.random.default_rng(self.model.seed)  # once: later learn() calls go on with it
             self._rng_from_model = True
@@ -207,12 +234,19 @@ class ActionRepresentationCallback(BaseCallback):
             self._optimizers = representation_optimizers(self.representation, self.learning_rate, sampled=sampled)
             self._optimized_table, self._optimized_sampled = table, sampled
 
+    def _informative_key(self) -> str | None:
+        if self.transition_filter != "auto":
+            return self.transition_filter
+        venv = self.wrapper.venv
+        return venv.get_attr(INFORMATIVE_TRANSITION_ATTR, [0])[0] if venv.has_attr(INFORMATIVE_TRANSITION_ATTR) else None
+
     def _on_training_start(self) -> None:
         # A module loaded from a trained model is already fitted (the flag is saved with it).
         if not bool(self.representation.fitted):
-            n_transitions = self._initial_phase_size()
-            if n_transitions > 0:
-                self.run_initial_phase(n_transitions)
+            n_steps = self._initial_phase_size()
+            if n_steps > 0 or self.initial_transitions is not None:
+                self.run_initial_phase(n_steps)
+            if n_steps > 0:
                 self._restart_episodes()
         self._set_recording()
 
@@ -227,9 +261,12 @@ class ActionRepresentationCallback(BaseCallback):
         recorded = self.wrapper.pop_recorded()
         if recorded is None:
             return
-        transitions, embeddings = recorded
+        transitions, embeddings, informative = recorded
         self._log_exploration(transitions, embeddings)
-        if self.freeze:
+        if self.wrapper.informative_key is not None:
+            self.logger.record_mean("pgra/informative_fraction", float(informative.mean()))
+            transitions = Transitions(*select_rows(transitions, informative))
+        if self.freeze or transitions.size == 0:
             return
         start = time.perf_counter()
         self.buffer.add(transitions)
@@ -262,19 +299,28 @@ class ActionRepresentationCallback(BaseCallback):
     # --- the initial phase ------------------------------------------------------------------------
     def _initial_phase_size(self) -> int:
         if self.initial_phase_steps == "auto":
-            return auto_initial_phase_steps(self.representation.n_actions)
+            return 0 if self.initial_transitions is not None else auto_initial_phase_steps(self.representation.n_actions)
         return int(self.initial_phase_steps)
 
-    def run_initial_phase(self, n_transitions: int) -> dict[str, float]:
+    def run_initial_phase(self, n_steps: int) -> dict[str, float]:
         """
-        Collect ``n_transitions`` random-action transitions and fit the module until the loss
-        plateaus. Fills and returns ``initial_phase_stats``.
+        Collect ``n_steps`` random-action transitions (those ``transition_filter`` keeps), add the
+        ``initial_transitions``, and fit the module on them until the loss plateaus. Fills and
+        returns ``initial_phase_stats``.
 
-        :param n_transitions: Number of random transitions
+        :param n_steps: Number of random-action env steps
         """
         assert self.wrapper is not None
         start = time.perf_counter()
-        data = collect_random_transitions(self.wrapper.venv, n_transitions, self._rng)
+        parts = [] if self.initial_transitions is None else [self.initial_transitions]
+        if n_steps > 0:
+            parts.append(collect_random_transitions(self.wrapper.venv, n_steps, self._rng, self.wrapper.informative_key))
+        data = Transitions(*(part[0] if len(parts) == 1 else concatenate_observations(list(part)) for part in zip(*parts)))
+        if data.size == 0:
+            raise ValueError(
+                f"The initial phase has no transition to fit: {n_steps} random steps kept none under "
+                f"transition_filter={self.wrapper.informative_key!r}. Take more steps, or pass initial_transitions."
+            )
         collect_time = time.perf_counter() - start
         self.buffer.add(data)
         self.representation.fit_input_normalization(*self._to_tensors(data)[::2])
@@ -282,6 +328,8 @@ class ActionRepresentationCallback(BaseCallback):
         self.representation.fitted.fill_(True)
         self.initial_phase_stats = {
             "transitions": float(data.size),
+            "random_steps": float(n_steps),
+            "given_transitions": float(0 if self.initial_transitions is None else self.initial_transitions.size),
             "epochs": float(epochs),
             "loss": loss,
             "uniform_loss": float(np.log(self._loss_classes())),  # an unlearned table's loss, to compare with
@@ -294,7 +342,7 @@ class ActionRepresentationCallback(BaseCallback):
         self._log_table()
         if self.verbose >= 1:
             print(
-                f"PG-RA initial phase: {data.size} random transitions, {epochs} epochs, loss {loss:.3f} "
+                f"PG-RA initial phase: {data.size} transitions ({n_steps} random steps), {epochs} epochs, loss {loss:.3f} "
                 f"(uniform: {self.initial_phase_stats['uniform_loss']:.3f}), accuracy {accuracy:.3f}, "
                 f"{collect_time:.1f}s collecting, {self.initial_phase_stats['fit_time_s']:.1f}s fitting"
             )

@@ -25,3 +25,27 @@ def structure_r2(learned: np.ndarray, reference: np.ndarray) -> float:
     residual = ((reference - design @ coefficients) ** 2).sum()
     total = ((reference - reference.mean(axis=0)) ** 2).sum()
     return float(1.0 - residual / total)
+
+
+def neighbour_agreement(learned: np.ndarray, labels: np.ndarray, k: int = 10) -> float:
+    """
+    How well a learned table groups actions known to belong together: the fraction of every row's
+    ``k`` nearest other rows (squared Euclidean) that share its label (e.g. the recommender items'
+    progression). A random table scores about the labels' chance rate, ``sum(p_label²)``.
+
+    :param learned: ``(n_actions, d)`` learned table
+    :param labels: ``(n_actions,)`` a label per action
+    :param k: Neighbours per row, at most ``n_actions - 1``
+    :return: Agreement in ``[0, 1]``
+    """
+    learned = np.asarray(learned, dtype=np.float64)
+    labels = np.asarray(labels)
+    if learned.shape[0] != labels.shape[0]:
+        raise ValueError(f"One label per action needed: {learned.shape[0]} rows vs {labels.shape[0]} labels.")
+    if not 1 <= k < len(labels):
+        raise ValueError(f"k must be between 1 and n_actions - 1 ({len(labels) - 1}), got {k}.")
+    squared = (learned**2).sum(axis=1)
+    distances = squared[:, None] - 2 * learned @ learned.T + squared[None, :]
+    np.fill_diagonal(distances, np.inf)
+    neighbours = np.argpartition(distances, k - 1, axis=1)[:, :k]
+    return float((labels[neighbours] == labels[:, None]).mean())

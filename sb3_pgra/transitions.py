@@ -72,29 +72,51 @@ def next_observations_with_terminals(new_obs: VecEnvObs, dones: np.ndarray, info
     return next_obs
 
 
-def collect_random_transitions(venv: VecEnv, n_transitions: int, rng: np.random.Generator) -> Transitions:
+def informative_flags(infos: list[dict], info_key: str | None) -> np.ndarray:
+    """
+    :param infos: The infos of one VecEnv step
+    :param info_key: A boolean info entry that marks the transitions that reveal their action
+        (e.g. ``"accepted"``: the user followed the recommendation); ``None``: all do
+    :return: One flag per sub-env
+    """
+    if info_key is None:
+        return np.ones(len(infos), dtype=bool)
+    try:
+        return np.array([bool(info[info_key]) for info in infos])
+    except KeyError:
+        raise KeyError(
+            f"transition_filter={info_key!r}, but the env's info has no {info_key!r} entry (it has "
+            f"{sorted(infos[0])}): name an entry the env reports, or pass transition_filter=None."
+        ) from None
+
+
+def collect_random_transitions(
+    venv: VecEnv, n_transitions: int, rng: np.random.Generator, info_key: str | None = None
+) -> Transitions:
     """
     Step a ``Discrete(n)`` VecEnv with uniformly random actions and record exact (s, a, s') tuples.
     The env is left mid-episode: reset it before handing it to an RL algorithm.
 
     :param venv: The VecEnv, with discrete actions
-    :param n_transitions: How many transitions to record (rounded up to a multiple of ``num_envs``)
+    :param n_transitions: How many env steps to take (rounded up to a multiple of ``num_envs``)
     :param rng: Random generator for the actions
+    :param info_key: Keep only the transitions whose info flags them informative
+        (:func:`informative_flags`); ``None`` keeps all
     :return: The recorded transitions
     """
     n_actions = int(venv.action_space.n)
     obs = venv.reset()
-    observations, actions, next_observations = [], [], []
+    observations, actions, next_observations, informative = [], [], [], []
     for _ in range(-(-n_transitions // venv.num_envs)):
         action = rng.integers(n_actions, size=venv.num_envs)
         new_obs, _, dones, infos = venv.step(action)
         observations.append(obs)
         actions.append(action)
         next_observations.append(next_observations_with_terminals(new_obs, dones, infos))
+        informative.append(informative_flags(infos, info_key))
         obs = new_obs
-    return Transitions(
-        concatenate_observations(observations), np.concatenate(actions), concatenate_observations(next_observations)
-    )
+    data = (concatenate_observations(observations), np.concatenate(actions), concatenate_observations(next_observations))
+    return Transitions(*(data if info_key is None else select_rows(data, np.concatenate(informative))))
 
 
 class TransitionBuffer:

@@ -6,7 +6,7 @@ import pickle
 import warnings
 import weakref
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from gymnasium import spaces
@@ -14,7 +14,13 @@ from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
 from sb3_pgra.action_representation import ActionRepresentation, validate_table_spec
-from sb3_pgra.transitions import Transitions, concatenate_observations, map_observation, next_observations_with_terminals
+from sb3_pgra.transitions import (
+    Transitions,
+    concatenate_observations,
+    informative_flags,
+    map_observation,
+    next_observations_with_terminals,
+)
 
 DISCRETE_ACTION_KEY = "discrete_action"
 # Modules built for policies loaded from disk: a wrapper still mapping through a table of the
@@ -82,6 +88,14 @@ class EmbeddingSpace(spaces.Box):
         return f"EmbeddingSpace(embedding_dim={self.shape[0]}, n_actions={self.n_actions}, bound={float(self.high[0])})"
 
 
+class Recording(NamedTuple):
+    """What :meth:`VecActionEmbedding.pop_recorded` returns."""
+
+    transitions: Transitions
+    embeddings: np.ndarray
+    informative: np.ndarray  # per transition: flagged by the wrapper's informative_key (all True without one)
+
+
 class VecActionEmbedding(VecEnvWrapper):
     """
     Wrap a VecEnv of ``Discrete(n)`` envs so that its actions are embeddings in ``R^d``.
@@ -90,7 +104,8 @@ class VecActionEmbedding(VecEnvWrapper):
     action whose row of the learned table is nearest; the action taken is reported as
     ``info["discrete_action"]``. While ``recording`` is on (the
     :class:`~sb3_pgra.ActionRepresentationCallback` turns it on) the exact (s, a, s') tuples are
-    kept, terminal observations included, for training the table.
+    kept, terminal observations included, for training the table, each flagged by the info entry
+    ``informative_key`` when one is set (the callback's ``transition_filter``).
 
     Put observation/reward normalisation (``VecNormalize``) on top of this wrapper, so that the
     table learns from raw observations.
@@ -147,7 +162,8 @@ class VecActionEmbedding(VecEnvWrapper):
                     "action_representation (its table fixes them), or build a new table without it."
                 )
         self.recording = False
-        self._recorded: list[tuple[VecEnvObs, np.ndarray, VecEnvObs, np.ndarray]] = []
+        self.informative_key: str | None = None
+        self._recorded: list[tuple[VecEnvObs, np.ndarray, VecEnvObs, np.ndarray, np.ndarray]] = []
         self._last_obs: VecEnvObs | None = None
         self._pending: tuple[np.ndarray, np.ndarray] | None = None
         self._warned_unowned = False
@@ -233,25 +249,28 @@ class VecActionEmbedding(VecEnvWrapper):
             info[DISCRETE_ACTION_KEY] = int(action)
         if self.recording and self._last_obs is not None:
             next_obs = next_observations_with_terminals(obs, dones, infos)
-            self._recorded.append((self._last_obs, discrete, next_obs, embeddings))
+            self._recorded.append(
+                (self._last_obs, discrete, next_obs, embeddings, informative_flags(infos, self.informative_key))
+            )
         # Kept for the next tuple's s; copied, since a VecEnv may reuse its observation buffers.
         self._last_obs = map_observation(np.array, obs) if self.recording else obs
         return obs, rewards, dones, infos
 
-    def pop_recorded(self) -> tuple[Transitions, np.ndarray] | None:
+    def pop_recorded(self) -> Recording | None:
         """
-        :return: The transitions recorded since the last call and the embeddings that chose their
-            actions, or ``None`` if nothing was recorded
+        :return: The transitions recorded since the last call, the embeddings that chose their
+            actions and their ``informative_key`` flags, or ``None`` if nothing was recorded
         """
         if not self._recorded:
             return None
-        obs, actions, next_obs, embeddings = zip(*self._recorded)
+        obs, actions, next_obs, embeddings, informative = zip(*self._recorded)
         self._recorded = []
-        return (
+        return Recording(
             Transitions(
                 concatenate_observations(list(obs)), np.concatenate(actions), concatenate_observations(list(next_obs))
             ),
             np.concatenate(embeddings),
+            np.concatenate(informative),
         )
 
     def _warn_if_unowned(self) -> None:

@@ -520,6 +520,9 @@ class NGramRecommenderEnv(gym.Env):
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
     gamma: ClassVar[float] = PAPER_GAMMA
+    # A recommendation the user ignored leaves s' as if it had not been made: only the followed
+    # ones reveal their action, so ActionRepresentationCallback trains on those ("auto" filter).
+    informative_transition_key: ClassVar[str] = "accepted"
 
     def __init__(self, model: ClickModel, acceptance_boost: float = 3.0, acceptance_floor: float = 0.02, max_steps: int = 50):
         if acceptance_boost < 1.0:

@@ -1,0 +1,254 @@
+"""
+The planning optimum of :class:`~sb3_pgra.envs.recommender.NGramRecommenderEnv`: exact dynamic
+programming on the env's known user model, the best any learner could do on it.
+
+The env's dynamics, in context c (the last n-1 tokens) with P(x|c) the n-gram row of c: recommending
+item r is followed with probability ``p_r = min(1, ε + α·P(r|c))``; otherwise the next event is
+``x ≠ r`` with probability ``P(x|c) / (1 - P(r|c))``. Clicking item x pays ``R(x)`` and moves to
+the context ``c[1:] + [x]``; the end event pays 0 and terminates. With
+``G(c, x) = R(x) + γ·V(c[1:] + [x])`` (0 for the end) and ``B(c) = Σ_x P(x|c)·G(c, x)``::
+
+    Q(c, r) = p_r·G(c, r) + (1 - p_r)·(B(c) - P(r|c)·G(c, r)) / (1 - P(r|c))
+
+States, for n ≤ 3: every seen 2-item context (one with its own order-2 row) is a state; an unseen
+one backs off to a row of its last token alone, and its next contexts depend on that token alone,
+so all unseen contexts ending in token t share one "back-off" state (for n = 2 these K + 1 are all
+the states).
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+from scipy import sparse
+
+from sb3_pgra.envs.recommender import NGramModel, NGramRecommenderEnv, _ranges
+
+MAX_PLANNING_ORDER = 3
+CHUNK_STATES = 2048  # states per dense block: a few (2048, K + 1) float64 arrays, ~30 MB each for K ≈ 1800
+
+
+@dataclass(frozen=True)
+class PlanningResult:
+    """
+    An optimal policy and its values, from :func:`plan_recommender`.
+
+    :param values: ``(n_states,)`` optimal value of every state (for a horizon plan: with the whole
+        horizon still to go)
+    :param policy: Greedy action of every state: ``(n_states,)`` for an infinite-horizon plan,
+        ``(horizon, n_states)`` for a horizon plan, row ``t`` once ``t`` clicks are done
+    :param seen_keys: Sorted keys ``c2 + c1·(K+1)`` of the seen contexts ``(c1, c2)``: state ``i``
+        is the i-th of them, state ``len(seen_keys) + t`` the back-off state of the unseen
+        contexts ending in token ``t`` (``seen_keys`` is empty for n = 2)
+    :param n: n-gram order of the planned model
+    :param n_items: K, the number of items (token K is the start padding)
+    :param gamma: Discount
+    :param horizon: Clicks planned for (``None``: infinite horizon)
+    :param iterations: Bellman sweeps done (``horizon`` for a horizon plan)
+    """
+
+    values: np.ndarray
+    policy: np.ndarray
+    seen_keys: np.ndarray
+    n: int
+    n_items: int
+    gamma: float
+    horizon: int | None
+    iterations: int
+
+    @property
+    def n_states(self) -> int:
+        return len(self.values)
+
+    def state(self, context: list[int]) -> int:
+        """
+        :param context: The last n-1 tokens, oldest first (as the env's ``_context``)
+        :return: The state index of ``context``
+        """
+        if len(context) != self.n - 1:
+            raise ValueError(f"A context of this n={self.n} model has {self.n - 1} tokens, got {len(context)}.")
+        last = int(context[-1])
+        if self.n == 3:
+            key = last + int(context[-2]) * (self.n_items + 1)
+            index = int(np.searchsorted(self.seen_keys, key))
+            if index < len(self.seen_keys) and self.seen_keys[index] == key:
+                return index
+        return len(self.seen_keys) + last
+
+    @property
+    def start_state(self) -> int:
+        """The state at reset: the all-start context."""
+        return self.state([self.n_items] * (self.n - 1))
+
+    @property
+    def start_value(self) -> float:
+        """The optimal expected (discounted) return from reset."""
+        return float(self.values[self.start_state])
+
+    def action(self, context: list[int], step: int = 0) -> int:
+        """
+        :param context: The last n-1 tokens, oldest first
+        :param step: Clicks already done in the episode (only horizon plans depend on it)
+        :return: The optimal action
+        """
+        if self.horizon is None:
+            return int(self.policy[self.state(context)])
+        if not 0 <= step < self.horizon:
+            raise ValueError(f"This plan covers steps 0 .. {self.horizon - 1}, got step {step}.")
+        return int(self.policy[step, self.state(context)])
+
+
+class PlannedPolicy:
+    """
+    Acts by a plan in the env: ``action = PlannedPolicy(plan)(env)``, from the env's current context
+    and click count.
+
+    :param plan: From :func:`plan_recommender` on the same model
+    """
+
+    def __init__(self, plan: PlanningResult):
+        self.plan = plan
+
+    def __call__(self, env: gym.Env) -> int:
+        env = env.unwrapped
+        return self.plan.action(env._context, env._steps)
+
+
+def plan_recommender(
+    env: NGramRecommenderEnv,
+    gamma: float = 0.9,
+    horizon: int | None = None,
+    tolerance: float = 1e-8,
+    max_iterations: int = 10_000,
+) -> PlanningResult:
+    """
+    Optimal values and policy of the env's known user model, by dynamic programming.
+
+    With ``horizon=None``: value iteration for the infinite-horizon discounted problem (the env's
+    ``max_steps`` truncation ignored) until no value changes by ``tolerance`` or more. With
+    ``horizon=H``: backward induction over H clicks, a time-dependent policy; with
+    ``H = env.max_steps`` and ``gamma=1`` the start value is the best expected episode return.
+
+    :param env: The env (wrappers are looked through); only its model, ε and α matter
+    :param gamma: Discount; below 1 for an infinite horizon, up to 1 for a horizon plan
+    :param horizon: Clicks to plan for, or ``None`` for an infinite horizon
+    :param tolerance: Stopping threshold on the largest value change of a sweep
+    :param max_iterations: Sweeps at most (infinite horizon); a warning if they do not converge
+    """
+    env = env.unwrapped
+    if not isinstance(env, NGramRecommenderEnv):
+        raise TypeError(f"plan_recommender needs an NGramRecommenderEnv, got {type(env).__name__}.")
+    ngram = env.model.ngram
+    if ngram.n > MAX_PLANNING_ORDER:
+        raise ValueError(
+            f"plan_recommender supports n <= {MAX_PLANNING_ORDER}, got n={ngram.n}: for larger n an unseen context's "
+            f"next contexts depend on its last n-2 tokens, not just the last one, so the states do not reduce to the "
+            f"seen contexts plus one back-off state per token (up to (K+1)^{ngram.n - 2} back-off states)."
+        )
+    if horizon is None:
+        if not 0.0 <= gamma < 1.0:
+            raise ValueError(f"An infinite-horizon plan needs 0 <= gamma < 1, got {gamma}; or pass a horizon.")
+    else:
+        if int(horizon) < 1:
+            raise ValueError(f"horizon must be at least 1 (or None), got {horizon}.")
+        if not 0.0 <= gamma <= 1.0:
+            raise ValueError(f"gamma must be in [0, 1], got {gamma}.")
+        horizon = int(horizon)
+    if horizon is None and int(max_iterations) < 1:
+        raise ValueError(f"max_iterations must be at least 1, got {max_iterations}.")
+    seen_keys, distributions, last_tokens, next_states = _states(ngram)
+    rewards = np.asarray(env.model.rewards, dtype=np.float64)
+
+    def sweep(next_values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return _bellman_sweep(
+            next_values, distributions, last_tokens, next_states, rewards, gamma, env.acceptance_floor, env.acceptance_boost
+        )
+
+    values = np.zeros(distributions.shape[0])
+    if horizon is not None:
+        policy = np.empty((horizon, len(values)), dtype=np.int32)
+        for steps_left in range(1, horizon + 1):
+            values, policy[horizon - steps_left] = sweep(values)
+        iterations = horizon
+    else:
+        iterations, change = 0, np.inf
+        while change >= tolerance and iterations < max_iterations:
+            new_values, policy = sweep(values)
+            change = float(np.max(np.abs(new_values - values)))
+            values, iterations = new_values, iterations + 1
+        if change >= tolerance:
+            warnings.warn(
+                f"Value iteration did not converge in {max_iterations} sweeps (last change {change:.3g} >= {tolerance}).",
+                stacklevel=2,
+            )
+    values.setflags(write=False)
+    policy.setflags(write=False)
+    return PlanningResult(values, policy, seen_keys, ngram.n, ngram.n_items, float(gamma), horizon, iterations)
+
+
+def _states(ngram: NGramModel) -> tuple[np.ndarray, sparse.csr_matrix, np.ndarray, np.ndarray]:
+    """
+    :return: The seen contexts' keys; P(·|state) of every state, ``(n_states, K + 1)`` sparse; the
+        last token of every state; and ``next_states[t, x]``, the state after clicking item x in a
+        state whose last token is t, ``(K + 1, K)``
+    """
+    n_items, base = ngram.n_items, ngram.n_items + 1
+    seen_keys = ngram.context_keys[2] if ngram.n == 3 else np.zeros(0, dtype=np.int64)
+    n_seen = len(seen_keys)
+    # An unseen context ending in t backs off to the order-1 row of t, or to the unigram row.
+    tokens = np.arange(base)
+    order_1 = ngram.context_keys[1]
+    index = np.minimum(np.searchsorted(order_1, tokens), max(len(order_1) - 1, 0))
+    found = order_1[index] == tokens if len(order_1) else np.zeros(base, dtype=bool)
+    backoff_rows = np.where(found, ngram.row_starts[1] + index, ngram.row_starts[0])
+    rows = np.r_[ngram.row_starts[2] + np.arange(n_seen), backoff_rows] if n_seen else backoff_rows
+    last_tokens = np.r_[seen_keys % base, tokens]
+    starts, lengths = ngram.indptr[rows], ngram.indptr[rows + 1] - ngram.indptr[rows]
+    positions = _ranges(starts, lengths)
+    totals = ngram.cum_counts[ngram.indptr[rows + 1] - 1]
+    probabilities = ngram.counts[positions] / np.repeat(totals, lengths)
+    distributions = sparse.csr_matrix(
+        (probabilities, ngram.next_tokens[positions], np.r_[0, np.cumsum(lengths)]), shape=(len(rows), base)
+    )
+    next_states = np.broadcast_to(n_seen + np.arange(n_items, dtype=np.int64), (base, n_items)).copy()
+    first, second = seen_keys // base, seen_keys % base
+    is_next = second < n_items  # only (start, start) ends in the start token, and no click leads to it
+    next_states[first[is_next], second[is_next]] = np.flatnonzero(is_next)
+    return seen_keys, distributions, last_tokens, next_states
+
+
+def _bellman_sweep(
+    next_values: np.ndarray,
+    distributions: sparse.csr_matrix,
+    last_tokens: np.ndarray,
+    next_states: np.ndarray,
+    rewards: np.ndarray,
+    gamma: float,
+    floor: float,
+    boost: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:return: ``max_r Q(s, r)`` and its argmax for every state, ``Q`` computed on ``next_values``."""
+    n_states, n_items = len(last_tokens), len(rewards)
+    # G depends on the state only through its last token: one (K + 1, K) table per sweep.
+    gains = rewards + gamma * next_values[next_states]
+    values = np.empty(n_states)
+    policy = np.empty(n_states, dtype=np.int32)
+    for lo in range(0, n_states, CHUNK_STATES):
+        hi = min(lo + CHUNK_STATES, n_states)
+        probabilities = distributions[lo:hi].toarray()[:, :n_items]  # the end's G is 0: drop its column
+        g = gains[last_tokens[lo:hi]]
+        mean_gain = np.einsum("ij,ij->i", probabilities, g)
+        accept = np.minimum(1.0, floor + boost * probabilities)
+        # Q = p·G + (1-p)·(B - P·G)/(1-P) = G·(p - w·P) + w·B with w = (1-p)/(1-P); w = 0 where
+        # p = 1, the only case where P(r|c) can be 1.
+        weight = np.divide(1.0 - accept, 1.0 - probabilities, out=np.zeros_like(accept), where=accept < 1.0)
+        accept -= weight * probabilities
+        q = np.multiply(g, accept, out=g)
+        q += weight * mean_gain[:, None]
+        best = q.argmax(axis=1)
+        policy[lo:hi] = best
+        values[lo:hi] = q[np.arange(hi - lo), best]
+    return values, policy
