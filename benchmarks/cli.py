@@ -11,7 +11,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from benchmarks.config import ALGORITHMS, parse_override, resolve
+from benchmarks.config import ALGORITHMS, env_id_for, parse_override, resolve
+from benchmarks.references import reference_results
 from benchmarks.report import write_report
 from benchmarks.runner import run_one
 
@@ -70,6 +71,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
         results = [json.loads(path.read_text()) for path in sorted(args.output.glob("runs/*/result.json"))]
         if not results:
             raise SystemExit(f"No finished runs under {args.output / 'runs'}.")
+        for path in sorted(args.output.glob("references/*.json")):
+            results += json.loads(path.read_text())
         print(f"Results: {write_report(args.output, results)}")
         return results
     args.output.mkdir(parents=True, exist_ok=True)
@@ -89,6 +92,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
                     f"{result['env']} {result['algorithm']} s{result['seed']}: success {result['final_success_rate']:.2f}"
                 )
                 progress.update()
+    for env in args.envs:  # reference policies for envs with a known model (the recommenders)
+        results += reference_results(env, env_id_for(env), args.seeds, args.eval_episodes, args.output)
     report = write_report(args.output, results)
     print(f"Results: {report}\nTensorBoard: tensorboard --logdir {args.output / 'runs'}")
     return results

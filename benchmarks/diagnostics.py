@@ -11,7 +11,8 @@ Measurements behind the defaults (``python -m benchmarks.diagnostics table|explo
   through the learned table vs the true displacements: the size of the actions it picks, how often
   such a random walk reaches the goal and how many Maze cells it visits.
 - ``recommender``: returns of reference policies that read the user model (random, most likely
-  next item, one-step greedy) on the recommender domains, to place the learners' returns.
+  next item, one-step greedy, planning optimum) on the recommender domains, to place the
+  learners' returns (``benchmarks.references``).
 - ``recommender-table``: the recommender table after the initial phase, from random actions (all
   transitions, or only the followed recommendations) or from the click log's transitions, and
   after online updates on all transitions vs the followed ones: loss, accuracy on held-out
@@ -31,6 +32,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.utils import set_random_seed
 
+from benchmarks.references import evaluate_policy_returns, reference_policies
 from sb3_pgra import (
     ActionRepresentation,
     ActionRepresentationCallback,
@@ -178,54 +180,13 @@ def exploration_report(n_actuators: int, steps: int, seeds: list[int], episodes:
             print(f"- {name}, seed {seed}: " + " ".join(f"{cells}/{goals}" for cells, goals in probe.windows), flush=True)
 
 
-def recommender_reference_returns(env_id: str, episodes: int, seed: int) -> dict[str, dict[str, float]]:
-    """
-    Undiscounted returns (as the benchmark's evaluation counts them) of policies that read the
-    user model itself, to place the learners' returns: uniformly random, the most likely next
-    item, and one-step greedy (largest acceptance probability × reward).
-
-    :return: Per policy: mean ``return``, the fraction of recommendations ``followed`` and the mean
-        episode ``length``
-    """
-    env = gym.make(env_id).unwrapped
-    rng = np.random.default_rng(seed)
-    n_items = env.action_space.n
-
-    def greedy() -> int:
-        likely = env.next_event_distribution()[:n_items]
-        accept = np.minimum(1.0, env.acceptance_floor + env.acceptance_boost * likely)
-        return int(np.argmax(accept * env.model.rewards))
-
-    policies = {
-        "uniformly random": lambda: int(rng.integers(n_items)),
-        "most likely next item": lambda: int(np.argmax(env.next_event_distribution()[:n_items])),
-        "one-step greedy": greedy,
-    }
-    stats = {}
-    for name, policy in policies.items():
-        totals, followed = [], []
-        for episode in range(episodes):
-            env.reset(seed=seed * 100_003 + episode)
-            total, done = 0.0, False
-            while not done:
-                _, reward, terminated, truncated, info = env.step(policy())
-                total += reward
-                followed.append(info["accepted"])
-                done = terminated or truncated
-            totals.append(total)
-        stats[name] = {
-            "return": float(np.mean(totals)),
-            "followed": float(np.mean(followed)),
-            "length": len(followed) / episodes,
-        }
-    return stats
-
-
 def recommender_report(env_ids: list[str], episodes: int, seed: int) -> None:
     print(f"| env | policy | mean return ({episodes} episodes) | recommendations followed | mean episode length |")
     print("|---|---|---|---|---|")
     for env_id in env_ids:
-        for name, row in recommender_reference_returns(env_id, episodes, seed).items():
+        env = gym.make(env_id).unwrapped
+        for name, policy in reference_policies(env, seed)[0].items():
+            row = evaluate_policy_returns(env, policy, seed, episodes)
             print(f"| {env_id} | {name} | {row['return']:.1f} | {row['followed']:.3f} | {row['length']:.1f} |", flush=True)
 
 
@@ -266,7 +227,7 @@ def recommender_table_report(env_ids: list[str], seeds: list[int], logged: int, 
     for env_id in env_ids:
         for seed in seeds:
             for source, options in sources.items():
-                filters = ("all", "followed only") if options.get("logged") and online_steps else ("none",)
+                filters = ("none", "all", "followed only") if options.get("logged") and online_steps else ("none",)
                 for online in filters:
                     set_random_seed(seed)
                     venv = make_vec_env(env_id, n_envs=8, seed=seed)
@@ -282,10 +243,12 @@ def recommender_table_report(env_ids: list[str], seeds: list[int], logged: int, 
                     callback = ActionRepresentationCallback(seed=seed, **kwargs)
                     model.learn(online_steps if online != "none" else 1, callback=callback)
                     stats, quality = callback.initial_phase_stats, table_structure(model, env_id, held_out)
+                    updates = online if online == "none" else f"{online_steps} steps, {online}"
+                    cells = [env_id, seed, source, updates, int(stats["transitions"]), int(stats["epochs"]),
+                             f"{stats['loss']:.3f} ({stats['uniform_loss']:.3f})", f"{quality['accuracy']:.3f}",
+                             f"{quality['r2']:.3f}", f"{quality['agreement']:.3f}", f"{stats['fit_time_s']:.1f}"]  # fmt: skip
                     print(
-                        f"| {env_id} | {seed} | {source} | {online if online == 'none' else f'{online_steps} steps, {online}'} "
-                        f"| {int(stats['transitions'])} | {int(stats['epochs'])} | {stats['loss']:.3f} ({stats['uniform_loss']:.3f}) "
-                        f"| {quality['accuracy']:.3f} | {quality['r2']:.3f} | {quality['agreement']:.3f} | {stats['fit_time_s']:.1f} |",
+                        "| " + " | ".join(map(str, cells)) + " |",
                         flush=True,
                     )
 

@@ -57,11 +57,18 @@ recommender:               # tutorials, software (sb3_pgra/Tutorials-v0, Softwar
     a2c-pgra:
       hyperparams: *recommender
       policy_kwargs: {squash_mean: true}
-      pgra: {freeze: false}   # paper, Appendix D: the representation keeps learning on these domains
+      pgra: &recommender_pgra
+        freeze: false         # paper, Appendix D: the representation keeps learning on these domains
+        # ours: the initial phase fits on 100k of the click log's transitions, not on random
+        # recommendations (measured, diagnostics recommender-table: random ones are followed 2.4% of
+        # the time and leave the table at chance; the log's give 99% held-out accuracy). Online
+        # updates use only followed recommendations (transition_filter "auto" -> the env's
+        # "accepted"; measured: on all transitions the held-out accuracy fell from 0.99 to 0.21)
+        logged_transitions: 100000
     ppo-pgra:
       hyperparams: *recommender
       policy_kwargs: {squash_mean: true}
-      pgra: {freeze: false}
+      pgra: *recommender_pgra
     ddpg: &ddpg_recommender
       <<: *ddpg
       # the paper's gamma; tau and batch as on the Maze; a shorter warm-up (no sparse goal to find)
@@ -69,7 +76,7 @@ recommender:               # tutorials, software (sb3_pgra/Tutorials-v0, Softwar
     ddpg-prior: *ddpg_recommender   # the a-priori item features the state is made of
     ddpg-pgra:
       <<: *ddpg_recommender
-      pgra: {freeze: false}
+      pgra: *recommender_pgra
 
 default:                   # any other gymnasium id with a Discrete action space
   n_envs: 8

@@ -16,6 +16,14 @@ from rliable import metrics
 
 from benchmarks.runner import run_name
 
+REFERENCE_PREFIX = "ref: "  # results of reference policies (benchmarks.references), not of learners
+# Drawn as horizontal lines on the learning curves.
+CURVE_REFERENCES = ("ref: uniformly random", "ref: one-step greedy", "ref: planning optimum")
+
+
+def is_reference(result: dict) -> bool:
+    return result["algorithm"].startswith(REFERENCE_PREFIX)
+
 
 def _run_dir(out_dir: Path, result: dict) -> Path:
     return out_dir / "runs" / run_name(result["env"], result["algorithm"], result["seed"])
@@ -56,6 +64,10 @@ def plot_learning_curves(out_dir: Path, results: list[dict]) -> list[Path]:
             low, high = (np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1)) if success else (mean - std, mean + std)
             ax.plot(steps, mean, label=f"{algorithm} ({len(curves)} seeds)")
             ax.fill_between(steps, low, high, alpha=0.2)
+        for offset, name in enumerate(CURVE_REFERENCES):
+            finals = [r["final_mean_return"] for r in results if r["env"] == env and r["algorithm"] == name]
+            if finals and not success:
+                ax.axhline(np.mean(finals), color="k", linestyle=("--", "-.", ":")[offset], linewidth=1, label=name)
         ax.set(xlabel="env steps", ylabel=f"evaluation {metric.replace('_', ' ')}", title=env)
         if success:
             ax.set_ylim(-0.02, 1.02)
@@ -109,6 +121,7 @@ def aggregate_table(results: list[dict], reps: int = 2000) -> pd.DataFrame:
             confidence_interval_size=0.95,
         )
         r2 = [run["table_r2"] for run in runs if "table_r2" in run]
+        phases = [run.get("initial_phase", {}) for run in runs]
         rows.append(
             {
                 "env": env,
@@ -120,9 +133,13 @@ def aggregate_table(results: list[dict], reps: int = 2000) -> pd.DataFrame:
                 "median": float(np.median(final)),
                 "final return (mean)": float(np.mean([run["final_mean_return"] for run in runs])),
                 "table R² (mean)": float(np.mean(r2)) if r2 else float("nan"),
-                "RL steps": int(np.median([run["timesteps"] for run in runs])),
-                "initial-phase steps": int(np.median([run.get("initial_phase", {}).get("transitions", 0) for run in runs])),
-                "wall time s (median)": float(np.median([run["wall_time_s"] for run in runs])),
+                "RL steps": int(np.median([run.get("timesteps", 0) for run in runs])),
+                # random-action env steps (older results: all transitions were random ones)
+                "initial-phase steps": int(
+                    np.median([phase.get("random_steps", phase.get("transitions", 0)) for phase in phases])
+                ),
+                "logged transitions": int(np.median([phase.get("given_transitions", 0) for phase in phases])),
+                "wall time s (median)": float(np.median([run.get("wall_time_s", np.nan) for run in runs])),
             }
         )
     return pd.DataFrame(rows)
@@ -134,7 +151,8 @@ def runs_table(out_dir: Path, results: list[dict], threshold: float = 0.8) -> pd
     ``threshold`` (envs with a success signal only).
     """
     rows = []
-    for result in sorted(results, key=lambda r: (r["env"], r["algorithm"], r["seed"])):
+    learners = [result for result in results if not is_reference(result)]
+    for result in sorted(learners, key=lambda r: (r["env"], r["algorithm"], r["seed"])):
         curve = pd.read_csv(_run_dir(out_dir, result) / "eval.csv")
         reached = curve.loc[curve["success_rate"] >= threshold, "timesteps"]
         has_success = np.isfinite(result["final_success_rate"])
@@ -165,7 +183,8 @@ def write_report(out_dir: Path, results: list[dict]) -> Path:
         "# Benchmark results",
         "",
         "Final deterministic evaluation: success rate (return for envs without a success signal); "
-        "IQM and 95% stratified-bootstrap CI over seeds (rliable).",
+        "IQM and 95% stratified-bootstrap CI over seeds (rliable). Rows `ref: ...` are reference "
+        "policies that read the env's model, played on the same evaluation episodes.",
         "",
         table.to_markdown(index=False, floatfmt=".2f"),
         "",

@@ -37,6 +37,11 @@ def run_name(env: str, algorithm: str, seed: int) -> str:
     return f"{env.replace('/', '_').replace(':', '_')}__{algorithm}__seed{seed}"
 
 
+def evaluation_seed(seed: int, episode: int) -> int:
+    """:return: The reset seed of evaluation episode ``episode`` of a run with ``seed`` (the same for every algorithm)."""
+    return seed * 100_003 + episode
+
+
 class EvaluationCurve(BaseCallback):
     """
     Every ``eval_freq`` env steps, ``n_episodes`` deterministic episodes on a fresh, un-wrapped
@@ -71,7 +76,7 @@ class EvaluationCurve(BaseCallback):
     def evaluate(self) -> dict[str, float]:
         successes, returns = [], []
         for episode in range(self.n_episodes):
-            obs, _ = self.eval_env.reset(seed=self.seed * 100_003 + episode)
+            obs, _ = self.eval_env.reset(seed=evaluation_seed(self.seed, episode))
             total, done, info = 0.0, False, {}
             while not done:
                 obs, reward, terminated, truncated, info = self.eval_env.step(self._act(obs))
@@ -134,7 +139,13 @@ def build_model(config: RunConfig, seed: int, tensorboard_dir: Path) -> tuple[Ba
         common["action_noise"] = NormalActionNoise(np.zeros_like(noise), noise)
     policy = PGRATD3Policy if config.base_algorithm == "ddpg" else PGRAPolicy
     model = algorithm(policy, env, **common)
-    return model, [ActionRepresentationCallback(seed=seed, **config.pgra)] if config.uses_pgra else []
+    if not config.uses_pgra:
+        return model, []
+    pgra = dict(config.pgra)
+    logged = pgra.pop("logged_transitions", None)
+    if logged:  # the initial phase fits on the env's logged behaviour (a recommender's click log)
+        pgra["initial_transitions"] = venv.env_method("logged_transitions", logged, seed, indices=[0])[0]
+    return model, [ActionRepresentationCallback(seed=seed, **pgra)]
 
 
 def run_one(config: RunConfig, seed: int, total_steps: int, eval_freq: int, eval_episodes: int, out_dir: Path) -> dict:

@@ -1,14 +1,17 @@
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
 from conftest import maze_venv
 from stable_baselines3 import A2C
+from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.utils import set_random_seed
 
 from sb3_pgra import ActionRepresentationCallback, PGRAPolicy, VecActionEmbedding, structure_r2
 from sb3_pgra.callbacks import auto_initial_phase_steps, auto_negative_samples
 from sb3_pgra.envs.maze import START
+from sb3_pgra.transitions import collect_random_transitions
 
 
 def test_requires_the_wrapper():
@@ -126,3 +129,67 @@ def test_without_an_initial_phase_inputs_are_standardised_on_the_first_batch():
     assert not bool(representation.fitted) and th.all(representation.input_std == 1)
     model.learn(64, callback=callback, reset_num_timesteps=False)
     assert bool(representation.fitted) and not th.all(representation.input_std == 1)
+
+
+class HalfShownEnv(gym.Env):
+    """Only even actions change the state (to [action, step]); ``info["shown"]`` says which did."""
+
+    informative_transition_key = "shown"
+
+    def __init__(self):
+        self.action_space = gym.spaces.Discrete(6)
+        self.observation_space = gym.spaces.Box(0.0, 100.0, shape=(2,), dtype=np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.state = np.zeros(2, dtype=np.float32)
+        return self.state.copy(), {}
+
+    def step(self, action):
+        shown = int(action) % 2 == 0
+        if shown:
+            self.state = np.array([action, self.state[1] + 1], dtype=np.float32)
+        return self.state.copy(), 0.0, False, self.state[1] >= 20, {"shown": shown}
+
+
+def half_shown_model(seed: int = 0) -> A2C:
+    venv = make_vec_env(HalfShownEnv, n_envs=2, seed=seed)
+    return A2C(PGRAPolicy, VecActionEmbedding(venv, embedding_dim=2), n_steps=8, seed=seed)
+
+
+@pytest.mark.parametrize(("transition_filter", "kept"), [("auto", {0, 2, 4}), ("shown", {0, 2, 4}), (None, set(range(6)))])
+def test_transition_filter_keeps_only_the_transitions_that_show_their_action(transition_filter, kept):
+    model = half_shown_model()
+    callback = ActionRepresentationCallback(initial_phase_steps=600, transition_filter=transition_filter, batch_size=16)
+    model.learn(400, callback=callback)
+    stats = callback.initial_phase_stats
+    assert stats["random_steps"] == 600 and (stats["transitions"] < 400) == (kept != set(range(6)))
+    contents = callback.buffer.contents()  # initial-phase and online transitions
+    assert set(np.unique(contents.actions)) == kept and len(callback.buffer) > stats["transitions"]
+    shown = contents.next_observations[:, 0] == contents.actions
+    assert shown.all() == (kept != set(range(6)))
+
+
+def test_transition_filter_names_a_missing_info_entry():
+    callback = ActionRepresentationCallback(initial_phase_steps=50, transition_filter="accepted")
+    with pytest.raises(KeyError, match=r"info has no 'accepted' entry \(it has \['TimeLimit.truncated', 'shown'\]"):
+        half_shown_model().learn(10, callback=callback)
+
+
+def test_initial_phase_fits_on_given_transitions_without_stepping_the_env():
+    set_random_seed(0)
+    data = collect_random_transitions(maze_venv(4, n_envs=4, seed=1), 8_000, np.random.default_rng(0))
+    env = VecActionEmbedding(maze_venv(4, n_envs=2), embedding_dim=2)
+    model = A2C(PGRAPolicy, env, n_steps=5, seed=0)
+    callback = ActionRepresentationCallback(initial_transitions=data, freeze=True)
+    reset_calls = []
+    env.venv.reset = lambda reset=env.venv.reset: reset_calls.append(1) or reset()
+    model.learn(10, callback=callback)
+    stats = callback.initial_phase_stats
+    assert stats["given_transitions"] == stats["transitions"] == data.size and stats["random_steps"] == 0
+    assert len(reset_calls) == 1  # only SB3's own reset: no random steps, no restart
+    table = model.policy.action_representation.action_embeddings().detach().numpy()
+    assert structure_r2(table, env.venv.envs[0].unwrapped.action_displacements) > 0.6  # measured 0.77; random ~0.1
+    assert stats["loss"] < stats["uniform_loss"] - 0.5
+    with pytest.raises(TypeError, match=r"initial_transitions must be sb3_pgra\.Transitions"):
+        ActionRepresentationCallback(initial_transitions=(data.observations, data.actions, data.next_observations))

@@ -583,6 +583,10 @@ class NGramRecommenderEnv(gym.Env):
         """The items' feature descriptors, one row per action: a-priori action features (Dulac-Arnold et al.)."""
         return self.model.features
 
+    def logged_transitions(self, max_transitions: int | None = None, seed: int = 0):
+        """The click log as (s, a, s') transitions of this env: :meth:`ClickModel.logged_transitions`."""
+        return self.model.logged_transitions(max_transitions, seed)
+
     def action_of(self, raw_id: Any) -> int:
         """:return: The action id of a raw item id (``KeyError`` if it was dropped or never in the log)."""
         return self._action_of[raw_id]

@@ -1,0 +1,104 @@
+"""
+Reference policies that read a recommender env's user model, evaluated like the learners, to
+place their returns: uniformly random, the most likely next item, one-step greedy, and the
+planning optimum (dynamic programming on the known n-gram model).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+from benchmarks.runner import evaluation_seed
+from sb3_pgra import NGramRecommenderEnv
+from sb3_pgra.envs.planning import plan_recommender
+
+Policy = Callable[[NGramRecommenderEnv], int]
+
+
+def most_likely_next(env: NGramRecommenderEnv) -> int:
+    """Recommend the item the user is most likely to click next anyway."""
+    return int(np.argmax(env.next_event_distribution()[: env.action_space.n]))
+
+
+def one_step_greedy(env: NGramRecommenderEnv) -> int:
+    """Recommend the item with the largest immediate expected reward: acceptance probability × reward."""
+    likely = env.next_event_distribution()[: env.action_space.n]
+    accept = np.minimum(1.0, env.acceptance_floor + env.acceptance_boost * likely)
+    return int(np.argmax(accept * env.model.rewards))
+
+
+def reference_policies(env: NGramRecommenderEnv, seed: int) -> tuple[dict[str, Policy], float]:
+    """
+    :return: Name -> policy, and the planning optimum's exact expected return from a reset.
+        ``"planning optimum"`` is the time-dependent policy that maximises the expected
+        undiscounted return over ``max_steps`` clicks (the score reported), by backward induction;
+        ``"planning optimum (γ-discounted)"`` maximises the γ = 0.9 discounted return the learners
+        optimise (value iteration)
+    """
+    rng = np.random.default_rng(seed)
+    horizon_plan = plan_recommender(env, gamma=1.0, horizon=env.max_steps)
+    discounted_plan = plan_recommender(env, gamma=NGramRecommenderEnv.gamma)
+    return {
+        "uniformly random": lambda e: int(rng.integers(e.action_space.n)),
+        "most likely next item": most_likely_next,
+        "one-step greedy": one_step_greedy,
+        "planning optimum (γ-discounted)": lambda e: discounted_plan.action(e._context),
+        "planning optimum": lambda e: horizon_plan.action(e._context, e._steps),
+    }, horizon_plan.start_value
+
+
+def evaluate_policy_returns(env: NGramRecommenderEnv, policy: Policy, seed: int, episodes: int) -> dict[str, float]:
+    """
+    :return: Mean undiscounted ``return`` over the episodes the learners' evaluation of ``seed``
+        plays (same reset seeds), the fraction of recommendations ``followed`` and the mean ``length``
+    """
+    totals, followed = [], []
+    for episode in range(episodes):
+        env.reset(seed=evaluation_seed(seed, episode))
+        total, done = 0.0, False
+        while not done:
+            _, reward, terminated, truncated, info = env.step(policy(env))
+            total += reward
+            followed.append(info["accepted"])
+            done = terminated or truncated
+        totals.append(total)
+    return {"return": float(np.mean(totals)), "followed": float(np.mean(followed)), "length": len(followed) / episodes}
+
+
+def reference_results(env_name: str, env_id: str, seeds: list[int], episodes: int, out_dir: Path) -> list[dict]:
+    """
+    The reference policies' results for one env, one per policy and seed, shaped like the
+    learners' ``result.json`` (``algorithm`` prefixed ``ref:``); cached in ``<out_dir>/references``.
+    Empty for envs that are not :class:`~sb3_pgra.NGramRecommenderEnv`.
+    """
+    env = gym.make(env_id).unwrapped
+    if not isinstance(env, NGramRecommenderEnv):
+        return []
+    path = Path(out_dir) / "references" / f"{env_name}__seeds{'-'.join(map(str, seeds))}__episodes{episodes}.json"
+    if path.exists():
+        return json.loads(path.read_text())
+    results = []
+    for seed in seeds:
+        policies, optimum = reference_policies(env, seed)
+        for name, policy in policies.items():
+            stats = evaluate_policy_returns(env, policy, seed, episodes)
+            result = {
+                "env": env_name,
+                "algorithm": f"ref: {name}",
+                "seed": seed,
+                "final_success_rate": float("nan"),
+                "final_mean_return": stats["return"],
+                "followed": stats["followed"],
+                "episode_length": stats["length"],
+            }
+            if name == "planning optimum":
+                result["expected_return"] = optimum  # exact, where the mean return above is a sample of it
+            results.append(result)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(results, indent=2))
+    return results
