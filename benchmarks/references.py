@@ -15,7 +15,7 @@ import numpy as np
 
 from benchmarks.runner import evaluation_seed
 from sb3_pgra import NGramRecommenderEnv
-from sb3_pgra.envs.planning import plan_recommender
+from sb3_pgra.envs.planning import PlannedPolicy, plan_recommender
 
 Policy = Callable[[NGramRecommenderEnv], int]
 
@@ -47,8 +47,8 @@ def reference_policies(env: NGramRecommenderEnv, seed: int) -> tuple[dict[str, P
         "uniformly random": lambda e: int(rng.integers(e.action_space.n)),
         "most likely next item": most_likely_next,
         "one-step greedy": one_step_greedy,
-        "planning optimum (γ-discounted)": lambda e: discounted_plan.action(e._context),
-        "planning optimum": lambda e: horizon_plan.action(e._context, e._steps),
+        "planning optimum (γ-discounted)": PlannedPolicy(discounted_plan),
+        "planning optimum": PlannedPolicy(horizon_plan),
     }, horizon_plan.start_value
 
 

@@ -2,8 +2,9 @@ import numpy as np
 import pytest
 from gymnasium import spaces
 
-from benchmarks.diagnostics import recommender_reference_returns, walk_through_table
-from sb3_pgra import ActionRepresentation, MazeEnv, structure_r2
+from benchmarks.diagnostics import walk_through_table
+from benchmarks.references import reference_results
+from sb3_pgra import ActionRepresentation, MazeEnv, neighbour_agreement, structure_r2
 
 
 def test_structure_r2_is_one_for_any_affine_image_and_low_for_noise():
@@ -16,9 +17,26 @@ def test_structure_r2_is_one_for_any_affine_image_and_low_for_noise():
         structure_r2(truth[:10], truth)
 
 
-def test_the_recommender_rewards_a_policy_that_reads_the_user_model():
-    returns = recommender_reference_returns("sb3_pgra/Tutorials-v0", episodes=100, seed=0)
-    assert returns["most likely next item"]["return"] > 2 * returns["uniformly random"]["return"]  # 103.5 vs 24.5 (500)
+def test_reference_policies_are_ordered_up_to_the_planning_optimum(tmp_path):
+    results = reference_results("tutorials", "sb3_pgra/Tutorials-v0", seeds=[0], episodes=60, out_dir=tmp_path)
+    returns = {result["algorithm"]: result["final_mean_return"] for result in results}
+    # 200 episodes: random 45.9, most likely 186.3, optimum 339.9 (expected 332.5)
+    assert returns["ref: planning optimum"] > returns["ref: most likely next item"] > 2 * returns["ref: uniformly random"]
+    optimum = next(result for result in results if result["algorithm"] == "ref: planning optimum")
+    assert optimum["expected_return"] == pytest.approx(optimum["final_mean_return"], rel=0.15)
+    cached = reference_results("tutorials", "sb3_pgra/Tutorials-v0", [0], 60, tmp_path)
+    assert len(list(tmp_path.glob("references/*.json"))) == 1
+    assert [result["final_mean_return"] for result in cached] == list(returns.values())
+    assert reference_results("maze4", "sb3_pgra/Maze4-v0", [0], 60, tmp_path) == []  # no known model
+
+
+def test_neighbour_agreement_counts_shared_labels_among_the_nearest_rows():
+    table = np.array([[0.0, 0.0], [0.1, 0.0], [5.0, 5.0], [5.1, 5.0]])
+    assert neighbour_agreement(table, np.array([0, 0, 1, 1]), k=1) == 1.0
+    assert neighbour_agreement(table, np.array([0, 1, 0, 1]), k=1) == 0.0
+    assert neighbour_agreement(table, np.array([0, 0, 1, 1]), k=2) == 0.5
+    with pytest.raises(ValueError, match="k must be between 1"):
+        neighbour_agreement(table, np.zeros(4), k=4)
 
 
 def test_walks_through_the_true_table_go_as_far_as_their_embeddings():

@@ -2,8 +2,9 @@
 
 import gymnasium as gym
 
-from sb3_pgra.envs.click_logs import make_synthetic_recommender, synthetic_click_log
+from sb3_pgra.envs.click_logs import make_synthetic_recommender, synthetic_click_log, synthetic_item_structure
 from sb3_pgra.envs.maze import MazeEnv
+from sb3_pgra.envs.planning import PlannedPolicy, PlanningResult, plan_recommender
 from sb3_pgra.envs.recommender import ClickModel, NGramModel, NGramRecommenderEnv, build_click_model
 
 MAZE_MAX_EPISODE_STEPS = 150
@@ -39,8 +40,12 @@ __all__ = [
     "MazeEnv",
     "NGramModel",
     "NGramRecommenderEnv",
+    "PlannedPolicy",
+    "PlanningResult",
     "build_click_model",
     "make_synthetic_recommender",
+    "plan_recommender",
     "register_envs",
     "synthetic_click_log",
+    "synthetic_item_structure",
 ]

@@ -23,12 +23,11 @@ from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
-from scipy import sparse
 
 from sb3_pgra.envs.recommender import NGramModel, NGramRecommenderEnv, _ranges
 
 MAX_PLANNING_ORDER = 3
-CHUNK_STATES = 2048  # states per dense block: a few (2048, K + 1) float64 arrays, ~30 MB each for K ≈ 1800
+CHUNK_STATES = 2048  # states per dense block of Q: a (2048, K) float64 array, ~30 MB for K ≈ 1800
 
 
 @dataclass(frozen=True)
@@ -159,24 +158,18 @@ def plan_recommender(
         horizon = int(horizon)
     if horizon is None and int(max_iterations) < 1:
         raise ValueError(f"max_iterations must be at least 1, got {max_iterations}.")
-    seen_keys, distributions, last_tokens, next_states = _states(ngram)
+    model = _StateModel.build(ngram, env.acceptance_floor, env.acceptance_boost)
     rewards = np.asarray(env.model.rewards, dtype=np.float64)
-
-    def sweep(next_values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return _bellman_sweep(
-            next_values, distributions, last_tokens, next_states, rewards, gamma, env.acceptance_floor, env.acceptance_boost
-        )
-
-    values = np.zeros(distributions.shape[0])
+    values = np.zeros(model.n_states)
     if horizon is not None:
-        policy = np.empty((horizon, len(values)), dtype=np.int32)
+        policy = np.empty((horizon, model.n_states), dtype=np.int32)
         for steps_left in range(1, horizon + 1):
-            values, policy[horizon - steps_left] = sweep(values)
+            values, policy[horizon - steps_left] = model.sweep(values, rewards, gamma)
         iterations = horizon
     else:
         iterations, change = 0, np.inf
         while change >= tolerance and iterations < max_iterations:
-            new_values, policy = sweep(values)
+            new_values, policy = model.sweep(values, rewards, gamma)
             change = float(np.max(np.abs(new_values - values)))
             values, iterations = new_values, iterations + 1
         if change >= tolerance:
@@ -186,69 +179,104 @@ def plan_recommender(
             )
     values.setflags(write=False)
     policy.setflags(write=False)
-    return PlanningResult(values, policy, seen_keys, ngram.n, ngram.n_items, float(gamma), horizon, iterations)
+    return PlanningResult(values, policy, model.seen_keys, ngram.n, ngram.n_items, float(gamma), horizon, iterations)
 
 
-def _states(ngram: NGramModel) -> tuple[np.ndarray, sparse.csr_matrix, np.ndarray, np.ndarray]:
+@dataclass(frozen=True)
+class _StateModel:
     """
-    :return: The seen contexts' keys; P(·|state) of every state, ``(n_states, K + 1)`` sparse; the
-        last token of every state; and ``next_states[t, x]``, the state after clicking item x in a
-        state whose last token is t, ``(K + 1, K)``
+    The reduced MDP. P(·|s) is kept sparse, as the rows' (state, item, P) entries in state order:
+    an item a row never saw has P = 0, so Q = ε·G + (1-ε)·B for it, and only the entries need
+    their own Q.
+
+    :param seen_keys: Keys of the seen contexts, states ``0 .. len-1``
+    :param last_tokens: ``(n_states,)`` the last token of every state
+    :param next_states: ``(K + 1, K)``: the state after a click on item x from a state ending in t
+    :param entry_starts: ``(n_states + 1,)``: the entries of state s are ``entry_starts[s] .. entry_starts[s+1]-1``
+    :param entry_states: State of every entry (items only: the end's G is 0)
+    :param entry_items: Item of every entry
+    :param entry_probabilities: P(item | state) of every entry
+    :param entry_gain_weights: ``p - w·P`` of every entry (see :meth:`sweep`)
+    :param entry_mean_weights: ``w = (1-p)/(1-P)`` of every entry, 0 where p = 1
+    :param floor: ε
     """
-    n_items, base = ngram.n_items, ngram.n_items + 1
-    seen_keys = ngram.context_keys[2] if ngram.n == 3 else np.zeros(0, dtype=np.int64)
-    n_seen = len(seen_keys)
-    # An unseen context ending in t backs off to the order-1 row of t, or to the unigram row.
-    tokens = np.arange(base)
-    order_1 = ngram.context_keys[1]
-    index = np.minimum(np.searchsorted(order_1, tokens), max(len(order_1) - 1, 0))
-    found = order_1[index] == tokens if len(order_1) else np.zeros(base, dtype=bool)
-    backoff_rows = np.where(found, ngram.row_starts[1] + index, ngram.row_starts[0])
-    rows = np.r_[ngram.row_starts[2] + np.arange(n_seen), backoff_rows] if n_seen else backoff_rows
-    last_tokens = np.r_[seen_keys % base, tokens]
-    starts, lengths = ngram.indptr[rows], ngram.indptr[rows + 1] - ngram.indptr[rows]
-    positions = _ranges(starts, lengths)
-    totals = ngram.cum_counts[ngram.indptr[rows + 1] - 1]
-    probabilities = ngram.counts[positions] / np.repeat(totals, lengths)
-    distributions = sparse.csr_matrix(
-        (probabilities, ngram.next_tokens[positions], np.r_[0, np.cumsum(lengths)]), shape=(len(rows), base)
-    )
-    next_states = np.broadcast_to(n_seen + np.arange(n_items, dtype=np.int64), (base, n_items)).copy()
-    first, second = seen_keys // base, seen_keys % base
-    is_next = second < n_items  # only (start, start) ends in the start token, and no click leads to it
-    next_states[first[is_next], second[is_next]] = np.flatnonzero(is_next)
-    return seen_keys, distributions, last_tokens, next_states
 
+    seen_keys: np.ndarray
+    last_tokens: np.ndarray
+    next_states: np.ndarray
+    entry_starts: np.ndarray
+    entry_states: np.ndarray
+    entry_items: np.ndarray
+    entry_probabilities: np.ndarray
+    entry_gain_weights: np.ndarray
+    entry_mean_weights: np.ndarray
+    floor: float
 
-def _bellman_sweep(
-    next_values: np.ndarray,
-    distributions: sparse.csr_matrix,
-    last_tokens: np.ndarray,
-    next_states: np.ndarray,
-    rewards: np.ndarray,
-    gamma: float,
-    floor: float,
-    boost: float,
-) -> tuple[np.ndarray, np.ndarray]:
-    """:return: ``max_r Q(s, r)`` and its argmax for every state, ``Q`` computed on ``next_values``."""
-    n_states, n_items = len(last_tokens), len(rewards)
-    # G depends on the state only through its last token: one (K + 1, K) table per sweep.
-    gains = rewards + gamma * next_values[next_states]
-    values = np.empty(n_states)
-    policy = np.empty(n_states, dtype=np.int32)
-    for lo in range(0, n_states, CHUNK_STATES):
-        hi = min(lo + CHUNK_STATES, n_states)
-        probabilities = distributions[lo:hi].toarray()[:, :n_items]  # the end's G is 0: drop its column
-        g = gains[last_tokens[lo:hi]]
-        mean_gain = np.einsum("ij,ij->i", probabilities, g)
+    @property
+    def n_states(self) -> int:
+        return len(self.last_tokens)
+
+    @classmethod
+    def build(cls, ngram: NGramModel, floor: float, boost: float) -> _StateModel:
+        n_items, base = ngram.n_items, ngram.n_items + 1
+        seen_keys = ngram.context_keys[2] if ngram.n == 3 else np.zeros(0, dtype=np.int64)
+        n_seen = len(seen_keys)
+        # An unseen context ending in t backs off to the order-1 row of t, or to the unigram row.
+        tokens = np.arange(base)
+        order_1 = ngram.context_keys[1]
+        index = np.minimum(np.searchsorted(order_1, tokens), max(len(order_1) - 1, 0))
+        found = order_1[index] == tokens if len(order_1) else np.zeros(base, dtype=bool)
+        backoff_rows = np.where(found, ngram.row_starts[1] + index, ngram.row_starts[0])
+        rows = np.r_[ngram.row_starts[2] + np.arange(n_seen), backoff_rows] if n_seen else backoff_rows
+        lengths = ngram.indptr[rows + 1] - ngram.indptr[rows]
+        positions = _ranges(ngram.indptr[rows], lengths)
+        states = np.repeat(np.arange(len(rows)), lengths)
+        probabilities = ngram.counts[positions] / np.repeat(ngram.cum_counts[ngram.indptr[rows + 1] - 1], lengths)
+        items = ngram.next_tokens[positions]
+        is_item = items < n_items
+        states, items, probabilities = states[is_item], items[is_item], probabilities[is_item]
         accept = np.minimum(1.0, floor + boost * probabilities)
-        # Q = p·G + (1-p)·(B - P·G)/(1-P) = G·(p - w·P) + w·B with w = (1-p)/(1-P); w = 0 where
-        # p = 1, the only case where P(r|c) can be 1.
-        weight = np.divide(1.0 - accept, 1.0 - probabilities, out=np.zeros_like(accept), where=accept < 1.0)
-        accept -= weight * probabilities
-        q = np.multiply(g, accept, out=g)
-        q += weight * mean_gain[:, None]
-        best = q.argmax(axis=1)
-        policy[lo:hi] = best
-        values[lo:hi] = q[np.arange(hi - lo), best]
-    return values, policy
+        mean_weights = np.divide(1.0 - accept, 1.0 - probabilities, out=np.zeros_like(accept), where=accept < 1.0)
+        next_states = np.broadcast_to(n_seen + np.arange(n_items, dtype=np.int64), (base, n_items)).copy()
+        first, second = seen_keys // base, seen_keys % base
+        is_next = second < n_items  # only (start, start) ends in the start token, and no click leads to it
+        next_states[first[is_next], second[is_next]] = np.flatnonzero(is_next)
+        return cls(
+            seen_keys=seen_keys,
+            last_tokens=np.r_[second, tokens],
+            next_states=next_states,
+            entry_starts=np.searchsorted(states, np.arange(len(rows) + 1)),
+            entry_states=states,
+            entry_items=items,
+            entry_probabilities=probabilities,
+            entry_gain_weights=accept - mean_weights * probabilities,
+            entry_mean_weights=mean_weights,
+            floor=float(floor),
+        )
+
+    def sweep(self, next_values: np.ndarray, rewards: np.ndarray, gamma: float) -> tuple[np.ndarray, np.ndarray]:
+        """
+        One Bellman sweep: ``Q(s, r) = p·G + (1-p)·(B - P·G)/(1-P) = (p - w·P)·G + w·B`` with
+        ``w = (1-p)/(1-P)`` (0 where p = 1, the only case where P(r|s) can be 1).
+
+        :param next_values: Values of the next states
+        :return: ``max_r Q(s, r)`` and its argmax for every state
+        """
+        # G depends on the state only through its last token: one (K + 1, K) table per sweep.
+        gains = rewards + gamma * next_values[self.next_states]
+        entry_gains = gains[self.last_tokens[self.entry_states], self.entry_items]
+        mean_gains = np.bincount(self.entry_states, self.entry_probabilities * entry_gains, minlength=self.n_states)
+        entry_q = self.entry_gain_weights * entry_gains + self.entry_mean_weights * mean_gains[self.entry_states]
+        values = np.empty(self.n_states)
+        policy = np.empty(self.n_states, dtype=np.int32)
+        for lo in range(0, self.n_states, CHUNK_STATES):
+            hi = min(lo + CHUNK_STATES, self.n_states)
+            q = gains[self.last_tokens[lo:hi]]  # a fresh (chunk, K) array
+            q *= self.floor
+            q += (1.0 - self.floor) * mean_gains[lo:hi, None]  # items with P(r|s) = 0
+            entries = slice(self.entry_starts[lo], self.entry_starts[hi])
+            q[self.entry_states[entries] - lo, self.entry_items[entries]] = entry_q[entries]
+            best = q.argmax(axis=1)
+            policy[lo:hi] = best
+            values[lo:hi] = q[np.arange(hi - lo), best]
+        return values, policy

@@ -1,0 +1,160 @@
+import functools
+import itertools
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from sb3_pgra import NGramRecommenderEnv
+from sb3_pgra.envs.planning import PlannedPolicy, plan_recommender
+from sb3_pgra.envs.recommender import build_click_model
+
+A, B, C = 0, 1, 2  # action ids of the items "a" < "b" < "c"
+
+
+def recommender(*sessions: str, n: int, rewards: dict[str, float], **env_kwargs) -> NGramRecommenderEnv:
+    """An env on a log of one-letter items, one string per session."""
+    rows = [(f"s{i}", t, item) for i, session in enumerate(sessions) for t, item in enumerate(session)]
+    log = pd.DataFrame(rows, columns=["session", "t", "item"])
+    model = build_click_model(log, order_col="t", n=n, min_clicks=0, feature_dim=1, rewards=rewards)
+    return NGramRecommenderEnv(model, **env_kwargs)
+
+
+def small_n3_env(**env_kwargs) -> NGramRecommenderEnv:
+    # Seen and unseen 2-item contexts, repeats, and a context ((start, b)) that can end the session
+    sessions = ("abc", "ab", "bca", "cab", "aab", "b", "cc")
+    return recommender(*sessions, n=3, rewards={"a": 1.0, "b": 0.0, "c": 5.0}, **env_kwargs)
+
+
+def transitions(env: NGramRecommenderEnv, context: tuple[int, ...], action: int) -> list[tuple[float, int]]:
+    """(probability, next event) of recommending ``action`` in ``context``, from the env's documented model."""
+    ngram = env.model.ngram
+    p_next = ngram.distribution(list(context))
+    accept = min(1.0, env.acceptance_floor + env.acceptance_boost * p_next[action])
+    outcomes = [(accept, action)]
+    if accept < 1.0:
+        outcomes += [
+            ((1.0 - accept) * p_next[x] / (1.0 - p_next[action]), x)
+            for x in range(ngram.n_items + 1)
+            if x != action and p_next[x] > 0
+        ]
+    return outcomes
+
+
+def all_contexts(env: NGramRecommenderEnv) -> list[tuple[int, ...]]:
+    ngram = env.model.ngram
+    return list(itertools.product(range(ngram.n_items + 1), repeat=ngram.n - 1))
+
+
+def brute_force_value(env: NGramRecommenderEnv, context: tuple[int, ...], steps: int, gamma: float) -> float:
+    """Exhaustive expectimax over ``steps`` clicks."""
+    end, rewards = env.model.ngram.end, env.model.rewards
+
+    @functools.cache
+    def value(context: tuple[int, ...], steps: int) -> float:
+        if steps == 0:
+            return 0.0
+        return max(
+            sum(
+                probability * (0.0 if x == end else rewards[x] + gamma * value((*context[1:], x), steps - 1))
+                for probability, x in transitions(env, context, action)
+            )
+            for action in range(env.action_space.n)
+        )
+
+    return value(context, steps)
+
+
+def policy_values(env: NGramRecommenderEnv, policy, gamma: float) -> dict[tuple[int, ...], float]:
+    """Infinite-horizon values of a stationary ``policy(context) -> action``, by solving the linear system."""
+    contexts = all_contexts(env)
+    index = {context: i for i, context in enumerate(contexts)}
+    transition = np.zeros((len(contexts), len(contexts)))
+    reward = np.zeros(len(contexts))
+    for context in contexts:
+        for probability, x in transitions(env, context, policy(context)):
+            if x != env.model.ngram.end:
+                reward[index[context]] += probability * env.model.rewards[x]
+                transition[index[context], index[(*context[1:], x)]] += probability
+    values = np.linalg.solve(np.eye(len(contexts)) - gamma * transition, reward)
+    return dict(zip(contexts, values))
+
+
+def test_hand_computed_horizon_one_and_two():
+    # n = 2, sessions "ab", "a": P(a | start) = 1; P(b | a) = P(end | a) = 1/2; P(end | b) = 1.
+    # R(a) = 1, R(b) = 3, p_r = min(1, 0.05 + 1.5·P(r|c)).
+    env = recommender("ab", "a", n=2, rewards={"a": 1.0, "b": 3.0}, acceptance_boost=1.5, acceptance_floor=0.05)
+    start = env.model.ngram.end
+    # One click from start: recommend a: p = 1, reward 1. Recommend b: p = 0.05 -> 3, else a -> 1:
+    # 0.05·3 + 0.95·1 = 1.1. Optimum 1.1, by recommending b.
+    plan = plan_recommender(env, gamma=1.0, horizon=1)
+    assert plan.start_value == pytest.approx(1.1)
+    assert plan.action([start]) == B
+    # One click left, in a: recommend b: p = 0.05 + 0.75 = 0.8 -> 3, else the end: 2.4;
+    # recommend a: 0.05·1 + 0.95·(b, end at 1/2 each: 1.5) = 1.475. V1(a) = 2.4 (b).
+    # In b: recommend b: 0.05·3 = 0.15, else the end; recommend a: 0.05. V1(b) = 0.15 (b).
+    # Two clicks from start, γ = 1: recommend a: 1 + V1(a) = 3.4. Recommend b:
+    # 0.05·(3 + V1(b)) + 0.95·(1 + V1(a)) = 0.1575 + 3.23 = 3.3875. Optimum 3.4, by a, then b.
+    plan = plan_recommender(env, gamma=1.0, horizon=2)
+    assert plan.start_value == pytest.approx(3.4)
+    assert (plan.action([start], 0), plan.action([A], 1), plan.action([B], 1)) == (A, B, B)
+    # Two clicks from a: recommend b: 0.8·(3 + V1(b)) = 2.52; recommend a: 0.05·(1 + V1(a)) + 0.95·(1/2)·(3 + V1(b)) = 1.66625
+    assert plan.values[plan.state([A])] == pytest.approx(2.52)
+    # γ = 0.5: recommend a: 1 + 0.5·2.4 = 2.2; recommend b: 0.05·(3 + 0.075) + 0.95·(1 + 1.2) = 2.24375
+    plan = plan_recommender(env, gamma=0.5, horizon=2)
+    assert plan.start_value == pytest.approx(2.24375)
+    assert plan.action([start], 0) == B
+
+
+@pytest.mark.parametrize("gamma", [1.0, 0.7])
+def test_horizon_plans_match_brute_force_expectimax(gamma):
+    env = small_n3_env(acceptance_boost=2.0, acceptance_floor=0.1)
+    for horizon in range(1, 5):
+        plan = plan_recommender(env, gamma=gamma, horizon=horizon)
+        assert plan.start_value == pytest.approx(brute_force_value(env, (3, 3), horizon, gamma), rel=1e-12)
+        for context in all_contexts(env):  # every context, seen or backed off, maps to a state of its value
+            expected = brute_force_value(env, context, horizon, gamma)
+            assert plan.values[plan.state(list(context))] == pytest.approx(expected, rel=1e-12, abs=1e-12)
+
+
+def test_planned_policy_reaches_the_planned_return_in_the_env():
+    env = small_n3_env(acceptance_boost=2.0, acceptance_floor=0.1, max_steps=5)
+    plan = plan_recommender(env, gamma=1.0, horizon=env.max_steps)
+    policy = PlannedPolicy(plan)
+    returns = []
+    env.reset(seed=0)
+    for _ in range(3000):
+        env.reset()
+        total, done = 0.0, False
+        while not done:
+            _, reward, terminated, truncated, _ = env.step(policy(env))
+            total += reward
+            done = terminated or truncated
+        returns.append(total)
+    standard_error = np.std(returns) / np.sqrt(len(returns))
+    assert abs(np.mean(returns) - plan.start_value) < 3 * standard_error
+
+
+def test_value_iteration_is_the_limit_of_horizon_plans_and_beats_fixed_policies():
+    env = small_n3_env(acceptance_boost=2.0, acceptance_floor=0.1)
+    plan = plan_recommender(env, gamma=0.9)
+    assert plan.horizon is None and plan.iterations > 1
+    assert plan_recommender(env, gamma=0.9, horizon=200).start_value == pytest.approx(plan.start_value, abs=1e-6)
+    for fixed in (A, B, C):
+        values = policy_values(env, lambda context, action=fixed: action, 0.9)
+        assert all(plan.values[plan.state(list(context))] >= value - 1e-9 for context, value in values.items())
+    # The greedy policy's own values are the planned values
+    greedy = policy_values(env, lambda context: plan.action(list(context)), 0.9)
+    for context, value in greedy.items():
+        assert plan.values[plan.state(list(context))] == pytest.approx(value, abs=1e-6)
+
+
+def test_rejects_unsupported_orders_and_arguments():
+    env = recommender("abca", "bcab", n=4, rewards={"a": 1.0})
+    with pytest.raises(ValueError, match=r"supports n <= 3, got n=4.*do not reduce"):
+        plan_recommender(env)
+    env = small_n3_env()
+    with pytest.raises(ValueError, match="infinite-horizon plan needs 0 <= gamma < 1"):
+        plan_recommender(env, gamma=1.0)
+    with pytest.raises(ValueError, match=r"covers steps 0 \.\. 2"):
+        plan_recommender(env, gamma=1.0, horizon=3).action([3, 3], step=3)
