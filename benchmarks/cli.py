@@ -65,7 +65,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
-def main(argv: list[str] | None = None) -> list[dict]:
+def run_grid(argv: list[str] | None = None) -> list[dict]:
+    """Run (or with ``--report-only``, report) the grid the arguments describe; :return: every result."""
     args = parse_args(argv)
     if args.report_only:
         results = [json.loads(path.read_text()) for path in sorted(args.output.glob("runs/*/result.json"))]
@@ -97,3 +98,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     report = write_report(args.output, results)
     print(f"Results: {report}\nTensorBoard: tensorboard --logdir {args.output / 'runs'}")
     return results
+
+
+def main(argv: list[str] | None = None) -> None:
+    """The console script ``sb3-pgra-benchmark`` and ``python -m benchmarks``: exit status 0 on success."""
+    run_grid(argv)

@@ -17,6 +17,10 @@ Measurements behind the defaults (``python -m benchmarks.diagnostics table|explo
   transitions, or only the followed recommendations) or from the click log's transitions, and
   after online updates on all transitions vs the followed ones: loss, accuracy on held-out
   logged transitions, and how well the rows recover the synthetic items' structure.
+- ``recommender-probe``: can A2C + PG-RA's policy express a good recommender? Its Gaussian's mean is
+  fitted by regression to the table rows of the most likely next item (behaviour cloning, no RL),
+  then played deterministically and with the policy's initial std: what a perfect RL signal
+  could reach through this table and this policy class.
 """
 
 from __future__ import annotations
@@ -253,6 +257,56 @@ def recommender_table_report(env_ids: list[str], seeds: list[int], logged: int, 
                     )
 
 
+def logged_pgra_model(env_id: str, seed: int, logged: int) -> A2C:
+    """:return: A2C + PG-RA (the benchmark's recommender setting) right after an initial phase on the click log."""
+    set_random_seed(seed)
+    venv = make_vec_env(env_id, n_envs=8, seed=seed)
+    transitions = venv.env_method("logged_transitions", logged, seed, indices=[0])[0]
+    model = A2C(PGRAPolicy, VecActionEmbedding(venv, embedding_dim=16), gamma=0.9, seed=seed,
+                policy_kwargs=dict(squash_mean=True))  # fmt: skip
+    model.learn(1, callback=ActionRepresentationCallback(initial_transitions=transitions, seed=seed))
+    return model
+
+
+def recommender_probe(env_ids: list[str], seed: int, states: int, epochs: int, episodes: int) -> None:
+    print("| env | mean fitted to | states | mapped to the target item | deterministic return (followed) "
+          "| sampled, std 1 (followed) |")  # fmt: skip
+    print("|---|---|---|---|---|---|")
+    for env_id in env_ids:
+        model = logged_pgra_model(env_id, seed, logged=100_000)
+        policy, table = model.policy, model.policy.action_representation.action_embeddings().detach()
+        env = gym.make(env_id).unwrapped
+        observations, targets = [], []
+        env.reset(seed=seed)
+        for _ in range(states):  # the states the most-likely-next-item policy visits, and its choices
+            target = int(np.argmax(env.next_event_distribution()[: env.action_space.n]))
+            observations.append(env._observation())
+            targets.append(target)
+            _, _, terminated, truncated, _ = env.step(target)
+            if terminated or truncated:
+                env.reset()
+        obs, targets = th.as_tensor(np.array(observations)), th.as_tensor(targets)
+        optimizer = th.optim.Adam(policy.parameters(), lr=1e-3)
+        for _ in range(epochs):
+            for rows in th.split(th.randperm(len(obs)), 256):
+                distribution = policy.get_distribution(obs[rows])
+                loss = ((distribution.distribution.mean - table[targets[rows]]) ** 2).sum(dim=1).mean()
+                optimizer.zero_grad()
+                loss.backward()
+                optimizer.step()
+        with th.no_grad():
+            mapped = policy.action_representation.map_to_actions(policy.get_distribution(obs).distribution.mean)
+        hit = float((mapped == targets).float().mean())
+        played = [
+            evaluate_policy_returns(
+                env, lambda e, d=deterministic, p=policy: int(p.predict_discrete(e._observation(), d)), seed, episodes
+            )
+            for deterministic in (True, False)
+        ]
+        cells = [f"{row['return']:.1f} ({row['followed']:.2f})" for row in played]
+        print(f"| {env_id} | most likely next item | {states} | {hit:.3f} | {cells[0]} | {cells[1]} |", flush=True)
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.diagnostics", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
@@ -279,6 +333,12 @@ def main(argv: list[str] | None = None) -> None:
     recommender_table.add_argument("--seeds", nargs="+", type=int, default=[0])
     recommender_table.add_argument("--logged", type=int, default=100_000, help="logged transitions in the initial phase")
     recommender_table.add_argument("--online-steps", type=int, default=50_000, help="A2C steps of online updates")
+    probe = sub.add_parser("recommender-probe")
+    probe.add_argument("--envs", nargs="+", default=list(RECOMMENDER_DOMAINS))
+    probe.add_argument("--seed", type=int, default=0)
+    probe.add_argument("--states", type=int, default=20_000)
+    probe.add_argument("--epochs", type=int, default=30)
+    probe.add_argument("--episodes", type=int, default=100)
     args = parser.parse_args(argv)
     th.set_num_threads(1)
     if args.command == "table":
@@ -287,6 +347,8 @@ def main(argv: list[str] | None = None) -> None:
         box_report(args.mazes, args.seeds, args.episodes)
     elif args.command == "recommender":
         recommender_report(args.envs, args.episodes, args.seed)
+    elif args.command == "recommender-probe":
+        recommender_probe(args.envs, args.seed, args.states, args.epochs, args.episodes)
     elif args.command == "recommender-table":
         recommender_table_report(args.envs, args.seeds, args.logged, args.online_steps)
     else:

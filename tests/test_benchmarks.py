@@ -51,7 +51,7 @@ def test_tiny_grid_writes_reports_and_resumes(tmp_path):
     argv = ["--envs", "maze4", "--algos", "a2c", "a2c-pgra", "--seeds", "0", "--steps", "400",
             "--eval-freq", "200", "--eval-episodes", "1", "--workers", "2", "--output", str(tmp_path),
             "--set", "pgra.initial_phase_steps=500"]  # fmt: skip
-    results = cli.main(argv)
+    results = cli.run_grid(argv)
     assert {r["algorithm"] for r in results} == {"a2c", "a2c-pgra"}
     for name in ("results.md", "results.csv", "curves_maze4.png", "embeddings_maze4.png"):
         assert (tmp_path / name).stat().st_size > 0
@@ -62,24 +62,28 @@ def test_tiny_grid_writes_reports_and_resumes(tmp_path):
     assert "| maze4 | a2c-pgra" in (tmp_path / "results.md").read_text()
 
     stamp = (run / "result.json").stat().st_mtime_ns
-    cli.main(argv)  # resume: finished runs are not run again
+    cli.run_grid(argv)  # resume: finished runs are not run again
     assert (run / "result.json").stat().st_mtime_ns == stamp
     (tmp_path / "results.md").unlink()
-    assert len(cli.main(["--report-only", "--output", str(tmp_path)])) == 2
+    assert len(cli.run_grid(["--report-only", "--output", str(tmp_path)])) == 2
     assert (tmp_path / "results.md").exists() and (run / "result.json").stat().st_mtime_ns == stamp
     with pytest.raises(SystemExit, match="No finished runs"):
-        cli.main(["--report-only", "--output", str(tmp_path / "empty")])
+        cli.run_grid(["--report-only", "--output", str(tmp_path / "empty")])
 
 
 def test_recommenders_use_the_paper_gamma_and_are_scored_by_return(tmp_path):
     assert resolve("software", "a2c-pgra").hyperparams["gamma"] == 0.9
     assert resolve("tutorials", "ddpg-pgra").hyperparams["gamma"] == 0.9
-    argv = ["--envs", "tutorials", "--algos", "a2c", "ddpg-prior", "--seeds", "0", "--steps", "200",
-            "--eval-freq", "200", "--eval-episodes", "2", "--workers", "2", "--output", str(tmp_path)]  # fmt: skip
-    results = cli.main(argv)
+    argv = ["--envs", "tutorials", "--algos", "a2c", "a2c-pgra", "ddpg-prior", "--seeds", "0", "--steps", "200",
+            "--eval-freq", "200", "--eval-episodes", "2", "--workers", "2", "--output", str(tmp_path),
+            "--set", "pgra.logged_transitions=500"]  # fmt: skip
+    results = cli.run_grid(argv)
     assert all(np.isnan(result["final_success_rate"]) for result in results)  # no is_success in its infos
+    pgra = next(result for result in results if result["algorithm"] == "a2c-pgra")["initial_phase"]
+    assert pgra["given_transitions"] == pgra["transitions"] == 500 and pgra["random_steps"] == 0  # the click log's
     report = (tmp_path / "results.md").read_text()
     assert "| tutorials | ddpg-prior" in report and "mean return" in report and "n/a" in report
+    assert "| tutorials | ref: planning optimum" in report and "| tutorials | ref: uniformly random" in report
 
 
 def test_speed_update_cost_compares_the_full_and_sampled_softmax_where_both_fit():

@@ -1,0 +1,49 @@
+"""What ``pip install`` of the built wheel gives users: the data files and a console script that exits 0."""
+
+import shutil
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def wheel(tmp_path_factory) -> Path:
+    source = tmp_path_factory.mktemp("source")
+    for name in ("pyproject.toml", "README.md", "LICENSE", "sb3_pgra", "benchmarks"):  # no build/ left in the checkout
+        copy = shutil.copytree if (ROOT / name).is_dir() else shutil.copy
+        copy(
+            ROOT / name,
+            source / name,
+            **({"ignore": shutil.ignore_patterns("__pycache__")} if copy is shutil.copytree else {}),
+        )
+    out = tmp_path_factory.mktemp("wheel")
+    command = [sys.executable, "-m", "pip", "wheel", str(source), "--no-deps", "--no-build-isolation", "-q", "-w", str(out)]
+    subprocess.run(command, check=True, capture_output=True)
+    return next(out.glob("sb3_pgra-*.whl"))
+
+
+def test_the_wheel_carries_the_benchmark_defaults_and_the_console_script(wheel):
+    with zipfile.ZipFile(wheel) as archive:
+        names = archive.namelist()
+        entry_points = next(archive.read(name).decode() for name in names if name.endswith("entry_points.txt"))
+    assert "benchmarks/hyperparams.yml" in names  # benchmarks.config reads it at run time
+    assert "sb3-pgra-benchmark = benchmarks.cli:main" in entry_points
+
+
+def test_the_benchmark_command_exits_zero_on_success_and_nonzero_with_a_message(tmp_path):
+    grid = ["--envs", "maze4", "--algos", "a2c", "--seeds", "0", "--steps", "100", "--eval-freq", "100",
+            "--eval-episodes", "1", "--workers", "1", "--output", str(tmp_path)]  # fmt: skip
+    done = subprocess.run([sys.executable, "-m", "benchmarks", *grid], cwd=ROOT, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert "Results:" in done.stdout and (tmp_path / "results.md").exists()
+    again = subprocess.run([sys.executable, "-m", "benchmarks", "--report-only", "--output", str(tmp_path)], cwd=ROOT,
+                           capture_output=True, text=True)  # fmt: skip
+    assert again.returncode == 0 and again.stderr.count("\n") <= 2, again.stderr  # no result list dumped to stderr
+    missing = subprocess.run([sys.executable, "-m", "benchmarks", "--report-only", "--output", str(tmp_path / "none")],
+                             cwd=ROOT, capture_output=True, text=True)  # fmt: skip
+    assert missing.returncode == 1 and "No finished runs" in missing.stderr
