@@ -17,10 +17,11 @@ Measurements behind the defaults (``python -m benchmarks.diagnostics table|explo
   transitions, or only the followed recommendations) or from the click log's transitions, and
   after online updates on all transitions vs the followed ones: loss, accuracy on held-out
   logged transitions, and how well the rows recover the synthetic items' structure.
-- ``recommender-probe``: can A2C + PG-RA's policy express a good recommender? Its Gaussian's mean is
-  fitted by regression to the table rows of the most likely next item (behaviour cloning, no RL),
-  then played deterministically and with the policy's initial std: what a perfect RL signal
-  could reach through this table and this policy class.
+- ``recommender-probe``: does a recommendation's value generalise to its neighbours in the learned
+  table, as PG-RA assumes? The acceptance probability of the most likely next item, of its 10
+  nearest rows and of random items. And can the policies express a good recommender: A2C + PG-RA's
+  Gaussian mean regressed to the most likely next item's row, vanilla A2C's softmax fitted by
+  cross-entropy (behaviour cloning, no RL), then played deterministically and sampled.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.utils import set_random_seed
 
-from benchmarks.references import evaluate_policy_returns, reference_policies
+from benchmarks.references import evaluate_policy_returns, most_likely_next, reference_policies
 from sb3_pgra import (
     ActionRepresentation,
     ActionRepresentationCallback,
@@ -268,43 +269,91 @@ def logged_pgra_model(env_id: str, seed: int, logged: int) -> A2C:
     return model
 
 
+def demonstrations(env_id: str, states: int, seed: int) -> tuple[th.Tensor, th.Tensor]:
+    """:return: The observations the most-likely-next-item policy visits and its choices there."""
+    env = gym.make(env_id).unwrapped
+    observations, targets = [], []
+    env.reset(seed=seed)
+    for _ in range(states):
+        target = most_likely_next(env)
+        observations.append(env._observation())
+        targets.append(target)
+        _, _, terminated, truncated, _ = env.step(target)
+        if terminated or truncated:
+            env.reset()
+    return th.as_tensor(np.array(observations)), th.as_tensor(targets)
+
+
+def clone(loss_of: Callable[[th.Tensor, th.Tensor], th.Tensor], parameters, obs: th.Tensor, targets: th.Tensor, epochs: int):
+    """Behaviour cloning: minimise ``loss_of(obs, targets)`` over minibatches of 256 with Adam (1e-3)."""
+    optimizer = th.optim.Adam(parameters, lr=1e-3)
+    for _ in range(epochs):
+        for rows in th.split(th.randperm(len(obs)), 256):
+            loss = loss_of(obs[rows], targets[rows])
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+
+
+def neighbour_acceptance(env_id: str, table: np.ndarray, seed: int, contexts: int = 1000, k: int = 10) -> str:
+    """
+    :return: A line: in the contexts the most-likely-next-item policy visits, the mean acceptance
+        probability of that item, of its ``k`` nearest rows of ``table``, and of ``k`` random items
+    """
+    env = gym.make(env_id).unwrapped
+    squared = (table**2).sum(axis=1)
+    distances = squared[:, None] - 2 * table @ table.T + squared[None, :]
+    np.fill_diagonal(distances, np.inf)
+    nearest = np.argpartition(distances, k - 1, axis=1)[:, :k]
+    rng = np.random.default_rng(seed)
+    rates = {"target": [], "nearest": [], "random": []}
+    env.reset(seed=seed)
+    for _ in range(contexts):
+        target = most_likely_next(env)
+        groups = {"target": [target], "nearest": nearest[target], "random": rng.integers(len(table), size=k)}
+        for name, items in groups.items():
+            rates[name].append(np.mean([env.acceptance_probability(item) for item in items]))
+        _, _, terminated, truncated, _ = env.step(target)
+        if terminated or truncated:
+            env.reset()
+    mean = {name: float(np.mean(values)) for name, values in rates.items()}
+    return (f"{env_id}: acceptance of the most likely next item {mean['target']:.3f}, of its {k} nearest rows "
+            f"{mean['nearest']:.3f}, of {k} random items {mean['random']:.3f} ({contexts} contexts)")  # fmt: skip
+
+
 def recommender_probe(env_ids: list[str], seed: int, states: int, epochs: int, episodes: int) -> None:
-    print("| env | mean fitted to | states | mapped to the target item | deterministic return (followed) "
-          "| sampled, std 1 (followed) |")  # fmt: skip
-    print("|---|---|---|---|---|---|")
+    print("| env | policy | fitted by | epochs | target item chosen (demo states) | deterministic return (followed) "
+          "| sampled (followed) |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|")
     for env_id in env_ids:
-        model = logged_pgra_model(env_id, seed, logged=100_000)
-        policy, table = model.policy, model.policy.action_representation.action_embeddings().detach()
+        obs, targets = demonstrations(env_id, states, seed)
+        pgra = logged_pgra_model(env_id, seed, logged=100_000).policy
+        table = pgra.action_representation.action_embeddings().detach()
+        vanilla = A2C("MlpPolicy", make_vec_env(env_id, n_envs=1, seed=seed), gamma=0.9, seed=seed).policy
+
+        def row_error(o: th.Tensor, t: th.Tensor, p=pgra, rows=table) -> th.Tensor:
+            return ((p.get_distribution(o).distribution.mean - rows[t]) ** 2).sum(dim=1).mean()
+
+        def cross_entropy(o: th.Tensor, t: th.Tensor, p=vanilla) -> th.Tensor:
+            return -p.get_distribution(o).log_prob(t).mean()
+
+        clone(row_error, pgra.parameters(), obs, targets, epochs)
+        clone(cross_entropy, vanilla.parameters(), obs, targets, epochs)
+        print(neighbour_acceptance(env_id, table.numpy(), seed), flush=True)
+        probes = {
+            ("A2C + PG-RA (Gaussian mean, std 1)", "regression to the target's row"): pgra.predict_discrete,
+            ("vanilla A2C (softmax)", "cross-entropy"): lambda o, d, p=vanilla: p.predict(o, deterministic=d)[0],
+        }
         env = gym.make(env_id).unwrapped
-        observations, targets = [], []
-        env.reset(seed=seed)
-        for _ in range(states):  # the states the most-likely-next-item policy visits, and its choices
-            target = int(np.argmax(env.next_event_distribution()[: env.action_space.n]))
-            observations.append(env._observation())
-            targets.append(target)
-            _, _, terminated, truncated, _ = env.step(target)
-            if terminated or truncated:
-                env.reset()
-        obs, targets = th.as_tensor(np.array(observations)), th.as_tensor(targets)
-        optimizer = th.optim.Adam(policy.parameters(), lr=1e-3)
-        for _ in range(epochs):
-            for rows in th.split(th.randperm(len(obs)), 256):
-                distribution = policy.get_distribution(obs[rows])
-                loss = ((distribution.distribution.mean - table[targets[rows]]) ** 2).sum(dim=1).mean()
-                optimizer.zero_grad()
-                loss.backward()
-                optimizer.step()
-        with th.no_grad():
-            mapped = policy.action_representation.map_to_actions(policy.get_distribution(obs).distribution.mean)
-        hit = float((mapped == targets).float().mean())
-        played = [
-            evaluate_policy_returns(
-                env, lambda e, d=deterministic, p=policy: int(p.predict_discrete(e._observation(), d)), seed, episodes
-            )
-            for deterministic in (True, False)
-        ]
-        cells = [f"{row['return']:.1f} ({row['followed']:.2f})" for row in played]
-        print(f"| {env_id} | most likely next item | {states} | {hit:.3f} | {cells[0]} | {cells[1]} |", flush=True)
+        for (name, fitted_by), act in probes.items():
+            with th.no_grad():
+                hit = float((th.as_tensor(act(obs.numpy(), True)) == targets).float().mean())
+            played = [
+                evaluate_policy_returns(env, lambda e, d=deterministic, a=act: int(a(e._observation(), d)), seed, episodes)
+                for deterministic in (True, False)
+            ]
+            cells = [f"{row['return']:.1f} ({row['followed']:.2f})" for row in played]
+            print(f"| {env_id} | {name} | {fitted_by} | {epochs} | {hit:.3f} | {cells[0]} | {cells[1]} |", flush=True)
 
 
 def main(argv: list[str] | None = None) -> None:
