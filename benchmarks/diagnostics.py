@@ -44,6 +44,7 @@ from sb3_pgra import (
     FourierFeaturesExtractor,
     PGRAPolicy,
     VecActionEmbedding,
+    box_shares,
     neighbour_agreement,
     structure_r2,
 )
@@ -51,31 +52,45 @@ from sb3_pgra.envs.click_logs import DOMAINS, synthetic_item_structure
 from sb3_pgra.transitions import observation_to_tensor
 
 
-def fitted_model(n_actuators: int, seed: int, transitions: int | str = "auto") -> tuple[A2C, ActionRepresentationCallback]:
+def fitted_model(
+    n_actuators: int, seed: int, transitions: int | str = "auto", temperature: float | str = 1.0
+) -> tuple[A2C, ActionRepresentationCallback]:
     """:return: A2C + PG-RA on the Maze right after the initial phase."""
     set_random_seed(seed)  # the wrapper draws its initial table before the model seeds torch
     venv = make_vec_env(f"sb3_pgra/Maze{n_actuators}-v0", n_envs=8, seed=seed)
-    model = A2C(PGRAPolicy, VecActionEmbedding(venv, embedding_dim=2), seed=seed)
+    model = A2C(PGRAPolicy, VecActionEmbedding(venv, embedding_dim=2, temperature=temperature), seed=seed)
     callback = ActionRepresentationCallback(initial_phase_steps=transitions, freeze=True, seed=seed)
     model.learn(1, callback=callback)
     return model, callback
 
 
-def table_report(mazes: list[int], seeds: list[int], transitions: int | str) -> None:
-    print("| actions | seed | transitions | epochs | loss (uniform) | R² | collect s | fit s |")
-    print("|---|---|---|---|---|---|---|---|")
+def table_report(mazes: list[int], seeds: list[int], transitions: int | str, temperatures: list[float | str]) -> None:
+    """
+    Per Maze size, seed and softmax temperature: the initial phase's loss and time, the table's R²,
+    its saturation (rows with a coordinate beyond ±0.95) and the mean displacement that uniform
+    points of the box pick through it (:func:`box_shares`) against through the true table.
+    """
+    print("| actions | seed | τ | final τ | transitions | epochs | loss (uniform) | R² | rows beyond ±0.95 "
+          "| box point's displacement: learned / true table | collect s | fit s |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for n in mazes:
         for seed in seeds:
-            model, callback = fitted_model(n, seed, transitions)
-            stats = callback.initial_phase_stats
-            table = model.policy.action_representation.action_embeddings().detach().numpy()
-            truth = model.get_env().get_attr("action_displacements", [0])[0]
-            print(
-                f"| 2^{n} | {seed} | {int(stats['transitions'])} | {int(stats['epochs'])} | "
-                f"{stats['loss']:.3f} ({stats['uniform_loss']:.3f}) | {structure_r2(table, truth):.3f} | "
-                f"{stats['collect_time_s']:.1f} | {stats['fit_time_s']:.1f} |",
-                flush=True,
-            )
+            for temperature in temperatures:
+                model, callback = fitted_model(n, seed, transitions, temperature)
+                stats, representation = callback.initial_phase_stats, model.policy.action_representation
+                table = representation.action_embeddings().detach().numpy()
+                truth = model.get_env().get_attr("action_displacements", [0])[0]
+                prior = ActionRepresentation(
+                    representation.observation_space, 2**n, 2, initial_embeddings=truth / np.abs(truth).max()
+                )
+                norms = np.linalg.norm(truth, axis=1)
+                picked = [float(box_shares(rep, seed=seed) @ norms) for rep in (representation, prior)]
+                final = representation.current_temperature()
+                cells = [f"2^{n}", seed, temperature, f"{final:.3f}", int(stats["transitions"]), int(stats["epochs"]),
+                         f"{stats['loss']:.3f} ({stats['uniform_loss']:.3f})", f"{structure_r2(table, truth):.3f}",
+                         f"{(np.abs(table) > 0.95).any(axis=1).mean():.2f}", f"{picked[0]:.2f} / {picked[1]:.2f}",
+                         f"{stats['collect_time_s']:.1f}", f"{stats['fit_time_s']:.1f}"]  # fmt: skip
+                print("| " + " | ".join(map(str, cells)) + " |", flush=True)
 
 
 class CoverageProbe(BaseCallback):
@@ -364,6 +379,8 @@ def main(argv: list[str] | None = None) -> None:
     table.add_argument("--mazes", nargs="+", type=int, default=[4, 8, 12])
     table.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     table.add_argument("--transitions", type=int, default=None, help="initial-phase size (default: auto)")
+    table.add_argument("--temperatures", nargs="+", type=lambda t: t if t == "learned" else float(t), default=[1.0],
+                       help="softmax temperatures τ: numbers or 'learned'")  # fmt: skip
     exploration = sub.add_parser("exploration")
     exploration.add_argument("--maze", type=int, default=8)
     exploration.add_argument("--steps", type=int, default=60_000)
@@ -391,7 +408,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     th.set_num_threads(1)
     if args.command == "table":
-        table_report(args.mazes, args.seeds, args.transitions or "auto")
+        table_report(args.mazes, args.seeds, args.transitions or "auto", args.temperatures)
     elif args.command == "box":
         box_report(args.mazes, args.seeds, args.episodes)
     elif args.command == "recommender":

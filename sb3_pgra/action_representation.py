@@ -60,8 +60,8 @@ class ActionRepresentation(nn.Module):
       standardised: see :meth:`encoder_inputs`), then an MLP (``g_net_arch``; the paper's single
       layer by default) and ``tanh``.
 
-    Both are trained by minimising ``-log P̂(a | s, s')`` with ``P̂`` a softmax (τ = 1) over the
-    similarities between ĝ(s, s') and every row.
+    Both are trained by minimising ``-log P̂(a | s, s')`` with ``P̂`` a softmax over the
+    similarities between ĝ(s, s') and every row divided by a temperature τ (the paper: τ = 1).
 
     :param observation_space: Observation space of the environment (raw, before any normalisation)
     :param n_actions: Number of discrete actions |A|
@@ -70,6 +70,10 @@ class ActionRepresentation(nn.Module):
     :param g_net_arch: Hidden layer sizes of ĝ before its output layer (empty: one layer)
     :param initial_embeddings: Optional a-priori table, shape ``(n_actions, embedding_dim)``,
         entries in ``[-1, 1]``; otherwise ``tanh`` of uniform ``[-1, 1]`` draws (torch's global RNG)
+    :param temperature: τ of the softmax: a fixed positive number (the paper's 1.0), or
+        ``"learned"``: ``log τ`` is a parameter trained with ĝ, starting at τ = 1. Inside the
+        ``[-1, 1]^d`` box distances are bounded, so a fixed τ = 1 can only sharpen the softmax by
+        pushing rows onto the box's edge (tanh saturation); a learned τ sharpens it instead
     """
 
     def __init__(
@@ -80,9 +84,11 @@ class ActionRepresentation(nn.Module):
         metric: str = "euclidean",
         g_net_arch: Sequence[int] = (),
         initial_embeddings: np.ndarray | None = None,
+        temperature: float | str = 1.0,
     ):
         super().__init__()
         validate_table_spec(n_actions, embedding_dim, metric)
+        self.temperature = validate_temperature(temperature)
         self.observation_space = observation_space
         self.n_actions = int(n_actions)
         self.embedding_dim = int(embedding_dim)
@@ -108,6 +114,9 @@ class ActionRepresentation(nn.Module):
             width = hidden
         layers += [nn.Linear(width, self.embedding_dim), nn.Tanh()]
         self.transition_encoder = nn.Sequential(*layers)
+        # Only a learned τ is state (saved with the weights); a fixed one is a setting.
+        if self.temperature == "learned":
+            self.log_temperature = nn.Parameter(th.zeros(()))
 
         self._cache_version: tuple[int, int] | None = None
         self._cached_matrix: th.Tensor | None = None
@@ -266,9 +275,18 @@ class ActionRepresentation(nn.Module):
         """:return: ĝ(s, s'), shape ``(batch, embedding_dim)``, in ``[-1, 1]``."""
         return self.transition_encoder(self.encoder_inputs(obs, next_obs))
 
+    def logit_scale(self) -> th.Tensor | float:
+        """:return: ``1 / τ``, differentiable when τ is learned."""
+        return th.exp(-self.log_temperature) if self.temperature == "learned" else 1.0 / self.temperature
+
+    def current_temperature(self) -> float:
+        """:return: τ now: the fixed one, or the learned one's current value."""
+        return float(self.log_temperature.detach().exp()) if self.temperature == "learned" else self.temperature
+
     def action_logits(self, obs: th.Tensor | dict[str, th.Tensor], next_obs: th.Tensor | dict[str, th.Tensor]) -> th.Tensor:
-        """:return: Logits of P̂(a | s, s') over all actions (τ = 1), shape ``(batch, n_actions)``."""
-        return self.query(self.encode_transitions(obs, next_obs)) @ self.score_matrix(self.action_embeddings())
+        """:return: Logits of P̂(a | s, s') over all actions (similarities / τ), shape ``(batch, n_actions)``."""
+        similarities = self.query(self.encode_transitions(obs, next_obs)) @ self.score_matrix(self.action_embeddings())
+        return similarities * self.logit_scale()
 
     def loss(
         self,
@@ -294,9 +312,11 @@ class ActionRepresentation(nn.Module):
             return F.cross_entropy(self.action_logits(obs, next_obs), actions)
         query = self.query(self.encode_transitions(obs, next_obs))
         rows = th.tanh(F.embedding(th.cat([actions, negatives]), self.raw_embeddings, sparse=True))
-        positive = (query * self.score_matrix(rows[: len(actions)]).T).sum(dim=1, keepdim=True)
-        negative = query @ self.score_matrix(rows[len(actions) :])
-        negative = negative.masked_fill(negatives[None, :] == actions[:, None], -th.inf)  # the taken action, drawn again
+        scale = self.logit_scale()
+        positive = (query * self.score_matrix(rows[: len(actions)]).T).sum(dim=1, keepdim=True) * scale
+        negative = (query @ self.score_matrix(rows[len(actions) :])) * scale
+        # The taken action, drawn again, is masked after scaling (-inf times a learned τ has a NaN gradient).
+        negative = negative.masked_fill(negatives[None, :] == actions[:, None], -th.inf)
         return F.cross_entropy(th.cat([positive, negative], dim=1), actions.new_zeros(len(actions)))
 
     @th.no_grad()
@@ -315,6 +335,15 @@ class ActionRepresentation(nn.Module):
         """
         predicted = self.map_to_actions(self.encode_transitions(obs, next_obs))
         return (predicted == actions.long().reshape(-1)).float().mean().item()
+
+
+def validate_temperature(temperature: float | str) -> float | str:
+    """:return: ``"learned"`` or τ as a float; a ``ValueError`` naming the fix otherwise."""
+    if temperature == "learned":
+        return temperature
+    if isinstance(temperature, str) or not np.isfinite(temperature) or temperature <= 0:
+        raise ValueError(f"temperature must be a positive number (the paper: 1.0) or 'learned', got {temperature!r}.")
+    return float(temperature)
 
 
 def validate_table_spec(n_actions: int, embedding_dim: int, metric: str) -> None:

@@ -421,3 +421,4 @@ class ActionRepresentationCallback(BaseCallback):
             table = self.representation.action_embeddings()
             self.logger.record("pgra/table_abs_mean", float(table.abs().mean()))
             self.logger.record("pgra/table_saturation", float((table.abs() > 0.99).float().mean()))
+            self.logger.record("pgra/temperature", self.representation.current_temperature())

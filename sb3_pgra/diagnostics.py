@@ -49,3 +49,20 @@ def neighbour_agreement(learned: np.ndarray, labels: np.ndarray, k: int = 10) ->
     np.fill_diagonal(distances, np.inf)
     neighbours = np.argpartition(distances, k - 1, axis=1)[:, :k]
     return float((labels[neighbours] == labels[:, None]).mean())
+
+
+def box_shares(representation, n_points: int = 100_000, seed: int = 0) -> np.ndarray:
+    """
+    The share of the table's box ``[-1, 1]^d`` that each row's cell owns (the action a uniform
+    point of the box maps to), estimated from ``n_points`` uniform points: what undirected
+    exploration inside the box, e.g. DDPG's warm-up, picks. Multiply by a per-action effect
+    (the Maze's displacement norms) for the effect such exploration produces on average.
+
+    :param representation: An :class:`~sb3_pgra.ActionRepresentation`
+    :param n_points: Uniform points drawn
+    :param seed: Seeds the points
+    :return: ``(n_actions,)`` shares summing to 1
+    """
+    points = np.random.default_rng(seed).uniform(-1.0, 1.0, (n_points, representation.embedding_dim)).astype(np.float32)
+    actions = representation.map_to_actions(points).cpu().numpy()
+    return np.bincount(actions, minlength=representation.n_actions) / n_points

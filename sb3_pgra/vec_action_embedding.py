@@ -117,6 +117,8 @@ class VecActionEmbedding(VecEnvWrapper):
         ``[-1, 1]``; random otherwise
     :param metric: ``"euclidean"`` (default) or ``"dot"``
     :param g_net_arch: Hidden layers of ĝ(s, s') (default: none, the paper's single layer)
+    :param temperature: τ of the supervised softmax: a number (default 1.0, the paper's) or
+        ``"learned"`` (see :class:`~sb3_pgra.ActionRepresentation`)
     :param action_representation: An existing module to share instead of creating one (e.g.
         ``model.policy.action_representation`` for an evaluation env)
     :param action_bound: Half-width of the action box; SB3 clips samples to it. Keep it well
@@ -132,6 +134,7 @@ class VecActionEmbedding(VecEnvWrapper):
         g_net_arch: Sequence[int] | None = None,
         action_representation: ActionRepresentation | None = None,
         action_bound: float = 10.0,
+        temperature: float | str | None = None,
     ):
         if not np.isfinite(action_bound) or action_bound < 1.0:
             raise ValueError(f"action_bound must be finite and >= 1 (the table spans [-1, 1]), got {action_bound}.")
@@ -147,12 +150,13 @@ class VecActionEmbedding(VecEnvWrapper):
                 metric or "euclidean",
                 g_net_arch or (),
                 initial_embeddings,
+                1.0 if temperature is None else temperature,
             )
         else:
             shared = action_representation
             arch = None if g_net_arch is None else tuple(g_net_arch)
             settings = (("embedding_dim", embedding_dim, shared.embedding_dim), ("metric", metric, shared.metric),
-                        ("g_net_arch", arch, shared.g_net_arch))  # fmt: skip
+                        ("g_net_arch", arch, shared.g_net_arch), ("temperature", temperature, shared.temperature))  # fmt: skip
             conflicts = [name for name, value, own in settings if value is not None and value != own]
             if initial_embeddings is not None:
                 conflicts.append("initial_embeddings")
@@ -197,7 +201,9 @@ class VecActionEmbedding(VecEnvWrapper):
 
     def _make_space(self) -> EmbeddingSpace:
         rep = self.action_representation
-        kwargs = dict(observation_space=rep.observation_space, metric=rep.metric, g_net_arch=rep.g_net_arch)
+        kwargs = dict(
+            observation_space=rep.observation_space, metric=rep.metric, g_net_arch=rep.g_net_arch, temperature=rep.temperature
+        )
         return EmbeddingSpace(rep.n_actions, rep.embedding_dim, kwargs, bound=self.action_bound, wrapper=self)
 
     @property

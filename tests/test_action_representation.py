@@ -89,6 +89,8 @@ def test_initial_embeddings_are_kept_and_bounded():
         (dict(n_actions=10, embedding_dim=2, initial_embeddings=np.zeros((9, 2))), r"shape \(n_actions, embedding_dim\)"),
         (dict(n_actions=10, embedding_dim=2, initial_embeddings=np.full((10, 2), 2.0)), r"\[-1, 1\]"),
         (dict(n_actions=10, embedding_dim=2, initial_embeddings=np.full((10, 2), np.nan)), "NaN"),
+        (dict(n_actions=10, embedding_dim=2, temperature=0.0), "temperature must be a positive number"),
+        (dict(n_actions=10, embedding_dim=2, temperature="auto"), "or 'learned', got 'auto'"),
     ],
 )
 def test_bad_construction_names_the_problem(kwargs, message):
@@ -179,3 +181,21 @@ def test_writes_through_data_need_invalidate_cache():
     rep.raw_embeddings.data.neg_()  # bypasses autograd's version counter
     rep.invalidate_cache()
     assert rep.map_to_actions(query).item() == 1
+
+
+def test_temperature_divides_the_logits_and_a_learned_one_is_trained_and_saved():
+    th.manual_seed(0)
+    rep, tensors, _ = toy_problem(64)
+    hot = ActionRepresentation(rep.observation_space, 64, rep.embedding_dim, temperature=4.0)
+    hot.load_state_dict(rep.state_dict())
+    th.testing.assert_close(hot.action_logits(tensors[0], tensors[2]), rep.action_logits(tensors[0], tensors[2]) / 4.0)
+    negatives = th.arange(10)
+    sampled = [module.loss(*tensors, negatives=negatives) for module in (rep, hot)]
+    assert not th.isclose(*sampled)  # the sampled softmax is scaled too
+    learned = ActionRepresentation(rep.observation_space, 64, rep.embedding_dim, temperature="learned")
+    assert learned.current_temperature() == 1.0 and "log_temperature" in learned.state_dict()
+    assert "log_temperature" not in rep.state_dict()  # a fixed τ is a setting, not state
+    optimizers = representation_optimizers(learned, 1e-2, sampled=True)  # the scalar goes with ĝ's Adam
+    for _ in range(200):
+        minimize(optimizers, learned.loss(*tensors, negatives=negatives))
+    assert learned.current_temperature() < 0.9  # separable toy data asks for a sharper softmax

@@ -193,3 +193,19 @@ def test_initial_phase_fits_on_given_transitions_without_stepping_the_env():
     assert stats["loss"] < stats["uniform_loss"] - 0.5
     with pytest.raises(TypeError, match=r"initial_transitions must be sb3_pgra\.Transitions"):
         ActionRepresentationCallback(initial_transitions=(data.observations, data.actions, data.next_observations))
+
+
+def test_a_learned_temperature_keeps_the_maze_table_off_the_box_edge():
+    """
+    Measured on Maze-2^8 (diagnostics table, seeds 0 and 1): τ = 1 leaves 19% of the rows beyond
+    ±0.95 and R² 0.805; a learned τ settles at 0.06-0.08, with no row there and R² 0.86-0.88.
+    """
+    set_random_seed(1)
+    venv = maze_venv(8, n_envs=8, seed=1)
+    model = A2C(PGRAPolicy, VecActionEmbedding(venv, embedding_dim=2, temperature="learned"), n_steps=5, seed=1)
+    model.learn(1, callback=ActionRepresentationCallback(freeze=True))
+    representation = model.policy.action_representation
+    table = representation.action_embeddings().detach().numpy()
+    assert representation.current_temperature() < 0.3
+    assert (np.abs(table) > 0.95).any(axis=1).mean() < 0.05
+    assert structure_r2(table, venv.envs[0].unwrapped.action_displacements) > 0.82
