@@ -197,8 +197,8 @@ def test_initial_phase_fits_on_given_transitions_without_stepping_the_env():
 
 def test_a_learned_temperature_keeps_the_maze_table_off_the_box_edge():
     """
-    Measured on Maze-2^8 (diagnostics table, seeds 0 and 1): τ = 1 leaves 19% of the rows beyond
-    ±0.95 and R² 0.805; a learned τ settles at 0.06-0.08, with no row there and R² 0.86-0.88.
+    Measured on Maze-2^8 (diagnostics table, seeds 0 and 1): τ = 1 leaves 19-41% of the rows beyond
+    ±0.95 and R² 0.81-0.82; a learned τ settles at 0.06-0.08, with no row there and R² 0.86-0.88.
     """
     set_random_seed(1)
     venv = maze_venv(8, n_envs=8, seed=1)
