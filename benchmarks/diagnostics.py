@@ -37,7 +37,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.utils import set_random_seed
 
-from benchmarks.references import evaluate_policy_returns, most_likely_next, reference_policies
+from benchmarks.references import evaluate_policy_returns, most_likely_next, planned_policies, reference_policies
 from sb3_pgra import (
     ActionRepresentation,
     ActionRepresentationCallback,
@@ -205,7 +205,7 @@ def recommender_report(env_ids: list[str], episodes: int, seed: int) -> None:
     print("|---|---|---|---|---|")
     for env_id in env_ids:
         env = gym.make(env_id).unwrapped
-        for name, policy in reference_policies(env, seed)[0].items():
+        for name, policy in {**reference_policies(env, seed), **planned_policies(env)[0]}.items():
             row = evaluate_policy_returns(env, policy, seed, episodes)
             print(f"| {env_id} | {name} | {row['return']:.1f} | {row['followed']:.3f} | {row['length']:.1f} |", flush=True)
 

@@ -32,24 +32,31 @@ def one_step_greedy(env: NGramRecommenderEnv) -> int:
     return int(np.argmax(accept * env.model.rewards))
 
 
-def reference_policies(env: NGramRecommenderEnv, seed: int) -> tuple[dict[str, Policy], float]:
+def planned_policies(env: NGramRecommenderEnv) -> tuple[dict[str, Policy], float]:
     """
-    :return: Name -> policy, and the planning optimum's exact expected return from a reset.
+    :return: Name -> policy, and the first one's exact expected return from a reset.
         ``"planning optimum"`` is the time-dependent policy that maximises the expected
         undiscounted return over ``max_steps`` clicks (the score reported), by backward induction;
         ``"planning optimum (γ-discounted)"`` maximises the γ = 0.9 discounted return the learners
         optimise (value iteration)
     """
-    rng = np.random.default_rng(seed)
     horizon_plan = plan_recommender(env, gamma=1.0, horizon=env.max_steps)
     discounted_plan = plan_recommender(env, gamma=NGramRecommenderEnv.gamma)
+    policies = {
+        "planning optimum": PlannedPolicy(horizon_plan),
+        "planning optimum (γ-discounted)": PlannedPolicy(discounted_plan),
+    }
+    return policies, horizon_plan.start_value
+
+
+def reference_policies(env: NGramRecommenderEnv, seed: int) -> dict[str, Policy]:
+    """:return: Name -> policy: uniformly random (seeded), most likely next item, one-step greedy."""
+    rng = np.random.default_rng(seed)
     return {
         "uniformly random": lambda e: int(rng.integers(e.action_space.n)),
         "most likely next item": most_likely_next,
         "one-step greedy": one_step_greedy,
-        "planning optimum (γ-discounted)": PlannedPolicy(discounted_plan),
-        "planning optimum": PlannedPolicy(horizon_plan),
-    }, horizon_plan.start_value
+    }
 
 
 def evaluate_policy_returns(env: NGramRecommenderEnv, policy: Policy, seed: int, episodes: int) -> dict[str, float]:
@@ -83,9 +90,9 @@ def reference_results(env_name: str, env_id: str, seeds: list[int], episodes: in
     if path.exists():
         return json.loads(path.read_text())
     results = []
+    planned, optimum = planned_policies(env)  # the same for every seed
     for seed in seeds:
-        policies, optimum = reference_policies(env, seed)
-        for name, policy in policies.items():
+        for name, policy in {**reference_policies(env, seed), **planned}.items():
             stats = evaluate_policy_returns(env, policy, seed, episodes)
             result = {
                 "env": env_name,
