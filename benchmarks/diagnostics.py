@@ -48,6 +48,7 @@ from sb3_pgra import (
     neighbour_agreement,
     structure_r2,
 )
+from sb3_pgra.diagnostics import nearest_rows
 from sb3_pgra.envs.click_logs import DOMAINS, synthetic_item_structure
 from sb3_pgra.transitions import observation_to_tensor
 
@@ -316,10 +317,7 @@ def neighbour_acceptance(env_id: str, table: np.ndarray, seed: int, contexts: in
         probability of that item, of its ``k`` nearest rows of ``table``, and of ``k`` random items
     """
     env = gym.make(env_id).unwrapped
-    squared = (table**2).sum(axis=1)
-    distances = squared[:, None] - 2 * table @ table.T + squared[None, :]
-    np.fill_diagonal(distances, np.inf)
-    nearest = np.argpartition(distances, k - 1, axis=1)[:, :k]
+    nearest = nearest_rows(table, k)
     rng = np.random.default_rng(seed)
     rates = {"target": [], "nearest": [], "random": []}
     env.reset(seed=seed)

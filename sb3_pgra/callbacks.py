@@ -315,8 +315,8 @@ class ActionRepresentationCallback(BaseCallback):
         parts = [] if self.initial_transitions is None else [self.initial_transitions]
         if n_steps > 0:
             parts.append(collect_random_transitions(self.wrapper.venv, n_steps, self._rng, self.wrapper.informative_key))
-        data = Transitions(*(part[0] if len(parts) == 1 else concatenate_observations(list(part)) for part in zip(*parts)))
-        if data.size == 0:
+        data = Transitions(*(concatenate_observations(list(part)) for part in zip(*parts))) if parts else None
+        if data is None or data.size == 0:
             raise ValueError(
                 f"The initial phase has no transition to fit: {n_steps} random steps kept none under "
                 f"transition_filter={self.wrapper.informative_key!r}. Take more steps, or pass initial_transitions."

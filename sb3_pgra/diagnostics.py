@@ -42,13 +42,22 @@ def neighbour_agreement(learned: np.ndarray, labels: np.ndarray, k: int = 10) ->
     labels = np.asarray(labels)
     if learned.shape[0] != labels.shape[0]:
         raise ValueError(f"One label per action needed: {learned.shape[0]} rows vs {labels.shape[0]} labels.")
-    if not 1 <= k < len(labels):
-        raise ValueError(f"k must be between 1 and n_actions - 1 ({len(labels) - 1}), got {k}.")
-    squared = (learned**2).sum(axis=1)
-    distances = squared[:, None] - 2 * learned @ learned.T + squared[None, :]
+    return float((labels[nearest_rows(learned, k)] == labels[:, None]).mean())
+
+
+def nearest_rows(table: np.ndarray, k: int) -> np.ndarray:
+    """
+    :param table: ``(n_actions, d)`` rows
+    :param k: Neighbours per row, at most ``n_actions - 1``
+    :return: ``(n_actions, k)`` the ids of every row's ``k`` nearest other rows (squared Euclidean), unordered
+    """
+    table = np.asarray(table, dtype=np.float64)
+    if not 1 <= k < len(table):
+        raise ValueError(f"k must be between 1 and n_actions - 1 ({len(table) - 1}), got {k}.")
+    squared = (table**2).sum(axis=1)
+    distances = squared[:, None] - 2 * table @ table.T + squared[None, :]
     np.fill_diagonal(distances, np.inf)
-    neighbours = np.argpartition(distances, k - 1, axis=1)[:, :k]
-    return float((labels[neighbours] == labels[:, None]).mean())
+    return np.argpartition(distances, k - 1, axis=1)[:, :k]
 
 
 def box_shares(representation, n_points: int = 100_000, seed: int = 0) -> np.ndarray:
