@@ -11,7 +11,8 @@ import yaml
 
 CONFIG_PATH = Path(__file__).with_name("hyperparams.yml")
 # Name -> SB3 algorithm. "-pgra": a learned table; "ddpg": DDPG acting through a fixed random
-# table, "ddpg-prior" through the env's a-priori action features (Dulac-Arnold et al., 2015).
+# table, "ddpg-prior" through the env's a-priori action features (Dulac-Arnold et al., 2015);
+# "td3-pgra": DPG-RA with TD3 (Fujimoto et al., 2018) in place of DDPG.
 ALGORITHMS = {
     "a2c": "a2c",
     "ppo": "ppo",
@@ -20,6 +21,7 @@ ALGORITHMS = {
     "ddpg": "ddpg",
     "ddpg-prior": "ddpg",
     "ddpg-pgra": "ddpg",
+    "td3-pgra": "td3",
 }
 FIXED_EMBEDDINGS = {"ddpg": "random", "ddpg-prior": "prior"}
 MAZES = {"maze4": 4, "maze8": 8, "maze12": 12, "maze16": 16}

@@ -44,7 +44,6 @@ from sb3_pgra import (
     FourierFeaturesExtractor,
     PGRAPolicy,
     VecActionEmbedding,
-    box_shares,
     neighbour_agreement,
     structure_r2,
 )
@@ -69,7 +68,8 @@ def table_report(mazes: list[int], seeds: list[int], transitions: int | str, tem
     """
     Per Maze size, seed and softmax temperature: the initial phase's loss and time, the table's R²,
     its saturation (rows with a coordinate beyond ±0.95) and the mean displacement that uniform
-    points of the box pick through it (:func:`box_shares`) against through the true table.
+    points of the box pick through it against through the true table (:func:`table_geometry`,
+    from the callback's ``initial_phase_stats``; 20k points).
     """
     print("| actions | seed | τ | final τ | transitions | epochs | loss (uniform) | R² | rows beyond ±0.95 "
           "| box point's displacement: learned / true table | collect s | fit s |")  # fmt: skip
@@ -79,17 +79,10 @@ def table_report(mazes: list[int], seeds: list[int], transitions: int | str, tem
             for temperature in temperatures:
                 model, callback = fitted_model(n, seed, transitions, temperature)
                 stats, representation = callback.initial_phase_stats, model.policy.action_representation
-                table = representation.action_embeddings().detach().numpy()
-                truth = model.get_env().get_attr("action_displacements", [0])[0]
-                prior = ActionRepresentation(
-                    representation.observation_space, 2**n, 2, initial_embeddings=truth / np.abs(truth).max()
-                )
-                norms = np.linalg.norm(truth, axis=1)
-                picked = [float(box_shares(rep, seed=seed) @ norms) for rep in (representation, prior)]
                 final = representation.current_temperature()
                 cells = [f"2^{n}", seed, temperature, f"{final:.3f}", int(stats["transitions"]), int(stats["epochs"]),
-                         f"{stats['loss']:.3f} ({stats['uniform_loss']:.3f})", f"{structure_r2(table, truth):.3f}",
-                         f"{(np.abs(table) > 0.95).any(axis=1).mean():.2f}", f"{picked[0]:.2f} / {picked[1]:.2f}",
+                         f"{stats['loss']:.3f} ({stats['uniform_loss']:.3f})", f"{stats['structure_r2']:.3f}",
+                         f"{stats['rows_saturated']:.2f}", f"{stats['box_effect']:.2f} / {stats['box_effect_prior']:.2f}",
                          f"{stats['collect_time_s']:.1f}", f"{stats['fit_time_s']:.1f}"]  # fmt: skip
                 print("| " + " | ".join(map(str, cells)) + " |", flush=True)
 

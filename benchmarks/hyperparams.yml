@@ -44,6 +44,10 @@ maze:                      # maze4, maze8, maze12, maze16 (sb3_pgra/Maze{n}-v0)
       <<: *ddpg
       pgra:
         freeze: true       # as a2c-pgra
+    td3-pgra:              # DPG-RA with TD3: the DDPG settings above, so that only the learner differs;
+      <<: *ddpg            # TD3's own (twin critics, policy_delay 2, target noise 0.2) are SB3's defaults
+      pgra:
+        freeze: true
 
 recommender:               # tutorials, software (sb3_pgra/Tutorials-v0, SoftwareTools-v0)
   n_envs: 8
@@ -77,6 +81,9 @@ recommender:               # tutorials, software (sb3_pgra/Tutorials-v0, Softwar
     ddpg-pgra:
       <<: *ddpg_recommender
       pgra: *recommender_pgra
+    td3-pgra:
+      <<: *ddpg_recommender
+      pgra: *recommender_pgra
 
 default:                   # any other gymnasium id with a Discrete action space
   n_envs: 8
@@ -96,5 +103,8 @@ default:                   # any other gymnasium id with a Discrete action space
     ddpg: *ddpg
     ddpg-prior: *ddpg      # needs the env's action_features
     ddpg-pgra:
+      <<: *ddpg
+      pgra: {freeze: false}
+    td3-pgra:
       <<: *ddpg
       pgra: {freeze: false}

@@ -11,7 +11,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch as th
-from stable_baselines3 import A2C, DDPG, PPO
+from stable_baselines3 import A2C, DDPG, PPO, TD3
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
@@ -28,7 +28,7 @@ from sb3_pgra import (
     structure_r2,
 )
 
-ALGORITHM_CLASSES: dict[str, type[BaseAlgorithm]] = {"a2c": A2C, "ppo": PPO, "ddpg": DDPG}
+ALGORITHM_CLASSES: dict[str, type[BaseAlgorithm]] = {"a2c": A2C, "ppo": PPO, "ddpg": DDPG, "td3": TD3}
 EVAL_FIELDS = ("timesteps", "success_rate", "mean_return", "wall_time_s")
 
 
@@ -137,7 +137,7 @@ def build_model(config: RunConfig, seed: int, tensorboard_dir: Path) -> tuple[Ba
     if config.action_noise_std is not None:
         noise = np.full(env.embedding_dim, config.action_noise_std)
         common["action_noise"] = NormalActionNoise(np.zeros_like(noise), noise)
-    policy = PGRATD3Policy if config.base_algorithm == "ddpg" else PGRAPolicy
+    policy = PGRATD3Policy if config.base_algorithm in ("ddpg", "td3") else PGRAPolicy
     model = algorithm(policy, env, **common)
     if not config.uses_pgra:
         return model, []

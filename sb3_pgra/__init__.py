@@ -2,7 +2,7 @@
 
 from sb3_pgra.action_representation import ActionRepresentation
 from sb3_pgra.callbacks import ActionRepresentationCallback
-from sb3_pgra.diagnostics import box_shares, neighbour_agreement, structure_r2
+from sb3_pgra.diagnostics import box_shares, neighbour_agreement, structure_r2, table_geometry
 from sb3_pgra.envs import MazeEnv, NGramRecommenderEnv, register_envs, synthetic_click_log, synthetic_item_structure
 from sb3_pgra.features import FourierFeaturesExtractor
 from sb3_pgra.policies import (
@@ -46,4 +46,5 @@ __all__ = [
     "structure_r2",
     "synthetic_click_log",
     "synthetic_item_structure",
+    "table_geometry",
 ]

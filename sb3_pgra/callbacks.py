@@ -10,6 +10,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import unwrap_vec_wrapper
 
 from sb3_pgra.action_representation import ActionRepresentation
+from sb3_pgra.diagnostics import table_geometry
 from sb3_pgra.transitions import (
     TransitionBuffer,
     Transitions,
@@ -27,6 +28,8 @@ TensorObs = th.Tensor | dict[str, th.Tensor]
 # embeddings, about a sampled step's time at 2^16 x 16, not the 512 of a whole minibatch).
 _ACCURACY_SAMPLE = 4096
 _ACCURACY_ROWS = 64
+# Uniform box points of the table's geometry after the initial phase (about 1 s at 2^16 actions).
+_GEOMETRY_POINTS = 20_000
 
 
 # An env attribute naming the info entry that marks its informative transitions (transition_filter="auto").
@@ -337,6 +340,7 @@ class ActionRepresentationCallback(BaseCallback):
             "collect_time_s": collect_time,
             "fit_time_s": time.perf_counter() - start - collect_time,
         }
+        self.initial_phase_stats.update(self._table_geometry())
         for key, value in self.initial_phase_stats.items():
             self.logger.record(f"pgra/initial_{key}", value)
         self._log_table()
@@ -415,6 +419,12 @@ class ActionRepresentationCallback(BaseCallback):
         self.logger.record_mean("pgra/distinct_actions", len(np.unique(transitions.actions)) / transitions.size)
         self.logger.record_mean("pgra/embedding_norm", float(np.linalg.norm(embeddings, axis=1).mean()))
         self.logger.record_mean("pgra/embedding_outside_table", float((np.abs(embeddings) > 1.0).any(axis=1).mean()))
+
+    def _table_geometry(self) -> dict[str, float]:
+        assert self.wrapper is not None
+        venv = self.wrapper.venv
+        features = venv.get_attr("action_features", [0])[0] if venv.has_attr("action_features") else None
+        return table_geometry(self.representation, features, n_points=_GEOMETRY_POINTS, seed=0)
 
     def _log_table(self) -> None:
         with th.no_grad():

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import torch as th
 
 
 def structure_r2(learned: np.ndarray, reference: np.ndarray) -> float:
@@ -75,3 +76,52 @@ def box_shares(representation, n_points: int = 100_000, seed: int = 0) -> np.nda
     points = np.random.default_rng(seed).uniform(-1.0, 1.0, (n_points, representation.embedding_dim)).astype(np.float32)
     actions = representation.map_to_actions(points).cpu().numpy()
     return np.bincount(actions, minlength=representation.n_actions) / n_points
+
+
+def table_geometry(
+    representation, action_features: np.ndarray | None = None, n_points: int = 100_000, seed: int = 0
+) -> dict[str, float]:
+    """
+    The table's geometry as undirected exploration inside its box sees it: a table whose rows pile
+    on the box's edge leaves most of the box to a few rows (measured on the Maze with τ = 1: the
+    largest moves then own little of the box, and DDPG's uniform warm-up picks short moves).
+
+    :param representation: An :class:`~sb3_pgra.ActionRepresentation`
+    :param action_features: Optional a-priori ``(n_actions, k)`` features (an env's
+        ``action_features``, e.g. the Maze's true displacements): the "effect" of an action is
+        its feature vector's norm, and the a-priori table is the features scaled into ``[-1, 1]``
+    :param n_points: Uniform points of the box drawn (:func:`box_shares`)
+    :param seed: Seeds the points
+    :return: ``box_rows_reached`` (share of rows whose cell any point fell in), ``box_largest_share``
+        (the largest cell's share of the box), ``rows_saturated`` (rows with a coordinate beyond
+        ±0.95); with ``action_features`` also ``structure_r2`` (:func:`structure_r2`),
+        ``box_effect`` (the mean effect of the actions uniform points pick) and
+        ``box_effect_prior`` (the same through the a-priori table: what the learned one should match)
+    """
+    shares = box_shares(representation, n_points, seed)
+    table = representation.action_embeddings().detach().cpu().numpy()
+    geometry = {
+        "box_rows_reached": float((shares > 0).mean()),
+        "box_largest_share": float(shares.max()),
+        "rows_saturated": float((np.abs(table) > 0.95).any(axis=1).mean()),
+    }
+    if action_features is None:
+        return geometry
+    features = np.asarray(action_features, dtype=np.float64)
+    if features.ndim != 2 or features.shape[0] != representation.n_actions:
+        raise ValueError(
+            f"action_features need one row per action: shape {features.shape} for {representation.n_actions} actions."
+        )
+    with th.random.fork_rng(devices=[]):  # ĝ's unused initialisation must not move the caller's torch RNG
+        prior = type(representation)(
+            representation.observation_space,
+            representation.n_actions,
+            features.shape[1],
+            representation.metric,
+            initial_embeddings=(features / max(np.abs(features).max(), 1e-8)).astype(np.float32),
+        )
+    effects = np.linalg.norm(features, axis=1)
+    geometry["structure_r2"] = structure_r2(table, features)
+    geometry["box_effect"] = float(shares @ effects)
+    geometry["box_effect_prior"] = float(box_shares(prior, n_points, seed) @ effects)
+    return geometry

@@ -2,6 +2,7 @@ import json
 
 import numpy as np
 import pytest
+from stable_baselines3 import DDPG, TD3
 
 from benchmarks import cli, speed
 from benchmarks.config import resolve
@@ -23,13 +24,14 @@ def test_config_resolves_defaults_and_overrides():
         resolve("maze4", "dqn")
 
 
-@pytest.mark.parametrize("algorithm", ["ddpg", "ddpg-prior", "ddpg-pgra"])
+@pytest.mark.parametrize("algorithm", ["ddpg", "ddpg-prior", "ddpg-pgra", "td3-pgra"])
 def test_ddpg_variants_build_the_table_they_name(algorithm, tmp_path):
     config = resolve("maze4", algorithm)
     assert config.hyperparams["tau"] == 0.001 and config.wrapper == {"action_bound": 1.0}
     model, callbacks = build_model(config, seed=0, tensorboard_dir=tmp_path)
     assert isinstance(model.policy, PGRATD3Policy) and model.action_noise is not None
-    assert len(callbacks) == (algorithm == "ddpg-pgra")
+    assert type(model) is (TD3 if algorithm == "td3-pgra" else DDPG)
+    assert len(callbacks) == algorithm.endswith("-pgra")
     table = model.policy.action_representation.action_embeddings().detach().numpy()
     truth = action_displacements(4) / abs(action_displacements(4)).max()
     assert np.allclose(table, truth, atol=1e-3) == (algorithm == "ddpg-prior")

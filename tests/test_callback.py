@@ -203,9 +203,15 @@ def test_a_learned_temperature_keeps_the_maze_table_off_the_box_edge():
     set_random_seed(1)
     venv = maze_venv(8, n_envs=8, seed=1)
     model = A2C(PGRAPolicy, VecActionEmbedding(venv, embedding_dim=2, temperature="learned"), n_steps=5, seed=1)
-    model.learn(1, callback=ActionRepresentationCallback(freeze=True))
+    callback = ActionRepresentationCallback(freeze=True)
+    model.learn(1, callback=callback)
     representation = model.policy.action_representation
     table = representation.action_embeddings().detach().numpy()
     assert representation.current_temperature() < 0.3
     assert (np.abs(table) > 0.95).any(axis=1).mean() < 0.05
     assert structure_r2(table, venv.envs[0].unwrapped.action_displacements) > 0.82
+    # The geometry logged after the initial phase: a uniform box point picks a move nearly as long
+    # as through the true table (measured 0.56-0.64 vs 0.68; with τ = 1, 0.28-0.30)
+    geometry = callback.initial_phase_stats
+    assert geometry["structure_r2"] == pytest.approx(structure_r2(table, venv.envs[0].unwrapped.action_displacements))
+    assert geometry["rows_saturated"] < 0.05 and geometry["box_effect"] > 0.7 * geometry["box_effect_prior"]

@@ -4,7 +4,7 @@ from gymnasium import spaces
 
 from benchmarks.diagnostics import walk_through_table
 from benchmarks.references import reference_results
-from sb3_pgra import ActionRepresentation, MazeEnv, neighbour_agreement, structure_r2
+from sb3_pgra import ActionRepresentation, MazeEnv, neighbour_agreement, structure_r2, table_geometry
 
 
 def test_structure_r2_is_one_for_any_affine_image_and_low_for_noise():
@@ -47,3 +47,22 @@ def test_walks_through_the_true_table_go_as_far_as_their_embeddings():
     assert still[0] == pytest.approx(np.linalg.norm(truth, axis=1).min(), abs=1e-6)
     assert still[1] == 0.0 and wide[0] > 0.3
     assert 3 * still[2] < wide[2]  # the dynamics' noise alone moves a still agent a little
+
+
+def test_table_geometry_sees_rows_piled_on_the_box_edge():
+    truth = MazeEnv(n_actuators=8).action_displacements
+    scaled = (truth / np.abs(truth).max()).astype(np.float32)
+
+    def geometry(table, features=truth):
+        return table_geometry(ActionRepresentation(spaces.Box(0, 1, (2,)), 256, 2, initial_embeddings=table), features, 20_000)
+
+    true = geometry(scaled)
+    assert true["structure_r2"] == pytest.approx(1.0) and true["box_effect"] == true["box_effect_prior"]
+    # tanh(4x) keeps every row's direction but pushes the large moves onto the edge (measured: 0.28 vs 0.68)
+    piled = geometry(np.tanh(4 * scaled))
+    assert piled["box_effect"] < 0.5 * piled["box_effect_prior"] and piled["rows_saturated"] > 5 * true["rows_saturated"]
+    assert set(geometry(scaled, None)) == {"box_rows_reached", "box_largest_share", "rows_saturated"}
+    spread = geometry(np.random.default_rng(0).uniform(-1, 1, (256, 2)).astype(np.float32))
+    assert spread["box_rows_reached"] == 1.0 > true["box_rows_reached"]  # the true table repeats rows
+    with pytest.raises(ValueError, match="one row per action"):
+        geometry(scaled, truth[:10])
