@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+import warnings
 
 import numpy as np
 import torch as th
@@ -30,6 +31,8 @@ _ACCURACY_SAMPLE = 4096
 _ACCURACY_ROWS = 64
 # Uniform box points of the table's geometry after the initial phase (about 1 s at 2^16 actions).
 _GEOMETRY_POINTS = 20_000
+# An initial phase whose loss is less than 1% below the untrained table's has learned nothing.
+_NO_GAIN = 0.01
 
 
 # An env attribute naming the info entry that marks its informative transitions (transition_filter="auto").
@@ -344,13 +347,37 @@ class ActionRepresentationCallback(BaseCallback):
         for key, value in self.initial_phase_stats.items():
             self.logger.record(f"pgra/initial_{key}", value)
         self._log_table()
-        if self.verbose >= 1:
-            print(
-                f"PG-RA initial phase: {data.size} transitions ({n_steps} random steps), {epochs} epochs, loss {loss:.3f} "
-                f"(uniform: {self.initial_phase_stats['uniform_loss']:.3f}), accuracy {accuracy:.3f}, "
-                f"{collect_time:.1f}s collecting, {self.initial_phase_stats['fit_time_s']:.1f}s fitting"
-            )
+        self._report_initial_phase()
         return self.initial_phase_stats
+
+    def _report_initial_phase(self) -> None:
+        stats = self.initial_phase_stats
+        gain = stats["uniform_loss"] - stats["loss"]
+        if gain < _NO_GAIN * stats["uniform_loss"]:
+            warnings.warn(
+                f"PG-RA's initial phase ended with loss {stats['loss']:.3f}, no better than an untrained table's "
+                f"{stats['uniform_loss']:.3f}: the table has learned nothing about the actions. Check that actions change "
+                "the next observation (ĝ sees only s and s'); give it more transitions (initial_phase_steps, or "
+                "initial_transitions from logged behaviour); if most transitions say nothing about the action, set "
+                "transition_filter; or change learning_rate (default 1e-2) or max_initial_epochs.",
+                stacklevel=3,
+            )
+        if self.verbose < 1:
+            return
+        n_actions = self.representation.n_actions
+        lines = [
+            f"PG-RA initial phase: {stats['transitions']:.0f} transitions ({stats['random_steps']:.0f} random steps), "
+            f"{stats['epochs']:.0f} epochs, {stats['collect_time_s']:.1f}s collecting, {stats['fit_time_s']:.1f}s fitting",
+            f"  loss {stats['loss']:.3f}: {gain:.3f} nats below an untrained table's {stats['uniform_loss']:.3f}",
+            f"  accuracy {stats['accuracy']:.3f} over all {n_actions} actions ({stats['accuracy'] * n_actions:.0f}x chance; "
+            "actions with near-identical effects cannot be told apart)",
+        ]
+        if "structure_r2" in stats:
+            lines.append(
+                f"  against the env's action_features: R² {stats['structure_r2']:.2f}; a uniform point of the box picks an "
+                f"action of mean effect {stats['box_effect']:.2f} (a-priori table: {stats['box_effect_prior']:.2f})"
+            )
+        print("\n".join(lines))
 
     def _fit_until_plateau(self, data: Transitions) -> tuple[int, float, float]:
         tensors = self._to_tensors(data)

@@ -6,19 +6,26 @@ import numpy as np
 import torch as th
 
 
-def structure_r2(learned: np.ndarray, reference: np.ndarray) -> float:
+def as_array(table: np.ndarray | th.Tensor) -> np.ndarray:
+    """:return: ``table`` as a float64 array, a tensor detached first (e.g. ``action_embeddings()``)."""
+    if isinstance(table, th.Tensor):
+        table = table.detach().cpu().numpy()
+    return np.asarray(table, dtype=np.float64)
+
+
+def structure_r2(learned: np.ndarray | th.Tensor, reference: np.ndarray | th.Tensor) -> float:
     """
     How much of a known action structure a learned table preserves: the R² of the least-squares
     affine map from the learned rows to the reference rows (e.g. the Maze's true displacements),
     pooled over the reference's columns. 1 is a perfect linear correspondence, 0 no better than
     the mean. The paper's Fig. 3, as a number.
 
-    :param learned: ``(n_actions, d)`` learned table
+    :param learned: ``(n_actions, d)`` learned table (an array or a tensor, e.g.
+        ``policy.action_representation.action_embeddings()``)
     :param reference: ``(n_actions, k)`` reference features
     :return: R² in ``(-inf, 1]``
     """
-    learned = np.asarray(learned, dtype=np.float64)
-    reference = np.asarray(reference, dtype=np.float64)
+    learned, reference = as_array(learned), as_array(reference)
     if learned.shape[0] != reference.shape[0]:
         raise ValueError(f"Both tables need one row per action: {learned.shape[0]} vs {reference.shape[0]} rows.")
     design = np.hstack([learned, np.ones((len(learned), 1))])
@@ -28,7 +35,7 @@ def structure_r2(learned: np.ndarray, reference: np.ndarray) -> float:
     return float(1.0 - residual / total)
 
 
-def neighbour_agreement(learned: np.ndarray, labels: np.ndarray, k: int = 10) -> float:
+def neighbour_agreement(learned: np.ndarray | th.Tensor, labels: np.ndarray, k: int = 10) -> float:
     """
     How well a learned table groups actions known to belong together: the fraction of every row's
     ``k`` nearest other rows (squared Euclidean) that share its label (e.g. the recommender items'
@@ -39,20 +46,19 @@ def neighbour_agreement(learned: np.ndarray, labels: np.ndarray, k: int = 10) ->
     :param k: Neighbours per row, at most ``n_actions - 1``
     :return: Agreement in ``[0, 1]``
     """
-    learned = np.asarray(learned, dtype=np.float64)
-    labels = np.asarray(labels)
+    learned, labels = as_array(learned), np.asarray(labels)
     if learned.shape[0] != labels.shape[0]:
         raise ValueError(f"One label per action needed: {learned.shape[0]} rows vs {labels.shape[0]} labels.")
     return float((labels[nearest_rows(learned, k)] == labels[:, None]).mean())
 
 
-def nearest_rows(table: np.ndarray, k: int) -> np.ndarray:
+def nearest_rows(table: np.ndarray | th.Tensor, k: int) -> np.ndarray:
     """
     :param table: ``(n_actions, d)`` rows
     :param k: Neighbours per row, at most ``n_actions - 1``
     :return: ``(n_actions, k)`` the ids of every row's ``k`` nearest other rows (squared Euclidean), unordered
     """
-    table = np.asarray(table, dtype=np.float64)
+    table = as_array(table)
     if not 1 <= k < len(table):
         raise ValueError(f"k must be between 1 and n_actions - 1 ({len(table) - 1}), got {k}.")
     squared = (table**2).sum(axis=1)
@@ -107,7 +113,7 @@ def table_geometry(
     }
     if action_features is None:
         return geometry
-    features = np.asarray(action_features, dtype=np.float64)
+    features = as_array(action_features)
     if features.ndim != 2 or features.shape[0] != representation.n_actions:
         raise ValueError(
             f"action_features need one row per action: shape {features.shape} for {representation.n_actions} actions."

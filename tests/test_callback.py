@@ -215,3 +215,18 @@ def test_a_learned_temperature_keeps_the_maze_table_off_the_box_edge():
     geometry = callback.initial_phase_stats
     assert geometry["structure_r2"] == pytest.approx(structure_r2(table, venv.envs[0].unwrapped.action_displacements))
     assert geometry["rows_saturated"] < 0.05 and geometry["box_effect"] > 0.7 * geometry["box_effect_prior"]
+
+
+def test_the_initial_phase_says_in_words_how_it_did(capsys):
+    venv = maze_venv(4, n_envs=4, seed=0)
+    model = A2C(PGRAPolicy, VecActionEmbedding(venv, embedding_dim=2), n_steps=5, seed=0)
+    model.learn(1, callback=ActionRepresentationCallback(initial_phase_steps=4000, verbose=1))
+    printed = capsys.readouterr().out
+    assert "nats below an untrained table's 2.773" in printed  # ln 16
+    assert "over all 16 actions" in printed and "against the env's action_features: R² " in printed
+    # An initial phase that cannot learn (one epoch at a negligible learning rate) is not silent.
+    model = A2C(PGRAPolicy, VecActionEmbedding(venv, embedding_dim=2), n_steps=5, seed=0)
+    stalled = ActionRepresentationCallback(initial_phase_steps=2000, max_initial_epochs=1, learning_rate=1e-7)
+    with pytest.warns(UserWarning, match="no better than an untrained table's 2.773"):
+        model.learn(1, callback=stalled)
+    assert "PG-RA initial phase" not in capsys.readouterr().out  # verbose=0 prints nothing

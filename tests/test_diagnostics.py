@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+import torch as th
 from gymnasium import spaces
 
 from benchmarks.diagnostics import walk_through_table
@@ -13,6 +14,9 @@ def test_structure_r2_is_one_for_any_affine_image_and_low_for_noise():
     rotated = truth @ np.array([[0.0, -2.0], [1.5, 0.3]]) + 0.7  # rotation, scaling, shift
     assert structure_r2(rotated, truth) == pytest.approx(1.0)
     assert structure_r2(rng.normal(size=(500, 2)), truth) < 0.05
+    # What the library's own methods return: a tensor that requires grad
+    table = th.tensor(rotated, requires_grad=True)
+    assert structure_r2(table * 1.0, th.as_tensor(truth)) == pytest.approx(1.0)
     with pytest.raises(ValueError, match="one row per action"):
         structure_r2(truth[:10], truth)
 
