@@ -9,12 +9,16 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
+# Float slack on the box check (in units of the box's span).
+_BOX_SLACK = 1e-4
+
 
 class FourierFeaturesExtractor(BaseFeaturesExtractor):
     """
     Coupled Fourier basis of order ``k`` (Konidaris et al., 2011): ``cos(π c·x)`` for every
     integer vector ``c`` in ``{0..k}^m``, with ``x`` the observation rescaled to ``[0, 1]^m``
     by the space's bounds. ``(k + 1)^m`` features; the paper used ``k = 3`` on the Maze (16).
+    Observations outside the box raise a ``ValueError`` (e.g. under ``VecNormalize``'s ``norm_obs``).
 
     :param observation_space: A bounded ``Box`` space
     :param order: The basis order ``k``
@@ -38,4 +42,11 @@ class FourierFeaturesExtractor(BaseFeaturesExtractor):
 
     def forward(self, observations: th.Tensor) -> th.Tensor:
         unit = (th.flatten(observations, start_dim=1) - self.low) / self.span
+        if unit.numel() and (unit.min() < -_BOX_SLACK or unit.max() > 1 + _BOX_SLACK):
+            # cos(π c·x) is a basis on the box only: outside it, distinct states alias.
+            raise ValueError(
+                "FourierFeaturesExtractor got observations outside the observation space's box (rescaled to [0, 1]: "
+                f"values in [{float(unit.min()):.2f}, {float(unit.max()):.2f}]). VecNormalize does this: with this "
+                "extractor use VecNormalize(env, norm_obs=False) (rewards can still be normalised), or drop the extractor."
+            )
         return th.cos(th.pi * unit @ self.coefficients.T)

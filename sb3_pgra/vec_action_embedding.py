@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import pickle
-import warnings
 import weakref
 from collections.abc import Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
 from gymnasium import spaces
-from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecNormalize, unwrap_vec_wrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
 from sb3_pgra.action_representation import ActionRepresentation, validate_table_spec
@@ -24,7 +23,7 @@ from sb3_pgra.transitions import (
 
 DISCRETE_ACTION_KEY = "discrete_action"
 # Modules built for policies loaded from disk: a wrapper still mapping through a table of the
-# same shape that no policy owns is then most likely ignoring the loaded model's table.
+# same shape that no policy owns was most likely given to that loaded model, and adopts its table.
 _LOADED_REPRESENTATIONS: weakref.WeakSet[ActionRepresentation] = weakref.WeakSet()
 
 
@@ -108,7 +107,9 @@ class VecActionEmbedding(VecEnvWrapper):
     ``informative_key`` when one is set (the callback's ``transition_filter``).
 
     Put observation/reward normalisation (``VecNormalize``) on top of this wrapper, so that the
-    table learns from raw observations.
+    table learns from raw observations: beneath it, ``norm_obs`` is refused. An env given to a
+    loaded model (``A2C.load(path, env=...)``) maps through that model's table from its first step:
+    a wrapper whose table no policy owns adopts the loaded policy's table of the same shape.
 
     :param venv: The VecEnv to wrap (Dummy or Subproc), with a ``Discrete`` action space
     :param embedding_dim: Dimension d of the embedding space (default 2; the paper: 2 on the Maze,
@@ -139,6 +140,12 @@ class VecActionEmbedding(VecEnvWrapper):
         if not np.isfinite(action_bound) or action_bound < 1.0:
             raise ValueError(f"action_bound must be finite and >= 1 (the table spans [-1, 1]), got {action_bound}.")
         self.action_bound = float(action_bound)
+        normalize = unwrap_vec_wrapper(venv, VecNormalize)
+        if normalize is not None and normalize.norm_obs:
+            raise ValueError(
+                "VecActionEmbedding wraps a VecNormalize with norm_obs=True: the table would learn from observations whose "
+                "normalisation keeps changing. Put VecNormalize on top instead: VecNormalize(VecActionEmbedding(venv, ...))."
+            )
         n_actions = self._discrete_actions(venv)
         if action_representation is None:
             embedding_dim = 2 if embedding_dim is None else embedding_dim
@@ -170,7 +177,6 @@ class VecActionEmbedding(VecEnvWrapper):
         self._recorded: list[tuple[VecEnvObs, np.ndarray, VecEnvObs, np.ndarray, np.ndarray]] = []
         self._last_obs: VecEnvObs | None = None
         self._pending: tuple[np.ndarray, np.ndarray] | None = None
-        self._warned_unowned = False
         self.action_representation = action_representation  # set before the space refers to it
         self._check_representation(action_representation, venv, n_actions)
         super().__init__(venv, action_space=self._make_space())
@@ -225,7 +231,6 @@ class VecActionEmbedding(VecEnvWrapper):
             )
         self.action_representation = action_representation
         self.action_space = self._make_space()  # carries the new module's metric and ĝ layout
-        self._warned_unowned = False
 
     def embeddings_to_actions(self, embeddings: np.ndarray) -> np.ndarray:
         """
@@ -241,7 +246,7 @@ class VecActionEmbedding(VecEnvWrapper):
         return obs
 
     def step_async(self, actions: np.ndarray) -> None:
-        self._warn_if_unowned()
+        self._adopt_loaded_table()
         embeddings = np.asarray(actions, dtype=np.float32).reshape(self.num_envs, self.embedding_dim)
         discrete = self.embeddings_to_actions(embeddings)
         self._pending = (discrete, embeddings)
@@ -279,21 +284,26 @@ class VecActionEmbedding(VecEnvWrapper):
             np.concatenate(informative),
         )
 
-    def _warn_if_unowned(self) -> None:
+    def _adopt_loaded_table(self) -> None:
+        # A2C.load(path, env=this) builds the policy's table from the file and leaves this wrapper
+        # mapping through its own, which no policy owns: map through the loaded one instead.
         own = self.action_representation
-        if self._warned_unowned or own.owner is not None:
+        if own.owner is not None:
             return
-        shape = (own.n_actions, own.embedding_dim)
-        if not any(rep.owner is not None and (rep.n_actions, rep.embedding_dim) == shape for rep in _LOADED_REPRESENTATIONS):
-            return  # a stand-alone table (e.g. fixed a-priori embeddings): nothing to warn about
-        self._warned_unowned = True
-        warnings.warn(
-            "VecActionEmbedding maps through its own table while a loaded policy holds another of the same shape "
-            "(after A2C.load(path, env=...)): the model's learned table is not used. Call "
-            "env.set_action_representation(model.policy.action_representation) or train with "
-            "ActionRepresentationCallback, which does it.",
-            stacklevel=3,
-        )
+        layout = (own.n_actions, own.embedding_dim, own.observation_space.shape)
+        loaded = [
+            rep
+            for rep in _LOADED_REPRESENTATIONS
+            if rep.owner is not None and (rep.n_actions, rep.embedding_dim, rep.observation_space.shape) == layout
+        ]
+        if len(loaded) > 1:
+            raise ValueError(
+                f"VecActionEmbedding maps through a table no policy owns, and {len(loaded)} loaded policies hold tables "
+                "of its shape: call env.set_action_representation(model.policy.action_representation) with the model "
+                "you step this env for."
+            )
+        if loaded:
+            self.set_action_representation(loaded[0])
 
     # --- persistence, like VecNormalize ------------------------------------------------------------
     def __getstate__(self) -> dict[str, Any]:

@@ -19,3 +19,24 @@ def test_coupled_fourier_basis_of_order_3_on_the_maze():
 def test_needs_bounds():
     with pytest.raises(ValueError, match="bounded Box"):
         FourierFeaturesExtractor(spaces.Box(-np.inf, np.inf, shape=(2,)))
+
+
+def test_observations_outside_the_box_are_refused_with_the_fix():
+    extractor = FourierFeaturesExtractor(spaces.Box(0.0, 1.0, shape=(2,), dtype=np.float32))
+    extractor(th.tensor([[0.0, 1.0]]))  # the box's own corners are fine
+    with pytest.raises(ValueError, match=r"values in \[-1.50, 0.50\]\). VecNormalize does this"):
+        extractor(th.tensor([[-1.5, 0.5]]))
+
+
+def test_vec_normalize_on_top_of_the_wrapper_is_caught_in_training():
+    from stable_baselines3 import A2C
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from sb3_pgra import PGRAPolicy, VecActionEmbedding
+
+    venv = make_vec_env("sb3_pgra/Maze4-v0", n_envs=4, seed=0)
+    env = VecNormalize(VecActionEmbedding(venv, embedding_dim=2))
+    model = A2C(PGRAPolicy, env, n_steps=5, policy_kwargs=dict(features_extractor_class=FourierFeaturesExtractor))
+    with pytest.raises(ValueError, match="norm_obs=False"):
+        model.learn(400)

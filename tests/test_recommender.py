@@ -255,3 +255,12 @@ def test_tutorials_reward_the_deepest_items_and_software_the_session_ends():
     software = gym.make("sb3_pgra/SoftwareTools-v0").unwrapped.model
     ends = np.bincount(software.clicks[np.r_[software.session_starts[1:], len(software.clicks)] - 1], minlength=1843)
     assert software.rewards.argmax() == ends.argmax() and ends[software.rewards > 0].min() >= np.sort(ends)[-92]
+
+
+def test_envs_built_from_a_logs_env_kwargs_keep_its_settings():
+    log = synthetic_click_log(60, 500, seed=0)
+    recommender = NGramRecommenderEnv.from_log(log, order_col="position", min_clicks=5, feature_dim=4, max_steps=5,
+                                               acceptance_boost=10.0, acceptance_floor=0.1)  # fmt: skip
+    venv = make_vec_env(NGramRecommenderEnv, n_envs=2, seed=0, env_kwargs=recommender.env_kwargs)
+    assert venv.get_attr("max_steps") == [5, 5] and venv.get_attr("acceptance_boost") == [10.0, 10.0]
+    assert venv.get_attr("acceptance_floor") == [0.1, 0.1] and venv.get_attr("model")[1] is recommender.model

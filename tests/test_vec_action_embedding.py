@@ -1,5 +1,3 @@
-import warnings
-
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -106,19 +104,33 @@ def test_save_and_load_like_vec_normalize(tmp_path, maze4_env):
         VecActionEmbedding.load(str(path), maze_venv(8))
 
 
-def test_warns_when_mapping_through_a_table_no_policy_owns(tmp_path):
+def test_an_env_given_to_a_loaded_model_maps_through_its_table(tmp_path):
     env = VecActionEmbedding(maze_venv(4), embedding_dim=2)
     model = A2C(PGRAPolicy, env, n_steps=2)
     model.save(tmp_path / "m.zip")
     fresh_env = VecActionEmbedding(maze_venv(4), embedding_dim=2)
-    loaded = A2C.load(tmp_path / "m.zip", env=fresh_env)  # noqa: F841 - kept alive: it holds the other table
+    loaded = A2C.load(tmp_path / "m.zip", env=fresh_env)
     fresh_env.reset()
-    with pytest.warns(UserWarning, match="a loaded policy holds another"):
-        fresh_env.step(np.zeros((2, 2), dtype=np.float32))
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        env.reset()
-        env.step(np.zeros((2, 2), dtype=np.float32))  # the model's own env: no warning
+    embeddings = np.random.default_rng(0).uniform(-1, 1, (2, 2)).astype(np.float32)
+    _, _, _, infos = fresh_env.step(embeddings)
+    assert fresh_env.action_representation is loaded.policy.action_representation
+    expected = loaded.policy.action_representation.map_to_actions(embeddings).tolist()
+    assert [info["discrete_action"] for info in infos] == expected
+    env.reset()
+    env.step(embeddings)  # the first model's own env keeps its table
+    assert env.action_representation is model.policy.action_representation
+    # Two loaded models of the same shape: which one the env is for is the user's to say.
+    other = A2C.load(tmp_path / "m.zip")  # noqa: F841 - kept alive: it holds the second loaded table
+    ambiguous = VecActionEmbedding(maze_venv(4), embedding_dim=2)
+    ambiguous.reset()
+    with pytest.raises(ValueError, match="2 loaded policies hold tables of its shape"):
+        ambiguous.step(embeddings)
+
+
+def test_vec_normalize_beneath_the_wrapper_is_refused():
+    with pytest.raises(ValueError, match="Put VecNormalize on top instead"):
+        VecActionEmbedding(VecNormalize(maze_venv(4)), embedding_dim=2)
+    VecActionEmbedding(VecNormalize(maze_venv(4), norm_obs=False), embedding_dim=2)  # rewards only: harmless
 
 
 def test_vec_normalize_goes_on_top():

@@ -569,9 +569,24 @@ class NGramRecommenderEnv(gym.Env):
         :param acceptance_boost: α (see the class)
         :param acceptance_floor: ε (see the class)
         :param max_steps: Session-length limit
+        :return: The env; build more like it (for a VecEnv) from its :attr:`env_kwargs`
         """
         model = build_click_model(log, session_col, item_col, order_col, n, **model_kwargs)
         return cls(model, acceptance_boost, acceptance_floor, max_steps)
+
+    @property
+    def env_kwargs(self) -> dict[str, Any]:
+        """
+        This env's constructor arguments, model included, to build more like it:
+        ``make_vec_env(NGramRecommenderEnv, n_envs=8, env_kwargs=recommender.env_kwargs)`` (all
+        of them share the one model, so the log is not rebuilt per env).
+        """
+        return {
+            "model": self.model,
+            "acceptance_boost": self.acceptance_boost,
+            "acceptance_floor": self.acceptance_floor,
+            "max_steps": self.max_steps,
+        }
 
     @property
     def item_ids(self) -> np.ndarray:
