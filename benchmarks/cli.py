@@ -1,10 +1,11 @@
-"""``python -m benchmarks``: PG-RA against vanilla SB3 on a grid of envs, algorithms and seeds."""
+"""The benchmark CLI (``python -m benchmarks``, ``sb3-pgra-benchmark``): PG-RA against vanilla SB3 on a grid."""
 
 from __future__ import annotations
 
 import argparse
 import json
 import os
+import sys
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from multiprocessing import get_context
 from pathlib import Path
@@ -26,14 +27,29 @@ QUICK = dict(
 )
 
 
-def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__)
-    parser.add_argument("--quick", action="store_true", help="the README's main job: maze8, 4 algorithms, 2 seeds, 100k steps")
+DESCRIPTION = (
+    "PG-RA against vanilla SB3 on a grid of envs, algorithms and seeds. Every run writes TensorBoard logs and an "
+    "evaluation curve under OUTPUT/runs; the grid ends with a results table and figures in OUTPUT. A killed grid "
+    "resumes: finished runs are skipped."
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m benchmarks", description=DESCRIPTION, formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
+    parser.add_argument(
+        "--quick",
+        action="store_true",
+        help="the README's main job: maze8, a2c/ppo with and without PG-RA, seeds 0 1, 100k steps, "
+        "output benchmark-results/quick; flags given beside it override its values",
+    )
     parser.add_argument(
         "--envs", nargs="+", default=["maze4", "maze8", "maze12"], help="maze4/8/12/16, tutorials, software or gymnasium ids"
     )
-    parser.add_argument("--algos", nargs="+", default=list(ALGORITHMS), choices=ALGORITHMS)
-    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
+    parser.add_argument("--algos", nargs="+", default=list(ALGORITHMS), choices=ALGORITHMS, metavar="ALGO",
+                        help=f"from: {', '.join(ALGORITHMS)}")  # fmt: skip
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4], help="one run per seed")
     parser.add_argument("--steps", type=int, default=1_000_000, help="RL env steps per run (the initial phase is extra)")
     parser.add_argument("--eval-freq", type=int, default=50_000, help="env steps between evaluations")
     parser.add_argument("--eval-episodes", type=int, default=20, help="deterministic episodes per evaluation")
@@ -43,17 +59,22 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="override a default, e.g. --set hyperparams.learning_rate=3e-4 --set embedding_dim=4",
+        help="override a default of benchmarks/hyperparams.yml, e.g. --set hyperparams.learning_rate=3e-4 "
+        "--set embedding_dim=4",
     )
-    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel runs (default: cores)")
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel runs, one core each (default here: this machine's cores)")
     parser.add_argument("--output", type=Path, default=Path("benchmark-results"), help="folder; an existing one resumes")
     parser.add_argument("--report-only", action="store_true", help="run nothing: report every finished run in --output")
+    parser.add_argument("--yes", action="store_true", help="run a grid started without any flag without asking")
+    return parser
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = build_parser()
     args = parser.parse_args(argv)
-    if args.quick:
-        for key, value in QUICK.items():
-            setattr(args, key, value)
-        if args.output == Path("benchmark-results"):
-            args.output = Path("benchmark-results/quick")
+    if args.quick:  # its values become the defaults, so that explicit flags still win
+        parser.set_defaults(**QUICK, output=Path("benchmark-results/quick"))
+        args = parser.parse_args(argv)
     for name in ("steps", "eval_freq", "eval_episodes", "workers"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be at least 1")
@@ -65,8 +86,23 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
+def confirm_grid(args: argparse.Namespace, argv: list[str]) -> None:
+    """Print the grid's size; started with no flag at all (the full grid) on a terminal, ask first."""
+    runs = len(args.configs) * len(args.seeds)
+    print(
+        f"{runs} runs: envs {' '.join(args.envs)} x {len(args.algos)} algorithms x seeds {' '.join(map(str, args.seeds))}, "
+        f"{args.steps:,} RL steps each, {args.workers} at a time, into {args.output}"
+    )
+    if argv or args.yes or not sys.stdin.isatty():
+        return
+    answer = input("That is the full grid (hours on a laptop; --quick is the README's few-minute job). Run it? [y/N] ")
+    if answer.strip().lower() not in ("y", "yes"):
+        raise SystemExit("Not run.")
+
+
 def run_grid(argv: list[str] | None = None) -> list[dict]:
     """Run (or with ``--report-only``, report) the grid the arguments describe; :return: every result."""
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = parse_args(argv)
     if args.report_only:
         results = [json.loads(path.read_text()) for path in sorted(args.output.glob("runs/*/result.json"))]
@@ -76,6 +112,7 @@ def run_grid(argv: list[str] | None = None) -> list[dict]:
             results += json.loads(path.read_text())
         print(f"Results: {write_report(args.output, results)}")
         return results
+    confirm_grid(args, argv)
     args.output.mkdir(parents=True, exist_ok=True)
     # Seed-major: a grid stopped early has every algorithm on its first seeds, comparable.
     jobs = [(config, seed) for seed in args.seeds for config in args.configs]

@@ -47,6 +47,25 @@ def test_argument_errors(capsys):
         cli.parse_args(["--set", "no-equals-sign"])
     args = cli.parse_args(["--quick"])
     assert args.envs == ["maze8"] and args.seeds == [0, 1] and str(args.output).endswith("quick")
+    # Flags given beside --quick win over its values; the rest stay --quick's.
+    args = cli.parse_args(["--quick", "--seeds", "0", "--steps", "5000", "--envs", "maze4"])
+    assert (args.envs, args.seeds, args.steps, args.eval_freq) == (["maze4"], [0], 5000, 10_000)
+    assert args.algos == ["a2c", "ppo", "a2c-pgra", "ppo-pgra"] and str(args.output).endswith("quick")
+
+
+def test_help_shows_the_defaults(capsys):
+    with pytest.raises(SystemExit):
+        cli.parse_args(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "(default: 1000000)" in text and "(default: [0, 1, 2, 3, 4])" in text and "``" not in text
+
+
+def test_a_grid_started_without_flags_says_its_size_and_asks(monkeypatch, capsys):
+    monkeypatch.setattr("sys.stdin.isatty", lambda: True)
+    monkeypatch.setattr("builtins.input", lambda prompt: "n")
+    with pytest.raises(SystemExit, match="Not run"):
+        cli.run_grid([])
+    assert f"{3 * 8 * 5} runs: envs maze4 maze8 maze12 x 8 algorithms" in capsys.readouterr().out
 
 
 def test_tiny_grid_writes_reports_and_resumes(tmp_path):
