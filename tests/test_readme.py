@@ -1,0 +1,69 @@
+"""Every Python block of the README runs as written, each in a fresh process, so the README cannot rot."""
+
+import re
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from sb3_pgra import synthetic_click_log
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+# Run before each block, which itself stays unedited: every learn() is cut to BUDGET env steps and
+# the initial phase to 4,000 random steps and 2 epochs. What the block shows stays the same.
+SHORT_BUDGETS = """
+import stable_baselines3.common.off_policy_algorithm as off_policy
+import stable_baselines3.common.on_policy_algorithm as on_policy
+import sb3_pgra.callbacks as callbacks
+
+BUDGET = 2_000
+
+
+def cut(learn):
+    def short_learn(self, total_timesteps, *args, **kwargs):
+        return learn(self, min(total_timesteps, BUDGET), *args, **kwargs)
+
+    return short_learn
+
+
+on_policy.OnPolicyAlgorithm.learn = cut(on_policy.OnPolicyAlgorithm.learn)
+off_policy.OffPolicyAlgorithm.learn = cut(off_policy.OffPolicyAlgorithm.learn)
+callbacks.auto_initial_phase_steps = lambda n_actions: 4_000
+fit = callbacks.ActionRepresentationCallback._fit_until_plateau
+
+
+def short_fit(self, data):
+    self.max_initial_epochs = min(self.max_initial_epochs, 2)
+    return fit(self, data)
+
+
+callbacks.ActionRepresentationCallback._fit_until_plateau = short_fit
+"""
+
+
+def python_blocks(text: str) -> list[str]:
+    """:return: The README's ```python blocks, list-item indentation removed, in order."""
+    return [textwrap.dedent(match.group(2)) for match in re.finditer(r"^( *)```python\n(.*?)^\1```", text, re.S | re.M)]
+
+
+BLOCKS = python_blocks(README.read_text(encoding="utf-8"))
+
+
+def test_the_readme_has_its_snippets():
+    assert len(BLOCKS) >= 3 and all("import" in block for block in BLOCKS)  # each one is self-contained
+
+
+@pytest.mark.parametrize("block", BLOCKS, ids=[f"block{index}" for index in range(len(BLOCKS))])
+def test_readme_block_runs_as_written(block, tmp_path):
+    # The recommender snippet reads the user's own log: here, a synthetic one under that name.
+    log = synthetic_click_log(300, 20_000, seed=0)
+    log.rename(columns={"session": "user_id", "item": "item_id", "position": "timestamp"}).to_csv(
+        tmp_path / "clicks.csv", index=False
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", SHORT_BUDGETS + "\n" + block], cwd=tmp_path, capture_output=True, text=True, timeout=600
+    )
+    assert done.returncode == 0, f"stdout:\n{done.stdout}\nstderr:\n{done.stderr}"
