@@ -62,7 +62,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="override a default of benchmarks/hyperparams.yml, e.g. --set hyperparams.learning_rate=3e-4 "
         "--set embedding_dim=4",
     )
-    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel runs, one core each (default here: this machine's cores)")
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=os.cpu_count() or 1,
+        help="parallel runs, one core each (default here: this machine's cores)",
+    )
     parser.add_argument("--output", type=Path, default=Path("benchmark-results"), help="folder; an existing one resumes")
     parser.add_argument("--report-only", action="store_true", help="run nothing: report every finished run in --output")
     parser.add_argument("--yes", action="store_true", help="run a grid started without any flag without asking")

@@ -95,6 +95,7 @@ class ActionRepresentation(nn.Module):
         self.metric = metric
         self.g_net_arch = tuple(int(width) for width in g_net_arch)
 
+        self.random_table = initial_embeddings is None
         if initial_embeddings is None:
             raw = th.empty(self.n_actions, self.embedding_dim).uniform_(-1.0, 1.0)
         else:
@@ -121,6 +122,21 @@ class ActionRepresentation(nn.Module):
         self._cache_version: tuple[int, int] | None = None
         self._cached_matrix: th.Tensor | None = None
         self._owner_ref: weakref.ReferenceType | None = None
+
+    @th.no_grad()
+    def redraw(self) -> None:
+        """
+        Draw the random parts again from torch's global RNG: the table (unless it was given as
+        ``initial_embeddings``) and ĝ's layers, as the constructor does. A policy calls this when it
+        takes an unfitted module, so that the model's ``seed`` (applied after the wrapper was
+        built) fixes them.
+        """
+        if getattr(self, "random_table", True):  # modules pickled before the attribute existed drew theirs
+            self.raw_embeddings.uniform_(-1.0, 1.0)
+        for layer in self.transition_encoder:
+            if isinstance(layer, nn.Linear):
+                layer.reset_parameters()
+        self.invalidate_cache()
 
     # --- ownership and pickling ----------------------------------------------------------------
     @property

@@ -28,7 +28,8 @@ def attach_action_representation(policy: th.nn.Module, action_space: spaces.Spac
     """
     Give a policy its ``action_representation``: the live wrapper's module when the policy is
     built for a fresh model (one table for env and policy), a new one of the same shape when it
-    is built to load saved weights into.
+    is built to load saved weights into. A module no policy owned yet and not fitted is drawn
+    again (:meth:`ActionRepresentation.redraw`), so the model's ``seed`` fixes it.
 
     Called after the policy built its optimiser, so the table is not trained by the RL loss.
 
@@ -38,6 +39,9 @@ def attach_action_representation(policy: th.nn.Module, action_space: spaces.Spac
     """
     check_embedding_space(action_space, type(policy).__name__)
     representation = action_space.live_representation() or action_space.build_representation()
+    if representation.owner is None and not bool(representation.fitted):
+        # The wrapper drew its table before the algorithm seeded torch: draw it under the model's seed.
+        representation.redraw()
     policy.action_representation = representation
     representation.set_owner(policy)
     return representation

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pickle
+import warnings
 import weakref
 from collections.abc import Sequence
 from typing import Any, NamedTuple
@@ -177,6 +178,7 @@ class VecActionEmbedding(VecEnvWrapper):
         self._recorded: list[tuple[VecEnvObs, np.ndarray, VecEnvObs, np.ndarray, np.ndarray]] = []
         self._last_obs: VecEnvObs | None = None
         self._pending: tuple[np.ndarray, np.ndarray] | None = None
+        self._warned_unfitted = False
         self.action_representation = action_representation  # set before the space refers to it
         self._check_representation(action_representation, venv, n_actions)
         super().__init__(venv, action_space=self._make_space())
@@ -304,6 +306,14 @@ class VecActionEmbedding(VecEnvWrapper):
             )
         if loaded:
             self.set_action_representation(loaded[0])
+        elif getattr(own, "random_table", True) and not bool(own.fitted) and not self._warned_unfitted:
+            self._warned_unfitted = True
+            warnings.warn(
+                "VecActionEmbedding maps through a random table that no policy owns and that was never fitted: its "
+                "actions are arbitrary. For an evaluation env (or model.set_env), share the model's table: "
+                "VecActionEmbedding(venv, action_representation=model.policy.action_representation).",
+                stacklevel=3,
+            )
 
     # --- persistence, like VecNormalize ------------------------------------------------------------
     def __getstate__(self) -> dict[str, Any]:
@@ -315,6 +325,7 @@ class VecActionEmbedding(VecEnvWrapper):
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
         self._recorded, self._last_obs, self._pending = [], None, None
+        self.__dict__.setdefault("_warned_unfitted", False)  # pickled before the attribute existed
 
     def set_venv(self, venv: VecEnv) -> None:
         """

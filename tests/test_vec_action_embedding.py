@@ -1,3 +1,5 @@
+import warnings
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -148,3 +150,19 @@ def test_shared_table_settings_must_agree():
         VecActionEmbedding(maze_venv(4), embedding_dim=2, action_representation=shared)
     with pytest.raises(ValueError, match="initial_embeddings conflict"):
         VecActionEmbedding(maze_venv(4), initial_embeddings=np.zeros((16, 3)), action_representation=shared)
+
+
+def test_warns_when_stepping_through_a_random_table_nobody_fitted_or_owns():
+    model = A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4), embedding_dim=2), n_steps=2)
+    eval_env = VecActionEmbedding(maze_venv(4), embedding_dim=2)  # its own fresh table, not the model's
+    eval_env.reset()
+    with pytest.warns(UserWarning, match="share the model's table"):
+        eval_env.step(np.zeros((2, 2), dtype=np.float32))
+    shared = VecActionEmbedding(maze_venv(4), action_representation=model.policy.action_representation)
+    shared.reset()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        shared.step(np.zeros((2, 2), dtype=np.float32))
+        prior = VecActionEmbedding(maze_venv(4), initial_embeddings=np.zeros((16, 2), dtype=np.float32))
+        prior.reset()
+        prior.step(np.zeros((2, 2), dtype=np.float32))  # an a-priori table is meant to be used as it is
