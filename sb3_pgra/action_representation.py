@@ -187,7 +187,16 @@ class ActionRepresentation(nn.Module):
         version = (raw.data_ptr(), raw.device, raw._version)
         if version != self._cache_version:
             with th.no_grad():
-                self._cached_matrix = self.score_matrix(self.action_embeddings()).contiguous()
+                table = self.action_embeddings()
+                finite = th.isfinite(table).all(dim=1)
+                if not bool(finite.all()):  # a NaN row would otherwise attract every embedding
+                    rows = th.nonzero(~finite).flatten()
+                    raise ValueError(
+                        f"The action table has {len(rows)} non-finite row(s) (actions {rows[:10].tolist()}): its "
+                        "training diverged, e.g. on NaN/inf observations. Check the env's observations (VecCheckNan) "
+                        "or lower ActionRepresentationCallback's learning_rate, and reload a saved model."
+                    )
+                self._cached_matrix = self.score_matrix(table).contiguous()
             self._cache_version = version
         assert self._cached_matrix is not None
         return self._cached_matrix

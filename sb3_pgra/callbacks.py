@@ -171,6 +171,8 @@ class ActionRepresentationCallback(BaseCallback):
             raise ValueError(f"initial_phase_steps must be 'auto' or an int >= 0, got {initial_phase_steps!r}.")
         if negative_samples not in ("auto", None) and (not isinstance(negative_samples, int) or negative_samples < 1):
             raise ValueError(f"negative_samples must be 'auto', None or an int >= 1, got {negative_samples!r}.")
+        if not n_epochs > 0:
+            raise ValueError(f"n_epochs must be > 0 (gradient steps per batch_size new transitions), got {n_epochs}.")
         sizes = {
             "batch_size": batch_size,
             "replay_size": replay_size,

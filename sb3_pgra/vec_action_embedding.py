@@ -28,6 +28,19 @@ DISCRETE_ACTION_KEY = "discrete_action"
 _LOADED_REPRESENTATIONS: weakref.WeakSet[ActionRepresentation] = weakref.WeakSet()
 
 
+def check_finite_observations(obs: VecEnvObs) -> None:
+    """Refuse NaN/inf observations (terminal ones included) before they train the table."""
+    arrays = obs.values() if isinstance(obs, dict) else [obs]
+    for array in arrays:
+        array = np.asarray(array)
+        if np.issubdtype(array.dtype, np.floating) and not np.isfinite(array).all():
+            envs = np.nonzero(~np.isfinite(array.reshape(len(array), -1)).all(axis=1))[0].tolist()
+            raise ValueError(
+                f"Sub-env(s) {envs} returned NaN or inf observations (terminal observations included): they would turn "
+                "the action table NaN. Fix the env, or check it with VecCheckNan beneath VecActionEmbedding."
+            )
+
+
 class EmbeddingSpace(spaces.Box):
     """
     The action space of a :class:`VecActionEmbedding`: the box ``[-bound, bound]^d``.
@@ -148,6 +161,8 @@ class VecActionEmbedding(VecEnvWrapper):
                 "normalisation keeps changing. Put VecNormalize on top instead: VecNormalize(VecActionEmbedding(venv, ...))."
             )
         n_actions = self._discrete_actions(venv)
+        # Table row i is the env's action start + i (Discrete(n, start=1) envs act with 1..n).
+        self.action_start = int(venv.action_space.start)
         if action_representation is None:
             embedding_dim = 2 if embedding_dim is None else embedding_dim
             validate_table_spec(n_actions, embedding_dim, metric or "euclidean")
@@ -249,19 +264,27 @@ class VecActionEmbedding(VecEnvWrapper):
 
     def step_async(self, actions: np.ndarray) -> None:
         self._adopt_loaded_table()
-        embeddings = np.asarray(actions, dtype=np.float32).reshape(self.num_envs, self.embedding_dim)
+        embeddings = np.asarray(actions, dtype=np.float32)
+        if embeddings.shape not in ((self.num_envs, self.embedding_dim), (self.num_envs * self.embedding_dim,)):
+            transposed = embeddings.shape == (self.embedding_dim, self.num_envs)
+            raise ValueError(
+                f"VecActionEmbedding expects one embedding per sub-env, shape ({self.num_envs}, {self.embedding_dim}), "
+                f"got {embeddings.shape}" + (": transposed?" if transposed else ".")
+            )
+        embeddings = embeddings.reshape(self.num_envs, self.embedding_dim)
         discrete = self.embeddings_to_actions(embeddings)
         self._pending = (discrete, embeddings)
-        self.venv.step_async(discrete)
+        self.venv.step_async(discrete + self.action_start)
 
     def step_wait(self) -> VecEnvStepReturn:
         obs, rewards, dones, infos = self.venv.step_wait()
         assert self._pending is not None, "step_wait() without step_async()"
         discrete, embeddings = self._pending
         for info, action in zip(infos, discrete):
-            info[DISCRETE_ACTION_KEY] = int(action)
+            info[DISCRETE_ACTION_KEY] = int(action) + self.action_start
         if self.recording and self._last_obs is not None:
             next_obs = next_observations_with_terminals(obs, dones, infos)
+            check_finite_observations(next_obs)
             self._recorded.append(
                 (self._last_obs, discrete, next_obs, embeddings, informative_flags(infos, self.informative_key))
             )
@@ -325,7 +348,8 @@ class VecActionEmbedding(VecEnvWrapper):
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
         self._recorded, self._last_obs, self._pending = [], None, None
-        self.__dict__.setdefault("_warned_unfitted", False)  # pickled before the attribute existed
+        for name, default in (("_warned_unfitted", False), ("action_start", 0)):  # pickled before they existed
+            self.__dict__.setdefault(name, default)
 
     def set_venv(self, venv: VecEnv) -> None:
         """
@@ -334,6 +358,7 @@ class VecActionEmbedding(VecEnvWrapper):
         :param venv: VecEnv with a ``Discrete`` action space of the saved size
         """
         self._check_representation(self.action_representation, venv, self._discrete_actions(venv))
+        self.action_start = int(venv.action_space.start)
         VecEnvWrapper.__init__(self, venv, action_space=self._make_space())
 
     def save(self, save_path: str) -> None:

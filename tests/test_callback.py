@@ -27,6 +27,8 @@ def test_rejects_bad_settings():
         ActionRepresentationCallback(batch_size=0)
     with pytest.raises(ValueError, match="negative_samples"):
         ActionRepresentationCallback(negative_samples=0)
+    with pytest.raises(ValueError, match="n_epochs must be > 0"):
+        ActionRepresentationCallback(n_epochs=0)
 
 
 @pytest.mark.parametrize("negative_samples", ["auto", 32])  # the full softmax at 2^8; sampled, with SparseAdam

@@ -3,6 +3,7 @@ import warnings
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch as th
 from conftest import CounterEnv, maze_venv
 from gymnasium import spaces
 from stable_baselines3 import A2C
@@ -166,3 +167,51 @@ def test_warns_when_stepping_through_a_random_table_nobody_fitted_or_owns():
         prior = VecActionEmbedding(maze_venv(4), initial_embeddings=np.zeros((16, 2), dtype=np.float32))
         prior.reset()
         prior.step(np.zeros((2, 2), dtype=np.float32))  # an a-priori table is meant to be used as it is
+
+
+class StartAtOneEnv(CounterEnv):
+    """Discrete(4, start=1); reports the action it got, and ends its episodes on a NaN terminal observation if told."""
+
+    def __init__(self, nan_terminal: bool = False):
+        super().__init__(n_actions=4, length=2)
+        self.action_space = spaces.Discrete(4, start=1)
+        self.nan_terminal = nan_terminal
+
+    def step(self, action):
+        obs, reward, terminated, truncated, _ = super().step(action)
+        if terminated and self.nan_terminal:
+            obs = np.full(2, np.nan, dtype=np.float32)
+        return obs, reward, terminated, truncated, {"received": int(action)}
+
+
+def test_discrete_spaces_that_start_above_zero_get_their_own_ids():
+    table = np.linspace(-1, 1, 8, dtype=np.float32).reshape(4, 2)
+    env = VecActionEmbedding(DummyVecEnv([StartAtOneEnv]), initial_embeddings=table)
+    env.reset()
+    _, _, _, infos = env.step(table[[3]])  # the last row: table index 3, the env's action 4
+    assert infos[0]["received"] == 4 and infos[0]["discrete_action"] == 4
+
+
+def test_bad_batches_and_bad_observations_are_refused_with_the_cause(maze4_env):
+    maze4_env.reset()
+    with pytest.raises(ValueError, match=r"shape \(2, 2\), got \(2, 3\)"):
+        maze4_env.step(np.zeros((2, 3), dtype=np.float32))
+    env = VecActionEmbedding(DummyVecEnv([StartAtOneEnv] * 3), embedding_dim=2)
+    env.reset()
+    with pytest.raises(ValueError, match="transposed"):
+        env.step(np.zeros((2, 3), dtype=np.float32))
+    nan_env = VecActionEmbedding(DummyVecEnv([StartAtOneEnv, lambda: StartAtOneEnv(nan_terminal=True)]), embedding_dim=2)
+    nan_env.action_representation.fitted.fill_(True)  # as after an initial phase: no warning about a random table
+    nan_env.recording = True
+    nan_env.reset()
+    nan_env.step(np.zeros((2, 2), dtype=np.float32))
+    with pytest.raises(ValueError, match=r"Sub-env\(s\) \[1\] returned NaN or inf observations"):
+        nan_env.step(np.zeros((2, 2), dtype=np.float32))  # the terminal step: SB3 resets, the NaN is in terminal_observation
+
+
+def test_a_non_finite_table_row_is_refused_before_it_maps(maze4_env):
+    with th.no_grad():
+        maze4_env.action_representation.raw_embeddings[5, 0] = float("nan")
+    maze4_env.action_representation.invalidate_cache()
+    with pytest.raises(ValueError, match=r"1 non-finite row\(s\) \(actions \[5\]\)"):
+        maze4_env.embeddings_to_actions(np.zeros((2, 2), dtype=np.float32))

@@ -469,6 +469,12 @@ def _rule_rewards(
 def _table_features(table: pd.DataFrame | Mapping[Any, Any], raw_ids: np.ndarray) -> np.ndarray:
     """Rows of a user's feature table (indexed by raw item id), in action order."""
     frame = table if isinstance(table, pd.DataFrame) else pd.DataFrame.from_dict(dict(table), orient="index")
+    duplicated = frame.index[frame.index.duplicated()].unique()
+    if len(duplicated):
+        raise ValueError(
+            f"The feature table has several rows for {len(duplicated)} item id(s), e.g. {list(duplicated[:5])}: "
+            "keep one row per item (e.g. features.groupby(level=0).mean())."
+        )
     missing = pd.Index(raw_ids).difference(frame.index)
     if len(missing):
         raise KeyError(
