@@ -139,8 +139,12 @@ def test_reads_csv_like_a_dataframe(tmp_path):
         (clicks("abc", "ab"), {"rewards": {"a": 1.0, "z": 2.0}}, KeyError, r"never occur in the log, e\.g\. \['z'\]"),
         (clicks("abc", "ab"), {"min_clicks": 3}, ValueError, "Only 0 of 3 items.*Lower min_clicks"),
         (clicks("abc", "ab"), {"features": {"a": [1.0], "b": [2.0]}}, KeyError, r"no row for 1 kept item"),
-        (clicks("abc", "ab"), {"features": pd.DataFrame({"f": [1.0, 2.0, 3.0, 4.0]}, index=list("abca"))}, ValueError,
-         r"several rows for 1 item id\(s\), e\.g\. \['a'\]"),  # fmt: skip
+        (
+            clicks("abc", "ab"),
+            {"features": pd.DataFrame({"f": [1.0, 2.0, 3.0, 4.0]}, index=list("abca"))},
+            ValueError,
+            r"several rows for 1 item id\(s\), e\.g\. \['a'\]",
+        ),
         (clicks("abc", "ab"), {"n": 1}, ValueError, "at least 2"),
     ],
 )
