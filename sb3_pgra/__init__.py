@@ -1,9 +1,16 @@
 """sb3-pgra: policy gradients with learned action representations (PG-RA) for Stable-Baselines3."""
 
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+__version__ = "0.1.0"  # the one version source (pyproject.toml reads it)
+
+from sb3_pgra import envs
 from sb3_pgra.action_representation import ActionRepresentation
 from sb3_pgra.callbacks import ActionRepresentationCallback
 from sb3_pgra.diagnostics import box_shares, neighbour_agreement, structure_r2, table_geometry
-from sb3_pgra.envs import MazeEnv, NGramRecommenderEnv, register_envs, synthetic_click_log, synthetic_item_structure
+from sb3_pgra.envs import MazeEnv, register_envs
 from sb3_pgra.features import FourierFeaturesExtractor
 from sb3_pgra.policies import (
     EmbeddingActorCriticPolicy,
@@ -20,9 +27,19 @@ from sb3_pgra.td3_policies import (
 from sb3_pgra.transitions import Transitions
 from sb3_pgra.vec_action_embedding import EmbeddingSpace, VecActionEmbedding
 
+if TYPE_CHECKING:
+    from sb3_pgra.envs import NGramRecommenderEnv, synthetic_click_log, synthetic_item_structure
+
 register_envs()
 
-__version__ = "0.1.0"
+_FROM_ENVS = ("NGramRecommenderEnv", "synthetic_click_log", "synthetic_item_structure")  # pandas/scipy: on first use
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _FROM_ENVS:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(envs, name)
+
 
 __all__ = [
     "ActionRepresentation",

@@ -33,6 +33,15 @@ def test_the_wheel_carries_the_benchmark_defaults_and_the_console_script(wheel):
         entry_points = next(archive.read(name).decode() for name in names if name.endswith("entry_points.txt"))
     assert "benchmarks/hyperparams.yml" in names  # benchmarks.config reads it at run time
     assert "sb3-pgra-benchmark = benchmarks.cli:main" in entry_points
+    import sb3_pgra
+
+    assert wheel.name.startswith(f"sb3_pgra-{sb3_pgra.__version__}-")  # one version source
+
+
+def test_maze_users_do_not_import_pandas_or_scipy():
+    probe = "import sys, sb3_pgra; print(sorted({'pandas', 'scipy'} & set(sys.modules))); sb3_pgra.NGramRecommenderEnv"
+    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
+    assert done.stdout.strip() == "[]"
 
 
 def test_the_benchmark_command_exits_zero_on_success_and_nonzero_with_a_message(tmp_path):

@@ -1,11 +1,33 @@
 """Built-in environments, registered with gymnasium on import of ``sb3_pgra``."""
 
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
 import gymnasium as gym
 
-from sb3_pgra.envs.click_logs import make_synthetic_recommender, synthetic_click_log, synthetic_item_structure
 from sb3_pgra.envs.maze import MazeEnv
-from sb3_pgra.envs.planning import PlannedPolicy, PlanningResult, plan_recommender
-from sb3_pgra.envs.recommender import ClickModel, NGramModel, NGramRecommenderEnv, build_click_model
+
+if TYPE_CHECKING:
+    from sb3_pgra.envs.click_logs import make_synthetic_recommender, synthetic_click_log, synthetic_item_structure
+    from sb3_pgra.envs.planning import PlannedPolicy, PlanningResult, plan_recommender
+    from sb3_pgra.envs.recommender import ClickModel, NGramModel, NGramRecommenderEnv, build_click_model
+
+# The recommender side needs pandas and scipy (about 1 s to import): loaded on first use, so
+# that Maze users never pay for it.
+_LAZY = {
+    **dict.fromkeys(["make_synthetic_recommender", "synthetic_click_log", "synthetic_item_structure"], "click_logs"),
+    **dict.fromkeys(["PlannedPolicy", "PlanningResult", "plan_recommender"], "planning"),
+    **dict.fromkeys(["ClickModel", "NGramModel", "NGramRecommenderEnv", "build_click_model"], "recommender"),
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _LAZY:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(importlib.import_module(f"{__name__}.{_LAZY[name]}"), name)
+
 
 MAZE_MAX_EPISODE_STEPS = 150
 
