@@ -12,12 +12,14 @@ import yaml
 CONFIG_PATH = Path(__file__).with_name("hyperparams.yml")
 # Name -> SB3 algorithm. "-pgra": a learned table; "ddpg": DDPG acting through a fixed random
 # table, "ddpg-prior" through the env's a-priori action features (Dulac-Arnold et al., 2015);
-# "td3-pgra": DPG-RA with TD3 (Fujimoto et al., 2018) in place of DDPG.
+# "td3-pgra": DPG-RA with TD3 (Fujimoto et al., 2018) in place of DDPG; "trpo": sb3-contrib's TRPO.
 ALGORITHMS = {
     "a2c": "a2c",
     "ppo": "ppo",
     "a2c-pgra": "a2c",
     "ppo-pgra": "ppo",
+    "trpo": "trpo",
+    "trpo-pgra": "trpo",
     "ddpg": "ddpg",
     "ddpg-prior": "ddpg",
     "ddpg-pgra": "ddpg",

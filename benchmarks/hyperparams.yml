@@ -26,6 +26,14 @@ maze:                      # maze4, maze8, maze12, maze16 (sb3_pgra/Maze{n}-v0)
         log_std_init: 0.239
       pgra:
         freeze: true
+    trpo:                  # sb3-contrib's TRPO: its defaults but for the rollout size, as PPO's
+      hyperparams: {n_steps: 256, batch_size: 256}
+    trpo-pgra:
+      hyperparams: {n_steps: 256, batch_size: 256}
+      policy_kwargs:
+        log_std_init: 0.239
+      pgra:
+        freeze: true
     ddpg: &ddpg            # prior work (Dulac-Arnold et al. 2015): DDPG through a fixed random table
       hyperparams:
         tau: 0.001         # paper, Appendix D: DPG's target update rate "fixed to its default 0.001"
@@ -73,6 +81,12 @@ recommender:               # tutorials, software (sb3_pgra/Tutorials-v0, Softwar
       hyperparams: *recommender
       policy_kwargs: {squash_mean: true}
       pgra: *recommender_pgra
+    trpo:
+      hyperparams: *recommender
+    trpo-pgra:
+      hyperparams: *recommender
+      policy_kwargs: {squash_mean: true}
+      pgra: *recommender_pgra
     ddpg: &ddpg_recommender
       <<: *ddpg
       # the paper's gamma; tau and batch as on the Maze; a shorter warm-up (no sparse goal to find)
@@ -97,6 +111,11 @@ default:                   # any other gymnasium id with a Discrete action space
       policy_kwargs: {squash_mean: true}
       pgra: {freeze: false}   # paper, Appendix D: keeps learning on the real domains
     ppo-pgra:
+      hyperparams: {}
+      policy_kwargs: {squash_mean: true}
+      pgra: {freeze: false}
+    trpo: {hyperparams: {}}
+    trpo-pgra:
       hyperparams: {}
       policy_kwargs: {squash_mean: true}
       pgra: {freeze: false}

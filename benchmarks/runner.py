@@ -11,6 +11,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch as th
+from sb3_contrib import TRPO
 from stable_baselines3 import A2C, DDPG, PPO, TD3
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
@@ -28,7 +29,7 @@ from sb3_pgra import (
     structure_r2,
 )
 
-ALGORITHM_CLASSES: dict[str, type[BaseAlgorithm]] = {"a2c": A2C, "ppo": PPO, "ddpg": DDPG, "td3": TD3}
+ALGORITHM_CLASSES: dict[str, type[BaseAlgorithm]] = {"a2c": A2C, "ppo": PPO, "trpo": TRPO, "ddpg": DDPG, "td3": TD3}
 EVAL_FIELDS = ("timesteps", "success_rate", "mean_return", "wall_time_s")
 
 

@@ -65,7 +65,7 @@ def test_a_grid_started_without_flags_says_its_size_and_asks(monkeypatch, capsys
     monkeypatch.setattr("builtins.input", lambda prompt: "n")
     with pytest.raises(SystemExit, match="Not run"):
         cli.run_grid([])
-    assert f"{3 * 8 * 5} runs: envs maze4 maze8 maze12 x 8 algorithms" in capsys.readouterr().out
+    assert f"{3 * 10 * 5} runs: envs maze4 maze8 maze12 x 10 algorithms" in capsys.readouterr().out
 
 
 def test_tiny_grid_writes_reports_and_resumes(tmp_path):

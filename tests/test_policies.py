@@ -4,6 +4,7 @@ import pytest
 import torch as th
 from conftest import maze_venv
 from gymnasium import spaces
+from sb3_contrib import TRPO
 from stable_baselines3 import A2C, PPO
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
@@ -16,9 +17,9 @@ from sb3_pgra import (
 )
 
 
-@pytest.mark.parametrize("algo", [A2C, PPO])
+@pytest.mark.parametrize("algo", [A2C, PPO, TRPO])  # TRPO: sb3-contrib's, unchanged
 def test_works_with_no_policy_kwargs_and_shares_one_table(algo, maze4_env):
-    model = algo(PGRAPolicy, maze4_env, n_steps=8, **({"batch_size": 16} if algo is PPO else {}))
+    model = algo(PGRAPolicy, maze4_env, n_steps=8, **({} if algo is A2C else {"batch_size": 16}))
     assert PGRAPolicy is EmbeddingActorCriticPolicy
     assert model.policy.action_representation is maze4_env.action_representation
     table_before = model.policy.action_representation.action_embeddings().detach().clone()
