@@ -4,9 +4,13 @@ from __future__ import annotations
 
 import time
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import Any
 
 import numpy as np
 import torch as th
+from stable_baselines3.common import callbacks as sb3_callbacks
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import unwrap_vec_wrapper
 
@@ -92,6 +96,21 @@ def minimize(optimizers: list[th.optim.Optimizer], loss: th.Tensor) -> float:
         optimizer.step()
         optimizer.zero_grad()
     return loss.item()
+
+
+@contextmanager
+def progress(enabled: bool, **bar_kwargs: Any) -> Iterator[Any]:
+    """:return: A progress bar like SB3's ``learn(progress_bar=True)`` (tqdm.rich), closed on exit; ``None`` if disabled."""
+    if not enabled:
+        yield None
+        return
+    if sb3_callbacks.tqdm is None:
+        raise ImportError("The initial phase's progress bar needs tqdm and rich, as SB3's: pip install tqdm rich.")
+    bar = sb3_callbacks.tqdm(**bar_kwargs)
+    try:
+        yield bar
+    finally:
+        bar.close()
 
 
 class ActionRepresentationCallback(BaseCallback):
@@ -253,7 +272,7 @@ class ActionRepresentationCallback(BaseCallback):
         if not bool(self.representation.fitted):
             n_steps = self._initial_phase_size()
             if n_steps > 0 or self.initial_transitions is not None:
-                self.run_initial_phase(n_steps)
+                self.run_initial_phase(n_steps, progress_bar=bool(self.locals.get("progress_bar", False)))
             if n_steps > 0:
                 self._restart_episodes()
         self._set_recording()
@@ -310,19 +329,23 @@ class ActionRepresentationCallback(BaseCallback):
             return 0 if self.initial_transitions is not None else auto_initial_phase_steps(self.representation.n_actions)
         return int(self.initial_phase_steps)
 
-    def run_initial_phase(self, n_steps: int) -> dict[str, float]:
+    def run_initial_phase(self, n_steps: int, progress_bar: bool = False) -> dict[str, float]:
         """
         Collect ``n_steps`` random-action transitions (those ``transition_filter`` keeps), add the
         ``initial_transitions``, and fit the module on them until the loss plateaus. Fills and
         returns ``initial_phase_stats``.
 
         :param n_steps: Number of random-action env steps
+        :param progress_bar: Show a bar for the random steps and one for the fitting epochs (with
+            the loss), as SB3's ``learn(progress_bar=True)`` does for training, which turns them on
         """
         assert self.wrapper is not None
         start = time.perf_counter()
         parts = [] if self.initial_transitions is None else [self.initial_transitions]
         if n_steps > 0:
-            parts.append(collect_random_transitions(self.wrapper.venv, n_steps, self._rng, self.wrapper.informative_key))
+            with progress(progress_bar, total=n_steps, desc="PG-RA initial phase: random steps", unit="step") as bar:
+                venv, key = self.wrapper.venv, self.wrapper.informative_key
+                parts.append(collect_random_transitions(venv, n_steps, self._rng, key, None if bar is None else bar.update))
         data = Transitions(*(concatenate_observations(list(part)) for part in zip(*parts))) if parts else None
         if data is None or data.size == 0:
             raise ValueError(
@@ -332,7 +355,8 @@ class ActionRepresentationCallback(BaseCallback):
         collect_time = time.perf_counter() - start
         self.buffer.add(data)
         self.representation.fit_input_normalization(*self._to_tensors(data)[::2])
-        epochs, loss, accuracy = self._fit_until_plateau(data)
+        with progress(progress_bar, total=self.max_initial_epochs, desc="PG-RA initial phase: fitting", unit="epoch") as bar:
+            epochs, loss, accuracy = self._fit_until_plateau(data, bar)
         self.representation.fitted.fill_(True)
         self.initial_phase_stats = {
             "transitions": float(data.size),
@@ -381,7 +405,7 @@ class ActionRepresentationCallback(BaseCallback):
             )
         print("\n".join(lines))
 
-    def _fit_until_plateau(self, data: Transitions) -> tuple[int, float, float]:
+    def _fit_until_plateau(self, data: Transitions, bar: Any = None) -> tuple[int, float, float]:
         tensors = self._to_tensors(data)
         best, flat_epochs = np.inf, 0
         epochs, loss = 0, float("nan")
@@ -390,8 +414,13 @@ class ActionRepresentationCallback(BaseCallback):
             losses = [self._gradient_step(*select_rows(tensors, rows)) for rows in th.split(order, self.batch_size)]
             loss = float(np.mean(losses))
             epochs += 1
+            if bar is not None:
+                bar.set_postfix(loss=f"{loss:.3f}", uniform=f"{np.log(self._loss_classes()):.3f}", refresh=False)
+                bar.update()
             flat_epochs = flat_epochs + 1 if loss > best - self.plateau_tolerance * abs(best) else 0
             best = min(best, loss)
+        if bar is not None:  # ended on a plateau: the bar shows it complete
+            bar.total = epochs
         # The last epoch's shuffle doubles as the accuracy's random sample.
         return epochs, loss, self.representation.accuracy(*select_rows(tensors, order[:_ACCURACY_SAMPLE]))
 

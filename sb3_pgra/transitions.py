@@ -90,8 +90,25 @@ def informative_flags(infos: list[dict], info_key: str | None) -> np.ndarray:
         ) from None
 
 
+def check_finite_observations(obs: VecEnvObs) -> None:
+    """Refuse NaN/inf observations (terminal ones included) before they train the table."""
+    arrays = obs.values() if isinstance(obs, dict) else [obs]
+    for array in arrays:
+        array = np.asarray(array)
+        if np.issubdtype(array.dtype, np.floating) and not np.isfinite(array).all():
+            envs = np.nonzero(~np.isfinite(array.reshape(len(array), -1)).all(axis=1))[0].tolist()
+            raise ValueError(
+                f"Sub-env(s) {envs} returned NaN or inf observations (terminal observations included): they would turn "
+                "the action table NaN. Fix the env, or check it with VecCheckNan beneath VecActionEmbedding."
+            )
+
+
 def collect_random_transitions(
-    venv: VecEnv, n_transitions: int, rng: np.random.Generator, info_key: str | None = None
+    venv: VecEnv,
+    n_transitions: int,
+    rng: np.random.Generator,
+    info_key: str | None = None,
+    progress: Callable[[int], object] | None = None,
 ) -> Transitions:
     """
     Step a ``Discrete(n)`` VecEnv with uniformly random actions and record exact (s, a, s') tuples.
@@ -102,19 +119,23 @@ def collect_random_transitions(
     :param rng: Random generator for the actions
     :param info_key: Keep only the transitions whose info flags them informative
         (:func:`informative_flags`); ``None`` keeps all
-    :return: The recorded transitions
+    :param progress: Called with the number of env steps after each step of all sub-envs (a progress bar's ``update``)
+    :return: The recorded transitions; their actions are table indices ``0..n-1``, whatever the space's ``start``
     """
-    n_actions = int(venv.action_space.n)
+    n_actions, start = int(venv.action_space.n), int(venv.action_space.start)
     obs = venv.reset()
     observations, actions, next_observations, informative = [], [], [], []
     for _ in range(-(-n_transitions // venv.num_envs)):
         action = rng.integers(n_actions, size=venv.num_envs)
-        new_obs, _, dones, infos = venv.step(action)
+        new_obs, _, dones, infos = venv.step(action + start)
         observations.append(obs)
         actions.append(action)
         next_observations.append(next_observations_with_terminals(new_obs, dones, infos))
+        check_finite_observations(next_observations[-1])
         informative.append(informative_flags(infos, info_key))
         obs = new_obs
+        if progress is not None:
+            progress(venv.num_envs)
     data = (concatenate_observations(observations), np.concatenate(actions), concatenate_observations(next_observations))
     return Transitions(*(data if info_key is None else select_rows(data, np.concatenate(informative))))
 

@@ -16,6 +16,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepR
 from sb3_pgra.action_representation import ActionRepresentation, validate_table_spec
 from sb3_pgra.transitions import (
     Transitions,
+    check_finite_observations,
     concatenate_observations,
     informative_flags,
     map_observation,
@@ -26,19 +27,6 @@ DISCRETE_ACTION_KEY = "discrete_action"
 # Modules built for policies loaded from disk: a wrapper still mapping through a table of the
 # same shape that no policy owns was most likely given to that loaded model, and adopts its table.
 _LOADED_REPRESENTATIONS: weakref.WeakSet[ActionRepresentation] = weakref.WeakSet()
-
-
-def check_finite_observations(obs: VecEnvObs) -> None:
-    """Refuse NaN/inf observations (terminal ones included) before they train the table."""
-    arrays = obs.values() if isinstance(obs, dict) else [obs]
-    for array in arrays:
-        array = np.asarray(array)
-        if np.issubdtype(array.dtype, np.floating) and not np.isfinite(array).all():
-            envs = np.nonzero(~np.isfinite(array.reshape(len(array), -1)).all(axis=1))[0].tolist()
-            raise ValueError(
-                f"Sub-env(s) {envs} returned NaN or inf observations (terminal observations included): they would turn "
-                "the action table NaN. Fix the env, or check it with VecCheckNan beneath VecActionEmbedding."
-            )
 
 
 class EmbeddingSpace(spaces.Box):

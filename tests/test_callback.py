@@ -1,3 +1,5 @@
+from typing import ClassVar
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -232,3 +234,44 @@ def test_the_initial_phase_says_in_words_how_it_did(capsys):
     with pytest.warns(UserWarning, match="no better than an untrained table's 2.773"):
         model.learn(1, callback=stalled)
     assert "PG-RA initial phase" not in capsys.readouterr().out  # verbose=0 prints nothing
+
+
+class RecordingBar:
+    """Stands in for tqdm.rich: records what a bar was asked to show."""
+
+    made: ClassVar[list["RecordingBar"]] = []
+
+    def __init__(self, total=None, desc=None, unit=None):
+        self.total, self.desc, self.done, self.postfix, self.closed = total, desc, 0, {}, False
+        RecordingBar.made.append(self)
+
+    def update(self, n=1):
+        self.done += n
+
+    def set_postfix(self, refresh=True, **postfix):
+        self.postfix = postfix
+
+    def refresh(self):
+        pass
+
+    def close(self):
+        self.closed = True
+
+
+@pytest.mark.parametrize("progress_bar", [True, False])
+def test_the_initial_phase_shows_progress_when_learn_does(progress_bar, monkeypatch):
+    import stable_baselines3.common.callbacks as sb3_callbacks
+
+    monkeypatch.setattr(sb3_callbacks, "tqdm", RecordingBar)
+    RecordingBar.made = []
+    model = A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4, n_envs=4), embedding_dim=2), n_steps=5, seed=0)
+    model.learn(
+        20, callback=ActionRepresentationCallback(initial_phase_steps=1000, max_initial_epochs=5), progress_bar=progress_bar
+    )
+    ours = [bar for bar in RecordingBar.made if bar.desc and bar.desc.startswith("PG-RA")]
+    if not progress_bar:
+        assert RecordingBar.made == []
+        return
+    steps, fitting = ours
+    assert (steps.total, steps.done) == (1000, 1000) and fitting.total == fitting.done and 1 <= fitting.done <= 5
+    assert "loss" in fitting.postfix and all(bar.closed for bar in ours)
