@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import shutil
 import time
 from pathlib import Path
 from typing import Any
@@ -159,7 +160,9 @@ def run_one(config: RunConfig, seed: int, total_steps: int, eval_freq: int, eval
     result_path = run_dir / "result.json"
     if result_path.exists():
         return json.loads(result_path.read_text())
-    run_dir.mkdir(parents=True, exist_ok=True)
+    if run_dir.exists():  # a killed attempt: start clean, so TensorBoard shows one curve per run
+        shutil.rmtree(run_dir)
+    run_dir.mkdir(parents=True)
     th.set_num_threads(1)  # one core per worker
     start = time.perf_counter()
     model, callbacks = build_model(config, seed, run_dir / "tb")

@@ -83,8 +83,14 @@ def test_tiny_grid_writes_reports_and_resumes(tmp_path):
     assert "| maze4 | a2c-pgra" in (tmp_path / "results.md").read_text()
 
     stamp = (run / "result.json").stat().st_mtime_ns
-    cli.run_grid(argv)  # resume: finished runs are not run again
+    # A killed attempt of the other run: its folder holds events but no result.
+    killed = tmp_path / "runs" / "maze4__a2c__seed0"
+    (killed / "result.json").unlink()
+    (killed / "tb" / "a2c_1" / "events.out.tfevents.killed").parent.mkdir(parents=True, exist_ok=True)
+    (killed / "tb" / "a2c_1" / "events.out.tfevents.killed").write_bytes(b"")
+    cli.run_grid(argv)  # resume: finished runs are not run again, the killed one restarts clean
     assert (run / "result.json").stat().st_mtime_ns == stamp
+    assert len(list((killed / "tb").rglob("events.out.tfevents.*"))) == 1 and (killed / "result.json").exists()
     (tmp_path / "results.md").unlink()
     assert len(cli.run_grid(["--report-only", "--output", str(tmp_path)])) == 2
     assert (tmp_path / "results.md").exists() and (run / "result.json").stat().st_mtime_ns == stamp
