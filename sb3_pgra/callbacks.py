@@ -12,10 +12,11 @@ import numpy as np
 import torch as th
 from stable_baselines3.common import callbacks as sb3_callbacks
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import Image
 from stable_baselines3.common.vec_env import unwrap_vec_wrapper
 
 from sb3_pgra.action_representation import ActionRepresentation
-from sb3_pgra.diagnostics import table_geometry
+from sb3_pgra.diagnostics import table_geometry, table_image
 from sb3_pgra.transitions import (
     TransitionBuffer,
     Transitions,
@@ -164,6 +165,9 @@ class ActionRepresentationCallback(BaseCallback):
         (batch, |A|) score matrix, and the table is trained by ``SparseAdam`` (lazy Adam: only the
         rows scored move); ``"auto"``: :func:`auto_negative_samples`. With it, the loss is over
         K + 1 classes: its uniform value is ln(K + 1), not ln |A|
+    :param table_image_every: Log the table's picture (:func:`~sb3_pgra.diagnostics.table_image`,
+        TensorBoard image ``pgra/table``) after the initial phase and every this many later
+        updates (0: after the initial phase only)
     :param seed: Seed for the random actions and minibatches (default: the model's seed)
     :param verbose: 1 prints the initial phase's summary
     """
@@ -182,6 +186,7 @@ class ActionRepresentationCallback(BaseCallback):
         plateau_tolerance: float = 2e-3,
         plateau_patience: int = 3,
         negative_samples: int | str | None = "auto",
+        table_image_every: int = 1000,
         seed: int | None = None,
         verbose: int = 0,
     ):
@@ -201,6 +206,8 @@ class ActionRepresentationCallback(BaseCallback):
         for name, value in sizes.items():
             if value < 1:
                 raise ValueError(f"{name} must be at least 1, got {value}.")
+        if table_image_every < 0:
+            raise ValueError(f"table_image_every must be >= 0 (0: after the initial phase only), got {table_image_every}.")
         if initial_transitions is not None and not isinstance(initial_transitions, Transitions):
             raise TypeError(
                 f"initial_transitions must be sb3_pgra.Transitions(observations, actions, next_observations), "
@@ -218,6 +225,8 @@ class ActionRepresentationCallback(BaseCallback):
         self.plateau_tolerance = plateau_tolerance
         self.plateau_patience = plateau_patience
         self.negative_samples = negative_samples
+        self.table_image_every = table_image_every
+        self.n_updates = 0  # post-initial updates of f̂/ĝ
         self.seed = seed
         self.wrapper: VecActionEmbedding | None = None
         self.buffer = TransitionBuffer(replay_size)
@@ -314,6 +323,9 @@ class ActionRepresentationCallback(BaseCallback):
             self.logger.record_mean("pgra/loss", loss)
             self.logger.record_mean("pgra/accuracy", accuracy)
             self._log_table()
+            self.n_updates += 1
+            if self.table_image_every and self.n_updates % self.table_image_every == 0:
+                self._log_table_image()
         elapsed = time.perf_counter() - start
         self.update_seconds += elapsed
         self.logger.record_mean("pgra/update_time_s", elapsed)
@@ -370,6 +382,7 @@ class ActionRepresentationCallback(BaseCallback):
             "fit_time_s": time.perf_counter() - start - collect_time,
         }
         self.initial_phase_stats.update(self._table_geometry())
+        self._log_table_image()
         for key, value in self.initial_phase_stats.items():
             self.logger.record(f"pgra/initial_{key}", value)
         self._log_table()
@@ -478,11 +491,18 @@ class ActionRepresentationCallback(BaseCallback):
         self.logger.record_mean("pgra/embedding_norm", float(np.linalg.norm(embeddings, axis=1).mean()))
         self.logger.record_mean("pgra/embedding_outside_table", float((np.abs(embeddings) > 1.0).any(axis=1).mean()))
 
-    def _table_geometry(self) -> dict[str, float]:
+    def _action_features(self) -> np.ndarray | None:
+        """:return: The env's a-priori ``action_features`` (e.g. the Maze's displacements), if it has them."""
         assert self.wrapper is not None
         venv = self.wrapper.venv
-        features = venv.get_attr("action_features", [0])[0] if venv.has_attr("action_features") else None
-        return table_geometry(self.representation, features, n_points=_GEOMETRY_POINTS, seed=0)
+        return venv.get_attr("action_features", [0])[0] if venv.has_attr("action_features") else None
+
+    def _table_geometry(self) -> dict[str, float]:
+        return table_geometry(self.representation, self._action_features(), n_points=_GEOMETRY_POINTS, seed=0)
+
+    def _log_table_image(self) -> None:
+        picture = table_image(self.representation.action_embeddings(), self._action_features())
+        self.logger.record("pgra/table", Image(picture, "HWC"), exclude=("stdout", "log", "json", "csv"))
 
     def _log_table(self) -> None:
         with th.no_grad():

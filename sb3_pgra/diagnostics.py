@@ -131,3 +131,51 @@ def table_geometry(
     geometry["box_effect"] = float(shares @ effects)
     geometry["box_effect_prior"] = float(box_shares(prior, n_points, seed) @ effects)
     return geometry
+
+
+def table_image(table: np.ndarray | th.Tensor, action_features: np.ndarray | None = None, size: int = 256) -> np.ndarray:
+    """
+    The table as a picture (the paper's Fig. 3), for TensorBoard: every row a dot at its first two
+    coordinates (the first two principal components when ``d > 2``) in the box ``[-1, 1]^2``,
+    coloured by the a-priori structure where there is one (hue: the direction of the features'
+    first two principal components; brightness: their length, e.g. the Maze's displacement), else
+    by action id.
+
+    :param table: ``(n_actions, d)`` rows, in ``[-1, 1]``
+    :param action_features: Optional ``(n_actions, k)`` a-priori features
+    :param size: Width and height in pixels
+    :return: ``(size, size, 3)`` uint8 image, white background
+    """
+    table = as_array(table)
+    points = table[:, :2] if table.shape[1] <= 2 else _principal_components(table, 2)
+    if points.shape[1] == 1:
+        points = np.hstack([points, np.zeros_like(points)])
+    if action_features is None:
+        hue, value = np.arange(len(table)) / max(len(table), 1), np.full(len(table), 0.8)
+    else:
+        plane = _principal_components(as_array(action_features), 2)
+        plane = np.hstack([plane, np.zeros((len(plane), 2 - plane.shape[1]))])
+        radius = np.linalg.norm(plane, axis=1)
+        hue = (np.arctan2(plane[:, 1], plane[:, 0]) / (2 * np.pi)) % 1.0
+        value = 0.35 + 0.65 * radius / max(radius.max(), 1e-12)
+    image = np.full((size, size, 3), 255, dtype=np.uint8)
+    pixels = np.clip(((points + 1.0) / 2.0 * (size - 1)).round().astype(int), 1, size - 2)
+    colours = (_hsv_to_rgb(hue, value) * 255).astype(np.uint8)
+    for dy in (-1, 0, 1):  # 3x3 dots; rows drawn later paint over earlier ones
+        for dx in (-1, 0, 1):
+            image[size - 1 - (pixels[:, 1] + dy), pixels[:, 0] + dx] = colours
+    return image
+
+
+def _principal_components(data: np.ndarray, k: int) -> np.ndarray:
+    centred = data - data.mean(axis=0)
+    _, _, vt = np.linalg.svd(centred, full_matrices=False)
+    return centred @ vt[:k].T
+
+
+def _hsv_to_rgb(hue: np.ndarray, value: np.ndarray, saturation: float = 0.85) -> np.ndarray:
+    sector = np.floor(hue * 6).astype(int) % 6
+    fraction = hue * 6 - np.floor(hue * 6)
+    p, q, t = value * (1 - saturation), value * (1 - saturation * fraction), value * (1 - saturation * (1 - fraction))
+    choices = [(value, t, p), (q, value, p), (p, value, t), (p, q, value), (t, p, value), (value, p, q)]
+    return np.stack([np.choose(sector, [choice[channel] for choice in choices]) for channel in range(3)], axis=1)

@@ -275,3 +275,18 @@ def test_the_initial_phase_shows_progress_when_learn_does(progress_bar, monkeypa
     steps, fitting = ours
     assert (steps.total, steps.done) == (1000, 1000) and fitting.total == fitting.done and 1 <= fitting.done <= 5
     assert "loss" in fitting.postfix and all(bar.closed for bar in ours)
+
+
+def test_the_table_is_pictured_in_tensorboard(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    model = A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4, n_envs=4), embedding_dim=2), n_steps=5, seed=0)
+    model.set_logger(configure(str(tmp_path), ["tensorboard"]))
+    callback = ActionRepresentationCallback(initial_phase_steps=1000, table_image_every=2)
+    model.learn(2000, callback=callback)
+    events = EventAccumulator(str(tmp_path), size_guidance={"images": 0})
+    events.Reload()
+    images = events.Images("pgra/table")
+    # After the initial phase, then every 2nd later update (one per 512 new transitions), written
+    # at SB3's log dump (every 100 rollouts of 20 steps for A2C here): the newest one per dump.
+    assert callback.n_updates >= 2 and len(images) == 1 and (images[0].width, images[0].height) == (256, 256)

@@ -6,6 +6,7 @@ from gymnasium import spaces
 from benchmarks.diagnostics import walk_through_table
 from benchmarks.references import reference_results
 from sb3_pgra import ActionRepresentation, MazeEnv, neighbour_agreement, structure_r2, table_geometry
+from sb3_pgra.diagnostics import table_image
 
 
 def test_structure_r2_is_one_for_any_affine_image_and_low_for_noise():
@@ -70,3 +71,14 @@ def test_table_geometry_sees_rows_piled_on_the_box_edge():
     assert spread["box_rows_reached"] == 1.0 > true["box_rows_reached"]  # the true table repeats rows
     with pytest.raises(ValueError, match="one row per action"):
         geometry(scaled, truth[:10])
+
+
+def test_the_table_image_puts_each_row_where_it_is_and_colours_it_by_its_structure():
+    table = np.array([[1.0, 1.0], [-1.0, -1.0]])
+    image = table_image(table, action_features=np.array([[1.0, 0.0], [-1.0, 0.0]]), size=64)
+    top_right, bottom_left = image[1:4, 60:63].reshape(-1, 3), image[60:63, 1:4].reshape(-1, 3)
+    assert (top_right != 255).any() and (bottom_left != 255).any()  # drawn at their coordinates
+    assert not np.array_equal(top_right[4], bottom_left[4])  # opposite directions, different hues
+    assert (image[20:44, 20:44] == 255).all()  # nothing where no row is
+    wide = table_image(np.random.default_rng(0).uniform(-1, 1, (50, 5)))  # d > 2: principal components
+    assert wide.shape == (256, 256, 3) and wide.dtype == np.uint8
