@@ -1,8 +1,11 @@
 """
-Measurements behind the defaults (``python -m benchmarks.diagnostics table|exploration|box|recommender``):
+Measurements behind the defaults (``python -m benchmarks.diagnostics table|obstruction|exploration|box|recommender...``):
 
 - ``table``: quality of the table after the initial phase alone (R² against the Maze's true
   displacements), loss, epochs and time, per Maze size and seed.
+- ``obstruction``: the share of random-action transitions that do not show their action (blocked
+  by a wall or the border, or moved off by the dynamics' noise), and the table fitted on all of
+  them against on the others only.
 - ``exploration``: where A2C + PG-RA goes before it has ever seen the goal: Maze cells visited per
   10k steps and goals reached, with raw positions vs the Fourier basis as state features; and
   how often undirected exploration (uniform actions, a zero-mean Gaussian in the embedding
@@ -47,24 +50,34 @@ from sb3_pgra import (
     neighbour_agreement,
     structure_r2,
 )
+from sb3_pgra.callbacks import auto_initial_phase_steps
 from sb3_pgra.diagnostics import nearest_rows
 from sb3_pgra.envs.click_logs import DOMAINS, synthetic_item_structure
-from sb3_pgra.transitions import observation_to_tensor
+from sb3_pgra.envs.maze import SUB_STEP, SUB_STEPS
+from sb3_pgra.transitions import Transitions, collect_random_transitions, observation_to_tensor
 
 
 def fitted_model(
-    n_actuators: int, seed: int, transitions: int | str = "auto", temperature: float | str = 1.0
+    n_actuators: int,
+    seed: int,
+    transitions: int | str = "auto",
+    temperature: float | str = 1.0,
+    g_net_arch: tuple[int, ...] = (),
+    given: Transitions | None = None,
 ) -> tuple[A2C, ActionRepresentationCallback]:
-    """:return: A2C + PG-RA on the Maze right after the initial phase."""
-    set_random_seed(seed)  # the wrapper draws its initial table before the model seeds torch
+    """:return: A2C + PG-RA on the Maze right after the initial phase (on ``given`` transitions instead, if any)."""
     venv = make_vec_env(f"sb3_pgra/Maze{n_actuators}-v0", n_envs=8, seed=seed)
-    model = A2C(PGRAPolicy, VecActionEmbedding(venv, embedding_dim=2, temperature=temperature), seed=seed)
-    callback = ActionRepresentationCallback(initial_phase_steps=transitions, freeze=True, seed=seed)
+    wrapper = VecActionEmbedding(venv, embedding_dim=2, temperature=temperature, g_net_arch=g_net_arch)
+    model = A2C(PGRAPolicy, wrapper, seed=seed)
+    steps = transitions if given is None else 0
+    callback = ActionRepresentationCallback(initial_phase_steps=steps, initial_transitions=given, freeze=True, seed=seed)
     model.learn(1, callback=callback)
     return model, callback
 
 
-def table_report(mazes: list[int], seeds: list[int], transitions: int | str, temperatures: list[float | str]) -> None:
+def table_report(
+    mazes: list[int], seeds: list[int], transitions: int | str, temperatures: list[float | str], g_net_arch: tuple[int, ...]
+) -> None:
     """
     Per Maze size, seed and softmax temperature: the initial phase's loss and time, the table's R²,
     its saturation (rows with a coordinate beyond ±0.95) and the mean displacement that uniform
@@ -77,14 +90,49 @@ def table_report(mazes: list[int], seeds: list[int], transitions: int | str, tem
     for n in mazes:
         for seed in seeds:
             for temperature in temperatures:
-                model, callback = fitted_model(n, seed, transitions, temperature)
-                stats, representation = callback.initial_phase_stats, model.policy.action_representation
-                final = representation.current_temperature()
-                cells = [f"2^{n}", seed, temperature, f"{final:.3f}", int(stats["transitions"]), int(stats["epochs"]),
-                         f"{stats['loss']:.3f} ({stats['uniform_loss']:.3f})", f"{stats['structure_r2']:.3f}",
-                         f"{stats['rows_saturated']:.2f}", f"{stats['box_effect']:.2f} / {stats['box_effect_prior']:.2f}",
-                         f"{stats['collect_time_s']:.1f}", f"{stats['fit_time_s']:.1f}"]  # fmt: skip
-                print("| " + " | ".join(map(str, cells)) + " |", flush=True)
+                model, callback = fitted_model(n, seed, transitions, temperature, g_net_arch)
+                print(table_row(f"2^{n}", seed, temperature, callback, model), flush=True)
+
+
+def table_row(size: str, seed: int, temperature: float | str, callback: ActionRepresentationCallback, model: A2C) -> str:
+    """:return: One row of the ``table`` report."""
+    stats, representation = callback.initial_phase_stats, model.policy.action_representation
+    final = representation.current_temperature()
+    cells = [size, seed, temperature, f"{final:.3f}", int(stats["transitions"]), int(stats["epochs"]),
+             f"{stats['loss']:.3f} ({stats['uniform_loss']:.3f})", f"{stats['structure_r2']:.3f}",
+             f"{stats['rows_saturated']:.2f}", f"{stats['box_effect']:.2f} / {stats['box_effect_prior']:.2f}",
+             f"{stats['collect_time_s']:.1f}", f"{stats['fit_time_s']:.1f}"]  # fmt: skip
+    return "| " + " | ".join(map(str, cells)) + " |"
+
+
+def obstruction_report(mazes: list[int], seeds: list[int], g_net_arch: tuple[int, ...]) -> None:
+    """
+    How many of the initial phase's random-action transitions do not show their action: they end
+    more than 10% of the largest move away from where the action's displacement leads (a wall or
+    the border in the way, or the dynamics' noise). "Did not move" counts the transitions with
+    s' = s, including actions whose actuators cancel out. Then the table fitted with the learned
+    τ on all of them against on those that show their action only.
+    """
+    print("| actions | seed | did not move | off the action's displacement | fitted on | τ | final τ | transitions | epochs "
+          "| loss (uniform) | R² | rows beyond ±0.95 | box point's displacement: learned / true table "
+          "| collect s | fit s |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for n in mazes:
+        for seed in seeds:
+            venv = make_vec_env(f"sb3_pgra/Maze{n}-v0", n_envs=8, seed=seed)
+            data = collect_random_transitions(venv, auto_initial_phase_steps(2**n), np.random.default_rng(seed))
+            nominal = venv.get_attr("action_displacements", [0])[0][data.actions] * SUB_STEP * SUB_STEPS
+            moved = data.next_observations - data.observations
+            shown = np.linalg.norm(moved - nominal, axis=1) <= 0.1 * SUB_STEP * SUB_STEPS
+            still = float((np.abs(moved).max(axis=1) == 0).mean())
+            for name, keep in (("all", np.ones_like(shown)), ("those showing it", shown)):
+                given = Transitions(data.observations[keep], data.actions[keep], data.next_observations[keep])
+                model, callback = fitted_model(n, seed, temperature="learned", g_net_arch=g_net_arch, given=given)
+                row = table_row(f"2^{n}", seed, "learned", callback, model)
+                print(
+                    f"| 2^{n} | {seed} | {still:.3f} | {1 - shown.mean():.3f} | {name} " + row[row.index("| learned") :],
+                    flush=True,
+                )
 
 
 class CoverageProbe(BaseCallback):
@@ -372,6 +420,11 @@ def main(argv: list[str] | None = None) -> None:
     table.add_argument("--transitions", type=int, default=None, help="initial-phase size (default: auto)")
     table.add_argument("--temperatures", nargs="+", type=lambda t: t if t == "learned" else float(t), default=[1.0],
                        help="softmax temperatures τ: numbers or 'learned'")  # fmt: skip
+    table.add_argument("--g-net-arch", nargs="*", type=int, default=[], help="hidden layers of ĝ (default: none)")
+    obstruction = sub.add_parser("obstruction")
+    obstruction.add_argument("--mazes", nargs="+", type=int, default=[8, 12])
+    obstruction.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
+    obstruction.add_argument("--g-net-arch", nargs="*", type=int, default=[], help="hidden layers of ĝ (default: none)")
     exploration = sub.add_parser("exploration")
     exploration.add_argument("--maze", type=int, default=8)
     exploration.add_argument("--steps", type=int, default=60_000)
@@ -399,7 +452,9 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     th.set_num_threads(1)
     if args.command == "table":
-        table_report(args.mazes, args.seeds, args.transitions or "auto", args.temperatures)
+        table_report(args.mazes, args.seeds, args.transitions or "auto", args.temperatures, tuple(args.g_net_arch))
+    elif args.command == "obstruction":
+        obstruction_report(args.mazes, args.seeds, tuple(args.g_net_arch))
     elif args.command == "box":
         box_report(args.mazes, args.seeds, args.episodes)
     elif args.command == "recommender":
