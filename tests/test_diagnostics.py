@@ -82,3 +82,17 @@ def test_the_table_image_puts_each_row_where_it_is_and_colours_it_by_its_structu
     assert (image[20:44, 20:44] == 255).all()  # nothing where no row is
     wide = table_image(np.random.default_rng(0).uniform(-1, 1, (50, 5)))  # d > 2: principal components
     assert wide.shape == (256, 256, 3) and wide.dtype == np.uint8
+
+
+def test_obstruction_report_counts_the_transitions_that_hide_their_action(capsys):
+    from benchmarks.diagnostics import obstruction_report
+
+    obstruction_report([4], [0], ())
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| 2^4")]
+    assert [row.split(" | ")[4] for row in rows] == ["all", "those showing it"]
+    still, hidden = (float(cell) for cell in rows[0].split(" | ")[2:4])
+    # 4 of Maze-2^4's 16 actions cancel out, so a quarter of the random steps stay put by design;
+    # walls, the border and the noise hide the displacement of ~45% (measured 0.450).
+    assert 0.25 < still < 0.4 and 0.3 < hidden < 0.6
+    transitions = [int(row.split(" | ")[7]) for row in rows]
+    assert transitions[0] == 20_000 and abs(transitions[1] - (1 - hidden) * 20_000) <= 10  # the share is rounded
