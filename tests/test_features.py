@@ -40,3 +40,9 @@ def test_vec_normalize_on_top_of_the_wrapper_is_caught_in_training():
     model = A2C(PGRAPolicy, env, n_steps=5, policy_kwargs=dict(features_extractor_class=FourierFeaturesExtractor))
     with pytest.raises(ValueError, match="norm_obs=False"):
         model.learn(400)
+
+
+def test_the_basis_rescales_the_box_to_the_unit_cube():
+    extractor = FourierFeaturesExtractor(spaces.Box(np.array([2.0, -1.0]), np.array([4.0, 1.0]), dtype=np.float32), order=1)
+    features = extractor(th.tensor([[3.0, 1.0]]))[0]  # the point (0.5, 1.0) of the unit cube
+    np.testing.assert_allclose(features.numpy(), [1.0, np.cos(np.pi), np.cos(np.pi * 0.5), np.cos(np.pi * 1.5)], atol=1e-6)

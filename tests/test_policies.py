@@ -102,3 +102,20 @@ def test_under_vec_normalize_the_table_learns_from_raw_observations():
     model.learn(160, callback=callback)
     sample = callback.buffer.sample(256, np.random.default_rng(0))
     assert sample.observations.min() >= 0.0 and sample.observations.max() <= 1.0  # raw Maze positions
+
+
+def test_options_survive_save_and_load_and_sampling_follows_deterministic(tmp_path):
+    env = VecActionEmbedding(maze_venv(4), embedding_dim=2)
+    kwargs = dict(squash_mean=True, learn_std=False, log_std_init=1.0)
+    model = A2C(PGRAPolicy, env, n_steps=8, seed=0, policy_kwargs=kwargs)
+    model.learn(64)
+    model.save(tmp_path / "model.zip")
+    loaded = A2C.load(tmp_path / "model.zip")
+    assert (loaded.policy.squash_mean, loaded.policy.learn_std) == (True, False)
+    assert not loaded.policy.log_std.requires_grad and th.allclose(loaded.policy.log_std, th.ones(2))
+    observations = np.random.default_rng(0).uniform(size=(256, 2)).astype(np.float32)
+    th.manual_seed(0)
+    sampled = loaded.policy.predict_discrete(observations, deterministic=False)
+    np.testing.assert_array_equal(loaded.policy.predict_discrete(observations), model.policy.predict_discrete(observations))
+    # std e = 2.7 over a [-1, 1] table: samples land on other rows than the mean's, most of the time
+    assert (sampled != loaded.policy.predict_discrete(observations)).mean() > 0.3

@@ -11,6 +11,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize
 
 from sb3_pgra import ActionRepresentation, PGRAPolicy, VecActionEmbedding
+from sb3_pgra.envs.maze import SUB_STEP, SUB_STEPS, action_displacements
 
 
 def test_rejects_non_discrete_action_spaces():
@@ -215,3 +216,31 @@ def test_a_non_finite_table_row_is_refused_before_it_maps(maze4_env):
     maze4_env.action_representation.invalidate_cache()
     with pytest.raises(ValueError, match=r"1 non-finite row\(s\) \(actions \[5\]\)"):
         maze4_env.embeddings_to_actions(np.zeros((2, 2), dtype=np.float32))
+
+
+@pytest.mark.parametrize("vec_env_cls", [DummyVecEnv, SubprocVecEnv])
+def test_the_env_moves_by_the_action_the_wrapper_reports_and_records(vec_env_cls):
+    venv = make_vec_env("sb3_pgra:sb3_pgra/Maze4-v0", n_envs=2, seed=0, vec_env_cls=vec_env_cls,
+                        env_kwargs=dict(noise_probability=0.0))  # fmt: skip
+    table = action_displacements(4) / np.abs(action_displacements(4)).max()
+    env = VecActionEmbedding(venv, initial_embeddings=table.astype(np.float32))
+    env.recording = True
+    obs = env.reset()
+    rng = np.random.default_rng(0)
+    full_moves = 0
+    for _ in range(20):
+        new_obs, _, dones, infos = env.step(rng.uniform(-1, 1, (2, 2)).astype(np.float32))
+        for i, info in enumerate(infos):
+            step = action_displacements(4)[info["discrete_action"]] * SUB_STEP
+            moved = (info["terminal_observation"] if dones[i] else new_obs[i]) - obs[i]
+            # Noise-free: the reported action's sub-steps, all of them or up to a wall or the border
+            assert any(np.allclose(moved, k * step, atol=1e-5) for k in range(SUB_STEPS + 1)), (moved, step)
+            full_moves += np.allclose(moved, SUB_STEPS * step, atol=1e-5) and np.abs(step).max() > 0
+        obs = new_obs
+    assert full_moves >= 10
+    recorded = env.pop_recorded().transitions
+    assert recorded.size == 40
+    env.recording = False
+    env.step(np.zeros((2, 2), dtype=np.float32))
+    assert env.pop_recorded() is None  # nothing while recording is off
+    env.close()
