@@ -121,3 +121,15 @@ def test_speed_update_cost_compares_the_full_and_sampled_softmax_where_both_fit(
         (2**17, "sampled, 8 negatives"),  # no (batch, |A|) scores above 2^16
     ]
     assert all(row["median ms/step"] > 0 for row in rows)
+
+
+def test_the_table_reports_the_interquartile_mean_of_the_final_scores():
+    from benchmarks.report import aggregate_table
+
+    finals = [0.0, 0.1, 0.5, 0.9, 1.0, 1.0, 0.2, 0.6]  # IQM by hand: mean of the middle half, 0.55
+    results = [{"env": "maze4", "algorithm": "a2c", "seed": seed, "final_success_rate": value,
+                "final_mean_return": 10.0 * seed, "timesteps": 100} for seed, value in enumerate(finals)]  # fmt: skip
+    row = aggregate_table(results, reps=200).iloc[0]
+    assert row["IQM"] == pytest.approx(0.55) and row["median"] == pytest.approx(0.55)
+    low, high = (float(bound) for bound in row["95% CI"].strip("[]").split(","))
+    assert low < 0.55 < high and row["final return (mean)"] == pytest.approx(35.0) and row["seeds"] == 8

@@ -290,3 +290,21 @@ def test_the_table_is_pictured_in_tensorboard(tmp_path):
     # After the initial phase, then every 2nd later update (one per 512 new transitions), written
     # at SB3's log dump (every 100 rollouts of 20 steps for A2C here): the newest one per dump.
     assert callback.n_updates >= 2 and len(images) == 1 and (images[0].width, images[0].height) == (256, 256)
+
+
+def test_updates_come_at_n_epochs_steps_per_batch_of_new_transitions_carried_over_rollouts():
+    model = A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4, n_envs=4), embedding_dim=2), n_steps=5, seed=0)
+    callback = ActionRepresentationCallback(initial_phase_steps=1000, batch_size=256, n_epochs=1)
+    model.learn(5120, callback=callback)  # 256 rollouts of 20 transitions: one gradient step per 256 transitions
+    assert callback.n_updates == 5120 // 256
+
+
+def test_the_initial_phase_standardises_the_encoders_inputs_on_its_own_data():
+    model = A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4, n_envs=4), embedding_dim=2), n_steps=5, seed=0)
+    callback = ActionRepresentationCallback(initial_phase_steps=2000, freeze=True)
+    model.learn(1, callback=callback)
+    data = callback.buffer.contents()  # the phase's data, nothing else yet
+    inputs = np.hstack([data.observations, data.next_observations - data.observations])
+    representation = model.policy.action_representation
+    np.testing.assert_allclose(representation.input_mean.numpy(), inputs.mean(axis=0), atol=1e-5)
+    np.testing.assert_allclose(representation.input_std.numpy(), inputs.std(axis=0, ddof=1), rtol=1e-3)

@@ -65,3 +65,17 @@ def test_noise_is_seeded():
 
     np.testing.assert_array_equal(rollout(1), rollout(1))
     assert not np.array_equal(rollout(1), rollout(2))
+
+
+def test_the_border_stops_the_agent_inside_the_unit_square():
+    env = gym.make("sb3_pgra/Maze4-v0", noise_probability=0.0)
+    for action in range(16):  # every direction, pushed against the border for 30 steps
+        obs, _ = env.reset(seed=0)
+        for _ in range(30):
+            obs, *_ = env.step(action)
+            assert ((obs >= 0.0) & (obs <= 1.0)).all(), (action, obs)
+    down = 0b1000  # the actuator at 270°: from START (y = 0.1) the border is 2 full moves away
+    obs, _ = env.reset(seed=0)
+    for _ in range(5):
+        obs, *_ = env.step(down)
+    assert 0.0 <= obs[1] < SUB_STEP and obs[0] == pytest.approx(START[0])

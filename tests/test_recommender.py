@@ -270,3 +270,19 @@ def test_envs_built_from_a_logs_env_kwargs_keep_its_settings():
     venv = make_vec_env(NGramRecommenderEnv, n_envs=2, seed=0, env_kwargs=recommender.env_kwargs)
     assert venv.get_attr("max_steps") == [5, 5] and venv.get_attr("acceptance_boost") == [10.0, 10.0]
     assert venv.get_attr("acceptance_floor") == [0.1, 0.1] and venv.get_attr("model")[1] is recommender.model
+
+
+def test_user_features_are_matched_by_item_id_not_by_row_position():
+    table = pd.DataFrame({"f": [30.0, 10.0, 20.0]}, index=["c", "a", "b"])  # not in action order
+    model = model_of(clicks("abc", "cab"), features=table)
+    np.testing.assert_allclose(model.features[:, 0] * 30.0 / model.features[:, 0].max(), [10.0, 20.0, 30.0])
+
+
+def test_interleaved_sessions_without_an_order_column_keep_file_order_within_each():
+    sessions = ("abcab", "cbacb")
+    ordered = clicks(*sessions)
+    interleaved = ordered.sort_values(["t", "session"], kind="stable")  # s0, s1, s0, s1, ...
+    a = model_of(ordered.drop(columns="t"), order_col=None)
+    b = model_of(interleaved.drop(columns="t"), order_col=None)
+    np.testing.assert_array_equal(a.ngram.counts, b.ngram.counts)
+    np.testing.assert_array_equal(a.ngram.counts, model_of(ordered).ngram.counts)

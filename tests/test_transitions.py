@@ -3,7 +3,7 @@ import pytest
 from conftest import CounterEnv
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from sb3_pgra.transitions import TransitionBuffer, Transitions, collect_random_transitions
+from sb3_pgra.transitions import TransitionBuffer, Transitions, collect_random_transitions, next_observations_with_terminals
 
 
 def test_random_transitions_use_terminal_observations():
@@ -36,3 +36,12 @@ def test_ring_buffer_keeps_the_most_recent_transitions():
     assert set(buffer.sample(200, np.random.default_rng(1)).actions.tolist()) == set(range(107, 112))
     with pytest.raises(ValueError, match="capacity"):
         TransitionBuffer(0)
+
+
+def test_terminal_observations_are_put_back_into_dict_observations():
+    new_obs = {"x": np.array([[10.0], [20.0]]), "y": np.array([[1], [2]])}
+    infos = [{}, {"terminal_observation": {"x": np.array([99.0]), "y": np.array([7])}}]
+    next_obs = next_observations_with_terminals(new_obs, np.array([False, True]), infos)
+    np.testing.assert_array_equal(next_obs["x"], [[10.0], [99.0]])
+    np.testing.assert_array_equal(next_obs["y"], [[1], [7]])
+    assert new_obs["x"][1, 0] == 20.0  # the caller's next-step observations are left alone
