@@ -32,15 +32,15 @@ def cut(learn):
 on_policy.OnPolicyAlgorithm.learn = cut(on_policy.OnPolicyAlgorithm.learn)
 off_policy.OffPolicyAlgorithm.learn = cut(off_policy.OffPolicyAlgorithm.learn)
 callbacks.auto_initial_phase_steps = lambda n_actions: 4_000
-fit = callbacks.ActionRepresentationCallback._fit_until_plateau
+init = callbacks.ActionRepresentationCallback.__init__
 
 
-def short_fit(self, data):
+def short_init(self, *args, **kwargs):
+    init(self, *args, **kwargs)
     self.max_initial_epochs = min(self.max_initial_epochs, 2)
-    return fit(self, data)
 
 
-callbacks.ActionRepresentationCallback._fit_until_plateau = short_fit
+callbacks.ActionRepresentationCallback.__init__ = short_init
 """
 
 
