@@ -61,7 +61,8 @@ class ActionRepresentation(nn.Module):
       layer by default) and ``tanh``.
 
     Both are trained by minimising ``-log P̂(a | s, s')`` with ``P̂`` a softmax over the
-    similarities between ĝ(s, s') and every row divided by a temperature τ (the paper: τ = 1).
+    similarities between ĝ(s, s') and every row divided by a temperature τ (the paper fixes τ = 1;
+    here it is learned by default, see ``temperature``).
 
     :param observation_space: Observation space of the environment (raw, before any normalisation)
     :param n_actions: Number of discrete actions |A|
@@ -70,10 +71,12 @@ class ActionRepresentation(nn.Module):
     :param g_net_arch: Hidden layer sizes of ĝ before its output layer (empty: one layer)
     :param initial_embeddings: Optional a-priori table, shape ``(n_actions, embedding_dim)``,
         entries in ``[-1, 1]``; otherwise ``tanh`` of uniform ``[-1, 1]`` draws (torch's global RNG)
-    :param temperature: τ of the softmax: a fixed positive number (the paper's 1.0), or
-        ``"learned"``: ``log τ`` is a parameter trained with ĝ, starting at τ = 1. Inside the
+    :param temperature: τ of the softmax: ``"learned"`` (the default): ``log τ`` is a parameter
+        trained with ĝ, starting at τ = 1; or a fixed positive number (the paper's 1.0). Inside the
         ``[-1, 1]^d`` box distances are bounded, so a fixed τ = 1 can only sharpen the softmax by
-        pushing rows onto the box's edge (tanh saturation); a learned τ sharpens it instead
+        pushing rows onto the box's edge (tanh saturation); a learned τ sharpens it instead.
+        Measured on the Maze (``benchmarks/RESULTS.md`` §11-12): no saturated rows, table R²
+        0.77-0.89 → 0.86-0.94, and more seeds solved by DDPG (2^8, 2^12) and A2C (2^8, 2^16)
     """
 
     def __init__(
@@ -84,7 +87,7 @@ class ActionRepresentation(nn.Module):
         metric: str = "euclidean",
         g_net_arch: Sequence[int] = (),
         initial_embeddings: np.ndarray | None = None,
-        temperature: float | str = 1.0,
+        temperature: float | str = "learned",
     ):
         super().__init__()
         validate_table_spec(n_actions, embedding_dim, metric)

@@ -120,8 +120,8 @@ class VecActionEmbedding(VecEnvWrapper):
         ``[-1, 1]``; random otherwise
     :param metric: ``"euclidean"`` (default) or ``"dot"``
     :param g_net_arch: Hidden layers of ĝ(s, s') (default: none, the paper's single layer)
-    :param temperature: τ of the supervised softmax: a number (default 1.0, the paper's) or
-        ``"learned"`` (see :class:`~sb3_pgra.ActionRepresentation`)
+    :param temperature: τ of the supervised softmax: ``"learned"`` (default) or a number (the
+        paper's 1.0; see :class:`~sb3_pgra.ActionRepresentation`)
     :param action_representation: An existing module to share instead of creating one (e.g.
         ``model.policy.action_representation`` for an evaluation env)
     :param action_bound: Half-width of the action box; SB3 clips samples to it. Keep it well
@@ -161,7 +161,7 @@ class VecActionEmbedding(VecEnvWrapper):
                 metric or "euclidean",
                 g_net_arch or (),
                 initial_embeddings,
-                1.0 if temperature is None else temperature,
+                "learned" if temperature is None else temperature,
             )
         else:
             shared = action_representation

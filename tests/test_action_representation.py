@@ -116,7 +116,9 @@ def test_mapping_follows_table_updates():
     assert rep.map_to_actions(query).item() == 3  # the cached table was refreshed
 
 
-def toy_problem(n_actions: int, size: int = 2048) -> tuple[ActionRepresentation, tuple[th.Tensor, ...], np.random.Generator]:
+def toy_problem(
+    n_actions: int, size: int = 2048, temperature: float | str = "learned"
+) -> tuple[ActionRepresentation, tuple[th.Tensor, ...], np.random.Generator]:
     """Action a moves a 2-D state by a fixed random vector; the module must recover a from (s, s')."""
     th.manual_seed(0)
     rng = np.random.default_rng(0)
@@ -124,7 +126,7 @@ def toy_problem(n_actions: int, size: int = 2048) -> tuple[ActionRepresentation,
     obs = rng.uniform(-1, 1, size=(size, 2)).astype(np.float32)
     actions = rng.integers(n_actions, size=size)
     tensors = th.as_tensor(obs), th.as_tensor(actions), th.as_tensor(obs + 0.2 * moves[actions])
-    rep = ActionRepresentation(spaces.Box(-2, 2, shape=(2,), dtype=np.float32), n_actions, 2)
+    rep = ActionRepresentation(spaces.Box(-2, 2, shape=(2,), dtype=np.float32), n_actions, 2, temperature=temperature)
     rep.fit_input_normalization(tensors[0], tensors[2])
     return rep, tensors, rng
 
@@ -140,10 +142,10 @@ def test_supervised_loss_learns_which_action_caused_the_transition():
         optimizer.step()
     assert first_loss.item() > np.log(8) - 0.3 and first_accuracy < 0.5
     assert rep.accuracy(*tensors) > 0.9
-    # P̂ is a softmax over negative squared distances: the logits agree with that definition.
+    # P̂ is a softmax over negative squared distances divided by τ: the logits agree with that definition.
     logits = rep.action_logits(tensors[0][:5], tensors[2][:5])
     g = rep.encode_transitions(tensors[0][:5], tensors[2][:5])
-    neg_dist = -(th.cdist(g, rep.action_embeddings()) ** 2)
+    neg_dist = -(th.cdist(g, rep.action_embeddings()) ** 2) / rep.current_temperature()
     th.testing.assert_close(th.log_softmax(logits, 1), th.log_softmax(neg_dist, 1), atol=1e-4, rtol=1e-4)
 
 
@@ -185,15 +187,17 @@ def test_writes_through_data_need_invalidate_cache():
 
 def test_temperature_divides_the_logits_and_a_learned_one_is_trained_and_saved():
     th.manual_seed(0)
-    rep, tensors, _ = toy_problem(64)
+    rep, tensors, _ = toy_problem(64, temperature=1.0)
     hot = ActionRepresentation(rep.observation_space, 64, rep.embedding_dim, temperature=4.0)
     hot.load_state_dict(rep.state_dict())
     th.testing.assert_close(hot.action_logits(tensors[0], tensors[2]), rep.action_logits(tensors[0], tensors[2]) / 4.0)
     negatives = th.arange(10)
     sampled = [module.loss(*tensors, negatives=negatives) for module in (rep, hot)]
     assert not th.isclose(*sampled)  # the sampled softmax is scaled too
-    learned = ActionRepresentation(rep.observation_space, 64, rep.embedding_dim, temperature="learned")
-    assert learned.current_temperature() == 1.0 and "log_temperature" in learned.state_dict()
+    learned = ActionRepresentation(rep.observation_space, 64, rep.embedding_dim)  # the default
+    assert (
+        learned.temperature == "learned" and learned.current_temperature() == 1.0 and "log_temperature" in learned.state_dict()
+    )
     assert "log_temperature" not in rep.state_dict()  # a fixed τ is a setting, not state
     optimizers = representation_optimizers(learned, 1e-2, sampled=True)  # the scalar goes with ĝ's Adam
     for _ in range(200):
