@@ -168,6 +168,9 @@ class ActionRepresentationCallback(BaseCallback):
     :param table_image_every: Log the table's picture (:func:`~sb3_pgra.diagnostics.table_image`,
         TensorBoard image ``pgra/table``) after the initial phase and every this many later
         updates (0: after the initial phase only)
+    :param projector: Also write the table, at the same times, to TensorBoard's embedding
+        projector in the logger's folder, each row labelled by the env's ``item_ids`` if it has
+        them (the recommenders' raw item ids), else by its action id
     :param seed: Seed for the random actions and minibatches (default: the model's seed)
     :param verbose: 1 prints the initial phase's summary
     """
@@ -187,6 +190,7 @@ class ActionRepresentationCallback(BaseCallback):
         plateau_patience: int = 3,
         negative_samples: int | str | None = "auto",
         table_image_every: int = 1000,
+        projector: bool = False,
         seed: int | None = None,
         verbose: int = 0,
     ):
@@ -226,6 +230,7 @@ class ActionRepresentationCallback(BaseCallback):
         self.plateau_patience = plateau_patience
         self.negative_samples = negative_samples
         self.table_image_every = table_image_every
+        self.projector = projector
         self.n_updates = 0  # post-initial updates of f̂/ĝ
         self.seed = seed
         self.wrapper: VecActionEmbedding | None = None
@@ -503,6 +508,19 @@ class ActionRepresentationCallback(BaseCallback):
     def _log_table_image(self) -> None:
         picture = table_image(self.representation.action_embeddings(), self._action_features())
         self.logger.record("pgra/table", Image(picture, "HWC"), exclude=("stdout", "log", "json", "csv"))
+        if self.projector and self.logger.dir is not None:
+            self._write_projector()
+
+    def _write_projector(self) -> None:
+        # TensorBoard's embedding projector: the rows labelled by the env's own action names.
+        from torch.utils.tensorboard import SummaryWriter  # only when asked: it imports TensorBoard's writer
+
+        assert self.wrapper is not None
+        venv = self.wrapper.venv
+        names = venv.get_attr("item_ids", [0])[0] if venv.has_attr("item_ids") else range(self.representation.n_actions)
+        with SummaryWriter(self.logger.dir) as writer:
+            table = self.representation.action_embeddings().detach().cpu()
+            writer.add_embedding(table, metadata=[str(name) for name in names], tag="pgra_table", global_step=self.n_updates)
 
     def _log_table(self) -> None:
         with th.no_grad():

@@ -308,3 +308,18 @@ def test_the_initial_phase_standardises_the_encoders_inputs_on_its_own_data():
     representation = model.policy.action_representation
     np.testing.assert_allclose(representation.input_mean.numpy(), inputs.mean(axis=0), atol=1e-5)
     np.testing.assert_allclose(representation.input_std.numpy(), inputs.std(axis=0, ddof=1), rtol=1e-3)
+
+
+def test_the_table_goes_to_the_embedding_projector_labelled_by_item_id(tmp_path):
+    from sb3_pgra import NGramRecommenderEnv, synthetic_click_log
+
+    recommender = NGramRecommenderEnv.from_log(synthetic_click_log(30, 300, seed=0), order_col="position", min_clicks=5)
+    venv = make_vec_env(NGramRecommenderEnv, n_envs=2, seed=0, env_kwargs=recommender.env_kwargs)
+    model = A2C(PGRAPolicy, VecActionEmbedding(venv, embedding_dim=3), n_steps=5, seed=0)
+    model.set_logger(configure(str(tmp_path), ["tensorboard"]))
+    model.learn(10, callback=ActionRepresentationCallback(initial_phase_steps=600, projector=True))
+    assert (tmp_path / "projector_config.pbtxt").exists()
+    labels = next(tmp_path.rglob("metadata.tsv")).read_text().split()
+    assert labels == [str(item) for item in recommender.item_ids]
+    rows = next(tmp_path.rglob("tensors.tsv")).read_text().splitlines()
+    assert len(rows) == len(labels) and len(rows[0].split("\t")) == 3
