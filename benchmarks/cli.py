@@ -6,13 +6,12 @@ import argparse
 import json
 import os
 import sys
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from multiprocessing import get_context
 from pathlib import Path
 
-from tqdm import tqdm
-
 from benchmarks.config import ALGORITHMS, env_id_for, parse_override, resolve
+from benchmarks.progress import GridProgress
 from benchmarks.references import reference_results
 from benchmarks.report import write_report
 from benchmarks.runner import run_one
@@ -122,19 +121,26 @@ def run_grid(argv: list[str] | None = None) -> list[dict]:
     # Seed-major: a grid stopped early has every algorithm on its first seeds, comparable.
     jobs = [(config, seed) for seed in args.seeds for config in args.configs]
     results = []
-    with ProcessPoolExecutor(max_workers=min(args.workers, len(jobs)), mp_context=get_context("spawn")) as pool:
-        futures = {
-            pool.submit(run_one, config, seed, args.steps, args.eval_freq, args.eval_episodes, args.output): (config, seed)
+    context = get_context("spawn")
+    with (
+        context.Manager() as manager,
+        ProcessPoolExecutor(max_workers=min(args.workers, len(jobs)), mp_context=context) as pool,
+    ):
+        status = manager.dict()  # run name -> where that run is, written by the workers
+        pending = {
+            pool.submit(run_one, config, seed, args.steps, args.eval_freq, args.eval_episodes, args.output, status)
             for config, seed in jobs
         }
-        with tqdm(total=len(futures), desc="benchmark runs", unit="run") as progress:
-            for future in as_completed(futures):
-                result = future.result()
-                results.append(result)
-                progress.set_postfix_str(
-                    f"{result['env']} {result['algorithm']} s{result['seed']}: success {result['final_success_rate']:.2f}"
-                )
-                progress.update()
+        progress = GridProgress(len(pending), status)
+        try:
+            while pending:
+                done, pending = wait(pending, timeout=2.0, return_when=FIRST_COMPLETED)
+                for future in done:
+                    results.append(future.result())
+                    progress.finished(results[-1])
+                progress.tick()
+        finally:
+            progress.close()
     for env in args.envs:  # reference policies for envs with a known model (the recommenders)
         results += reference_results(env, env_id_for(env), args.seeds, args.eval_episodes, args.output)
     report = write_report(args.output, results)

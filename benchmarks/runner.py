@@ -6,6 +6,7 @@ import csv
 import json
 import shutil
 import time
+from collections.abc import MutableMapping
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +22,7 @@ from stable_baselines3.common.noise import NormalActionNoise
 from stable_baselines3.common.utils import set_random_seed
 
 from benchmarks.config import RunConfig
+from benchmarks.progress import RunProgress
 from sb3_pgra import (
     ActionRepresentationCallback,
     FourierFeaturesExtractor,
@@ -68,6 +70,15 @@ class EvaluationCurve(BaseCallback):
         self.rows: list[dict[str, float]] = []
         self._next = eval_freq
         self._start = time.perf_counter()
+
+    def last_score(self) -> str:
+        """:return: The last evaluation's success rate (return where there is none) as text, "" before the first."""
+        if not self.rows:
+            return ""
+        row = self.rows[-1]
+        return (
+            f"success {row['success_rate']:.2f}" if not np.isnan(row["success_rate"]) else f"return {row['mean_return']:.1f}"
+        )
 
     def _act(self, obs: np.ndarray) -> int:
         policy = self.model.policy
@@ -150,10 +161,19 @@ def build_model(config: RunConfig, seed: int, tensorboard_dir: Path) -> tuple[Ba
     return model, [ActionRepresentationCallback(seed=seed, **pgra)]
 
 
-def run_one(config: RunConfig, seed: int, total_steps: int, eval_freq: int, eval_episodes: int, out_dir: Path) -> dict:
+def run_one(
+    config: RunConfig,
+    seed: int,
+    total_steps: int,
+    eval_freq: int,
+    eval_episodes: int,
+    out_dir: Path,
+    status: MutableMapping[str, str] | None = None,
+) -> dict:
     """
     Train and evaluate one (env, algorithm, seed); skip it if its result already exists (resume).
 
+    :param status: Where to report live progress (:class:`~benchmarks.progress.RunProgress`), if anywhere
     :return: The run's summary, also written to ``result.json`` in its folder
     """
     run_dir = Path(out_dir) / "runs" / run_name(config.env, config.algorithm, seed)
@@ -167,7 +187,12 @@ def run_one(config: RunConfig, seed: int, total_steps: int, eval_freq: int, eval
     start = time.perf_counter()
     model, callbacks = build_model(config, seed, run_dir / "tb")
     curve = EvaluationCurve(config.env_id, eval_freq, eval_episodes, run_dir / "eval.csv", seed)
-    model.learn(total_steps, callback=[*callbacks, curve], tb_log_name=config.algorithm)
+    watchers: list[BaseCallback] = [curve]
+    if status is not None:
+        name = f"{config.env} {config.algorithm} s{seed}"
+        status[name] = "initial phase" if config.uses_pgra else "starting"
+        watchers.append(RunProgress(status, name, total_steps, curve.last_score))
+    model.learn(total_steps, callback=[*callbacks, *watchers], tb_log_name=config.algorithm)
     final = curve.rows[-1] if curve.rows and curve.rows[-1]["timesteps"] >= model.num_timesteps else curve.evaluate()
     result: dict[str, Any] = {
         "env": config.env,

@@ -133,3 +133,23 @@ def test_the_table_reports_the_interquartile_mean_of_the_final_scores():
     assert row["IQM"] == pytest.approx(0.55) and row["median"] == pytest.approx(0.55)
     low, high = (float(bound) for bound in row["95% CI"].strip("[]").split(","))
     assert low < 0.55 < high and row["final return (mean)"] == pytest.approx(35.0) and row["seeds"] == 8
+
+
+def test_grid_progress_names_the_running_runs_in_plain_lines_off_a_terminal(tmp_path):
+    import io
+
+    from benchmarks.progress import GridProgress
+    from benchmarks.runner import run_one
+
+    status: dict[str, str] = {}
+    config = resolve("maze4", "a2c-pgra", {"pgra.initial_phase_steps": 500})
+    result = run_one(config, 0, 3000, 1000, 1, tmp_path, status)
+    assert status == {"maze4 a2c-pgra s0": "3k/3k, eval success " + f"{result['final_success_rate']:.2f}"}
+    stream = io.StringIO()  # not a terminal: plain lines
+    progress = GridProgress(2, status, stream=stream, log_every=0.0)
+    progress.tick()
+    progress.finished(result)
+    progress.tick()  # nothing left running: no line
+    lines = stream.getvalue().splitlines()
+    assert len(lines) == 2 and "0/2 runs done; running maze4 a2c-pgra s0: 3k/3k, eval success" in lines[0]
+    assert "1/2 runs done; finished maze4 a2c-pgra s0: success" in lines[1] and status == {}
