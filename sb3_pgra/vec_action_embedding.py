@@ -114,8 +114,8 @@ class VecActionEmbedding(VecEnvWrapper):
     a wrapper whose table no policy owns adopts the loaded policy's table of the same shape.
 
     :param venv: The VecEnv to wrap (Dummy or Subproc), with a ``Discrete`` action space
-    :param embedding_dim: Dimension d of the embedding space (default 2; the paper: 2 on the Maze,
-        16-64 on the recommender domains)
+    :param embedding_dim: Dimension d of the embedding space (default: that of ``initial_embeddings``,
+        else 2; the paper: 2 on the Maze, 16-64 on the recommender domains)
     :param initial_embeddings: Optional a-priori table of shape ``(n, d)`` with entries in
         ``[-1, 1]``; random otherwise
     :param metric: ``"euclidean"`` (default) or ``"dot"``
@@ -152,7 +152,8 @@ class VecActionEmbedding(VecEnvWrapper):
         # Table row i is the env's action start + i (Discrete(n, start=1) envs act with 1..n).
         self.action_start = int(venv.action_space.start)
         if action_representation is None:
-            embedding_dim = 2 if embedding_dim is None else embedding_dim
+            if embedding_dim is None:  # the a-priori table's width, else 2
+                embedding_dim = 2 if initial_embeddings is None else int(np.shape(initial_embeddings)[-1])
             validate_table_spec(n_actions, embedding_dim, metric or "euclidean")
             action_representation = ActionRepresentation(
                 venv.observation_space,
