@@ -1,6 +1,8 @@
 # Defaults of the learning benchmark, per env family and algorithm. Each choice names its source.
 # Keys under `hyperparams` go to the SB3 algorithm, `policy_kwargs` to its policy, `pgra` to
-# ActionRepresentationCallback. Override any of them from the command line with --set.
+# ActionRepresentationCallback, `wrapper` to VecActionEmbedding. Override any of them from the command line
+# with --set. The table's softmax temperature is the library's default, learned (RESULTS.md 11-12);
+# --set wrapper.temperature=1.0 gives the paper's fixed one (the results before 2026-12-14 used it).
 
 maze:                      # maze4, maze8, maze12, maze16 (sb3_pgra/Maze{n}-v0)
   n_envs: 8                # ours: 2 cores, cheap env
