@@ -36,7 +36,8 @@ def test_rejects_bad_settings():
 @pytest.mark.parametrize("negative_samples", ["auto", 32])  # the full softmax at 2^8; sampled, with SparseAdam
 def test_initial_phase_recovers_the_maze_structure(negative_samples):
     """The paper's Fig. 3 as a number: after the initial phase alone, on 2^8 actions."""
-    set_random_seed(3)  # the initial table too (measured R² 0.805-0.821 over seeds 0-6)
+    # Measured with the learned τ (the default), seeds 0-4: R² 0.853-0.865 (full softmax) and
+    # 0.866-0.875 (sampled); with τ = 1 it was 0.805-0.821, and a random table scores about 0.1.
     venv = maze_venv(8, n_envs=8, seed=3)
     env = VecActionEmbedding(venv, embedding_dim=2)
     model = A2C(PGRAPolicy, env, n_steps=5, seed=3)
