@@ -1,3 +1,5 @@
+import warnings
+
 import numpy as np
 import pytest
 import torch as th
@@ -66,9 +68,12 @@ def test_off_policy_tuples_are_exact_through_termination_and_truncation(knn_k):
     assert timeouts[:, 0].sum() == 15 and timeouts[:, 1].sum() == 0  # SB3 still tells truncation apart
 
 
-def test_knn_refinement_picks_the_critic_best_of_the_k_nearest_rows():
-    env = VecActionEmbedding(maze_venv(8), embedding_dim=2, action_bound=1.0)
-    model = ddpg(env, policy=dict(knn_k=5))
+@pytest.mark.parametrize("bound", [1.0, 2.0])  # the actor's [-1, 1] is the action box [-bound, bound]
+def test_knn_refinement_picks_the_critic_best_of_the_k_nearest_rows(bound):
+    env = VecActionEmbedding(maze_venv(8), embedding_dim=2, action_bound=bound)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a box wider than the table: warned about, and still correct
+        model = ddpg(env, policy=dict(knn_k=5))
     policy = model.policy
     obs = th.as_tensor(np.random.default_rng(0).uniform(size=(32, 2)), dtype=th.float32)
     with th.no_grad():
@@ -76,10 +81,10 @@ def test_knn_refinement_picks_the_critic_best_of_the_k_nearest_rows():
         chosen = policy._predict(obs)
         table = policy.action_representation.action_embeddings()
         for i in range(len(obs)):
-            distances = ((table - proposal[i]) ** 2).sum(dim=1)
+            distances = ((table - proposal[i] * bound) ** 2).sum(dim=1)  # rows live in the action box
             candidates = th.argsort(distances)[:5]
-            values = policy.critic.q1_forward(obs[i].expand(5, 2), table[candidates]).flatten()
-            th.testing.assert_close(chosen[i], table[candidates[values.argmax()]])
+            values = policy.critic.q1_forward(obs[i].expand(5, 2), table[candidates] / bound).flatten()
+            th.testing.assert_close(chosen[i], table[candidates[values.argmax()]] / bound)
     assert not th.allclose(chosen, proposal)  # refinement changed the actions
 
 
