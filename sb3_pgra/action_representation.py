@@ -204,24 +204,47 @@ class ActionRepresentation(nn.Module):
         assert self._cached_matrix is not None
         return self._cached_matrix
 
-    def _chunk_scores(self, emb: th.Tensor) -> Iterator[tuple[int, th.Tensor]]:
-        """:return: ``(first action id, scores of the chunk's actions)`` per chunk of the table, in order."""
+    def _chunk_scores(self, emb: th.Tensor, mask: th.Tensor | None = None) -> Iterator[tuple[int, th.Tensor]]:
+        """:return: ``(first action id, scores of the chunk's actions)`` per chunk of the table, in order; masked ones -inf."""
         matrix = self._mapping_matrix()
         query = self.query(emb)
         size = mapping_chunk(len(emb))
         for start in range(0, self.n_actions, size):
-            yield start, query @ matrix[:, start : start + size]
+            scores = query @ matrix[:, start : start + size]
+            yield start, scores if mask is None else scores.masked_fill_(~mask[:, start : start + size], -th.inf)
+
+    def _checked_mask(self, action_masks: th.Tensor | np.ndarray | None, batch: int) -> th.Tensor | None:
+        if action_masks is None:
+            return None
+        mask = th.as_tensor(np.asarray(action_masks, dtype=bool), device=self.raw_embeddings.device).reshape(batch, -1)
+        if mask.shape[1] != self.n_actions:
+            raise ValueError(
+                f"action_masks need one flag per action ({self.n_actions}) for each of the {batch} rows, got {mask.shape[1]}."
+            )
+        empty = ~mask.any(dim=1)
+        if bool(empty.any()):
+            raise ValueError(
+                f"Every action is masked in row(s) {th.nonzero(empty).flatten().tolist()} of the batch (one row per sub-env "
+                "or observation): the env's action_masks() left no valid action. An env must allow at least one action "
+                "in every state."
+            )
+        return mask
 
     @th.no_grad()
-    def map_to_actions(self, embeddings: th.Tensor | np.ndarray) -> th.Tensor:
+    def map_to_actions(
+        self, embeddings: th.Tensor | np.ndarray, action_masks: th.Tensor | np.ndarray | None = None
+    ) -> th.Tensor:
         """
-        Map a batch of embeddings to action ids: the most similar row of the table.
-        Ties go to the lowest action id.
+        Map a batch of embeddings to action ids: the most similar row of the table (of the valid
+        ones, with ``action_masks``). Ties go to the lowest action id.
 
         :param embeddings: Shape ``(batch, embedding_dim)``
+        :param action_masks: Optional ``(batch, n_actions)`` booleans, true for the valid actions
+            (sb3-contrib's convention); every row needs one
         :return: Long tensor of shape ``(batch,)``
         """
-        chunks = self._chunk_scores(self._checked_embeddings(embeddings))
+        emb = self._checked_embeddings(embeddings)
+        chunks = self._chunk_scores(emb, self._checked_mask(action_masks, len(emb)))
         best_score, best_index = next(chunks)[1].max(dim=1)
         for start, scores in chunks:
             chunk_score, chunk_index = scores.max(dim=1)
@@ -231,13 +254,17 @@ class ActionRepresentation(nn.Module):
         return best_index
 
     @th.no_grad()
-    def nearest_actions(self, embeddings: th.Tensor | np.ndarray, k: int) -> th.Tensor:
+    def nearest_actions(
+        self, embeddings: th.Tensor | np.ndarray, k: int, action_masks: th.Tensor | np.ndarray | None = None
+    ) -> th.Tensor:
         """
         The ``k`` most similar rows of every embedding, most similar first (the candidate set of
         Dulac-Arnold et al.'s k-nearest-neighbour refinement). Chunked like :meth:`map_to_actions`.
 
         :param embeddings: Shape ``(batch, embedding_dim)``
         :param k: Number of neighbours, at most ``n_actions``
+        :param action_masks: As for :meth:`map_to_actions`; with fewer than ``k`` valid actions
+            the list ends with masked ones, which a caller must not take
         :return: Long tensor of shape ``(batch, k)``
         """
         if not 1 <= k <= self.n_actions:
@@ -245,7 +272,7 @@ class ActionRepresentation(nn.Module):
         emb = self._checked_embeddings(embeddings)
         best_score = th.empty(emb.shape[0], 0, device=emb.device)
         best_index = th.empty(emb.shape[0], 0, dtype=th.long, device=emb.device)
-        for start, chunk in self._chunk_scores(emb):
+        for start, chunk in self._chunk_scores(emb, self._checked_mask(action_masks, len(emb))):
             chunk_score, chunk_index = chunk.topk(min(k, chunk.shape[1]), dim=1)
             # Keep the k best of (the best so far, this chunk's best): memory O(batch * k).
             scores = th.cat([best_score, chunk_score], dim=1)

@@ -56,6 +56,7 @@ class DiscreteDeploymentMixin:
         self,
         observation: np.ndarray | dict[str, np.ndarray],
         deterministic: bool = True,
+        action_masks: np.ndarray | None = None,
     ) -> np.ndarray:
         """
         Deploy the overall policy π_o = f̂ ∘ π_i: observations in, discrete action ids out,
@@ -64,11 +65,14 @@ class DiscreteDeploymentMixin:
         :param observation: One observation or a batch (as the policy saw them in training: apply
             ``VecNormalize.normalize_obs`` first if the model was trained under ``VecNormalize``)
         :param deterministic: Use the policy's mode (a Gaussian's mean) instead of a sample
+        :param action_masks: Optional booleans, true for the valid actions: ``(n_actions,)`` for one
+            observation, ``(batch, n_actions)`` for a batch (sb3-contrib's convention); the nearest
+            valid row is taken
         :return: An action id (for one observation) or an array of ids (for a batch)
         """
         embeddings, _ = self.predict(observation, deterministic=deterministic)
         batch = embeddings.reshape(-1, self.action_representation.embedding_dim)
-        actions = self.action_representation.map_to_actions(batch).cpu().numpy()
+        actions = self.action_representation.map_to_actions(batch, action_masks).cpu().numpy()
         return actions if embeddings.ndim == 2 else actions[0]
 
 

@@ -7,6 +7,7 @@ from typing import NamedTuple
 
 import numpy as np
 import torch as th
+from sb3_contrib.common.maskable.utils import get_action_masks
 from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs
 
@@ -111,7 +112,8 @@ def collect_random_transitions(
     progress: Callable[[int], object] | None = None,
 ) -> Transitions:
     """
-    Step a ``Discrete(n)`` VecEnv with uniformly random actions and record exact (s, a, s') tuples.
+    Step a ``Discrete(n)`` VecEnv with uniformly random actions (valid ones, for envs with
+    ``action_masks()``) and record exact (s, a, s') tuples.
     The env is left mid-episode: reset it before handing it to an RL algorithm.
 
     :param venv: The VecEnv, with discrete actions
@@ -123,10 +125,14 @@ def collect_random_transitions(
     :return: The recorded transitions; their actions are table indices ``0..n-1``, whatever the space's ``start``
     """
     n_actions, start = int(venv.action_space.n), int(venv.action_space.start)
+    masked = venv.has_attr("action_masks")
     obs = venv.reset()
     observations, actions, next_observations, informative = [], [], [], []
     for _ in range(-(-n_transitions // venv.num_envs)):
-        action = rng.integers(n_actions, size=venv.num_envs)
+        if masked:  # uniformly among the valid actions (sb3-contrib's action_masks())
+            action = np.array([rng.choice(np.flatnonzero(mask)) for mask in get_action_masks(venv)])
+        else:
+            action = rng.integers(n_actions, size=venv.num_envs)
         new_obs, _, dones, infos = venv.step(action + start)
         observations.append(obs)
         actions.append(action)

@@ -10,6 +10,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 from gymnasium import spaces
+from sb3_contrib.common.maskable.utils import get_action_masks
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecNormalize, unwrap_vec_wrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
@@ -103,7 +104,8 @@ class VecActionEmbedding(VecEnvWrapper):
 
     Each incoming embedding is mapped, in the main process and for all sub-envs at once, to the
     action whose row of the learned table is nearest; the action taken is reported as
-    ``info["discrete_action"]``. While ``recording`` is on (the
+    ``info["discrete_action"]``. Envs with an ``action_masks()`` method (sb3-contrib's convention,
+    e.g. under its ``ActionMasker``) map to the nearest *valid* row, the masks read every step. While ``recording`` is on (the
     :class:`~sb3_pgra.ActionRepresentationCallback` turns it on) the exact (s, a, s') tuples are
     kept, terminal observations included, for training the table, each flagged by the info entry
     ``informative_key`` when one is set (the callback's ``transition_filter``).
@@ -151,6 +153,8 @@ class VecActionEmbedding(VecEnvWrapper):
         n_actions = self._discrete_actions(venv)
         # Table row i is the env's action start + i (Discrete(n, start=1) envs act with 1..n).
         self.action_start = int(venv.action_space.start)
+        # sb3-contrib's convention: an env (or its ActionMasker) with action_masks() has its masks read every step.
+        self.masked = bool(venv.has_attr("action_masks"))
         if action_representation is None:
             if embedding_dim is None:  # the a-priori table's width, else 2
                 embedding_dim = 2 if initial_embeddings is None else int(np.shape(initial_embeddings)[-1])
@@ -238,12 +242,13 @@ class VecActionEmbedding(VecEnvWrapper):
         self.action_representation = action_representation
         self.action_space = self._make_space()  # carries the new module's metric and ĝ layout
 
-    def embeddings_to_actions(self, embeddings: np.ndarray) -> np.ndarray:
+    def embeddings_to_actions(self, embeddings: np.ndarray, action_masks: np.ndarray | None = None) -> np.ndarray:
         """
         :param embeddings: Shape ``(num_envs, d)``
-        :return: Discrete action ids, shape ``(num_envs,)``
+        :param action_masks: Optional ``(num_envs, n)`` booleans, true for the valid actions
+        :return: Discrete action ids (table rows), shape ``(num_envs,)``: the nearest valid row
         """
-        return self.action_representation.map_to_actions(embeddings).cpu().numpy()
+        return self.action_representation.map_to_actions(embeddings, action_masks).cpu().numpy()
 
     # --- VecEnv API ------------------------------------------------------------------------------
     def reset(self) -> VecEnvObs:
@@ -261,7 +266,7 @@ class VecActionEmbedding(VecEnvWrapper):
                 f"got {embeddings.shape}" + (": transposed?" if transposed else ".")
             )
         embeddings = embeddings.reshape(self.num_envs, self.embedding_dim)
-        discrete = self.embeddings_to_actions(embeddings)
+        discrete = self.embeddings_to_actions(embeddings, get_action_masks(self.venv) if self.masked else None)
         self._pending = (discrete, embeddings)
         self.venv.step_async(discrete + self.action_start)
 
@@ -337,7 +342,11 @@ class VecActionEmbedding(VecEnvWrapper):
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
         self._recorded, self._last_obs, self._pending = [], None, None
-        for name, default in (("_warned_unfitted", False), ("action_start", 0)):  # pickled before they existed
+        for name, default in (
+            ("_warned_unfitted", False),
+            ("action_start", 0),
+            ("masked", False),
+        ):  # pickled before they existed
             self.__dict__.setdefault(name, default)
 
     def set_venv(self, venv: VecEnv) -> None:
@@ -348,6 +357,7 @@ class VecActionEmbedding(VecEnvWrapper):
         """
         self._check_representation(self.action_representation, venv, self._discrete_actions(venv))
         self.action_start = int(venv.action_space.start)
+        self.masked = bool(venv.has_attr("action_masks"))
         VecEnvWrapper.__init__(self, venv, action_space=self._make_space())
 
     def save(self, save_path: str) -> None:
