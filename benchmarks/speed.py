@@ -81,11 +81,15 @@ def mapping_cost(action_counts: list[int], dims: list[int], batch: int, calls: i
             representation = ActionRepresentation(space, n, d)
             queries = rng.normal(size=(calls, batch, d)).astype(np.float32)
             representation.map_to_actions(queries[0])  # fill the table cache
-            times = []
-            for query in queries:
+            times, masked_times = [], []
+            masks = rng.random((4, batch, n)) < 0.9  # a few action masks (10% masked), reused: (batch, n) each
+            for index, query in enumerate(queries):
                 start = time.perf_counter()
                 representation.map_to_actions(query)
                 times.append(time.perf_counter() - start)
+                start = time.perf_counter()
+                representation.map_to_actions(query, masks[index % len(masks)])
+                masked_times.append(time.perf_counter() - start)
             start = time.perf_counter()
             with th.no_grad():
                 representation.raw_embeddings.add_(0.0)  # as after an update: the cache is rebuilt
@@ -100,6 +104,8 @@ def mapping_cost(action_counts: list[int], dims: list[int], batch: int, calls: i
                     "batch": batch,
                     "median ms/call": 1e3 * float(np.median(times)),
                     "p95 ms/call": 1e3 * float(np.percentile(times, 95)),
+                    "median ms/call, masked": 1e3 * float(np.median(masked_times)),
+                    "masked / unmasked": float(np.median(masked_times) / np.median(times)),
                     "ms after a table update": 1e3 * refresh,
                     "table + cache MiB": table_bytes / 2**20,
                     "scratch MiB": scratch_bytes / 2**20,

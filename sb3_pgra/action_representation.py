@@ -204,16 +204,17 @@ class ActionRepresentation(nn.Module):
         assert self._cached_matrix is not None
         return self._cached_matrix
 
-    def _chunk_scores(self, emb: th.Tensor, mask: th.Tensor | None = None) -> Iterator[tuple[int, th.Tensor]]:
-        """:return: ``(first action id, scores of the chunk's actions)`` per chunk of the table, in order; masked ones -inf."""
+    def _chunk_scores(self, emb: th.Tensor, valid: th.Tensor | None = None) -> Iterator[tuple[int, th.Tensor]]:
+        """:return: ``(first action id, scores of the chunk's actions)`` per chunk, in order; -inf where not ``valid``."""
         matrix = self._mapping_matrix()
         query = self.query(emb)
         size = mapping_chunk(len(emb))
         for start in range(0, self.n_actions, size):
             scores = query @ matrix[:, start : start + size]
-            yield start, scores if mask is None else scores.masked_fill_(~mask[:, start : start + size], -th.inf)
+            yield start, scores if valid is None else th.where(valid[:, start : start + size], scores, -th.inf)
 
     def _checked_mask(self, action_masks: th.Tensor | np.ndarray | None, batch: int) -> th.Tensor | None:
+        """:return: The valid actions as a ``(batch, n_actions)`` bool tensor (no copy where possible), or ``None``."""
         if action_masks is None:
             return None
         mask = th.as_tensor(np.asarray(action_masks, dtype=bool), device=self.raw_embeddings.device).reshape(batch, -1)
@@ -221,14 +222,18 @@ class ActionRepresentation(nn.Module):
             raise ValueError(
                 f"action_masks need one flag per action ({self.n_actions}) for each of the {batch} rows, got {mask.shape[1]}."
             )
-        empty = ~mask.any(dim=1)
+        return mask
+
+    @staticmethod
+    def _check_some_valid(best_score: th.Tensor) -> None:
+        # Finite rows and embeddings score finitely: -inf as the best means every action was masked.
+        empty = th.isneginf(best_score)
         if bool(empty.any()):
             raise ValueError(
                 f"Every action is masked in row(s) {th.nonzero(empty).flatten().tolist()} of the batch (one row per sub-env "
                 "or observation): the env's action_masks() left no valid action. An env must allow at least one action "
                 "in every state."
             )
-        return mask
 
     @th.no_grad()
     def map_to_actions(
@@ -244,13 +249,16 @@ class ActionRepresentation(nn.Module):
         :return: Long tensor of shape ``(batch,)``
         """
         emb = self._checked_embeddings(embeddings)
-        chunks = self._chunk_scores(emb, self._checked_mask(action_masks, len(emb)))
+        valid = self._checked_mask(action_masks, len(emb))
+        chunks = self._chunk_scores(emb, valid)
         best_score, best_index = next(chunks)[1].max(dim=1)
         for start, scores in chunks:
             chunk_score, chunk_index = scores.max(dim=1)
             better = chunk_score > best_score  # strict: an earlier chunk keeps its tie
             best_score = th.where(better, chunk_score, best_score)
             best_index = th.where(better, chunk_index + start, best_index)
+        if valid is not None:
+            self._check_some_valid(best_score)
         return best_index
 
     @th.no_grad()
@@ -272,13 +280,16 @@ class ActionRepresentation(nn.Module):
         emb = self._checked_embeddings(embeddings)
         best_score = th.empty(emb.shape[0], 0, device=emb.device)
         best_index = th.empty(emb.shape[0], 0, dtype=th.long, device=emb.device)
-        for start, chunk in self._chunk_scores(emb, self._checked_mask(action_masks, len(emb))):
+        valid = self._checked_mask(action_masks, len(emb))
+        for start, chunk in self._chunk_scores(emb, valid):
             chunk_score, chunk_index = chunk.topk(min(k, chunk.shape[1]), dim=1)
             # Keep the k best of (the best so far, this chunk's best): memory O(batch * k).
             scores = th.cat([best_score, chunk_score], dim=1)
             indices = th.cat([best_index, chunk_index + start], dim=1)
             best_score, order = scores.topk(min(k, scores.shape[1]), dim=1)
             best_index = indices.gather(1, order)
+        if valid is not None:
+            self._check_some_valid(best_score[:, 0])
         return best_index
 
     def _checked_embeddings(self, embeddings: th.Tensor | np.ndarray) -> th.Tensor:
