@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import weakref
 from collections.abc import Iterator, Sequence
 from typing import Any
@@ -20,6 +21,12 @@ METRICS = ("euclidean", "dot")
 # (per-chunk overhead), so a small batch gets large chunks and a large batch small ones.
 _MAPPING_CHUNK = 4096
 _SCRATCH_SCORES = 2**22
+
+
+# Every module a live policy owns, and the order they were taken: a wrapper that maps through a
+# random table nobody owns (an evaluation env, an env given to A2C.load) adopts the newest one.
+OWNED_REPRESENTATIONS: weakref.WeakSet[ActionRepresentation] = weakref.WeakSet()
+_OWNERSHIP_CLOCK = itertools.count()
 
 
 def mapping_chunk(batch: int) -> int:
@@ -150,6 +157,8 @@ class ActionRepresentation(nn.Module):
     def set_owner(self, policy: nn.Module) -> None:
         """:param policy: The policy that holds this module as ``policy.action_representation``."""
         self._owner_ref = weakref.ref(policy)
+        self.owned_since = next(_OWNERSHIP_CLOCK)
+        OWNED_REPRESENTATIONS.add(self)
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()

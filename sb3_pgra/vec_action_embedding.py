@@ -14,7 +14,7 @@ from sb3_contrib.common.maskable.utils import get_action_masks
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecNormalize, unwrap_vec_wrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
-from sb3_pgra.action_representation import ActionRepresentation, validate_table_spec
+from sb3_pgra.action_representation import OWNED_REPRESENTATIONS, ActionRepresentation, validate_table_spec
 from sb3_pgra.transitions import (
     Transitions,
     check_finite_observations,
@@ -25,9 +25,6 @@ from sb3_pgra.transitions import (
 )
 
 DISCRETE_ACTION_KEY = "discrete_action"
-# Modules built for policies loaded from disk: a wrapper still mapping through a table of the
-# same shape that no policy owns was most likely given to that loaded model, and adopts its table.
-_LOADED_REPRESENTATIONS: weakref.WeakSet[ActionRepresentation] = weakref.WeakSet()
 
 
 class EmbeddingSpace(spaces.Box):
@@ -72,7 +69,6 @@ class EmbeddingSpace(spaces.Box):
         representation = ActionRepresentation(
             n_actions=self.n_actions, embedding_dim=self.shape[0], **self.representation_kwargs
         )
-        _LOADED_REPRESENTATIONS.add(representation)
         return representation
 
     def __getstate__(self) -> dict[str, Any]:
@@ -111,9 +107,10 @@ class VecActionEmbedding(VecEnvWrapper):
     ``informative_key`` when one is set (the callback's ``transition_filter``).
 
     Put observation/reward normalisation (``VecNormalize``) on top of this wrapper, so that the
-    table learns from raw observations: beneath it, ``norm_obs`` is refused. An env given to a
-    loaded model (``A2C.load(path, env=...)``) maps through that model's table from its first step:
-    a wrapper whose table no policy owns adopts the loaded policy's table of the same shape.
+    table learns from raw observations: beneath it, ``norm_obs`` is refused. A wrapper whose own
+    random table no policy owns or fitted (an evaluation env, an env given to
+    ``A2C.load(path, env=...)``) maps through the newest live policy's table of the same layout
+    from its first step, with a warning if several policies could be meant.
 
     :param venv: The VecEnv to wrap (Dummy or Subproc), with a ``Discrete`` action space
     :param embedding_dim: Dimension d of the embedding space (default: that of ``initial_embeddings``,
@@ -257,7 +254,7 @@ class VecActionEmbedding(VecEnvWrapper):
         return obs
 
     def step_async(self, actions: np.ndarray) -> None:
-        self._adopt_loaded_table()
+        self._adopt_owned_table()
         embeddings = np.asarray(actions, dtype=np.float32)
         if embeddings.shape not in ((self.num_envs, self.embedding_dim), (self.num_envs * self.embedding_dim,)):
             transposed = embeddings.shape == (self.embedding_dim, self.num_envs)
@@ -303,34 +300,38 @@ class VecActionEmbedding(VecEnvWrapper):
             np.concatenate(informative),
         )
 
-    def _adopt_loaded_table(self) -> None:
-        # A2C.load(path, env=this) builds the policy's table from the file and leaves this wrapper
-        # mapping through its own, which no policy owns: map through the loaded one instead.
+    def _adopt_owned_table(self) -> None:
+        # A wrapper built with its own random table and given to a model it did not build (an
+        # evaluation env, A2C.load(path, env=this), rl-zoo3's eval env) would map through a table
+        # no policy owns or fitted: map through the newest policy's table of the same layout instead.
         own = self.action_representation
-        if own.owner is not None:
-            return
+        if own.owner is not None or bool(own.fitted) or not getattr(own, "random_table", True):
+            return  # a model's own, a fitted (e.g. loaded wrapper) or an a-priori table is meant as it is
         layout = (own.n_actions, own.embedding_dim, own.observation_space.shape)
-        loaded = [
+        owned = [
             rep
-            for rep in _LOADED_REPRESENTATIONS
+            for rep in OWNED_REPRESENTATIONS
             if rep.owner is not None and (rep.n_actions, rep.embedding_dim, rep.observation_space.shape) == layout
         ]
-        if len(loaded) > 1:
-            raise ValueError(
-                f"VecActionEmbedding maps through a table no policy owns, and {len(loaded)} loaded policies hold tables "
-                "of its shape: call env.set_action_representation(model.policy.action_representation) with the model "
-                "you step this env for."
-            )
-        if loaded:
-            self.set_action_representation(loaded[0])
-        elif getattr(own, "random_table", True) and not bool(own.fitted) and not self._warned_unfitted:
-            self._warned_unfitted = True
+        if not owned:
+            if not self._warned_unfitted:
+                self._warned_unfitted = True
+                warnings.warn(
+                    "VecActionEmbedding maps through a random table that no policy owns and that was never fitted: "
+                    "its actions are arbitrary. Build the model on this env, or share a model's table: "
+                    "VecActionEmbedding(venv, action_representation=model.policy.action_representation).",
+                    stacklevel=3,
+                )
+            return
+        newest = max(owned, key=lambda rep: rep.owned_since)
+        if len(owned) > 1:
             warnings.warn(
-                "VecActionEmbedding maps through a random table that no policy owns and that was never fitted: its "
-                "actions are arbitrary. For an evaluation env (or model.set_env), share the model's table: "
-                "VecActionEmbedding(venv, action_representation=model.policy.action_representation).",
+                f"VecActionEmbedding maps through a random table no policy owns; of the {len(owned)} policies holding "
+                "tables of its layout it now maps through the newest one's. If that is not the model you step this env "
+                "for, call env.set_action_representation(model.policy.action_representation).",
                 stacklevel=3,
             )
+        self.set_action_representation(newest)
 
     # --- persistence, like VecNormalize ------------------------------------------------------------
     def __getstate__(self) -> dict[str, Any]:

@@ -123,12 +123,13 @@ def test_an_env_given_to_a_loaded_model_maps_through_its_table(tmp_path):
     env.reset()
     env.step(embeddings)  # the first model's own env keeps its table
     assert env.action_representation is model.policy.action_representation
-    # Two loaded models of the same shape: which one the env is for is the user's to say.
-    other = A2C.load(tmp_path / "m.zip")  # noqa: F841 - kept alive: it holds the second loaded table
+    # Several live policies of the same layout: the newest one's table, and a warning that says so.
+    newest = A2C.load(tmp_path / "m.zip")
     ambiguous = VecActionEmbedding(maze_venv(4), embedding_dim=2)
     ambiguous.reset()
-    with pytest.raises(ValueError, match="2 loaded policies hold tables of its shape"):
+    with pytest.warns(UserWarning, match="it now maps through the newest one's"):
         ambiguous.step(embeddings)
+    assert ambiguous.action_representation is newest.policy.action_representation
 
 
 def test_vec_normalize_beneath_the_wrapper_is_refused():
@@ -154,20 +155,25 @@ def test_shared_table_settings_must_agree():
         VecActionEmbedding(maze_venv(4), initial_embeddings=np.zeros((16, 3)), action_representation=shared)
 
 
-def test_warns_when_stepping_through_a_random_table_nobody_fitted_or_owns():
-    model = A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4), embedding_dim=2), n_steps=2)
-    eval_env = VecActionEmbedding(maze_venv(4), embedding_dim=2)  # its own fresh table, not the model's
+def test_an_evaluation_env_with_its_own_fresh_table_maps_through_the_models():
+    model = A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4), embedding_dim=5), n_steps=2)  # a layout of its own
+    eval_env = VecActionEmbedding(maze_venv(4), embedding_dim=5)  # its own fresh table, not the model's
     eval_env.reset()
-    with pytest.warns(UserWarning, match="share the model's table"):
-        eval_env.step(np.zeros((2, 2), dtype=np.float32))
-    shared = VecActionEmbedding(maze_venv(4), action_representation=model.policy.action_representation)
-    shared.reset()
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        shared.step(np.zeros((2, 2), dtype=np.float32))
-        prior = VecActionEmbedding(maze_venv(4), initial_embeddings=np.zeros((16, 2), dtype=np.float32))
+        eval_env.step(np.zeros((2, 5), dtype=np.float32))
+        prior = VecActionEmbedding(maze_venv(4), initial_embeddings=np.zeros((16, 5), dtype=np.float32))
         prior.reset()
-        prior.step(np.zeros((2, 2), dtype=np.float32))  # an a-priori table is meant to be used as it is
+        prior.step(np.zeros((2, 5), dtype=np.float32))  # an a-priori table is meant to be used as it is
+    assert eval_env.action_representation is model.policy.action_representation
+    assert prior.action_representation is not model.policy.action_representation
+
+
+def test_warns_when_stepping_through_a_random_table_nobody_fitted_or_owns():
+    lonely = VecActionEmbedding(maze_venv(4), embedding_dim=7)  # no policy of this layout exists
+    lonely.reset()
+    with pytest.warns(UserWarning, match="no policy owns and that was never fitted"):
+        lonely.step(np.zeros((2, 7), dtype=np.float32))
 
 
 class StartAtOneEnv(CounterEnv):
