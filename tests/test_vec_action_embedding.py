@@ -44,8 +44,8 @@ def test_space_is_a_wide_box_carrying_the_table_size(maze4_env):
 def test_step_reports_the_discrete_action_and_rejects_nan(maze4_env):
     maze4_env.reset()
     embeddings = np.array([[0.3, -0.2], [5.0, 5.0]], dtype=np.float32)
-    expected = maze4_env.action_representation.map_to_actions(embeddings).numpy()
     _, _, _, infos = maze4_env.step(embeddings)
+    expected = maze4_env.action_representation.map_to_actions(embeddings).numpy()  # the table it stepped through
     assert [info["discrete_action"] for info in infos] == expected.tolist()
     with pytest.raises(ValueError, match="NaN or inf"):
         maze4_env.step(np.array([[np.inf, 0.0], [0.0, 0.0]], dtype=np.float32))
