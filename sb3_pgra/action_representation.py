@@ -83,7 +83,7 @@ class ActionRepresentation(nn.Module):
         ``[-1, 1]^d`` box distances are bounded, so a fixed τ = 1 can only sharpen the softmax by
         pushing rows onto the box's edge (tanh saturation); a learned τ sharpens it instead.
         Measured on the Maze (``benchmarks/RESULTS.md`` §11-12): no saturated rows, table R²
-        0.77-0.89 → 0.86-0.94, and more seeds solved by DDPG (2^8, 2^12) and A2C (2^8, 2^16)
+        0.77-0.89 → 0.86-0.94, and more seeds solved by DDPG (2^8, 2^12), A2C (2^8, 2^16) and PPO (2^12)
     """
 
     def __init__(
