@@ -174,6 +174,7 @@ def _principal_components(data: np.ndarray, k: int) -> np.ndarray:
 
 
 def _hsv_to_rgb(hue: np.ndarray, value: np.ndarray, saturation: float = 0.85) -> np.ndarray:
+    # matplotlib has one, but it is only a dependency of the benchmarks extra, not of the library.
     sector = np.floor(hue * 6).astype(int) % 6
     fraction = hue * 6 - np.floor(hue * 6)
     p, q, t = value * (1 - saturation), value * (1 - saturation * fraction), value * (1 - saturation * (1 - fraction))
