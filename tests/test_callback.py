@@ -300,6 +300,18 @@ def test_updates_come_at_n_epochs_steps_per_batch_of_new_transitions_carried_ove
     assert callback.n_updates == 5120 // 256
 
 
+def test_a_rollout_cut_short_does_not_leak_into_the_next_learn_call():
+    env = VecActionEmbedding(maze_venv(4, n_envs=2), embedding_dim=2)
+    model = A2C(PGRAPolicy, env, n_steps=5, seed=0)
+    callback = ActionRepresentationCallback(initial_phase_steps=1000, batch_size=64)
+    stop_mid_rollout = probe_callback(lambda locals_, globals_: locals_["n_steps"] < 3)
+    model.learn(100, callback=[callback, stop_mid_rollout])  # stops after 3 of a rollout's 5 steps
+    assert env.pop_recorded() is None and not env.recording
+    buffered = len(callback.buffer)
+    model.learn(10, callback=callback, reset_num_timesteps=False)  # one full rollout: 5 steps x 2 envs
+    assert len(callback.buffer) == buffered + 10
+
+
 def test_the_initial_phase_standardises_the_encoders_inputs_on_its_own_data():
     model = A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4, n_envs=4), embedding_dim=2), n_steps=5, seed=0)
     callback = ActionRepresentationCallback(initial_phase_steps=2000, freeze=True)
