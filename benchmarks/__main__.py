@@ -1,3 +1,3 @@
-from benchmarks.cli import main
+from .cli import main
 
 main()

@@ -10,11 +10,11 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from multiprocessing import get_context
 from pathlib import Path
 
-from benchmarks.config import ALGORITHMS, env_id_for, parse_override, resolve
-from benchmarks.progress import GridProgress
-from benchmarks.references import reference_results
-from benchmarks.report import write_report
-from benchmarks.runner import run_one
+from .config import ALGORITHMS, env_id_for, parse_override, resolve
+from .progress import GridProgress
+from .references import reference_results
+from .report import write_report
+from .runner import run_one
 
 QUICK = dict(
     envs=["maze8"],
@@ -35,7 +35,9 @@ DESCRIPTION = (
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="python -m benchmarks", description=DESCRIPTION, formatter_class=argparse.ArgumentDefaultsHelpFormatter
+        prog=f"python -m {__package__}",  # benchmarks in the checkout, sb3_pgra_benchmarks installed
+        description=DESCRIPTION,
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     parser.add_argument(
         "--quick",

@@ -40,7 +40,6 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.utils import set_random_seed
 
-from benchmarks.references import evaluate_policy_returns, most_likely_next, planned_policies, reference_policies
 from sb3_pgra import (
     ActionRepresentation,
     ActionRepresentationCallback,
@@ -55,6 +54,8 @@ from sb3_pgra.diagnostics import nearest_rows
 from sb3_pgra.envs.click_logs import DOMAINS, synthetic_item_structure
 from sb3_pgra.envs.maze import SUB_STEP, SUB_STEPS
 from sb3_pgra.transitions import Transitions, collect_random_transitions, observation_to_tensor
+
+from .references import evaluate_policy_returns, most_likely_next, planned_policies, reference_policies
 
 
 def fitted_model(
@@ -411,7 +412,7 @@ def recommender_probe(env_ids: list[str], seed: int, states: int, epochs: int, e
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m benchmarks.diagnostics", description=__doc__,
+    parser = argparse.ArgumentParser(prog=f"python -m {__package__}.diagnostics", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     sub = parser.add_subparsers(dest="command", required=True)
     table = sub.add_parser("table")

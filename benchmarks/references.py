@@ -13,9 +13,10 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
-from benchmarks.runner import evaluation_seed
 from sb3_pgra import NGramRecommenderEnv
 from sb3_pgra.envs.planning import PlannedPolicy, plan_recommender
+
+from .runner import evaluation_seed
 
 Policy = Callable[[NGramRecommenderEnv], int]
 

@@ -14,7 +14,7 @@ import pandas as pd
 from rliable import library as rly
 from rliable import metrics
 
-from benchmarks.runner import run_name
+from .runner import run_name
 
 REFERENCE_PREFIX = "ref: "  # results of reference policies (benchmarks.references), not of learners
 # Drawn as horizontal lines on the learning curves.

@@ -21,8 +21,6 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.noise import NormalActionNoise
 from stable_baselines3.common.utils import set_random_seed
 
-from benchmarks.config import RunConfig
-from benchmarks.progress import RunProgress
 from sb3_pgra import (
     ActionRepresentationCallback,
     FourierFeaturesExtractor,
@@ -31,6 +29,9 @@ from sb3_pgra import (
     VecActionEmbedding,
     structure_r2,
 )
+
+from .config import RunConfig
+from .progress import RunProgress
 
 ALGORITHM_CLASSES: dict[str, type[BaseAlgorithm]] = {"a2c": A2C, "ppo": PPO, "trpo": TRPO, "ddpg": DDPG, "td3": TD3}
 EVAL_FIELDS = ("timesteps", "success_rate", "mean_return", "wall_time_s")

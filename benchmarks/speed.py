@@ -154,7 +154,7 @@ def markdown(rows: list[dict]) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m benchmarks.speed", description=__doc__,
+    parser = argparse.ArgumentParser(prog=f"python -m {__package__}.speed", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     parser.add_argument("--maze", type=int, default=12, help="n_actuators of the throughput Maze")
     parser.add_argument("--n-envs", type=int, default=8)

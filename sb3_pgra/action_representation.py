@@ -5,7 +5,7 @@ from __future__ import annotations
 import itertools
 import weakref
 from collections.abc import Iterator, Sequence
-from typing import Any
+from typing import Any, Literal, cast
 
 import numpy as np
 import torch as th
@@ -45,6 +45,7 @@ def flatten_observation(obs: th.Tensor | dict[str, th.Tensor], observation_space
     """
     processed = preprocess_obs(obs, observation_space, normalize_images=True)
     if isinstance(processed, dict):
+        assert isinstance(observation_space, spaces.Dict)  # preprocess_obs returns a dict for Dict spaces only
         return th.cat([th.flatten(processed[key], start_dim=1) for key in observation_space.spaces], dim=1)
     return th.flatten(processed, start_dim=1)
 
@@ -85,6 +86,11 @@ class ActionRepresentation(nn.Module):
         Measured on the Maze (``benchmarks/RESULTS.md`` §11-12): no saturated rows, table R²
         0.77-0.89 → 0.86-0.94, and more seeds solved by DDPG (2^8, 2^12), A2C (2^8, 2^16) and PPO (2^12)
     """
+
+    # Buffers registered in __init__ (nn.Module's __getattr__ would type them as Tensor | Module).
+    input_mean: th.Tensor
+    input_std: th.Tensor
+    fitted: th.Tensor
 
     def __init__(
         self,
@@ -129,7 +135,7 @@ class ActionRepresentation(nn.Module):
         if self.temperature == "learned":
             self.log_temperature = nn.Parameter(th.zeros(()))
 
-        self._cache_version: tuple[int, int] | None = None
+        self._cache_version: tuple[int, th.device, int] | None = None
         self._cached_matrix: th.Tensor | None = None
         self._owner_ref: weakref.ReferenceType | None = None
 
@@ -412,10 +418,10 @@ class ActionRepresentation(nn.Module):
         return (predicted == actions.long().reshape(-1)).float().mean().item()
 
 
-def validate_temperature(temperature: float | str) -> float | str:
+def validate_temperature(temperature: float | str) -> float | Literal["learned"]:
     """:return: ``"learned"`` or τ as a float; a ``ValueError`` naming the fix otherwise."""
     if temperature == "learned":
-        return temperature
+        return cast(Literal["learned"], temperature)
     if isinstance(temperature, str) or not np.isfinite(temperature) or temperature <= 0:
         raise ValueError(f"temperature must be a positive number (the paper: 1.0) or 'learned', got {temperature!r}.")
     return float(temperature)

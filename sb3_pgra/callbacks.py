@@ -6,7 +6,7 @@ import time
 import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Any
+from typing import Any, Literal, cast
 
 import numpy as np
 import torch as th
@@ -188,7 +188,7 @@ class ActionRepresentationCallback(BaseCallback):
         max_initial_epochs: int = 100,
         plateau_tolerance: float = 2e-3,
         plateau_patience: int = 3,
-        negative_samples: int | str | None = "auto",
+        negative_samples: int | Literal["auto"] | None = "auto",
         table_image_every: int = 1000,
         projector: bool = False,
         seed: int | None = None,
@@ -246,11 +246,13 @@ class ActionRepresentationCallback(BaseCallback):
 
     @property
     def representation(self) -> ActionRepresentation:
-        return self.model.policy.action_representation
+        # A policy attribute SB3's BasePolicy does not declare (checked in _init_callback).
+        return cast(ActionRepresentation, self.model.policy.action_representation)
 
     # --- SB3 hooks ---------------------------------------------------------------------------------
     def _init_callback(self) -> None:
-        wrapper = unwrap_vec_wrapper(self.model.get_env(), VecActionEmbedding)
+        env = self.model.get_env()
+        wrapper = None if env is None else unwrap_vec_wrapper(env, VecActionEmbedding)
         if wrapper is None:
             raise ValueError(
                 "ActionRepresentationCallback needs the training env wrapped in VecActionEmbedding "
@@ -278,6 +280,7 @@ class ActionRepresentationCallback(BaseCallback):
     def _informative_key(self) -> str | None:
         if self.transition_filter != "auto":
             return self.transition_filter
+        assert self.wrapper is not None
         venv = self.wrapper.venv
         return venv.get_attr(INFORMATIVE_TRANSITION_ATTR, [0])[0] if venv.has_attr(INFORMATIVE_TRANSITION_ATTR) else None
 
@@ -363,7 +366,7 @@ class ActionRepresentationCallback(BaseCallback):
             with progress(progress_bar, total=n_steps, desc="PG-RA initial phase: random steps", unit="step") as bar:
                 venv, key = self.wrapper.venv, self.wrapper.informative_key
                 parts.append(collect_random_transitions(venv, n_steps, self._rng, key, None if bar is None else bar.update))
-        data = Transitions(*(concatenate_observations(list(part)) for part in zip(*parts))) if parts else None
+        data = Transitions._make(concatenate_observations(list(part)) for part in zip(*parts)) if parts else None
         if data is None or data.size == 0:
             raise ValueError(
                 f"The initial phase has no transition to fit: {n_steps} random steps kept none under "
@@ -444,8 +447,11 @@ class ActionRepresentationCallback(BaseCallback):
 
     def _restart_episodes(self) -> None:
         # The random phase stepped the envs: start RL from a fresh reset, through every wrapper.
-        self.model._last_obs = self.model.env.reset()
-        self.model._last_episode_starts = np.ones((self.model.env.num_envs,), dtype=bool)
+        env = self.model.env
+        assert env is not None  # the initial phase just stepped it
+        # SB3 types _last_obs without VecEnvObs's tuple observations, and ignores this same assignment itself.
+        self.model._last_obs = env.reset()  # type: ignore[assignment]
+        self.model._last_episode_starts = np.ones((env.num_envs,), dtype=bool)
         vec_normalize = getattr(self.model, "_vec_normalize_env", None)
         if vec_normalize is not None and hasattr(self.model, "_last_original_obs"):
             self.model._last_original_obs = vec_normalize.get_original_obs()

@@ -24,6 +24,11 @@ class FourierFeaturesExtractor(BaseFeaturesExtractor):
     :param order: The basis order ``k``
     """
 
+    # Buffers registered in __init__ (nn.Module's __getattr__ would type them as Tensor | Module).
+    coefficients: th.Tensor
+    low: th.Tensor
+    span: th.Tensor
+
     def __init__(self, observation_space: spaces.Box, order: int = 3):
         if not isinstance(observation_space, spaces.Box) or not observation_space.is_bounded():
             raise ValueError(f"FourierFeaturesExtractor needs a bounded Box observation space, got {observation_space}.")

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import torch as th
@@ -38,6 +38,7 @@ def attach_action_representation(policy: th.nn.Module, action_space: spaces.Spac
     :return: The attached module
     """
     check_embedding_space(action_space, type(policy).__name__)
+    assert isinstance(action_space, EmbeddingSpace)  # checked just above
     representation = action_space.live_representation() or action_space.build_representation()
     if representation.owner is None and not bool(representation.fitted):
         # The wrapper drew its table before the algorithm seeded torch: draw it under the model's seed.
@@ -47,13 +48,27 @@ def attach_action_representation(policy: th.nn.Module, action_space: spaces.Spac
     return representation
 
 
+class _DeployablePolicy(Protocol):
+    """What :class:`DiscreteDeploymentMixin` needs of the SB3 policy it is mixed into."""
+
+    action_representation: ActionRepresentation
+
+    def predict(
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]: ...
+
+
 class DiscreteDeploymentMixin:
     """``predict_discrete`` for any SB3 policy holding ``action_representation``: π_o = f̂ ∘ π_i."""
 
     action_representation: ActionRepresentation
 
     def predict_discrete(
-        self,
+        self: _DeployablePolicy,
         observation: np.ndarray | dict[str, np.ndarray],
         deterministic: bool = True,
         action_masks: np.ndarray | None = None,
@@ -126,7 +141,9 @@ class DictObservationsMixin:
     """Makes SB3's ``CombinedExtractor`` the default features extractor, for Dict observation spaces."""
 
     def __init__(self, *args: Any, features_extractor_class: type = CombinedExtractor, **kwargs: Any):
-        super().__init__(*args, features_extractor_class=features_extractor_class, **kwargs)
+        # Passed through kwargs: mypy checks a mixin's super() against object, not the policy class that follows it.
+        kwargs["features_extractor_class"] = features_extractor_class
+        super().__init__(*args, **kwargs)
 
 
 class MultiInputEmbeddingActorCriticPolicy(DictObservationsMixin, EmbeddingActorCriticPolicy):

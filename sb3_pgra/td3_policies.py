@@ -17,6 +17,7 @@ from sb3_pgra.policies import (
     check_embedding_space,
 )
 from sb3_pgra.transitions import map_observation
+from sb3_pgra.vec_action_embedding import EmbeddingSpace
 
 
 class EmbeddingTD3Policy(DiscreteDeploymentMixin, TD3Policy):
@@ -36,6 +37,8 @@ class EmbeddingTD3Policy(DiscreteDeploymentMixin, TD3Policy):
         (the target action is the target actor's output, not refined).
     """
 
+    action_space: EmbeddingSpace  # checked in __init__
+
     def __init__(
         self,
         observation_space: spaces.Space,
@@ -46,6 +49,7 @@ class EmbeddingTD3Policy(DiscreteDeploymentMixin, TD3Policy):
         **kwargs: Any,
     ):
         check_embedding_space(action_space, type(self).__name__)
+        assert isinstance(action_space, EmbeddingSpace)  # checked just above
         if not 1 <= knn_k <= action_space.n_actions:
             raise ValueError(f"knn_k must be between 1 and the number of actions ({action_space.n_actions}), got {knn_k}.")
         if float(action_space.high[0]) != 1.0:
@@ -82,7 +86,8 @@ class EmbeddingTD3Policy(DiscreteDeploymentMixin, TD3Policy):
         rows = self.action_representation.action_embeddings().detach()[candidates] / scale  # (batch, k, d)
         batch, k, dim = rows.shape
         repeated = map_observation(lambda value: value.repeat_interleave(k, dim=0), observation)
-        values = self.critic.q1_forward(repeated, rows.reshape(batch * k, dim)).reshape(batch, k)
+        # SB3 annotates q1_forward's obs as a Tensor, but it takes Dict observations too (through extract_features).
+        values = self.critic.q1_forward(repeated, rows.reshape(batch * k, dim)).reshape(batch, k)  # type: ignore[arg-type]
         return rows[th.arange(batch, device=rows.device), values.argmax(dim=1)]
 
 

@@ -3,15 +3,18 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import NamedTuple, TypeVar, cast
 
 import numpy as np
 import torch as th
+from gymnasium import spaces
 from sb3_contrib.common.maskable.utils import get_action_masks
 from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs
 
 Observation = np.ndarray | dict[str, np.ndarray]
+_In = TypeVar("_In")
+_Out = TypeVar("_Out")
 
 
 class Transitions(NamedTuple):
@@ -27,7 +30,7 @@ class Transitions(NamedTuple):
         return len(self.actions)
 
 
-def map_observation(fn: Callable[[np.ndarray], np.ndarray], obs: Observation) -> Observation:
+def map_observation(fn: Callable[[_In], _Out], obs: _In | dict[str, _In]) -> _Out | dict[str, _Out]:
     """Apply ``fn`` to an observation array, or to every array of a Dict observation."""
     if isinstance(obs, dict):
         return {key: fn(value) for key, value in obs.items()}
@@ -38,7 +41,7 @@ def concatenate_observations(parts: list[Observation]) -> Observation:
     """Concatenate observation batches along the first axis."""
     if isinstance(parts[0], dict):
         return {key: np.concatenate([part[key] for part in parts]) for key in parts[0]}
-    return np.concatenate(parts)
+    return np.concatenate(cast("list[np.ndarray]", parts))  # arrays: the first part is not a dict
 
 
 def observation_to_tensor(obs: Observation, device: th.device | str = "cpu") -> th.Tensor | dict[str, th.Tensor]:
@@ -124,7 +127,8 @@ def collect_random_transitions(
     :param progress: Called with the number of env steps after each step of all sub-envs (a progress bar's ``update``)
     :return: The recorded transitions; their actions are table indices ``0..n-1``, whatever the space's ``start``
     """
-    n_actions, start = int(venv.action_space.n), int(venv.action_space.start)
+    action_space = cast(spaces.Discrete, venv.action_space)  # a Discrete(n) VecEnv, as documented (not checked here)
+    n_actions, start = int(action_space.n), int(action_space.start)
     masked = venv.has_attr("action_masks")
     obs = venv.reset()
     observations, actions, next_observations, informative = [], [], [], []
@@ -142,7 +146,8 @@ def collect_random_transitions(
         obs = new_obs
         if progress is not None:
             progress(venv.num_envs)
-    data = (concatenate_observations(observations), np.concatenate(actions), concatenate_observations(next_observations))
+    # SB3's VecEnvObs also admits tuple observations, which neither SB3's algorithms nor this library support.
+    data = (concatenate_observations(observations), np.concatenate(actions), concatenate_observations(next_observations))  # type: ignore[arg-type]
     return Transitions(*(data if info_key is None else select_rows(data, np.concatenate(informative))))
 
 
@@ -170,8 +175,8 @@ class TransitionBuffer:
         if transitions.size > self.capacity:
             transitions = self._select(transitions, slice(transitions.size - self.capacity, None))
         if self._storage is None:
-            self._storage = Transitions(
-                *(map_observation(lambda v: np.empty((self.capacity, *v.shape[1:]), v.dtype), part) for part in transitions)
+            self._storage = Transitions._make(
+                map_observation(lambda v: np.empty((self.capacity, *v.shape[1:]), v.dtype), part) for part in transitions
             )
         index = (self._position + np.arange(transitions.size)) % self.capacity
         for stored, new in zip(self._storage, transitions):

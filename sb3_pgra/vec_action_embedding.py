@@ -127,6 +127,8 @@ class VecActionEmbedding(VecEnvWrapper):
         outside the table's ``[-1, 1]`` (see :class:`EmbeddingSpace`)
     """
 
+    action_space: EmbeddingSpace  # always set from _make_space()
+
     def __init__(
         self,
         venv: VecEnv,
@@ -148,6 +150,7 @@ class VecActionEmbedding(VecEnvWrapper):
                 "normalisation keeps changing. Put VecNormalize on top instead: VecNormalize(VecActionEmbedding(venv, ...))."
             )
         n_actions = self._discrete_actions(venv)
+        assert isinstance(venv.action_space, spaces.Discrete)  # checked by _discrete_actions
         # Table row i is the env's action start + i (Discrete(n, start=1) envs act with 1..n).
         self.action_start = int(venv.action_space.start)
         # sb3-contrib's convention: an env (or its ActionMasker) with action_masks() has its masks read every step.
@@ -357,6 +360,7 @@ class VecActionEmbedding(VecEnvWrapper):
         :param venv: VecEnv with a ``Discrete`` action space of the saved size
         """
         self._check_representation(self.action_representation, venv, self._discrete_actions(venv))
+        assert isinstance(venv.action_space, spaces.Discrete)  # checked by _discrete_actions
         self.action_start = int(venv.action_space.start)
         self.masked = bool(venv.has_attr("action_masks"))
         VecEnvWrapper.__init__(self, venv, action_space=self._make_space())

@@ -11,28 +11,38 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(scope="module")
-def wheel(tmp_path_factory) -> Path:
-    source = tmp_path_factory.mktemp("source")
-    for name in ("pyproject.toml", "README.md", "LICENSE", "sb3_pgra", "benchmarks"):  # no build/ left in the checkout
+def built_wheel(out: Path) -> Path:
+    """Build the wheel into ``out`` from a copy of the files a release is made of (no build/ left in the checkout)."""
+    source = out / "source"
+    source.mkdir()
+    for name in ("pyproject.toml", "README.md", "LICENSE", "sb3_pgra", "benchmarks"):
         copy = shutil.copytree if (ROOT / name).is_dir() else shutil.copy
         copy(
             ROOT / name,
             source / name,
             **({"ignore": shutil.ignore_patterns("__pycache__")} if copy is shutil.copytree else {}),
         )
-    out = tmp_path_factory.mktemp("wheel")
     command = [sys.executable, "-m", "pip", "wheel", str(source), "--no-deps", "--no-build-isolation", "-q", "-w", str(out)]
     subprocess.run(command, check=True, capture_output=True)
     return next(out.glob("sb3_pgra-*.whl"))
+
+
+@pytest.fixture(scope="module")
+def wheel(tmp_path_factory) -> Path:
+    return built_wheel(tmp_path_factory.mktemp("wheel"))
 
 
 def test_the_wheel_carries_the_benchmark_defaults_and_the_console_script(wheel):
     with zipfile.ZipFile(wheel) as archive:
         names = archive.namelist()
         entry_points = next(archive.read(name).decode() for name in names if name.endswith("entry_points.txt"))
-    assert "benchmarks/hyperparams.yml" in names  # benchmarks.config reads it at run time
-    assert "sb3-pgra-benchmark = benchmarks.cli:main" in entry_points
+    assert "sb3_pgra_benchmarks/hyperparams.yml" in names  # the benchmarks' config reads it at run time
+    assert "sb3-pgra-benchmark = sb3_pgra_benchmarks.cli:main" in entry_points
+    assert "sb3_pgra/py.typed" in names
+    # Every module of the checkout, under the wheel's names (benchmarks/ installs as sb3_pgra_benchmarks/).
+    modules = {str(path.relative_to(ROOT)) for folder in ("sb3_pgra", "benchmarks") for path in (ROOT / folder).rglob("*.py")}
+    assert {module.replace("benchmarks/", "sb3_pgra_benchmarks/", 1) for module in modules} <= set(names)
+    assert not any(name.startswith("benchmarks/") for name in names)
     import sb3_pgra
 
     assert wheel.name.startswith(f"sb3_pgra-{sb3_pgra.__version__}-")  # one version source

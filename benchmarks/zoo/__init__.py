@@ -9,8 +9,9 @@ from __future__ import annotations
 
 from typing import Any
 
-from benchmarks.config import MAZES, resolve
 from sb3_pgra import FourierFeaturesExtractor
+
+from ..config import MAZES, resolve
 
 # RL steps per Maze: the budgets of benchmarks/RESULTS.md (300k on 2^4, 2^8 and 2^16; 1M on 2^12).
 BUDGETS = {"maze4": 300_000, "maze8": 300_000, "maze12": 1_000_000, "maze16": 300_000}

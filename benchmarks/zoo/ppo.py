@@ -1,5 +1,5 @@
 """rl-zoo3 ``--conf-file benchmarks.zoo.ppo``: PPO + PG-RA on the built-in Mazes."""
 
-from benchmarks.zoo import zoo_hyperparams
+from . import zoo_hyperparams
 
 hyperparams = zoo_hyperparams("ppo-pgra")

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
+from typing import cast
 
 import gymnasium as gym
 import numpy as np
@@ -112,12 +113,12 @@ class PlannedPolicy:
         self.plan = plan
 
     def __call__(self, env: gym.Env) -> int:
-        env = env.unwrapped
+        env = cast(NGramRecommenderEnv, env.unwrapped)  # the plan's env (or one with its _context and _steps)
         return self.plan.action(env._context, env._steps)
 
 
 def plan_recommender(
-    env: NGramRecommenderEnv,
+    env: gym.Env,
     gamma: float = 0.9,
     horizon: int | None = None,
     tolerance: float = 1e-8,

@@ -345,7 +345,7 @@ def _count_ngrams(
     events = _ranges(first_events, lengths + 1)
     next_tokens = padded[events]
     keys = np.zeros(len(events), dtype=np.int64)
-    rows_tokens, rows_counts, indptr, context_keys, row_starts = [], [], [0], [], []
+    rows_tokens, rows_counts, indptr_list, context_keys, row_starts = [], [], [0], [], []
     for order in range(n):
         if order:
             keys += padded[events - order] * base ** (order - 1)
@@ -355,12 +355,12 @@ def _count_ngrams(
             seen = np.add.reduceat(counts, first) >= min_context_count
             kept = np.repeat(seen, row_lengths)
             pairs, counts, contexts, row_lengths = pairs[kept], counts[kept], contexts[seen], row_lengths[seen]
-        row_starts.append(len(indptr) - 1)
+        row_starts.append(len(indptr_list) - 1)
         context_keys.append(contexts)
-        indptr.extend((indptr[-1] + np.cumsum(row_lengths)).tolist())
+        indptr_list.extend((indptr_list[-1] + np.cumsum(row_lengths)).tolist())
         rows_tokens.append(pairs % base)
         rows_counts.append(counts)
-    indptr = np.asarray(indptr, dtype=np.int64)
+    indptr = np.asarray(indptr_list, dtype=np.int64)
     counts = np.concatenate(rows_counts)
     cum_counts = np.cumsum(counts) - np.repeat(np.r_[0, np.cumsum(counts)[indptr[1:-1] - 1]], np.diff(indptr))
     arrays = (indptr, np.concatenate(rows_tokens), counts, cum_counts)
@@ -524,7 +524,8 @@ class NGramRecommenderEnv(gym.Env):
     :param max_steps: Session-length limit (clicks per episode)
     """
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+    # gymnasium annotates Env.metadata as an instance variable, though it is a class attribute (ruff's RUF012 wants ClassVar).
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}  # type: ignore[misc]
     gamma: ClassVar[float] = PAPER_GAMMA
     # A recommendation the user ignored leaves s' as if it had not been made: only the followed
     # ones reveal their action, so ActionRepresentationCallback trains on those ("auto" filter).
