@@ -6,15 +6,14 @@ import argparse
 import json
 import os
 import sys
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from multiprocessing import get_context
+from concurrent.futures import FIRST_COMPLETED, wait
 from pathlib import Path
 
+from .cluster import local_processes, ray_tasks
 from .config import ALGORITHMS, env_id_for, parse_override, resolve
 from .progress import GridProgress
 from .references import reference_results
 from .report import write_report
-from .runner import run_one
 
 QUICK = dict(
     envs=["maze8"],
@@ -68,6 +67,18 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=os.cpu_count() or 1,
         help="parallel runs, one core each (default here: this machine's cores)",
+    )
+    parser.add_argument(
+        "--cluster",
+        choices=["local", "ray"],
+        default="local",
+        help="where the runs execute: local processes, or Ray tasks (the cluster extra), results shipped back to --output",
+    )
+    parser.add_argument(
+        "--ray-address",
+        default=None,
+        help="with --cluster ray: a running cluster's address ('auto': the one `ray start` made here); "
+        "none starts a local instance of --workers CPUs",
     )
     parser.add_argument("--output", type=Path, default=Path("benchmark-results"), help="folder; an existing one resumes")
     parser.add_argument("--report-only", action="store_true", help="run nothing: report every finished run in --output")
@@ -123,16 +134,12 @@ def run_grid(argv: list[str] | None = None) -> list[dict]:
     # Seed-major: a grid stopped early has every algorithm on its first seeds, comparable.
     jobs = [(config, seed) for seed in args.seeds for config in args.configs]
     results = []
-    context = get_context("spawn")
-    with (
-        context.Manager() as manager,
-        ProcessPoolExecutor(max_workers=min(args.workers, len(jobs)), mp_context=context) as pool,
-    ):
-        status = manager.dict()  # run name -> where that run is, written by the workers
-        pending = {
-            pool.submit(run_one, config, seed, args.steps, args.eval_freq, args.eval_episodes, args.output, status)
-            for config, seed in jobs
-        }
+    workers = min(args.workers, len(jobs))
+    executor = (
+        ray_tasks(args.output, workers, args.ray_address) if args.cluster == "ray" else local_processes(args.output, workers)
+    )
+    with executor as (submit, status):
+        pending = {submit(config, seed, args.steps, args.eval_freq, args.eval_episodes) for config, seed in jobs}
         progress = GridProgress(len(pending), status)
         try:
             while pending:
