@@ -12,7 +12,7 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.torch_layers import CombinedExtractor
 
 from sb3_pgra.action_representation import ActionRepresentation
-from sb3_pgra.vec_action_embedding import EmbeddingSpace
+from sb3_pgra.embedding_space import EmbeddingSpace
 
 
 def check_embedding_space(action_space: spaces.Space, policy_name: str) -> None:

@@ -10,6 +10,7 @@ from gymnasium import spaces
 from stable_baselines3.common.type_aliases import PyTorchObs
 from stable_baselines3.td3.policies import TD3Policy
 
+from sb3_pgra.embedding_space import EmbeddingSpace
 from sb3_pgra.policies import (
     DictObservationsMixin,
     DiscreteDeploymentMixin,
@@ -17,7 +18,6 @@ from sb3_pgra.policies import (
     check_embedding_space,
 )
 from sb3_pgra.transitions import map_observation
-from sb3_pgra.vec_action_embedding import EmbeddingSpace
 
 
 class EmbeddingTD3Policy(DiscreteDeploymentMixin, TD3Policy):

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import pickle
 import warnings
-import weakref
 from collections.abc import Sequence
 from typing import Any, NamedTuple
 
@@ -15,6 +14,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecNormalize
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
 from sb3_pgra.action_representation import OWNED_REPRESENTATIONS, ActionRepresentation, validate_table_spec
+from sb3_pgra.embedding_space import EmbeddingSpace  # re-exported: where earlier saved models pickled it
 from sb3_pgra.transitions import (
     Transitions,
     check_finite_observations,
@@ -25,65 +25,6 @@ from sb3_pgra.transitions import (
 )
 
 DISCRETE_ACTION_KEY = "discrete_action"
-
-
-class EmbeddingSpace(spaces.Box):
-    """
-    The action space of a :class:`VecActionEmbedding`: the box ``[-bound, bound]^d``.
-
-    The bound lies far outside the table's ``[-1, 1]^d`` on purpose. SB3 clips sampled actions to
-    the space's bounds (and needs them finite); clipping a Gaussian sample to the table's box would
-    pile the exploration mass onto its boundary, while an unclipped far-out sample maps to a row on
-    the table's edge (in the Maze, a large displacement), which is what exploration here needs.
-
-    It also carries what a policy needs to build (or share) the action-representation module.
-
-    :param n_actions: Number of discrete actions of the wrapped env
-    :param embedding_dim: Dimension d
-    :param representation_kwargs: Keyword arguments of :class:`ActionRepresentation` other than
-        ``n_actions``, ``embedding_dim`` and ``initial_embeddings``
-    :param bound: Half-width of the box
-    :param wrapper: The live wrapper (not pickled), whose table a new policy adopts
-    """
-
-    def __init__(
-        self,
-        n_actions: int,
-        embedding_dim: int,
-        representation_kwargs: dict[str, Any],
-        bound: float = 10.0,
-        wrapper: VecActionEmbedding | None = None,
-    ):
-        super().__init__(low=-bound, high=bound, shape=(embedding_dim,), dtype=np.float32)
-        self.n_actions = int(n_actions)
-        self.representation_kwargs = dict(representation_kwargs)
-        self._wrapper_ref = None if wrapper is None else weakref.ref(wrapper)
-
-    def live_representation(self) -> ActionRepresentation | None:
-        """:return: The table of the wrapper this space belongs to, if that wrapper is alive."""
-        wrapper = None if self._wrapper_ref is None else self._wrapper_ref()
-        return None if wrapper is None else wrapper.action_representation
-
-    def build_representation(self) -> ActionRepresentation:
-        """:return: A new (untrained) module of the right shape, e.g. to load saved weights into."""
-        representation = ActionRepresentation(
-            n_actions=self.n_actions, embedding_dim=self.shape[0], **self.representation_kwargs
-        )
-        return representation
-
-    def __getstate__(self) -> dict[str, Any]:
-        state = self.__dict__.copy()
-        state["_wrapper_ref"] = None
-        return state
-
-    def __eq__(self, other: object) -> bool:
-        # Two spaces of the same d but different |A| must not pass SB3's env/model space check.
-        return super().__eq__(other) and getattr(other, "n_actions", None) == self.n_actions
-
-    __hash__ = None  # type: ignore[assignment]
-
-    def __repr__(self) -> str:
-        return f"EmbeddingSpace(embedding_dim={self.shape[0]}, n_actions={self.n_actions}, bound={float(self.high[0])})"
 
 
 class Recording(NamedTuple):

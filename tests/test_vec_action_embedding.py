@@ -41,6 +41,16 @@ def test_space_is_a_wide_box_carrying_the_table_size(maze4_env):
     assert space != wider  # same d, different |A|: SB3's env/model check must refuse it
 
 
+def test_a_space_pickled_under_its_old_module_still_loads(maze4_env):
+    import pickle
+
+    old = pickle.dumps(maze4_env.action_space, protocol=0).replace(
+        b"sb3_pgra.embedding_space", b"sb3_pgra.vec_action_embedding"
+    )
+    assert b"sb3_pgra.vec_action_embedding" in old  # models saved before EmbeddingSpace had its own module
+    assert pickle.loads(old) == maze4_env.action_space
+
+
 def test_step_reports_the_discrete_action_and_rejects_nan(maze4_env):
     maze4_env.reset()
     embeddings = np.array([[0.3, -0.2], [5.0, 5.0]], dtype=np.float32)
