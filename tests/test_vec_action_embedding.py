@@ -118,6 +118,50 @@ def test_save_and_load_like_vec_normalize(tmp_path, maze4_env):
         VecActionEmbedding.load(str(path), maze_venv(8))
 
 
+@pytest.mark.filterwarnings("ignore:VecActionEmbedding maps through a random table")
+def test_a_loaded_wrapper_steps_as_the_saved_one_did(tmp_path):
+    from test_masks import RandomlyMaskedEnv
+
+    saved = VecActionEmbedding(DummyVecEnv([lambda: RandomlyMaskedEnv(seed=0)]), embedding_dim=2)
+    saved.save(str(tmp_path / "wrapper.pkl"))
+    loaded = VecActionEmbedding.load(str(tmp_path / "wrapper.pkl"), DummyVecEnv([lambda: RandomlyMaskedEnv(seed=0)]))
+    assert loaded.action_space == saved.action_space and loaded.masked
+    saved.reset(), loaded.reset()
+    for embedding in np.random.default_rng(0).uniform(-1, 1, (50, 1, 2)).astype(np.float32):
+        # Masked actions raise in this env: the loaded wrapper reads the masks, as the saved one did.
+        assert saved.step(embedding)[3][0]["discrete_action"] == loaded.step(embedding)[3][0]["discrete_action"]
+
+
+def test_saving_leaves_the_wrapped_env_out(tmp_path):
+    import threading
+
+    venv = maze_venv(4)
+    venv.envs[0].unwrapped.lock = threading.Lock()  # an env that cannot be pickled
+    VecActionEmbedding(venv, embedding_dim=2).save(str(tmp_path / "wrapper.pkl"))
+    assert VecActionEmbedding.load(str(tmp_path / "wrapper.pkl"), maze_venv(4)).venv is not venv
+
+
+def test_a_wrapper_saved_before_start_ids_and_masks_existed_loads_and_steps(tmp_path):
+    import pickle
+
+    old = VecActionEmbedding(maze_venv(4), embedding_dim=2)
+    for name in ("action_start", "masked", "_warned_unfitted"):
+        del old.__dict__[name]
+    (tmp_path / "old.pkl").write_bytes(pickle.dumps(old))
+    loaded = VecActionEmbedding.load(str(tmp_path / "old.pkl"), maze_venv(4))
+    loaded.reset()
+    infos = loaded.step(np.zeros((2, 2), dtype=np.float32))[3]
+    assert all(0 <= info["discrete_action"] < 16 for info in infos)
+
+
+def test_a_new_table_set_on_the_wrapper_is_the_one_new_policies_adopt():
+    env = VecActionEmbedding(maze_venv(4), embedding_dim=2)
+    table = ActionRepresentation(env.observation_space, 16, 2, metric="dot")
+    env.set_action_representation(table)
+    assert env.action_space.representation_kwargs["metric"] == "dot"
+    assert A2C(PGRAPolicy, env, n_steps=2).policy.action_representation is table
+
+
 def test_an_env_given_to_a_loaded_model_maps_through_its_table(tmp_path):
     env = VecActionEmbedding(maze_venv(4), embedding_dim=2)
     model = A2C(PGRAPolicy, env, n_steps=2)
