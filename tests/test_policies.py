@@ -56,7 +56,8 @@ def test_save_load_deploy_and_continue(tmp_path):
     observations = np.random.default_rng(0).uniform(size=(64, 2)).astype(np.float32)
     expected = model.policy.predict_discrete(observations)
     assert expected.shape == (64,) and expected.dtype.kind == "i"
-    assert model.policy.predict_discrete(observations[0]) == expected[0]
+    single = model.policy.predict_discrete(observations[0])
+    assert np.ndim(single) == 0 and single == expected[0]  # one observation, one action id
     embeddings, _ = model.predict(observations[:2], deterministic=True)  # the env maps them the same way
     np.testing.assert_array_equal(env.embeddings_to_actions(embeddings), expected[:2])
     model.save(tmp_path / "model.zip")
@@ -112,6 +113,9 @@ def test_options_survive_save_and_load_and_sampling_follows_deterministic(tmp_pa
     model.save(tmp_path / "model.zip")
     loaded = A2C.load(tmp_path / "model.zip")
     assert (loaded.policy.squash_mean, loaded.policy.learn_std) == (True, False)
+    model.policy.save(tmp_path / "policy.zip")  # the policy alone keeps them too
+    policy_only = PGRAPolicy.load(tmp_path / "policy.zip")
+    assert (policy_only.squash_mean, policy_only.learn_std) == (True, False)
     assert not loaded.policy.log_std.requires_grad and th.allclose(loaded.policy.log_std, th.ones(2))
     observations = np.random.default_rng(0).uniform(size=(256, 2)).astype(np.float32)
     th.manual_seed(0)
