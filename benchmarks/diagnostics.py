@@ -38,7 +38,7 @@ import torch as th
 from stable_baselines3 import A2C
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
-from stable_baselines3.common.utils import set_random_seed
+from stable_baselines3.common.utils import obs_as_tensor, set_random_seed
 
 from sb3_pgra import (
     ActionRepresentation,
@@ -53,7 +53,7 @@ from sb3_pgra.callbacks import auto_initial_phase_steps
 from sb3_pgra.diagnostics import nearest_rows
 from sb3_pgra.envs.click_logs import DOMAINS, synthetic_item_structure
 from sb3_pgra.envs.maze import SUB_STEP, SUB_STEPS
-from sb3_pgra.transitions import Transitions, collect_random_transitions, observation_to_tensor
+from sb3_pgra.transitions import Transitions, collect_random_transitions
 
 from .references import evaluate_policy_returns, most_likely_next, planned_policies, reference_policies
 
@@ -269,7 +269,7 @@ def table_structure(model: A2C, env_id: str, held_out) -> dict[str, float]:
     representation = model.policy.action_representation
     table = representation.action_embeddings().detach().numpy()
     obs, actions, next_obs = held_out
-    accuracy = representation.accuracy(observation_to_tensor(obs), th.as_tensor(actions), observation_to_tensor(next_obs))
+    accuracy = representation.accuracy(obs_as_tensor(obs, "cpu"), th.as_tensor(actions), obs_as_tensor(next_obs, "cpu"))
     return {
         "accuracy": accuracy,
         "r2": structure_r2(table, reference),

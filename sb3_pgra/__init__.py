@@ -42,27 +42,30 @@ def __getattr__(name: str) -> Any:
     return getattr(envs, name)
 
 
-__all__ = [
+__all__ = [  # noqa: RUF022 (grouped, not sorted: each alias beside its class)
+    # Each class under its canonical name, its SB3-style alias (the name user code writes) beside it.
     "ActionRepresentation",
     "ActionRepresentationCallback",
     "EmbeddingActorCriticPolicy",
-    "EmbeddingSpace",
-    "EmbeddingTD3Policy",
-    "FourierFeaturesExtractor",
-    "MazeEnv",
-    "MultiInputEmbeddingActorCriticPolicy",
-    "MultiInputEmbeddingTD3Policy",
-    "MultiInputPGRAPolicy",
-    "MultiInputPGRATD3Policy",
-    "NGramRecommenderEnv",
     "PGRAPolicy",
+    "MultiInputEmbeddingActorCriticPolicy",
+    "MultiInputPGRAPolicy",
+    "EmbeddingTD3Policy",
     "PGRATD3Policy",
+    "MultiInputEmbeddingTD3Policy",
+    "MultiInputPGRATD3Policy",
+    "EmbeddingSpace",
+    "FourierFeaturesExtractor",
     "Transitions",
     "VecActionEmbedding",
+    # Built-in domains
+    "MazeEnv",
+    "NGramRecommenderEnv",
+    "synthetic_click_log",
+    "synthetic_item_structure",
+    # Diagnostics of a learned table
     "box_shares",
     "neighbour_agreement",
     "structure_r2",
-    "synthetic_click_log",
-    "synthetic_item_structure",
     "table_geometry",
 ]

@@ -16,9 +16,9 @@ from torch.nn import functional as F
 
 METRICS = ("euclidean", "dot")
 # Actions are scored in chunks, so no (batch, |A|) score matrix exists for 10^6 actions: each chunk
-# holds about _SCRATCH_SCORES scores (16 MiB of float32), at least _MAPPING_CHUNK actions. Measured on
-# 10^6 x 16 with 16 envs on 2 idle cores: 4,096-action chunks took 14.9 ms a call, 262,144 took 8.5 ms
-# (per-chunk overhead), so a small batch gets large chunks and a large batch small ones.
+# holds about _SCRATCH_SCORES scores (16 MiB of float32), at least _MAPPING_CHUNK actions: each chunk
+# costs a fixed overhead, so a small batch gets large chunks and a large batch small ones (the
+# measured chunk sizes: benchmarks/RESULTS.md, section 5b).
 _MAPPING_CHUNK = 4096
 _SCRATCH_SCORES = 2**22
 

@@ -13,6 +13,8 @@ import torch as th
 from stable_baselines3.common import callbacks as sb3_callbacks
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import Image
+from stable_baselines3.common.type_aliases import PyTorchObs
+from stable_baselines3.common.utils import obs_as_tensor
 from stable_baselines3.common.vec_env import unwrap_vec_wrapper
 
 from sb3_pgra.action_representation import ActionRepresentation
@@ -22,12 +24,9 @@ from sb3_pgra.transitions import (
     Transitions,
     collect_random_transitions,
     concatenate_observations,
-    observation_to_tensor,
     select_rows,
 )
 from sb3_pgra.vec_action_embedding import VecActionEmbedding
-
-TensorObs = th.Tensor | dict[str, th.Tensor]
 
 # Transitions on which the accuracy (over all actions) is measured: of the initial phase's data once
 # it is fitted, and of the last minibatch of each later update (there it costs a mapping of 64
@@ -481,15 +480,15 @@ class ActionRepresentationCallback(BaseCallback):
         negatives = self._rng.choice(self.representation.n_actions, size=k, replace=False)
         return th.as_tensor(negatives, device=self.representation.raw_embeddings.device)
 
-    def _gradient_step(self, obs: TensorObs, actions: th.Tensor, next_obs: TensorObs) -> float:
+    def _gradient_step(self, obs: PyTorchObs, actions: th.Tensor, next_obs: PyTorchObs) -> float:
         return minimize(self._optimizers, self.representation.loss(obs, actions, next_obs, self._negatives()))
 
     def _to_tensors(self, data: Transitions) -> tuple:
         device = self.representation.raw_embeddings.device
         return (
-            observation_to_tensor(data.observations, device),
+            obs_as_tensor(data.observations, device),
             th.as_tensor(data.actions, device=device),
-            observation_to_tensor(data.next_observations, device),
+            obs_as_tensor(data.next_observations, device),
         )
 
     def _set_recording(self) -> None:

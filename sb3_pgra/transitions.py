@@ -44,11 +44,6 @@ def concatenate_observations(parts: list[Observation]) -> Observation:
     return np.concatenate(cast("list[np.ndarray]", parts))  # arrays: the first part is not a dict
 
 
-def observation_to_tensor(obs: Observation, device: th.device | str = "cpu") -> th.Tensor | dict[str, th.Tensor]:
-    """Convert an observation batch to torch, keeping Dict structure."""
-    return map_observation(lambda value: th.as_tensor(value, device=device), obs)
-
-
 def select_rows(parts: tuple, index: slice | np.ndarray | th.Tensor) -> tuple:
     """:return: The rows ``index`` of every part of an (observations, actions, next observations) tuple."""
     return tuple(map_observation(lambda value: value[index], part) for part in parts)
