@@ -22,7 +22,7 @@ from stable_baselines3.common.env_util import make_vec_env
 
 from sb3_pgra import ActionRepresentation, ActionRepresentationCallback, PGRAPolicy, VecActionEmbedding
 from sb3_pgra.action_representation import mapping_chunk
-from sb3_pgra.callbacks import minimize, representation_optimizers
+from sb3_pgra.trainer import RepresentationTrainer
 
 SECTIONS = ("throughput", "mapping", "update")
 
@@ -115,17 +115,15 @@ def mapping_cost(action_counts: list[int], dims: list[int], batch: int, calls: i
 
 
 def median_step_ms(representation: ActionRepresentation, negatives: int | None, batch: int, steps: int) -> float:
-    """:return: Median ms of one supervised step, negatives and optimisers as the callback has them."""
-    n = representation.n_actions
+    """:return: Median ms of one step of the callback's own trainer (its optimisers and negative draws)."""
     rng = np.random.default_rng(0)
-    optimizers = representation_optimizers(representation, 1e-2, sampled=negatives is not None)
+    trainer = RepresentationTrainer(representation, 1e-2, batch, negatives, rng)
     obs, next_obs = th.rand(batch, 2), th.rand(batch, 2)
-    actions = th.as_tensor(rng.integers(n, size=batch))
+    actions = th.as_tensor(rng.integers(representation.n_actions, size=batch))
     times = []
     for _ in range(steps):
         start = time.perf_counter()
-        drawn = None if negatives is None else th.as_tensor(rng.choice(n, size=negatives, replace=False))
-        minimize(optimizers, representation.loss(obs, actions, next_obs, drawn))
+        trainer.step(obs, actions, next_obs)
         times.append(time.perf_counter() - start)
     return 1e3 * float(np.median(times))
 

@@ -13,12 +13,11 @@ import torch as th
 from stable_baselines3.common import callbacks as sb3_callbacks
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import Image
-from stable_baselines3.common.type_aliases import PyTorchObs
-from stable_baselines3.common.utils import obs_as_tensor
 from stable_baselines3.common.vec_env import unwrap_vec_wrapper
 
 from sb3_pgra.action_representation import ActionRepresentation
 from sb3_pgra.diagnostics import table_geometry, table_image
+from sb3_pgra.trainer import RepresentationTrainer
 from sb3_pgra.transitions import (
     TransitionBuffer,
     Transitions,
@@ -28,11 +27,6 @@ from sb3_pgra.transitions import (
 )
 from sb3_pgra.vec_action_embedding import VecActionEmbedding
 
-# Transitions on which the accuracy (over all actions) is measured: of the initial phase's data once
-# it is fitted, and of the last minibatch of each later update (there it costs a mapping of 64
-# embeddings, about a sampled step's time at 2^16 x 16, not the 512 of a whole minibatch).
-_ACCURACY_SAMPLE = 4096
-_ACCURACY_ROWS = 64
 # Uniform box points of the table's geometry after the initial phase (about 1 s at 2^16 actions).
 _GEOMETRY_POINTS = 20_000
 # An initial phase whose loss is less than 1% below the untrained table's has learned nothing.
@@ -42,17 +36,6 @@ _NO_GAIN = 0.01
 # An env attribute naming the info entry that marks its informative transitions (transition_filter="auto").
 INFORMATIVE_TRANSITION_ATTR = "informative_transition_key"
 
-# Above this many actions the supervised loss scores a uniform sample of them, not all.
-SAMPLED_SOFTMAX_ABOVE = 8192
-
-
-def auto_negative_samples(n_actions: int) -> int | None:
-    """
-    Default of ``negative_samples``: the full softmax up to 8192 actions, 1024 sampled ones above
-    (measured on 2^16 actions: a step with 4096 took 4x as long, its cost in the (batch, K) scores).
-    """
-    return None if n_actions <= SAMPLED_SOFTMAX_ABOVE else 1024
-
 
 def auto_initial_phase_steps(n_actions: int) -> int:
     """
@@ -60,42 +43,6 @@ def auto_initial_phase_steps(n_actions: int) -> int:
     (measured on the Maze: the table's structure needs tens of samples per action), at least 20k.
     """
     return max(20_000, 50 * int(n_actions))
-
-
-def representation_optimizers(
-    representation: ActionRepresentation, learning_rate: float, sampled: bool
-) -> list[th.optim.Optimizer]:
-    """
-    The optimisers of f̂ and ĝ: Adam, or with the sampled softmax, ``SparseAdam`` for the table
-    (lazy Adam: only the rows a step scored move, so it costs O(K·d), not O(|A|·d); measured by
-    ``python -m benchmarks.speed --sections update``) and Adam for ĝ.
-
-    :param representation: The module to train
-    :param learning_rate: Learning rate of both
-    :param sampled: Whether the loss is the sampled softmax (its table gradient is sparse)
-    """
-    if not sampled:
-        return [th.optim.Adam(representation.parameters(), lr=learning_rate)]
-    table = representation.raw_embeddings
-    encoder = [param for param in representation.parameters() if param is not table]
-    return [th.optim.SparseAdam([table], lr=learning_rate), th.optim.Adam(encoder, lr=learning_rate)]
-
-
-def minimize(optimizers: list[th.optim.Optimizer], loss: th.Tensor) -> float:
-    """
-    One gradient step of ``loss`` with every optimiser, leaving no gradient behind: f̂ and ĝ sit
-    inside the policy, whose RL update clips the norm of all its parameters' gradients (and could
-    not take the norm of a sparse one).
-
-    :return: The loss's value
-    """
-    for optimizer in optimizers:
-        optimizer.zero_grad()
-    loss.backward()
-    for optimizer in optimizers:
-        optimizer.step()
-        optimizer.zero_grad()
-    return loss.item()
 
 
 @contextmanager
@@ -162,7 +109,7 @@ class ActionRepresentationCallback(BaseCallback):
     :param negative_samples: ``None``: the paper's softmax over all actions; an int ``K``: a sampled
         softmax over the taken action and ``K`` uniformly drawn others per minibatch, so no
         (batch, |A|) score matrix, and the table is trained by ``SparseAdam`` (lazy Adam: only the
-        rows scored move); ``"auto"``: :func:`auto_negative_samples`. With it, the loss is over
+        rows scored move); ``"auto"``: :func:`~sb3_pgra.trainer.auto_negative_samples`. With it, the loss is over
         K + 1 classes: its uniform value is ln(K + 1), not ln |A|
     :param table_image_every: Log the table's picture (:func:`~sb3_pgra.diagnostics.table_image`,
         TensorBoard image ``pgra/table``) after the initial phase and every this many later
@@ -237,9 +184,7 @@ class ActionRepresentationCallback(BaseCallback):
         self.initial_phase_stats: dict[str, float] = {}
         self.update_seconds = 0.0  # total time in post-initial representation updates
         self._pending_steps = 0.0
-        self._optimizers: list[th.optim.Optimizer] = []
-        self._optimized_table: th.Tensor | None = None  # the table and loss the optimisers were built for
-        self._optimized_sampled = False
+        self._trainer: RepresentationTrainer | None = None
         self._rng = np.random.default_rng(seed)
         self._rng_from_model = False
 
@@ -247,6 +192,13 @@ class ActionRepresentationCallback(BaseCallback):
     def representation(self) -> ActionRepresentation:
         # A policy attribute SB3's BasePolicy does not declare (checked in _init_callback).
         return cast(ActionRepresentation, self.model.policy.action_representation)
+
+    @property
+    def trainer(self) -> RepresentationTrainer:
+        """The supervised trainer of f̂ and ĝ (its optimisers), built when the callback is bound to a model."""
+        if self._trainer is None:
+            raise RuntimeError("The callback has no trainer before learn() binds it to a model.")
+        return self._trainer
 
     # --- SB3 hooks ---------------------------------------------------------------------------------
     def _init_callback(self) -> None:
@@ -271,10 +223,13 @@ class ActionRepresentationCallback(BaseCallback):
             self._rng = np.random.default_rng(self.model.seed)  # once: later learn() calls go on with it
             self._rng_from_model = True
         # A new table (a loaded model) or a new loss (negative_samples changed) needs new optimisers.
-        table, sampled = self.representation.raw_embeddings, self._negative_count() is not None
-        if self._optimized_table is not table or self._optimized_sampled != sampled:
-            self._optimizers = representation_optimizers(self.representation, self.learning_rate, sampled=sampled)
-            self._optimized_table, self._optimized_sampled = table, sampled
+        if self._trainer is None or not self._trainer.trains(self.representation, self.negative_samples):
+            self._trainer = RepresentationTrainer(
+                self.representation, self.learning_rate, self.batch_size, self.negative_samples, self._rng
+            )
+        else:  # the same optimisers go on; settings changed between learn() calls apply
+            self._trainer.batch_size, self._trainer.negative_samples = self.batch_size, self.negative_samples
+            self._trainer.rng = self._rng
 
     def _informative_key(self) -> str | None:
         if self.transition_filter != "auto":
@@ -317,7 +272,7 @@ class ActionRepresentationCallback(BaseCallback):
             return  # too few transitions yet: minibatches would repeat the same few
         if not bool(self.representation.fitted):  # no initial phase: standardise ĝ's inputs now
             self.representation.fit_input_normalization(
-                *self._to_tensors(self.buffer.sample(len(self.buffer), self._rng))[::2]
+                *self.trainer.to_tensors(self.buffer.sample(len(self.buffer), self._rng))[::2]
             )
             self.representation.fitted.fill_(True)
         # n_epochs passes' worth of gradient steps per new transition, carried over between
@@ -326,7 +281,7 @@ class ActionRepresentationCallback(BaseCallback):
         n_steps = int(self._pending_steps)
         self._pending_steps -= n_steps
         if n_steps > 0:
-            loss, accuracy = self._train_steps(n_steps)
+            loss, accuracy = self.trainer.train_steps(self.buffer, n_steps)
             self.logger.record_mean("pgra/loss", loss)
             self.logger.record_mean("pgra/accuracy", accuracy)
             self._log_table()
@@ -373,9 +328,11 @@ class ActionRepresentationCallback(BaseCallback):
             )
         collect_time = time.perf_counter() - start
         self.buffer.add(data)
-        self.representation.fit_input_normalization(*self._to_tensors(data)[::2])
+        self.representation.fit_input_normalization(*self.trainer.to_tensors(data)[::2])
         with progress(progress_bar, total=self.max_initial_epochs, desc="PG-RA initial phase: fitting", unit="epoch") as bar:
-            epochs, loss, accuracy = self._fit_until_plateau(data, bar)
+            epochs, loss, accuracy = self.trainer.fit_until_plateau(
+                data, self.max_initial_epochs, self.plateau_tolerance, self.plateau_patience, bar
+            )
         self.representation.fitted.fill_(True)
         self.initial_phase_stats = {
             "transitions": float(data.size),
@@ -383,7 +340,7 @@ class ActionRepresentationCallback(BaseCallback):
             "given_transitions": float(0 if self.initial_transitions is None else self.initial_transitions.size),
             "epochs": float(epochs),
             "loss": loss,
-            "uniform_loss": float(np.log(self._loss_classes())),  # an unlearned table's loss, to compare with
+            "uniform_loss": float(np.log(self.trainer.loss_classes)),  # an unlearned table's loss, to compare with
             "accuracy": accuracy,
             "collect_time_s": collect_time,
             "fit_time_s": time.perf_counter() - start - collect_time,
@@ -425,25 +382,6 @@ class ActionRepresentationCallback(BaseCallback):
             )
         print("\n".join(lines))
 
-    def _fit_until_plateau(self, data: Transitions, bar: Any = None) -> tuple[int, float, float]:
-        tensors = self._to_tensors(data)
-        best, flat_epochs = np.inf, 0
-        epochs, loss = 0, float("nan")
-        while epochs < self.max_initial_epochs and flat_epochs < self.plateau_patience:
-            order = th.as_tensor(self._rng.permutation(data.size))
-            losses = [self._gradient_step(*select_rows(tensors, rows)) for rows in th.split(order, self.batch_size)]
-            loss = float(np.mean(losses))
-            epochs += 1
-            if bar is not None:
-                bar.set_postfix(loss=f"{loss:.3f}", uniform=f"{np.log(self._loss_classes()):.3f}", refresh=False)
-                bar.update()
-            flat_epochs = flat_epochs + 1 if loss > best - self.plateau_tolerance * abs(best) else 0
-            best = min(best, loss)
-        if bar is not None:  # ended on a plateau: the bar shows it complete
-            bar.total = epochs
-        # The last epoch's shuffle doubles as the accuracy's random sample.
-        return epochs, loss, self.representation.accuracy(*select_rows(tensors, order[:_ACCURACY_SAMPLE]))
-
     def _restart_episodes(self) -> None:
         # The random phase stepped the envs: start RL from a fresh reset, through every wrapper.
         env = self.model.env
@@ -456,41 +394,6 @@ class ActionRepresentationCallback(BaseCallback):
             self.model._last_original_obs = vec_normalize.get_original_obs()
 
     # --- updates ---------------------------------------------------------------------------------
-    def _train_steps(self, n_steps: int) -> tuple[float, float]:
-        losses = []
-        for _ in range(n_steps):
-            batch = self._to_tensors(self.buffer.sample(self.batch_size, self._rng))
-            losses.append(self._gradient_step(*batch))
-        return float(np.mean(losses)), self.representation.accuracy(*select_rows(batch, slice(_ACCURACY_ROWS)))
-
-    def _negative_count(self) -> int | None:
-        """:return: K of the sampled softmax, or ``None`` for the full one."""
-        n_actions = self.representation.n_actions
-        k = auto_negative_samples(n_actions) if self.negative_samples == "auto" else self.negative_samples
-        return None if k is None or k >= n_actions else int(k)
-
-    def _loss_classes(self) -> int:
-        k = self._negative_count()
-        return self.representation.n_actions if k is None else k + 1
-
-    def _negatives(self) -> th.Tensor | None:
-        k = self._negative_count()
-        if k is None:
-            return None
-        negatives = self._rng.choice(self.representation.n_actions, size=k, replace=False)
-        return th.as_tensor(negatives, device=self.representation.raw_embeddings.device)
-
-    def _gradient_step(self, obs: PyTorchObs, actions: th.Tensor, next_obs: PyTorchObs) -> float:
-        return minimize(self._optimizers, self.representation.loss(obs, actions, next_obs, self._negatives()))
-
-    def _to_tensors(self, data: Transitions) -> tuple:
-        device = self.representation.raw_embeddings.device
-        return (
-            obs_as_tensor(data.observations, device),
-            th.as_tensor(data.actions, device=device),
-            obs_as_tensor(data.next_observations, device),
-        )
-
     def _set_recording(self) -> None:
         assert self.wrapper is not None
         self.wrapper.recording = True  # also when frozen: the exploration statistics need the tuples

@@ -6,7 +6,7 @@ from gymnasium import spaces
 
 from sb3_pgra import ActionRepresentation
 from sb3_pgra import action_representation as ar_module
-from sb3_pgra.callbacks import minimize, representation_optimizers
+from sb3_pgra.trainer import minimize, representation_optimizers
 
 
 def brute_force_nearest(embeddings: np.ndarray, table: np.ndarray, metric: str) -> np.ndarray:

@@ -11,8 +11,9 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.utils import set_random_seed
 
 from sb3_pgra import ActionRepresentationCallback, PGRAPolicy, VecActionEmbedding, structure_r2
-from sb3_pgra.callbacks import auto_initial_phase_steps, auto_negative_samples
+from sb3_pgra.callbacks import auto_initial_phase_steps
 from sb3_pgra.envs.maze import START
+from sb3_pgra.trainer import auto_negative_samples
 from sb3_pgra.transitions import collect_random_transitions
 
 

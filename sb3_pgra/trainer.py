@@ -1,0 +1,185 @@
+"""
+The supervised, reward-free learning of f̂ and ĝ: predict which action caused s → s'.
+
+:class:`RepresentationTrainer` holds the optimisers and the negative sampling, and takes gradient
+steps: one at a time, ``n`` on minibatches of a buffer, or full passes until the loss plateaus.
+:class:`~sb3_pgra.ActionRepresentationCallback` drives it from SB3's hooks, as ``EvalCallback``
+hands off to ``evaluate_policy``; ``benchmarks/speed.py`` times it.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.type_aliases import PyTorchObs
+from stable_baselines3.common.utils import obs_as_tensor
+
+from sb3_pgra.action_representation import ActionRepresentation
+from sb3_pgra.transitions import TransitionBuffer, Transitions, select_rows
+
+# Above this many actions the supervised loss scores a uniform sample of them, not all.
+SAMPLED_SOFTMAX_ABOVE = 8192
+# Transitions on which the accuracy (over all actions) is measured: of the fitted data once, and
+# of the last minibatch of each later update (there it costs a mapping of 64 embeddings, about a
+# sampled step's time at 2^16 x 16, not the 512 of a whole minibatch).
+_ACCURACY_SAMPLE = 4096
+_ACCURACY_ROWS = 64
+
+
+def auto_negative_samples(n_actions: int) -> int | None:
+    """
+    Default of ``negative_samples``: the full softmax up to 8192 actions, 1024 sampled ones above
+    (measured on 2^16 actions: a step with 4096 took 4x as long, its cost in the (batch, K) scores).
+    """
+    return None if n_actions <= SAMPLED_SOFTMAX_ABOVE else 1024
+
+
+def negative_count(negative_samples: int | Literal["auto"] | None, n_actions: int) -> int | None:
+    """:return: K of the sampled softmax that ``negative_samples`` asks for, or ``None`` for the full one."""
+    k = auto_negative_samples(n_actions) if negative_samples == "auto" else negative_samples
+    return None if k is None or k >= n_actions else int(k)
+
+
+def representation_optimizers(
+    representation: ActionRepresentation, learning_rate: float, sampled: bool
+) -> list[th.optim.Optimizer]:
+    """
+    The optimisers of f̂ and ĝ: Adam, or with the sampled softmax, ``SparseAdam`` for the table
+    (lazy Adam: only the rows a step scored move, so it costs O(K·d), not O(|A|·d); measured by
+    ``python -m benchmarks.speed --sections update``) and Adam for ĝ.
+
+    :param representation: The module to train
+    :param learning_rate: Learning rate of both
+    :param sampled: Whether the loss is the sampled softmax (its table gradient is sparse)
+    """
+    if not sampled:
+        return [th.optim.Adam(representation.parameters(), lr=learning_rate)]
+    table = representation.raw_embeddings
+    encoder = [param for param in representation.parameters() if param is not table]
+    return [th.optim.SparseAdam([table], lr=learning_rate), th.optim.Adam(encoder, lr=learning_rate)]
+
+
+def minimize(optimizers: list[th.optim.Optimizer], loss: th.Tensor) -> float:
+    """
+    One gradient step of ``loss`` with every optimiser, leaving no gradient behind: f̂ and ĝ sit
+    inside the policy, whose RL update clips the norm of all its parameters' gradients (and could
+    not take the norm of a sparse one).
+
+    :return: The loss's value
+    """
+    for optimizer in optimizers:
+        optimizer.zero_grad()
+    loss.backward()
+    for optimizer in optimizers:
+        optimizer.step()
+        optimizer.zero_grad()
+    return loss.item()
+
+
+class RepresentationTrainer:
+    """
+    Gradient steps of the supervised loss of an :class:`~sb3_pgra.ActionRepresentation`.
+
+    :param representation: The module to train (its table and ĝ)
+    :param learning_rate: Learning rate of f̂ and ĝ
+    :param batch_size: Minibatch size
+    :param negative_samples: ``None``: the softmax over all actions; an int ``K``: a sampled softmax
+        over the taken action and ``K`` uniformly drawn others per step; ``"auto"``:
+        :func:`auto_negative_samples`. Whether it samples fixes the optimisers
+        (:func:`representation_optimizers`); ``K`` itself may change between steps
+    :param rng: The generator that draws minibatches, shuffles and negatives
+    """
+
+    def __init__(
+        self,
+        representation: ActionRepresentation,
+        learning_rate: float,
+        batch_size: int,
+        negative_samples: int | Literal["auto"] | None,
+        rng: np.random.Generator,
+    ):
+        self.representation = representation
+        self.batch_size = batch_size
+        self.negative_samples = negative_samples
+        self.rng = rng
+        self.table = representation.raw_embeddings  # the tensor the optimisers were built for
+        self.sampled = self.negative_count is not None
+        self.optimizers = representation_optimizers(representation, learning_rate, sampled=self.sampled)
+
+    def trains(self, representation: ActionRepresentation, negative_samples: int | Literal["auto"] | None) -> bool:
+        """:return: Whether these optimisers fit ``representation``'s table under ``negative_samples``."""
+        sampled = negative_count(negative_samples, representation.n_actions) is not None
+        return representation.raw_embeddings is self.table and sampled == self.sampled
+
+    @property
+    def negative_count(self) -> int | None:
+        """K of the sampled softmax, or ``None`` for the full one."""
+        return negative_count(self.negative_samples, self.representation.n_actions)
+
+    @property
+    def loss_classes(self) -> int:
+        """The classes the loss is over: |A|, or K + 1 sampled (its uniform value is their log)."""
+        k = self.negative_count
+        return self.representation.n_actions if k is None else k + 1
+
+    def to_tensors(self, data: Transitions) -> tuple[PyTorchObs, th.Tensor, PyTorchObs]:
+        """:return: ``data`` as tensors on the module's device."""
+        device = self.representation.raw_embeddings.device
+        return (
+            obs_as_tensor(data.observations, device),
+            th.as_tensor(data.actions, device=device),
+            obs_as_tensor(data.next_observations, device),
+        )
+
+    def step(self, obs: PyTorchObs, actions: th.Tensor, next_obs: PyTorchObs) -> float:
+        """One gradient step on a minibatch, with fresh negatives if the loss is sampled; :return: its loss."""
+        return minimize(self.optimizers, self.representation.loss(obs, actions, next_obs, self._negatives()))
+
+    def train_steps(self, buffer: TransitionBuffer, n_steps: int) -> tuple[float, float]:
+        """
+        ``n_steps`` gradient steps on minibatches drawn from ``buffer``.
+
+        :return: The mean loss, and the accuracy on part of the last minibatch after the steps
+        """
+        losses = []
+        for _ in range(n_steps):
+            batch = self.to_tensors(buffer.sample(self.batch_size, self.rng))
+            losses.append(self.step(*batch))
+        return float(np.mean(losses)), self.representation.accuracy(*select_rows(batch, slice(_ACCURACY_ROWS)))
+
+    def fit_until_plateau(
+        self, data: Transitions, max_epochs: int, tolerance: float, patience: int, bar: Any = None
+    ) -> tuple[int, float, float]:
+        """
+        Shuffled full passes over ``data`` until ``patience`` passes in a row improve the best loss
+        by less than ``tolerance`` (relative), at most ``max_epochs``.
+
+        :param bar: A progress bar to advance per pass, with the loss and its uniform value
+        :return: The passes taken, the last pass's mean loss, and the accuracy on up to 4,096 transitions
+        """
+        tensors = self.to_tensors(data)
+        best, flat_epochs = np.inf, 0
+        epochs, loss = 0, float("nan")
+        while epochs < max_epochs and flat_epochs < patience:
+            order = th.as_tensor(self.rng.permutation(data.size))
+            losses = [self.step(*select_rows(tensors, rows)) for rows in th.split(order, self.batch_size)]
+            loss = float(np.mean(losses))
+            epochs += 1
+            if bar is not None:
+                bar.set_postfix(loss=f"{loss:.3f}", uniform=f"{np.log(self.loss_classes):.3f}", refresh=False)
+                bar.update()
+            flat_epochs = flat_epochs + 1 if loss > best - tolerance * abs(best) else 0
+            best = min(best, loss)
+        if bar is not None:  # ended on a plateau: the bar shows it complete
+            bar.total = epochs
+        # The last pass's shuffle doubles as the accuracy's random sample.
+        return epochs, loss, self.representation.accuracy(*select_rows(tensors, order[:_ACCURACY_SAMPLE]))
+
+    def _negatives(self) -> th.Tensor | None:
+        k = self.negative_count
+        if k is None:
+            return None
+        negatives = self.rng.choice(self.representation.n_actions, size=k, replace=False)
+        return th.as_tensor(negatives, device=self.representation.raw_embeddings.device)

@@ -1,0 +1,62 @@
+"""The supervised trainer of f̂ and ĝ, on its own: steps, plateaus, optimisers."""
+
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+
+from sb3_pgra import ActionRepresentation, Transitions
+from sb3_pgra.trainer import RepresentationTrainer
+from sb3_pgra.transitions import TransitionBuffer
+
+
+def shift_transitions(n_actions: int = 8, size: int = 2048, seed: int = 0) -> Transitions:
+    """Action a moves a point by its own displacement, plus noise: learnable from (s, s'), never exactly."""
+    rng = np.random.default_rng(seed)
+    moves = rng.uniform(-0.2, 0.2, size=(n_actions, 2)).astype(np.float32)
+    obs = rng.uniform(0.3, 0.7, size=(size, 2)).astype(np.float32)
+    actions = rng.integers(n_actions, size=size)
+    noise = rng.normal(scale=0.02, size=(size, 2)).astype(np.float32)
+    return Transitions(obs, actions, obs + moves[actions] + noise)
+
+
+def trainer_for(n_actions: int = 8, negative_samples=None, batch_size: int = 128, seed: int = 0) -> RepresentationTrainer:
+    th.manual_seed(seed)
+    space = spaces.Box(0.0, 1.0, shape=(2,), dtype=np.float32)
+    rng = np.random.default_rng(seed)
+    return RepresentationTrainer(ActionRepresentation(space, n_actions, 2), 1e-2, batch_size, negative_samples, rng)
+
+
+def test_fitting_learns_which_action_moved_the_point_and_stops_on_a_plateau():
+    trainer, data = trainer_for(), shift_transitions()
+    epochs, loss, accuracy = trainer.fit_until_plateau(data, max_epochs=200, tolerance=2e-3, patience=3)
+    assert 3 < epochs < 200  # ended by the plateau, not the cap
+    assert loss < np.log(8) - 1.0 and accuracy > 0.6  # uniform: ln 8 and 1/8; measured (seeds 0-2) 0.29-0.69, 0.68-0.86
+
+
+def test_fitting_stops_at_the_cap():
+    epochs, _, _ = trainer_for().fit_until_plateau(shift_transitions(), max_epochs=2, tolerance=0.0, patience=100)
+    assert epochs == 2
+
+
+def test_steps_on_a_buffer_lower_the_loss():
+    trainer, buffer = trainer_for(), TransitionBuffer(10_000)
+    buffer.add(shift_transitions())
+    first, _ = trainer.train_steps(buffer, 1)
+    later, accuracy = trainer.train_steps(buffer, 300)
+    assert later < first - 0.5 and 0.0 <= accuracy <= 1.0
+
+
+@pytest.mark.parametrize("negative_samples, classes", [(None, 64), (7, 8), ("auto", 64), (64, 64)])
+def test_the_loss_is_over_all_actions_or_the_sampled_ones(negative_samples, classes):
+    trainer = trainer_for(64, negative_samples)
+    assert trainer.loss_classes == classes
+    sampled = classes < 64
+    assert isinstance(trainer.optimizers[0], th.optim.SparseAdam) == sampled  # lazy Adam for a sampled table
+
+
+def test_its_optimisers_fit_only_the_table_and_the_loss_they_were_built_for():
+    trainer = trainer_for(64, None)
+    assert trainer.trains(trainer.representation, None) and trainer.trains(trainer.representation, "auto")
+    assert not trainer.trains(trainer.representation, 8)  # sampled now: SparseAdam needed
+    assert not trainer.trains(trainer_for(64, None).representation, None)  # another table
