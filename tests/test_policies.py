@@ -29,8 +29,15 @@ def test_works_with_no_policy_kwargs_and_shares_one_table(algo, maze4_env):
 
 
 def test_refuses_an_env_without_the_wrapper():
-    with pytest.raises(TypeError, match=r"Wrap the env first: env = VecActionEmbedding"):
+    with pytest.raises(TypeError, match=r"EmbeddingActorCriticPolicy acts in .* Wrap the env first: env = VecActionEmbedding"):
         A2C(PGRAPolicy, maze_venv(4))
+
+
+def test_refuses_gsde_and_by_default_neither_squashes_the_mean_nor_fixes_the_std(maze4_env):
+    with pytest.raises(ValueError, match="use_sde=True"):
+        A2C(PGRAPolicy, maze4_env, use_sde=True)
+    policy = A2C(PGRAPolicy, maze4_env).policy
+    assert (policy.squash_mean, policy.learn_std) == (False, True)
 
 
 def test_fixed_std_stays_fixed(maze4_env):

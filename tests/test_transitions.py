@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 from conftest import CounterEnv
+from gymnasium import spaces
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_pgra.transitions import TransitionBuffer, Transitions, collect_random_transitions, next_observations_with_terminals
@@ -16,6 +17,36 @@ def test_random_transitions_use_terminal_observations():
     np.testing.assert_array_equal(data.next_observations[:, 1], data.observations[:, 1] + 1)
     assert (data.next_observations[:, 1] == 3).sum() > 0
     assert data.actions.min() >= 0 and data.actions.max() < 6
+
+
+class ShiftedIdsEnv(CounterEnv):
+    """Discrete(6, start=5): records the ids it is sent, refuses any outside 5..10; a NaN terminal obs if asked."""
+
+    def __init__(self, nan_terminal: bool = False):
+        super().__init__(n_actions=6, length=3)
+        self.action_space = spaces.Discrete(6, start=5)
+        self.sent, self.nan_terminal = [], nan_terminal
+
+    def step(self, action):
+        if not self.action_space.contains(action):
+            raise ValueError(f"action {action} outside {self.action_space}")
+        self.sent.append(int(action))
+        obs, reward, terminated, truncated, info = super().step(action)
+        return (obs * np.nan if terminated and self.nan_terminal else obs), reward, terminated, truncated, info
+
+
+def test_random_actions_are_sent_as_the_envs_ids_and_recorded_as_table_rows():
+    venv = DummyVecEnv([ShiftedIdsEnv])
+    data = collect_random_transitions(venv, 60, np.random.default_rng(0))
+    sent = np.array(venv.envs[0].unwrapped.sent)
+    np.testing.assert_array_equal(data.actions, sent - 5)
+    assert set(data.actions) == set(range(6))
+
+
+def test_a_nan_terminal_observation_is_refused_in_the_random_phase():
+    venv = DummyVecEnv([lambda: ShiftedIdsEnv(nan_terminal=True)])
+    with pytest.raises(ValueError, match="NaN or inf"):
+        collect_random_transitions(venv, 10, np.random.default_rng(0))
 
 
 def _batch(start: int, size: int) -> Transitions:
