@@ -90,13 +90,20 @@ def mapping_cost(action_counts: list[int], dims: list[int], batch: int, calls: i
                 start = time.perf_counter()
                 representation.map_to_actions(query, masks[index % len(masks)])
                 masked_times.append(time.perf_counter() - start)
+            # The floor: one read of the cached score matrix, all an exact mapping must touch.
+            matrix = representation._mapping_matrix()
+            floor = []
+            for _ in range(calls):
+                start = time.perf_counter()
+                matrix.sum()
+                floor.append(time.perf_counter() - start)
             start = time.perf_counter()
             with th.no_grad():
                 representation.raw_embeddings.add_(0.0)  # as after an update: the cache is rebuilt
             representation.map_to_actions(queries[0])
             refresh = time.perf_counter() - start
             table_bytes = (2 * d + 1) * n * 4  # W and the cached [tanh(W)ᵀ; -‖tanh(W)‖²], float32
-            scratch_bytes = 2 * batch * min(n, mapping_chunk(batch)) * 4
+            scratch_bytes = batch * min(n, mapping_chunk(batch)) * 4  # one chunk's scores, kept between calls
             rows.append(
                 {
                     "actions": n,
@@ -106,6 +113,8 @@ def mapping_cost(action_counts: list[int], dims: list[int], batch: int, calls: i
                     "p95 ms/call": 1e3 * float(np.percentile(times, 95)),
                     "median ms/call, masked": 1e3 * float(np.median(masked_times)),
                     "masked / unmasked": float(np.median(masked_times) / np.median(times)),
+                    "floor ms (one read of the matrix)": 1e3 * float(np.median(floor)),
+                    "unmasked / floor": float(np.median(times) / np.median(floor)),
                     "ms after a table update": 1e3 * refresh,
                     "table + cache MiB": table_bytes / 2**20,
                     "scratch MiB": scratch_bytes / 2**20,

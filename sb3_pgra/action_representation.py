@@ -21,6 +21,11 @@ METRICS = ("euclidean", "dot")
 # measured chunk sizes: benchmarks/RESULTS.md, section 5b).
 _MAPPING_CHUNK = 4096
 _SCRATCH_SCORES = 2**22
+# A masked action's score is lowered by this much, inside the matmul: the chunk's output starts as
+# the masked flags and the matmul adds onto -_MASK_PENALTY times them (beta), one pass where a
+# select or a separate addition took two or three (benchmarks/RESULTS.md, section 14). Real scores
+# are bounded by the embedding space's box, far above -_MASK_PENALTY / 2.
+_MASK_PENALTY = 3e38
 
 
 # Every module a live policy owns, and the order they were taken: a wrapper that maps through a
@@ -137,6 +142,9 @@ class ActionRepresentation(nn.Module):
 
         self._cache_version: tuple[int, th.device, int] | None = None
         self._cached_matrix: th.Tensor | None = None
+        # Scores and mask penalties of one chunk, kept between calls: a fresh 16 MiB tensor per
+        # chunk cost more than the matmul that fills it (page faults; RESULTS.md, section 14).
+        self._scratch: dict[str, th.Tensor] = {}
         self._owner_ref: weakref.ReferenceType | None = None
 
     @th.no_grad()
@@ -166,10 +174,14 @@ class ActionRepresentation(nn.Module):
         self.owned_since = next(_OWNERSHIP_CLOCK)
         OWNED_REPRESENTATIONS.add(self)
 
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        super().__setstate__(state)
+        self.__dict__.setdefault("_scratch", {})  # pickled before it existed
+
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
         # A weak reference cannot be pickled, and a copy is owned by nobody until adopted.
-        state.update(_owner_ref=None, _cache_version=None, _cached_matrix=None)
+        state.update(_owner_ref=None, _cache_version=None, _cached_matrix=None, _scratch={})
         return state
 
     # --- f̂ -----------------------------------------------------------------------------------
@@ -219,30 +231,49 @@ class ActionRepresentation(nn.Module):
         assert self._cached_matrix is not None
         return self._cached_matrix
 
-    def _chunk_scores(self, emb: th.Tensor, valid: th.Tensor | None = None) -> Iterator[tuple[int, th.Tensor]]:
-        """:return: ``(first action id, scores of the chunk's actions)`` per chunk, in order; -inf where not ``valid``."""
+    def _chunk_scores(self, emb: th.Tensor, masked: th.Tensor | None = None) -> Iterator[tuple[int, th.Tensor]]:
+        """
+        :param masked: ``(batch, n_actions)`` flags, 1 for the actions to leave out (:meth:`_checked_masked`)
+        :return: ``(first action id, scores of the chunk's actions)`` per chunk, in order, lowered by
+            ``_MASK_PENALTY`` where ``masked``. Each chunk's scores live in a scratch buffer that the
+            next chunk overwrites: use them before asking for the next.
+        """
         matrix = self._mapping_matrix()
         query = self.query(emb)
-        size = mapping_chunk(len(emb))
+        batch, size = len(emb), mapping_chunk(len(emb))
         for start in range(0, self.n_actions, size):
-            scores = query @ matrix[:, start : start + size]
-            yield start, scores if valid is None else th.where(valid[:, start : start + size], scores, -th.inf)
+            width = min(size, self.n_actions - start)
+            scores = self._scratch_view(batch, width)
+            if masked is None:
+                th.mm(query, matrix[:, start : start + width], out=scores)
+            else:  # scores = -_MASK_PENALTY * masked + query @ matrix, in one pass of the matmul
+                scores.copy_(masked[:, start : start + width])
+                scores.addmm_(query, matrix[:, start : start + width], beta=-_MASK_PENALTY)
+            yield start, scores
 
-    def _checked_mask(self, action_masks: th.Tensor | np.ndarray | None, batch: int) -> th.Tensor | None:
-        """:return: The valid actions as a ``(batch, n_actions)`` bool tensor (no copy where possible), or ``None``."""
+    def _scratch_view(self, batch: int, width: int) -> th.Tensor:
+        buffer, device = self._scratch.get("scores"), self.raw_embeddings.device
+        if buffer is None or buffer.numel() < batch * width or buffer.device != device:
+            buffer = self._scratch["scores"] = th.empty(batch * mapping_chunk(batch), device=device)
+        return buffer[: batch * width].view(batch, width)
+
+    def _checked_masked(self, action_masks: th.Tensor | np.ndarray | None, batch: int) -> th.Tensor | None:
+        """:return: ``(batch, n_actions)`` uint8 flags, 1 where an action is *not* valid, or ``None`` without masks."""
         if action_masks is None:
             return None
-        mask = th.as_tensor(np.asarray(action_masks, dtype=bool), device=self.raw_embeddings.device).reshape(batch, -1)
-        if mask.shape[1] != self.n_actions:
+        # Inverted by numpy and viewed as uint8: both measured faster than torch's bool paths here.
+        masked = np.logical_not(np.asarray(action_masks, dtype=bool)).reshape(batch, -1)
+        if masked.shape[1] != self.n_actions:
             raise ValueError(
-                f"action_masks need one flag per action ({self.n_actions}) for each of the {batch} rows, got {mask.shape[1]}."
+                f"action_masks need one flag per action ({self.n_actions}) for each of the {batch} rows, "
+                f"got {masked.shape[1]}."
             )
-        return mask
+        return th.as_tensor(masked, device=self.raw_embeddings.device).view(th.uint8)
 
     @staticmethod
     def _check_some_valid(best_score: th.Tensor) -> None:
-        # Finite rows and embeddings score finitely: -inf as the best means every action was masked.
-        empty = th.isneginf(best_score)
+        # Finite rows and embeddings score far above -_MASK_PENALTY / 2: a best below it was masked.
+        empty = best_score < -_MASK_PENALTY / 2
         if bool(empty.any()):
             raise ValueError(
                 f"Every action is masked in row(s) {th.nonzero(empty).flatten().tolist()} of the batch (one row per sub-env "
@@ -264,15 +295,15 @@ class ActionRepresentation(nn.Module):
         :return: Long tensor of shape ``(batch,)``
         """
         emb = self._checked_embeddings(embeddings)
-        valid = self._checked_mask(action_masks, len(emb))
-        chunks = self._chunk_scores(emb, valid)
+        masked = self._checked_masked(action_masks, len(emb))
+        chunks = self._chunk_scores(emb, masked)
         best_score, best_index = next(chunks)[1].max(dim=1)
         for start, scores in chunks:
             chunk_score, chunk_index = scores.max(dim=1)
             better = chunk_score > best_score  # strict: an earlier chunk keeps its tie
             best_score = th.where(better, chunk_score, best_score)
             best_index = th.where(better, chunk_index + start, best_index)
-        if valid is not None:
+        if masked is not None:
             self._check_some_valid(best_score)
         return best_index
 
@@ -295,15 +326,15 @@ class ActionRepresentation(nn.Module):
         emb = self._checked_embeddings(embeddings)
         best_score = th.empty(emb.shape[0], 0, device=emb.device)
         best_index = th.empty(emb.shape[0], 0, dtype=th.long, device=emb.device)
-        valid = self._checked_mask(action_masks, len(emb))
-        for start, chunk in self._chunk_scores(emb, valid):
+        masked = self._checked_masked(action_masks, len(emb))
+        for start, chunk in self._chunk_scores(emb, masked):
             chunk_score, chunk_index = chunk.topk(min(k, chunk.shape[1]), dim=1)
             # Keep the k best of (the best so far, this chunk's best): memory O(batch * k).
             scores = th.cat([best_score, chunk_score], dim=1)
             indices = th.cat([best_index, chunk_index + start], dim=1)
             best_score, order = scores.topk(min(k, scores.shape[1]), dim=1)
             best_index = indices.gather(1, order)
-        if valid is not None:
+        if masked is not None:
             self._check_some_valid(best_score[:, 0])
         return best_index
 

@@ -203,3 +203,15 @@ def test_temperature_divides_the_logits_and_a_learned_one_is_trained_and_saved()
     for _ in range(200):
         minimize(optimizers, learned.loss(*tensors, negatives=negatives))
     assert learned.current_temperature() < 0.9  # separable toy data asks for a sharper softmax
+
+
+def test_the_mappings_scratch_is_neither_pickled_nor_needed_in_an_old_pickle():
+    import pickle
+
+    representation = ActionRepresentation(spaces.Box(0, 1, (2,)), 5000, 4)
+    before = len(pickle.dumps(representation))
+    representation.map_to_actions(np.zeros((16, 4), dtype=np.float32))  # fills a 16 MiB scratch buffer
+    assert len(pickle.dumps(representation)) < before + 10_000
+    expected = representation.map_to_actions(np.ones((3, 4)))
+    del representation.__dict__["_scratch"]  # as pickled before it existed
+    np.testing.assert_array_equal(pickle.loads(pickle.dumps(representation)).map_to_actions(np.ones((3, 4))), expected)
