@@ -68,7 +68,7 @@ class ActionRepresentationCallback(BaseCallback):
     1. Initial phase, unless the module is already fitted (e.g. loaded from a trained model):
        ``initial_phase_steps`` uniformly random discrete actions and/or the ``initial_transitions``
        given (e.g. a recommender's click log,
-       :meth:`~sb3_pgra.envs.recommender.ClickModel.logged_transitions`), then full passes over
+       :meth:`~sb3_pgra.envs.click_model.ClickModel.logged_transitions`), then full passes over
        those transitions until the loss plateaus; the env is then reset so the algorithm's first
        observation is valid.
     2. Afterwards, unless ``freeze``: after every rollout, the new (s, a, s') tuples join a buffer

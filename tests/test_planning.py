@@ -6,8 +6,8 @@ import pandas as pd
 import pytest
 
 from sb3_pgra import NGramRecommenderEnv
+from sb3_pgra.envs.click_model import build_click_model
 from sb3_pgra.envs.planning import PlannedPolicy, plan_recommender
-from sb3_pgra.envs.recommender import build_click_model
 
 A, B, C = 0, 1, 2  # action ids of the items "a" < "b" < "c"
 

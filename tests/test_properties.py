@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_pgra import ActionRepresentation, VecActionEmbedding
-from sb3_pgra.envs.recommender import build_click_model
+from sb3_pgra.envs.click_model import build_click_model
 
 FAST = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 

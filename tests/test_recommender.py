@@ -9,7 +9,7 @@ from stable_baselines3.common.vec_env import SubprocVecEnv
 
 from sb3_pgra import NGramRecommenderEnv, synthetic_click_log
 from sb3_pgra.envs.click_logs import DOMAINS, synthetic_item_structure
-from sb3_pgra.envs.recommender import build_click_model, ranked_rewards, sparse_rewards
+from sb3_pgra.envs.click_model import build_click_model, ranked_rewards, sparse_rewards
 
 A, B, C = 0, 1, 2  # action ids of the items "a" < "b" < "c"
 

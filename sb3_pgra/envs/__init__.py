@@ -11,15 +11,19 @@ from sb3_pgra.envs.maze import MazeEnv
 
 if TYPE_CHECKING:
     from sb3_pgra.envs.click_logs import make_synthetic_recommender, synthetic_click_log, synthetic_item_structure
+    from sb3_pgra.envs.click_model import ClickModel, build_click_model
+    from sb3_pgra.envs.ngrams import NGramModel
     from sb3_pgra.envs.planning import PlannedPolicy, PlanningResult, plan_recommender
-    from sb3_pgra.envs.recommender import ClickModel, NGramModel, NGramRecommenderEnv, build_click_model
+    from sb3_pgra.envs.recommender import NGramRecommenderEnv
 
 # The recommender side needs pandas and scipy (about 1 s to import): loaded on first use, so
 # that Maze users never pay for it.
 _LAZY = {
     **dict.fromkeys(["make_synthetic_recommender", "synthetic_click_log", "synthetic_item_structure"], "click_logs"),
     **dict.fromkeys(["PlannedPolicy", "PlanningResult", "plan_recommender"], "planning"),
-    **dict.fromkeys(["ClickModel", "NGramModel", "NGramRecommenderEnv", "build_click_model"], "recommender"),
+    **dict.fromkeys(["ClickModel", "build_click_model"], "click_model"),
+    "NGramModel": "ngrams",
+    "NGramRecommenderEnv": "recommender",
 }
 
 

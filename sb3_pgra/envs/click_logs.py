@@ -12,15 +12,15 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from sb3_pgra.envs.recommender import (
+from sb3_pgra.envs.click_model import (
     PAPER_MAX_REWARD,
     PAPER_MIN_CLICKS,
     PAPER_REWARD_FRACTION,
     ClickModel,
-    NGramRecommenderEnv,
     build_click_model,
     ranked_rewards,
 )
+from sb3_pgra.envs.recommender import NGramRecommenderEnv
 
 
 def synthetic_click_log(
@@ -125,7 +125,7 @@ class SyntheticDomain:
     """
     Arguments of :func:`synthetic_click_log` for a registered domain, and its reward rule:
     ``"depth"`` (the items deepest in their progression, :func:`depth_rewards`) or a rule of
-    :func:`~sb3_pgra.envs.recommender.build_click_model` (e.g. ``"session_end"``).
+    :func:`~sb3_pgra.envs.click_model.build_click_model` (e.g. ``"session_end"``).
     """
 
     n_items: int
@@ -153,7 +153,7 @@ DOMAINS = {
 
 def depth_rewards(domain: SyntheticDomain) -> pd.Series:
     """
-    Rewards by difficulty: :func:`~sb3_pgra.envs.recommender.ranked_rewards` of every item's depth
+    Rewards by difficulty: :func:`~sb3_pgra.envs.click_model.ranked_rewards` of every item's depth
     in its progression (the paper's 5%, max 100), per raw item id.
     """
     structure = synthetic_item_structure(domain.n_items, domain.n_groups, domain.seed)

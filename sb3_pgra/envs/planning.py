@@ -25,7 +25,8 @@ from typing import cast
 import gymnasium as gym
 import numpy as np
 
-from sb3_pgra.envs.recommender import NGramModel, NGramRecommenderEnv, _ranges
+from sb3_pgra.envs.ngrams import NGramModel, _ranges
+from sb3_pgra.envs.recommender import NGramRecommenderEnv
 
 MAX_PLANNING_ORDER = 3
 CHUNK_STATES = 2048  # states per dense block of Q: a (2048, K) float64 array, ~30 MB for K ≈ 1800
