@@ -130,3 +130,10 @@ def test_options_survive_save_and_load_and_sampling_follows_deterministic(tmp_pa
     np.testing.assert_array_equal(loaded.policy.predict_discrete(observations), model.policy.predict_discrete(observations))
     # std e = 2.7 over a [-1, 1] table: samples land on other rows than the mean's, most of the time
     assert (sampled != loaded.policy.predict_discrete(observations)).mean() > 0.3
+
+
+def test_the_policy_builds_outside_an_algorithm_with_positional_sb3_arguments(maze4_env):
+    space = maze4_env.action_space
+    policy = PGRAPolicy(maze4_env.observation_space, space, lambda _: 1e-3, [32])  # net_arch given by position
+    assert policy.mlp_extractor.policy_net[0].out_features == 32
+    assert policy.action_representation.n_actions == 16 and not policy.squash_mean

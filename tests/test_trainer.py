@@ -60,3 +60,9 @@ def test_its_optimisers_fit_only_the_table_and_the_loss_they_were_built_for():
     assert trainer.trains(trainer.representation, None) and trainer.trains(trainer.representation, "auto")
     assert not trainer.trains(trainer.representation, 8)  # sampled now: SparseAdam needed
     assert not trainer.trains(trainer_for(64, None).representation, None)  # another table
+
+
+def test_the_sampled_softmax_starts_above_8192_actions():
+    from sb3_pgra.trainer import auto_negative_samples
+
+    assert auto_negative_samples(8192) is None and auto_negative_samples(8193) == 1024
