@@ -6,7 +6,7 @@ import pytest
 
 from benchmarks.cli import run_grid
 
-pytestmark = pytest.mark.cluster
+pytestmark = pytest.mark.integration
 
 GRID = ["--envs", "maze4", "--algos", "a2c", "a2c-pgra", "--seeds", "0", "--steps", "2000", "--eval-freq", "1000",
         "--eval-episodes", "2", "--workers", "2", "--set", "pgra.initial_phase_steps=1000"]  # fmt: skip

@@ -1,7 +1,7 @@
 """
 The built wheel in a fresh venv, away from the checkout, as a user gets it: the console script runs a tiny
-grid and rl-zoo3 trains from the shipped hyper-parameter file. Minutes of installing: marked ``install``
-(``.ci/run`` runs it after the fast suite).
+grid and rl-zoo3 trains from the shipped hyper-parameter file. Minutes of installing: marked
+``integration`` (``.ci/run`` runs it after the fast suite).
 """
 
 import os
@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 from test_packaging import built_wheel
 
-pytestmark = pytest.mark.install
+pytestmark = pytest.mark.integration
 
 
 @pytest.fixture(scope="module")

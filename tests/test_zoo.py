@@ -4,6 +4,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 from stable_baselines3 import A2C
 
 from benchmarks.config import resolve
@@ -18,6 +19,7 @@ def test_the_zoo_files_are_the_benchmarks_settings():
     assert set(hyperparams) == {f"sb3_pgra/Maze{n}-v0" for n in (4, 8, 12, 16)}
 
 
+@pytest.mark.integration
 def test_rl_zoo3_trains_and_saves_a2c_with_pgra(tmp_path):
     command = [sys.executable, "-m", "rl_zoo3.train", "--algo", "a2c", "--env", "sb3_pgra/Maze4-v0", "--gym-packages",
                "sb3_pgra", "--conf-file", "benchmarks.zoo.a2c", "-n", "2000", "--eval-freq", "1000", "--eval-episodes", "2",
