@@ -5,7 +5,8 @@ import torch as th
 from conftest import maze_venv
 from gymnasium import spaces
 from sb3_contrib import TRPO
-from stable_baselines3 import A2C, PPO
+from stable_baselines3 import A2C, DDPG, PPO, TD3
+from stable_baselines3.common.noise import NormalActionNoise
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 from sb3_pgra import (
@@ -13,6 +14,7 @@ from sb3_pgra import (
     EmbeddingActorCriticPolicy,
     MultiInputPGRAPolicy,
     PGRAPolicy,
+    PGRATD3Policy,
     VecActionEmbedding,
 )
 
@@ -55,11 +57,23 @@ def test_squashed_mean_stays_inside_the_table(maze4_env):
     assert mean.abs().max() <= 1.0
 
 
-def test_save_load_deploy_and_continue(tmp_path):
-    env = VecActionEmbedding(maze_venv(4), embedding_dim=2)
-    model = A2C(PGRAPolicy, env, n_steps=8, seed=0)
-    callback = ActionRepresentationCallback(initial_phase_steps=2_000)
-    model.learn(400, callback=callback)
+def build(algo, env, seed: int = 0):
+    """``algo`` with a PG-RA policy on ``env``, non-default options and all, and the settings it needs here."""
+    if algo in (A2C, PPO):
+        kwargs = dict(n_steps=8) if algo is A2C else dict(n_steps=32, batch_size=32, n_epochs=2)
+        return algo(PGRAPolicy, env, seed=seed, policy_kwargs=dict(squash_mean=True), **kwargs)
+    noise = NormalActionNoise(np.zeros(2), np.full(2, 0.3))
+    policy_kwargs = dict(net_arch=[32, 32], knn_k=3)
+    return algo(PGRATD3Policy, env, seed=seed, learning_starts=16, action_noise=noise, policy_kwargs=policy_kwargs)
+
+
+@pytest.mark.parametrize("algo", [A2C, PPO, DDPG, TD3])
+def test_save_load_deploy_and_continue(algo, tmp_path):
+    dpg = algo in (DDPG, TD3)
+    wrap = dict(embedding_dim=2, action_bound=1.0) if dpg else dict(embedding_dim=2)  # DPG acts inside the box
+    env = VecActionEmbedding(maze_venv(4), **wrap)
+    model = build(algo, env)
+    model.learn(320, callback=ActionRepresentationCallback(initial_phase_steps=2_000))
     observations = np.random.default_rng(0).uniform(size=(64, 2)).astype(np.float32)
     expected = model.policy.predict_discrete(observations)
     assert expected.shape == (64,) and expected.dtype.kind == "i"
@@ -69,21 +83,25 @@ def test_save_load_deploy_and_continue(tmp_path):
     np.testing.assert_array_equal(env.embeddings_to_actions(embeddings), expected[:2])
     model.save(tmp_path / "model.zip")
 
-    # Deploy without any training env.
-    loaded = A2C.load(tmp_path / "model.zip")
+    # Deploy without any training env: the same actions, the same options.
+    loaded = algo.load(tmp_path / "model.zip")
     np.testing.assert_array_equal(loaded.policy.predict_discrete(observations), expected)
-    policy_only = tmp_path / "policy.zip"
-    model.policy.save(policy_only)
-    np.testing.assert_array_equal(PGRAPolicy.load(policy_only).predict_discrete(observations), expected)
+    assert loaded.policy.knn_k == 3 if dpg else loaded.policy.squash_mean
+    model.policy.save(tmp_path / "policy.zip")
+    policy_only = type(model.policy).load(tmp_path / "policy.zip")
+    np.testing.assert_array_equal(policy_only.predict_discrete(observations), expected)
 
-    # Continue training on a fresh wrapper: the callback binds it to the loaded table and keeps learning it.
-    fresh_env = VecActionEmbedding(maze_venv(4), embedding_dim=2)
-    resumed = A2C.load(tmp_path / "model.zip", env=fresh_env)
+    # Continue on a fresh wrapper: the callback binds it to the loaded table, skips the initial
+    # phase (the table is fitted) and keeps learning the table.
+    fresh_env = VecActionEmbedding(maze_venv(4), **wrap)
+    resumed = algo.load(tmp_path / "model.zip", env=fresh_env)
     table = resumed.policy.action_representation.action_embeddings().detach().clone()
-    resumed.learn(200, callback=ActionRepresentationCallback(batch_size=32), reset_num_timesteps=False)
+    callback = ActionRepresentationCallback(initial_phase_steps=2_000, batch_size=32)
+    resumed.learn(320, callback=callback, reset_num_timesteps=False)
+    assert callback.initial_phase_stats == {}
     assert fresh_env.action_representation is resumed.policy.action_representation
     assert not th.allclose(resumed.policy.action_representation.action_embeddings(), table)
-    assert resumed.num_timesteps >= 600
+    assert resumed.num_timesteps >= 640
 
 
 def test_dict_observations():

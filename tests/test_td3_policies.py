@@ -88,25 +88,6 @@ def test_knn_refinement_picks_the_critic_best_of_the_k_nearest_rows(bound):
     assert not th.allclose(chosen, proposal)  # refinement changed the actions
 
 
-def test_save_load_deploy_and_continue(tmp_path):
-    env = VecActionEmbedding(maze_venv(4), embedding_dim=2, action_bound=1.0)
-    model = ddpg(env, policy=dict(knn_k=3), seed=0)
-    model.learn(300, callback=ActionRepresentationCallback(initial_phase_steps=1_000))
-    observations = np.random.default_rng(0).uniform(size=(64, 2)).astype(np.float32)
-    expected = model.policy.predict_discrete(observations)
-    model.save(tmp_path / "ddpg.zip")
-    loaded = DDPG.load(tmp_path / "ddpg.zip")
-    assert loaded.policy.knn_k == 3
-    np.testing.assert_array_equal(loaded.policy.predict_discrete(observations), expected)
-
-    fresh_env = VecActionEmbedding(maze_venv(4), embedding_dim=2, action_bound=1.0)
-    resumed = DDPG.load(tmp_path / "ddpg.zip", env=fresh_env)
-    callback = ActionRepresentationCallback(initial_phase_steps=1_000, batch_size=32)
-    resumed.learn(100, callback=callback, reset_num_timesteps=False)
-    assert callback.initial_phase_stats == {}  # the loaded table is already fitted
-    assert fresh_env.action_representation is resumed.policy.action_representation
-
-
 def test_subproc_and_vec_normalize():
     venv = make_vec_env("sb3_pgra:sb3_pgra/Maze4-v0", n_envs=2, vec_env_cls=SubprocVecEnv)
     try:
