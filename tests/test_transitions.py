@@ -69,6 +69,24 @@ def test_ring_buffer_keeps_the_most_recent_transitions():
         TransitionBuffer(0)
 
 
+def test_the_buffer_keeps_what_it_is_given_down_to_one_transition():
+    buffer = TransitionBuffer(capacity=1)
+    buffer.add(_batch(0, 3))
+    kept = buffer.contents()
+    assert kept.actions.tolist() == [2]
+    added = _batch(0, 1)
+    assert kept.actions.dtype == added.actions.dtype and kept.observations["x"].dtype == added.observations["x"].dtype
+
+
+def test_nan_in_any_part_of_a_dict_observation_names_the_sub_env():
+    from sb3_pgra.transitions import check_finite_observations
+
+    obs = {"x": np.array([[0.0], [np.nan], [1.0]], dtype=np.float32), "count": np.array([[1], [2], [3]])}
+    with pytest.raises(ValueError, match=r"Sub-env\(s\) \[1\] returned NaN or inf"):
+        check_finite_observations(obs)
+    check_finite_observations({"x": np.zeros((3, 1), dtype=np.float32), "count": obs["count"]})  # finite: passes
+
+
 def test_terminal_observations_are_put_back_into_dict_observations():
     new_obs = {"x": np.array([[10.0], [20.0]]), "y": np.array([[1], [2]])}
     infos = [{}, {"terminal_observation": {"x": np.array([99.0]), "y": np.array([7])}}]

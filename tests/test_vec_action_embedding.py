@@ -73,7 +73,7 @@ def test_recorded_tuples_are_exact_at_episode_ends_and_across_calls():
     for _ in range(3):  # a new "rollout": its first s must be the last s' above (or a fresh reset)
         env.step(rng.normal(size=(2, 2)))
     second, embeddings, informative = env.pop_recorded()
-    assert informative.all()  # no informative_key: every transition counts
+    assert informative.dtype == bool and informative.all()  # no informative_key: every transition counts
     for data in (first, second):
         np.testing.assert_array_equal(data.next_observations[:, 0], data.observations[:, 0])
         np.testing.assert_array_equal(data.next_observations[:, 1], data.observations[:, 1] + 1)
