@@ -66,3 +66,43 @@ def test_the_sampled_softmax_starts_above_8192_actions():
     from sb3_pgra.trainer import auto_negative_samples
 
     assert auto_negative_samples(8192) is None and auto_negative_samples(8193) == 1024
+
+
+@pytest.mark.parametrize("patience", [1, 3])
+def test_a_flat_loss_ends_the_fit_after_patience_flat_passes(patience):
+    trainer = trainer_for()
+    for group in trainer.optimizers[0].param_groups:
+        group["lr"] = 0.0  # nothing learns: every pass after the first is flat
+    epochs, _, _ = trainer.fit_until_plateau(shift_transitions(size=1024), max_epochs=50, tolerance=1e-3, patience=patience)
+    assert epochs == 1 + patience
+
+
+def test_the_fit_shows_its_loss_and_the_uniform_baseline_on_a_bar():
+    class Bar:
+        total, updates, postfix = None, 0, {}
+
+        def set_postfix(self, **values):
+            self.postfix = values
+
+        def update(self):
+            self.updates += 1
+
+    bar = Bar()
+    epochs, loss, _ = trainer_for().fit_until_plateau(shift_transitions(), max_epochs=3, tolerance=0.0, patience=99, bar=bar)
+    assert bar.updates == epochs == bar.total == 3
+    assert bar.postfix["loss"] == f"{loss:.3f}" and bar.postfix["uniform"] == f"{np.log(8):.3f}"
+
+
+def test_each_step_scores_k_distinct_sampled_actions():
+    trainer = trainer_for(64, negative_samples=60)
+    drawn = []
+    loss = trainer.representation.loss
+
+    def recording_loss(*args):
+        drawn.append(args[-1])
+        return loss(*args)
+
+    trainer.representation.loss = recording_loss
+    for _ in range(20):
+        trainer.step(*trainer.to_tensors(shift_transitions(64, size=32)))
+    assert all(len(set(negatives.tolist())) == 60 for negatives in drawn)
