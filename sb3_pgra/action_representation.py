@@ -13,6 +13,7 @@ from gymnasium import spaces
 from stable_baselines3.common.preprocessing import get_flattened_obs_dim, preprocess_obs
 from torch import nn
 from torch.nn import functional as F
+from torch.optim.optimizer import register_optimizer_step_post_hook
 
 METRICS = ("euclidean", "dot")
 # Actions are scored in chunks, so no (batch, |A|) score matrix exists for 10^6 actions: each chunk
@@ -32,6 +33,21 @@ _MASK_PENALTY = 3e38
 # random table nobody owns (an evaluation env, an env given to A2C.load) adopts the newest one.
 OWNED_REPRESENTATIONS: weakref.WeakSet[ActionRepresentation] = weakref.WeakSet()
 _OWNERSHIP_CLOCK = itertools.count()
+# Every live module, for the optimiser hook below.
+_LIVE_REPRESENTATIONS: weakref.WeakSet[ActionRepresentation] = weakref.WeakSet()
+
+
+def _invalidate_stepped_tables(optimizer: th.optim.Optimizer, args: Any, kwargs: Any) -> None:
+    # The mapping cache keys on the table's version counter, which fused optimisers
+    # (Adam(fused=True)) write past: after a step that held a table with a gradient, rebuild it.
+    # The RL optimiser holds the table too, but no gradient reaches it there: no rebuild.
+    stepped = {id(param) for group in optimizer.param_groups for param in group["params"] if param.grad is not None}
+    for representation in list(_LIVE_REPRESENTATIONS):
+        if id(representation.raw_embeddings) in stepped:
+            representation.invalidate_cache()
+
+
+register_optimizer_step_post_hook(_invalidate_stepped_tables)
 
 
 def mapping_chunk(batch: int) -> int:
@@ -145,6 +161,7 @@ class ActionRepresentation(nn.Module):
         # Scores and mask penalties of one chunk, kept between calls: a fresh 16 MiB tensor per
         # chunk cost more than the matmul that fills it (page faults; RESULTS.md, section 14).
         self._scratch: dict[str, th.Tensor] = {}
+        _LIVE_REPRESENTATIONS.add(self)
         self._owner_ref: weakref.ReferenceType | None = None
 
     @th.no_grad()
@@ -177,6 +194,7 @@ class ActionRepresentation(nn.Module):
     def __setstate__(self, state: dict[str, Any]) -> None:
         super().__setstate__(state)
         self.__dict__.setdefault("_scratch", {})  # pickled before it existed
+        _LIVE_REPRESENTATIONS.add(self)
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
@@ -212,7 +230,8 @@ class ActionRepresentation(nn.Module):
 
     def _mapping_matrix(self) -> th.Tensor:
         # The mapping runs every env step: keep score_matrix(tanh(W)) until W changes. An
-        # optimiser step or load_state_dict bumps the version counter; .to() moves the storage.
+        # optimiser step (a fused one through the hook above) or load_state_dict bumps the version
+        # counter; .to() moves the storage.
         raw = self.raw_embeddings
         version = (raw.data_ptr(), raw.device, raw._version)
         if version != self._cache_version:

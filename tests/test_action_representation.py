@@ -215,3 +215,26 @@ def test_the_mappings_scratch_is_neither_pickled_nor_needed_in_an_old_pickle():
     expected = representation.map_to_actions(np.ones((3, 4)))
     del representation.__dict__["_scratch"]  # as pickled before it existed
     np.testing.assert_array_equal(pickle.loads(pickle.dumps(representation)).map_to_actions(np.ones((3, 4))), expected)
+
+
+def test_a_fused_optimisers_step_reaches_the_mapping():
+    # Adam(fused=True) writes the table without bumping its version counter, the mapping cache's key.
+    representation = ActionRepresentation(spaces.Box(0, 1, (2,)), 8, 2)
+    embeddings = th.as_tensor(representation.action_embeddings().detach()[:1] * 0.99)
+    assert representation.map_to_actions(embeddings).item() == 0
+    optimizer = th.optim.Adam([representation.raw_embeddings], lr=5.0, fused=True)
+    (representation.raw_embeddings[0] - 3.0).pow(2).sum().backward()  # row 0 moves far away
+    optimizer.step()
+    assert representation.map_to_actions(embeddings).item() != 0
+
+
+def test_an_rl_step_that_leaves_the_table_alone_keeps_the_mapping_cache():
+    representation = ActionRepresentation(spaces.Box(0, 1, (2,)), 8, 2)
+    representation.map_to_actions(np.zeros((1, 2)))
+    cached = representation._cached_matrix
+    other = th.nn.Parameter(th.zeros(3))
+    optimizer = th.optim.Adam([other, representation.raw_embeddings], lr=0.1, fused=True)  # as a policy's optimiser
+    other.sum().backward()
+    optimizer.step()
+    representation.map_to_actions(np.zeros((1, 2)))
+    assert representation._cached_matrix is cached  # not rebuilt: the table had no gradient
