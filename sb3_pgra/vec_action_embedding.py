@@ -287,12 +287,7 @@ class VecActionEmbedding(VecEnvWrapper):
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
         self._recorded, self._last_obs, self._pending = [], None, None
-        for name, default in (
-            ("_warned_unfitted", False),
-            ("action_start", 0),
-            ("masked", False),
-        ):  # pickled before they existed
-            self.__dict__.setdefault(name, default)
+        self.__dict__.setdefault("_warned_unfitted", False)  # pickled before it existed (set_venv sets the env's own)
 
     def set_venv(self, venv: VecEnv) -> None:
         """

@@ -57,6 +57,8 @@ def test_step_reports_the_discrete_action_and_rejects_nan(maze4_env):
     _, _, _, infos = maze4_env.step(embeddings)
     expected = maze4_env.action_representation.map_to_actions(embeddings).numpy()  # the table it stepped through
     assert [info["discrete_action"] for info in infos] == expected.tolist()
+    _, _, _, infos = maze4_env.step(embeddings.reshape(-1))  # a flat batch, as SB3 may pass it
+    assert [info["discrete_action"] for info in infos] == expected.tolist()
     with pytest.raises(ValueError, match="NaN or inf"):
         maze4_env.step(np.array([[np.inf, 0.0], [0.0, 0.0]], dtype=np.float32))
 
@@ -78,7 +80,7 @@ def test_recorded_tuples_are_exact_at_episode_ends_and_across_calls():
         np.testing.assert_array_equal(data.next_observations[:, 0], data.observations[:, 0])
         np.testing.assert_array_equal(data.next_observations[:, 1], data.observations[:, 1] + 1)
     np.testing.assert_array_equal(second.observations[:2], obs)  # the boundary tuple starts where the last ended
-    assert embeddings.shape == (6, 2)
+    assert embeddings.shape == (6, 2) and embeddings.dtype == np.float32
     assert env.pop_recorded() is None
 
 
@@ -150,7 +152,8 @@ def test_a_wrapper_saved_before_start_ids_and_masks_existed_loads_and_steps(tmp_
     (tmp_path / "old.pkl").write_bytes(pickle.dumps(old))
     loaded = VecActionEmbedding.load(str(tmp_path / "old.pkl"), maze_venv(4))
     loaded.reset()
-    infos = loaded.step(np.zeros((2, 2), dtype=np.float32))[3]
+    with pytest.warns(UserWarning, match="never fitted"):  # its random table, said once as for a new wrapper
+        infos = loaded.step(np.zeros((2, 2), dtype=np.float32))[3]
     assert all(0 <= info["discrete_action"] < 16 for info in infos)
 
 
