@@ -307,3 +307,88 @@ def test_the_env_moves_by_the_action_the_wrapper_reports_and_records(vec_env_cls
     env.step(np.zeros((2, 2), dtype=np.float32))
     assert env.pop_recorded() is None  # nothing while recording is off
     env.close()
+
+
+def test_the_wrappers_settings_reach_its_table_and_its_space():
+    venv = maze_venv(4)
+    default = VecActionEmbedding(venv)
+    assert default.embedding_dim == 2 and float(default.action_space.high[0]) == 10.0  # the documented defaults
+    env = VecActionEmbedding(venv, embedding_dim=3, g_net_arch=[16], temperature=1.0, metric="dot")
+    table = env.action_representation
+    assert (table.embedding_dim, table.g_net_arch, table.temperature, table.metric) == (3, (16,), 1.0, "dot")
+    rebuilt = env.action_space.build_representation()  # what a policy loaded without this wrapper builds
+    assert (rebuilt.g_net_arch, rebuilt.temperature, rebuilt.metric) == ((16,), 1.0, "dot")
+    assert VecActionEmbedding(venv, initial_embeddings=np.zeros((16, 5))).embedding_dim == 5
+
+
+@pytest.mark.parametrize("bound", [0.5, np.inf, np.nan])
+def test_an_action_bound_inside_the_table_or_not_finite_is_refused(bound):
+    with pytest.raises(ValueError, match="action_bound must be finite and >= 1"):
+        VecActionEmbedding(maze_venv(4), action_bound=bound)
+
+
+def test_a_shared_table_refuses_conflicting_settings():
+    shared = VecActionEmbedding(maze_venv(4), embedding_dim=2).action_representation
+    for conflict in (dict(g_net_arch=[16]), dict(temperature=1.0), dict(embedding_dim=3), dict(metric="dot")):
+        with pytest.raises(ValueError, match=f"{next(iter(conflict))} conflict with the shared"):
+            VecActionEmbedding(maze_venv(4), action_representation=shared, **conflict)
+    VecActionEmbedding(maze_venv(4), action_representation=shared, g_net_arch=[], temperature="learned")  # agreeing
+
+
+class ReusedBufferVecEnv(DummyVecEnv):
+    """Returns the same observation array every step, overwritten in place (as some fast VecEnvs do)."""
+
+    def reset(self):
+        self.buffer = super().reset().copy()
+        return self.buffer
+
+    def step_wait(self):
+        obs, rewards, dones, infos = super().step_wait()
+        self.buffer[...] = obs
+        return self.buffer, rewards, dones, infos
+
+
+def test_recorded_observations_are_copies_even_of_a_reused_buffer():
+    env = VecActionEmbedding(ReusedBufferVecEnv([lambda: CounterEnv(length=50)]), embedding_dim=2)
+    env.recording = True
+    env.reset()
+    for _ in range(5):
+        env.step(np.zeros((1, 2), dtype=np.float32))
+    data = env.pop_recorded().transitions
+    np.testing.assert_array_equal(data.observations[:, 1], [0, 1, 2, 3, 4])
+    np.testing.assert_array_equal(data.next_observations[:, 1], [1, 2, 3, 4, 5])
+
+
+def test_an_unowned_table_warns_once_and_a_fitted_one_is_kept():
+    env = VecActionEmbedding(maze_venv(4), embedding_dim=2)
+    env.reset()
+    with pytest.warns(UserWarning, match="never fitted") as caught:
+        for _ in range(3):
+            env.step(np.zeros((2, 2), dtype=np.float32))
+    assert len([w for w in caught if "never fitted" in str(w.message)]) == 1
+    fitted = VecActionEmbedding(maze_venv(4), embedding_dim=2)
+    fitted.action_representation.fitted.fill_(True)  # e.g. a loaded wrapper's
+    own = fitted.action_representation
+    model = A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4), embedding_dim=2), n_steps=2)  # a live policy, same layout
+    fitted.reset()
+    fitted.step(np.zeros((2, 2), dtype=np.float32))
+    assert fitted.action_representation is own and model.policy.action_representation is not own
+
+
+def test_an_unowned_table_adopts_only_a_policy_of_its_own_layout():
+    model = A2C(PGRAPolicy, VecActionEmbedding(maze_venv(8), embedding_dim=2), n_steps=2)  # 256 actions: not its layout
+    env = VecActionEmbedding(maze_venv(4), embedding_dim=2)
+    own = env.action_representation
+    env.reset()
+    with pytest.warns(UserWarning, match="never fitted"):
+        env.step(np.zeros((2, 2), dtype=np.float32))
+    assert env.action_representation is own and model.policy.action_representation is not own
+
+
+def test_two_policies_of_its_layout_are_named_in_the_warning():
+    models = [A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4), embedding_dim=2), n_steps=2) for _ in range(2)]
+    env = VecActionEmbedding(maze_venv(4), embedding_dim=2)
+    env.reset()
+    with pytest.warns(UserWarning, match="of the 2 policies holding tables of its layout"):
+        env.step(np.zeros((2, 2), dtype=np.float32))
+    assert env.action_representation is models[1].policy.action_representation  # the newest
