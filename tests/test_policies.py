@@ -155,3 +155,13 @@ def test_the_policy_builds_outside_an_algorithm_with_positional_sb3_arguments(ma
     policy = PGRAPolicy(maze4_env.observation_space, space, lambda _: 1e-3, [32])  # net_arch given by position
     assert policy.mlp_extractor.policy_net[0].out_features == 32
     assert policy.action_representation.n_actions == 16 and not policy.squash_mean
+
+
+def test_a_new_policy_keeps_a_fitted_table_it_finds_on_the_wrapper(tmp_path):
+    fitted = VecActionEmbedding(maze_venv(4), embedding_dim=2)
+    fitted.action_representation.fitted.fill_(True)  # as a saved-and-loaded wrapper's
+    fitted.save(str(tmp_path / "wrapper.pkl"))
+    env = VecActionEmbedding.load(str(tmp_path / "wrapper.pkl"), maze_venv(4))
+    table = env.action_representation.action_embeddings().detach().clone()
+    model = A2C(PGRAPolicy, env, n_steps=2, seed=123)  # not redrawn under the model's seed: it is fitted
+    assert th.equal(model.policy.action_representation.action_embeddings(), table)

@@ -392,3 +392,11 @@ def test_two_policies_of_its_layout_are_named_in_the_warning():
     with pytest.warns(UserWarning, match="of the 2 policies holding tables of its layout"):
         env.step(np.zeros((2, 2), dtype=np.float32))
     assert env.action_representation is models[1].policy.action_representation  # the newest
+
+
+def test_a_new_wrapper_records_nothing_until_asked():
+    env = VecActionEmbedding(maze_venv(4), embedding_dim=2)  # e.g. an evaluation env: no callback turns recording on
+    env.reset()
+    with pytest.warns(UserWarning, match="never fitted"):
+        env.step(np.zeros((2, 2), dtype=np.float32))
+    assert env.recording is False and env.pop_recorded() is None
