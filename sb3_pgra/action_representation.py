@@ -158,9 +158,9 @@ class ActionRepresentation(nn.Module):
 
         self._cache_version: tuple[int, th.device, int] | None = None
         self._cached_matrix: th.Tensor | None = None
-        # Scores and mask penalties of one chunk, kept between calls: a fresh 16 MiB tensor per
-        # chunk cost more than the matmul that fills it (page faults; RESULTS.md, section 14).
-        self._scratch: dict[str, th.Tensor] = {}
+        # One chunk's scores, kept between calls: a fresh 16 MiB tensor per chunk cost more than
+        # the matmul that fills it (page faults; RESULTS.md, section 14).
+        self._scratch: th.Tensor | None = None
         _LIVE_REPRESENTATIONS.add(self)
         self._owner_ref: weakref.ReferenceType | None = None
 
@@ -193,13 +193,13 @@ class ActionRepresentation(nn.Module):
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         super().__setstate__(state)
-        self.__dict__.setdefault("_scratch", {})  # pickled before it existed
+        self.__dict__.setdefault("_scratch", None)  # pickled before it existed
         _LIVE_REPRESENTATIONS.add(self)
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
         # A weak reference cannot be pickled, and a copy is owned by nobody until adopted.
-        state.update(_owner_ref=None, _cache_version=None, _cached_matrix=None, _scratch={})
+        state.update(_owner_ref=None, _cache_version=None, _cached_matrix=None, _scratch=None)
         return state
 
     # --- f̂ -----------------------------------------------------------------------------------
@@ -271,9 +271,9 @@ class ActionRepresentation(nn.Module):
             yield start, scores
 
     def _scratch_view(self, batch: int, width: int) -> th.Tensor:
-        buffer, device = self._scratch.get("scores"), self.raw_embeddings.device
+        buffer, device = self._scratch, self.raw_embeddings.device
         if buffer is None or buffer.numel() < batch * width or buffer.device != device:
-            buffer = self._scratch["scores"] = th.empty(batch * mapping_chunk(batch), device=device)
+            buffer = self._scratch = th.empty(batch * mapping_chunk(batch), device=device)
         return buffer[: batch * width].view(batch, width)
 
     def _checked_masked(self, action_masks: th.Tensor | np.ndarray | None, batch: int) -> th.Tensor | None:
