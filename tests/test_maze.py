@@ -4,7 +4,7 @@ import pytest
 from stable_baselines3.common.env_checker import check_env
 
 from sb3_pgra import MazeEnv
-from sb3_pgra.envs.maze import GOAL, START, SUB_STEP, SUB_STEPS, action_displacements
+from sb3_pgra.envs.maze import GOAL, START, SUB_STEP, SUB_STEPS, action_displacements, spread_order
 
 
 @pytest.mark.parametrize("n", [4, 8, 12])
@@ -24,6 +24,30 @@ def test_displacement_is_the_sum_of_switched_on_actuators():
     np.testing.assert_allclose(table[0b0001], [scale, 0], atol=1e-12)
     np.testing.assert_allclose(table[0b0011], [scale, scale], atol=1e-12)
     np.testing.assert_allclose(table[0b0101], [0, 0], atol=1e-12)  # opposite actuators cancel
+
+
+def test_spread_order_keeps_every_prefix_spread():
+    assert spread_order(12).tolist() == [0, 6, 3, 9, 2, 8, 1, 7, 11, 5, 10, 4]
+    assert sorted(spread_order(16).tolist()) == list(range(16))
+    assert spread_order(8)[:4].tolist() == [0, 4, 2, 6]  # right, left, up, down first
+
+
+def test_gaining_actuators_keeps_the_old_actions_and_their_effects():
+    envs = {k: MazeEnv(12, active_actuators=k, noise_probability=0.0) for k in (8, 10, 12)}
+    assert [env.action_space.n for env in envs.values()] == [2**8, 2**10, 2**12]
+    full = envs[12].action_displacements
+    for k in (8, 10):
+        np.testing.assert_allclose(envs[k].action_displacements, full[: 2**k])
+    # All 12 working: the Maze-2^12 up to relabelling (the same effects, in spread order), one scale for every k.
+    np.testing.assert_allclose(
+        np.sort(np.linalg.norm(full, axis=1)), np.sort(np.linalg.norm(action_displacements(12), axis=1)), atol=1e-12
+    )
+    # Bit 0 is actuator 0 (right), bit 1 actuator 6 (left), bit 2 actuator 3 (up): the spread order's first three.
+    assert full[0b001, 0] > 0 and abs(full[0b001, 1]) < 1e-12
+    np.testing.assert_allclose(full[0b010], -full[0b001], atol=1e-12)
+    np.testing.assert_allclose(full[0b100], [0, full[0b001, 0]], atol=1e-12)
+    with pytest.raises(ValueError, match="active_actuators"):
+        MazeEnv(4, active_actuators=5)
 
 
 def test_passes_sb3_env_checker():

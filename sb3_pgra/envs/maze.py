@@ -23,15 +23,38 @@ def actuator_subsets(n_actuators: int) -> np.ndarray:
     return (np.arange(2**n_actuators)[:, None] >> np.arange(n_actuators)) & 1
 
 
-def action_displacements(n_actuators: int) -> np.ndarray:
+def spread_order(n_actuators: int) -> np.ndarray:
     """
-    :return: ``(2^n, 2)`` unit-free displacement of every action: the vector sum of the switched-on
-        actuators' directions (equally spaced around the agent), scaled so the largest has norm 1.
+    An order of the ``n`` equally spaced actuators in which every prefix is spread around the
+    circle: each next one is the farthest from those already taken (ties: the farthest from the
+    last taken, then the lowest index). For 12: 0, 6, 3, 9, 2, 8, 1, 7, 11, 5, 10, 4.
+    """
+
+    def gap(i: int, taken: list[int]) -> int:  # in steps of 2π / n round the circle
+        return min(min(abs(i - j), n_actuators - abs(i - j)) for j in taken)
+
+    order = [0]
+    while len(order) < n_actuators:
+        rest = [i for i in range(n_actuators) if i not in order]
+        order.append(max(rest, key=lambda i: (gap(i, order), gap(i, order[-1:]), -i)))
+    return np.array(order)
+
+
+def action_displacements(n_actuators: int, active_actuators: int | None = None) -> np.ndarray:
+    """
+    :param active_actuators: ``None``: all ``n``, bit ``i`` of an action switching on actuator
+        ``i``. Otherwise only the first ``k`` of :func:`spread_order`, bit ``i`` switching on its
+        ``i``-th: the ``2^k`` actions are the first ``2^k`` of every larger ``k``, with the same effects
+    :return: ``(2^k, 2)`` unit-free displacement of every action: the vector sum of the switched-on
+        actuators' directions (``n`` equally spaced around the agent), scaled so that the largest
+        of all ``2^n`` has norm 1 (so an action moves as far whatever ``k``)
     """
     angles = np.linspace(0.0, 2.0 * np.pi, n_actuators, endpoint=False)
     directions = np.stack([np.cos(angles), np.sin(angles)], axis=1)
-    displacements = actuator_subsets(n_actuators) @ directions
-    return displacements / np.linalg.norm(displacements, axis=1).max()
+    scale = np.linalg.norm(actuator_subsets(n_actuators) @ directions, axis=1).max()
+    if active_actuators is not None:
+        directions = directions[spread_order(n_actuators)[:active_actuators]]
+    return actuator_subsets(len(directions)) @ directions / scale
 
 
 class MazeEnv(gym.Env):
@@ -47,6 +70,10 @@ class MazeEnv(gym.Env):
     which ends the episode; ``TimeLimit`` truncates at 150 steps when made through ``gym.make``.
 
     :param n_actuators: Number of actuators n (|A| = 2^n)
+    :param active_actuators: Only this many of them work (|A| = 2^k), taken in
+        :func:`spread_order` so that the working ones point all around: an agent that gains
+        actuators (a changing action set, Chandak et al. 2020) keeps its first ``2^k`` actions and
+        their effects. ``None``: all ``n``, in their own order
     :param noise_probability: Chance that a sub-step is random
     :param step_reward: Reward of every step
     :param goal_reward: Reward for reaching the goal
@@ -58,6 +85,7 @@ class MazeEnv(gym.Env):
     def __init__(
         self,
         n_actuators: int = 8,
+        active_actuators: int | None = None,
         noise_probability: float = 0.1,
         step_reward: float = -0.05,
         goal_reward: float = 100.0,
@@ -66,12 +94,15 @@ class MazeEnv(gym.Env):
         if not 1 <= int(n_actuators) <= 20:
             raise ValueError(f"n_actuators must be between 1 and 20 (2^n actions), got {n_actuators}.")
         self.n_actuators = int(n_actuators)
+        if active_actuators is not None and not 1 <= int(active_actuators) <= self.n_actuators:
+            raise ValueError(f"active_actuators must be between 1 and n_actuators ({n_actuators}), got {active_actuators}.")
+        self.active_actuators = None if active_actuators is None else int(active_actuators)
         self.noise_probability = float(noise_probability)
         self.step_reward = float(step_reward)
         self.goal_reward = float(goal_reward)
         self.render_mode = render_mode
-        self.action_displacements = action_displacements(self.n_actuators)
-        self.action_space = spaces.Discrete(2**self.n_actuators)
+        self.action_displacements = action_displacements(self.n_actuators, self.active_actuators)
+        self.action_space = spaces.Discrete(len(self.action_displacements))
         self.observation_space = spaces.Box(0.0, 1.0, shape=(2,), dtype=np.float32)
         self._position = np.array(START, dtype=np.float64)
 
