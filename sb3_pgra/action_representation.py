@@ -136,9 +136,7 @@ class ActionRepresentation(nn.Module):
         if initial_embeddings is None:
             raw = th.empty(self.n_actions, self.embedding_dim).uniform_(-1.0, 1.0)
         else:
-            table = validate_initial_embeddings(initial_embeddings, self.n_actions, self.embedding_dim)
-            # Stored pre-tanh: clip away from ±1 so atanh stays finite and gradients do not vanish.
-            raw = th.atanh(th.as_tensor(np.clip(table, -0.999, 0.999), dtype=th.float32))
+            raw = raw_rows(validate_initial_embeddings(initial_embeddings, self.n_actions, self.embedding_dim))
         self.raw_embeddings = nn.Parameter(raw)
 
         layers: list[nn.Module] = []
@@ -178,6 +176,33 @@ class ActionRepresentation(nn.Module):
             if isinstance(layer, nn.Linear):
                 layer.reset_parameters()
         self.invalidate_cache()
+
+    @th.no_grad()
+    def add_actions(self, n_new: int, rows: np.ndarray | None = None) -> th.Tensor:
+        """
+        Append ``n_new`` actions to the table (a catalogue that gained items, an agent that gained
+        actuators); the existing rows, ĝ and τ are untouched. The table stays the same
+        ``nn.Parameter``, so optimisers that hold it keep it; their per-row state must grow with
+        it (:func:`~sb3_pgra.trainer.grow_optimizer_state`). Fit the new rows on transitions that
+        take them: :meth:`~sb3_pgra.ActionRepresentationCallback.add_actions` does all of this.
+
+        :param n_new: How many actions to add, at least 1; they get the ids ``n_actions, ...``
+        :param rows: Optional a-priori rows, shape ``(n_new, embedding_dim)``, entries in
+            ``[-1, 1]``; otherwise drawn as the constructor draws them (torch's global RNG)
+        :return: The new actions' ids
+        """
+        if int(n_new) < 1:
+            raise ValueError(f"n_new must be at least 1, got {n_new}.")
+        if rows is None:
+            raw = th.empty(int(n_new), self.embedding_dim).uniform_(-1.0, 1.0)
+        else:
+            raw = raw_rows(validate_initial_embeddings(rows, int(n_new), self.embedding_dim))
+        first = self.n_actions
+        param = self.raw_embeddings
+        param.data = th.cat([param.data, raw.to(param.device)])
+        self.n_actions = len(param)
+        self.invalidate_cache()
+        return th.arange(first, self.n_actions)
 
     # --- ownership and pickling ----------------------------------------------------------------
     @property
@@ -466,6 +491,12 @@ class ActionRepresentation(nn.Module):
         """
         predicted = self.map_to_actions(self.encode_transitions(obs, next_obs))
         return (predicted == actions.long().reshape(-1)).float().mean().item()
+
+
+def raw_rows(table: np.ndarray) -> th.Tensor:
+    """:return: The pre-tanh parameters of a table of rows in ``[-1, 1]``."""
+    # Clipped away from ±1 so atanh stays finite and gradients do not vanish.
+    return th.atanh(th.as_tensor(np.clip(table, -0.999, 0.999), dtype=th.float32))
 
 
 def validate_temperature(temperature: float | str) -> float | Literal["learned"]:

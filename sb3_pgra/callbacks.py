@@ -13,11 +13,11 @@ import torch as th
 from stable_baselines3.common import callbacks as sb3_callbacks
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import Image
-from stable_baselines3.common.vec_env import unwrap_vec_wrapper
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, unwrap_vec_wrapper
 
 from sb3_pgra.action_representation import ActionRepresentation
 from sb3_pgra.diagnostics import table_geometry, table_image
-from sb3_pgra.trainer import RepresentationTrainer
+from sb3_pgra.trainer import RepresentationTrainer, grow_optimizer_state
 from sb3_pgra.transitions import (
     TransitionBuffer,
     Transitions,
@@ -182,6 +182,7 @@ class ActionRepresentationCallback(BaseCallback):
         self.wrapper: VecActionEmbedding | None = None
         self.buffer = TransitionBuffer(replay_size)
         self.initial_phase_stats: dict[str, float] = {}
+        self.added_actions_stats: list[dict[str, float]] = []  # one entry per add_actions()
         self.update_seconds = 0.0  # total time in post-initial representation updates
         self._pending_steps = 0.0
         self._trainer: RepresentationTrainer | None = None
@@ -352,6 +353,94 @@ class ActionRepresentationCallback(BaseCallback):
         self._log_table()
         self._report_initial_phase()
         return self.initial_phase_stats
+
+    # --- a growing action set ---------------------------------------------------------------------
+    def add_actions(
+        self, venv: VecEnv, n_steps: int | str = "auto", rows: np.ndarray | None = None, progress_bar: bool = False
+    ) -> dict[str, float]:
+        """
+        Continue on an env that has gained actions (a catalogue's new items, an agent's new
+        actuators), between two ``learn()`` calls: the policy is kept as it is (it acts in the
+        embedding space), the table grows by one row per new action, and the new rows are fitted
+        on ``n_steps`` transitions that take them (uniformly random new actions) with ĝ, τ and
+        the old rows fixed, so the actions the policy already uses stay where they were. Later
+        updates (unless ``freeze``) then train the whole module on everything, new actions included.
+
+        :param venv: The env to go on with, as the training env's :class:`~sb3_pgra.VecActionEmbedding`
+            wraps it (what the wrapper's ``venv`` was): the same observations and its first
+            ``n_actions`` actions the same; the table's rows past them are the new ones
+        :param n_steps: Random-action env steps on the new actions; ``"auto"``: 50 per new action
+            (as :func:`auto_initial_phase_steps`, whose 20k floor is for a whole table)
+        :param rows: Optional a-priori rows for the new actions (``(n_new, d)``, in ``[-1, 1]``)
+            to start their fitting from; random otherwise
+        :param progress_bar: Show bars for the random steps and the fitting, as the initial phase does
+        :return: The phase's statistics (also logged as ``pgra/added_...``)
+        """
+        if self.wrapper is None:
+            raise RuntimeError("add_actions() needs a callback bound to its model: call it after a first learn().")
+        wrapper, representation = self.wrapper, self.representation
+        n_before = representation.n_actions
+        n_after = VecActionEmbedding._discrete_actions(venv)
+        if n_after <= n_before:
+            raise ValueError(
+                f"The new env has {n_after} actions and the table {n_before}: add_actions() grows the action set. "
+                "To take actions away, retire them (env.retire_actions(ids)) or mask them (the env's action_masks())."
+            )
+        if n_steps != "auto" and (not isinstance(n_steps, int) or n_steps < 1):
+            raise ValueError(f"n_steps must be 'auto' or an int >= 1, got {n_steps!r}.")
+        new_ids = representation.add_actions(n_after - n_before, rows)
+        self.trainer.grow(n_before)
+        policy = self.model.policy  # the RL optimisers may hold the table too (A2C's, PPO's; with no gradient into it)
+        for part in (policy, getattr(policy, "actor", None), getattr(policy, "critic", None)):
+            optimizer = getattr(part, "optimizer", None)
+            if isinstance(optimizer, th.optim.Optimizer):
+                grow_optimizer_state(optimizer, representation.raw_embeddings, n_before)
+        wrapper.set_venv(venv)
+        self._refresh_action_spaces()
+        self._init_callback()  # a loss that is now sampled (more actions) gets its optimisers
+        start = time.perf_counter()
+        steps = 50 * len(new_ids) if n_steps == "auto" else int(n_steps)
+        with progress(progress_bar, total=steps, desc="PG-RA new actions: random steps", unit="step") as bar:
+            data = collect_random_transitions(
+                venv, steps, self._rng, wrapper.informative_key, None if bar is None else bar.update, new_ids.numpy()
+            )
+        if data.size == 0:
+            raise ValueError(
+                f"{steps} random steps on the new actions kept no transition under transition_filter="
+                f"{wrapper.informative_key!r}: take more steps (n_steps)."
+            )
+        collect_time = time.perf_counter() - start
+        with progress(progress_bar, total=self.max_initial_epochs, desc="PG-RA new actions: fitting", unit="epoch") as bar:
+            epochs, loss, accuracy = self.trainer.fit_new_rows(
+                data, n_before, self.max_initial_epochs, self.plateau_tolerance, self.plateau_patience, bar
+            )
+        self.buffer.add(data)
+        self._restart_episodes()
+        stats = {
+            "actions": float(len(new_ids)),
+            "transitions": float(data.size),
+            "epochs": float(epochs),
+            "loss": loss,
+            "accuracy": accuracy,  # of the new actions' transitions, over all actions
+            "collect_time_s": collect_time,
+            "fit_time_s": time.perf_counter() - start - collect_time,
+        }
+        for key, value in stats.items():
+            self.logger.record(f"pgra/added_{key}", value)
+        self._log_table()
+        self.added_actions_stats.append(stats)
+        return stats
+
+    def _refresh_action_spaces(self) -> None:
+        # The wrapper's space now counts the new actions: so must the model's (saved, and checked on
+        # load) and every VecEnv wrapper above it, which copied it when they were built.
+        assert self.wrapper is not None
+        space = self.wrapper.action_space
+        self.model.action_space = self.model.policy.action_space = space
+        env = self.model.get_env()
+        while isinstance(env, VecEnvWrapper) and env is not self.wrapper:
+            env.action_space = space
+            env = env.venv
 
     def _report_initial_phase(self) -> None:
         stats = self.initial_phase_stats

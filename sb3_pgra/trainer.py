@@ -9,6 +9,7 @@ hands off to ``evaluate_policy``; ``benchmarks/speed.py`` times it.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from typing import Any, Literal
 
 import numpy as np
@@ -61,7 +62,7 @@ def representation_optimizers(
     return [th.optim.SparseAdam([table], lr=learning_rate), th.optim.Adam(encoder, lr=learning_rate)]
 
 
-def minimize(optimizers: list[th.optim.Optimizer], loss: th.Tensor) -> float:
+def minimize(optimizers: Sequence[th.optim.Optimizer], loss: th.Tensor) -> float:
     """
     One gradient step of ``loss`` with every optimiser, leaving no gradient behind: f̂ and ĝ sit
     inside the policy, whose RL update clips the norm of all its parameters' gradients (and could
@@ -76,6 +77,37 @@ def minimize(optimizers: list[th.optim.Optimizer], loss: th.Tensor) -> float:
         optimizer.step()
         optimizer.zero_grad()
     return loss.item()
+
+
+def grow_optimizer_state(optimizer: th.optim.Optimizer, param: th.Tensor, n_before: int) -> None:
+    """
+    After rows were appended to ``param`` (:meth:`~sb3_pgra.ActionRepresentation.add_actions`),
+    give the new rows a fresh per-row state (zero moments) in ``optimizer``, the old rows keeping theirs.
+
+    :param optimizer: Any optimiser whose state is per element (Adam, SparseAdam, RMSprop, SGD's momentum)
+    :param param: The grown parameter
+    :param n_before: Its number of rows before
+    """
+    state = optimizer.state.get(param, {})
+    for key, value in state.items():
+        if th.is_tensor(value) and value.shape[:1] == (n_before,) and value.shape[1:] == param.shape[1:]:
+            state[key] = th.cat([value, value.new_zeros((len(param) - n_before, *value.shape[1:]))])
+
+
+def _only_rows_from(first: int) -> Callable[[th.Tensor], th.Tensor]:
+    """:return: A gradient hook that zeroes the table's gradient in rows ``0..first-1`` (dense or sparse)."""
+
+    def hook(grad: th.Tensor) -> th.Tensor:
+        if grad.is_sparse:
+            grad = grad.coalesce()
+            keep = grad.indices()[0] >= first
+            indices, values = grad.indices()[:, keep], grad.values()[keep]
+            return th.sparse_coo_tensor(indices, values, grad.shape, is_coalesced=True, check_invariants=False)
+        grad = grad.clone()
+        grad[:first] = 0.0
+        return grad
+
+    return hook
 
 
 class RepresentationTrainer:
@@ -101,6 +133,7 @@ class RepresentationTrainer:
         rng: np.random.Generator,
     ):
         self.representation = representation
+        self.learning_rate = learning_rate
         self.batch_size = batch_size
         self.negative_samples = negative_samples
         self.rng = rng
@@ -133,9 +166,22 @@ class RepresentationTrainer:
             obs_as_tensor(data.next_observations, device),
         )
 
-    def step(self, obs: PyTorchObs, actions: th.Tensor, next_obs: PyTorchObs) -> float:
-        """One gradient step on a minibatch, with fresh negatives if the loss is sampled; :return: its loss."""
-        return minimize(self.optimizers, self.representation.loss(obs, actions, next_obs, self._negatives()))
+    def step(
+        self, obs: PyTorchObs, actions: th.Tensor, next_obs: PyTorchObs, optimizers: Sequence[th.optim.Optimizer] | None = None
+    ) -> float:
+        """
+        One gradient step on a minibatch, with fresh negatives if the loss is sampled.
+
+        :param optimizers: The optimisers to step (default: the trainer's own, over f̂ and ĝ)
+        :return: The minibatch's loss
+        """
+        loss = self.representation.loss(obs, actions, next_obs, self._negatives())
+        return minimize(self.optimizers if optimizers is None else optimizers, loss)
+
+    def grow(self, n_before: int) -> None:
+        """Extend the optimisers' state to rows appended to the table, which had ``n_before`` rows."""
+        for optimizer in self.optimizers:
+            grow_optimizer_state(optimizer, self.table, n_before)
 
     def train_steps(self, buffer: TransitionBuffer, n_steps: int) -> tuple[float, float]:
         """
@@ -149,14 +195,43 @@ class RepresentationTrainer:
             losses.append(self.step(*batch))
         return float(np.mean(losses)), self.representation.accuracy(*select_rows(batch, slice(_ACCURACY_ROWS)))
 
+    def fit_new_rows(
+        self, data: Transitions, first: int, max_epochs: int, tolerance: float, patience: int, bar: Any = None
+    ) -> tuple[int, float, float]:
+        """
+        :meth:`fit_until_plateau` on the table's rows ``first, ...`` alone (actions just added):
+        ĝ, τ and the older rows stay as they are, so the actions a trained policy already uses
+        keep their places. A fresh Adam (SparseAdam for the sampled loss) moves the new rows.
+        """
+        representation, table = self.representation, self.representation.raw_embeddings
+        optimizer_class = th.optim.SparseAdam if self.sampled else th.optim.Adam
+        optimizers = [optimizer_class([table], lr=self.learning_rate)]
+        fixed = [param for param in representation.parameters() if param is not table and param.requires_grad]
+        handle = table.register_hook(_only_rows_from(first))
+        for param in fixed:
+            param.requires_grad_(False)
+        try:
+            return self.fit_until_plateau(data, max_epochs, tolerance, patience, bar, optimizers)
+        finally:
+            handle.remove()
+            for param in fixed:
+                param.requires_grad_(True)
+
     def fit_until_plateau(
-        self, data: Transitions, max_epochs: int, tolerance: float, patience: int, bar: Any = None
+        self,
+        data: Transitions,
+        max_epochs: int,
+        tolerance: float,
+        patience: int,
+        bar: Any = None,
+        optimizers: Sequence[th.optim.Optimizer] | None = None,
     ) -> tuple[int, float, float]:
         """
         Shuffled full passes over ``data`` until ``patience`` passes in a row improve the best loss
         by less than ``tolerance`` (relative), at most ``max_epochs``.
 
         :param bar: A progress bar to advance per pass, with the loss and its uniform value
+        :param optimizers: As for :meth:`step`
         :return: The passes taken, the last pass's mean loss, and the accuracy on up to 4,096 transitions
         """
         tensors = self.to_tensors(data)
@@ -164,7 +239,8 @@ class RepresentationTrainer:
         epochs, loss = 0, float("nan")
         while epochs < max_epochs and flat_epochs < patience:
             order = th.as_tensor(self.rng.permutation(data.size))
-            losses = [self.step(*select_rows(tensors, rows)) for rows in th.split(order, self.batch_size)]
+            batches = (select_rows(tensors, rows) for rows in th.split(order, self.batch_size))
+            losses = [self.step(obs, actions, next_obs, optimizers) for obs, actions, next_obs in batches]
             loss = float(np.mean(losses))
             epochs += 1
             if bar is not None:

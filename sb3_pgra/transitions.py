@@ -108,6 +108,7 @@ def collect_random_transitions(
     rng: np.random.Generator,
     info_key: str | None = None,
     progress: Callable[[int], object] | None = None,
+    actions: np.ndarray | None = None,
 ) -> Transitions:
     """
     Step a ``Discrete(n)`` VecEnv with uniformly random actions (valid ones, for envs with
@@ -120,21 +121,33 @@ def collect_random_transitions(
     :param info_key: Keep only the transitions whose info flags them informative
         (:func:`informative_flags`); ``None`` keeps all
     :param progress: Called with the number of env steps after each step of all sub-envs (a progress bar's ``update``)
+    :param actions: Draw from these table indices only (e.g. actions just added); default: all
     :return: The recorded transitions; their actions are table indices ``0..n-1``, whatever the space's ``start``
     """
     action_space = cast(spaces.Discrete, venv.action_space)  # a Discrete(n) VecEnv, as documented (not checked here)
     n_actions, start = int(action_space.n), int(action_space.start)
     masked = venv.has_attr("action_masks")
+    choices = None if actions is None else np.unique(np.asarray(actions, dtype=np.int64))
     obs = venv.reset()
-    observations, actions, next_observations, informative = [], [], [], []
+    observations, taken, next_observations, informative = [], [], [], []
     for _ in range(-(-n_transitions // venv.num_envs)):
         if masked:  # uniformly among the valid actions (sb3-contrib's action_masks())
-            action = np.array([rng.choice(np.flatnonzero(mask)) for mask in get_action_masks(venv)])
+            masks = get_action_masks(venv)
+            if choices is not None:
+                masks = masks[:, choices]
+            if not masks.any(axis=1).all():
+                raise ValueError(
+                    "A sub-env's action_masks() allow none of the actions to draw from: every state must allow one of them."
+                )
+            action = np.array([rng.choice(np.flatnonzero(mask)) for mask in masks])
+            action = action if choices is None else choices[action]
+        elif choices is not None:
+            action = rng.choice(choices, size=venv.num_envs)
         else:
             action = rng.integers(n_actions, size=venv.num_envs)
         new_obs, _, dones, infos = venv.step(action + start)
         observations.append(obs)
-        actions.append(action)
+        taken.append(action)
         next_observations.append(next_observations_with_terminals(new_obs, dones, infos))
         check_finite_observations(next_observations[-1])
         informative.append(informative_flags(infos, info_key))
@@ -142,7 +155,7 @@ def collect_random_transitions(
         if progress is not None:
             progress(venv.num_envs)
     # SB3's VecEnvObs also admits tuple observations, which neither SB3's algorithms nor this library support.
-    data = (concatenate_observations(observations), np.concatenate(actions), concatenate_observations(next_observations))  # type: ignore[arg-type]
+    data = (concatenate_observations(observations), np.concatenate(taken), concatenate_observations(next_observations))  # type: ignore[arg-type]
     return Transitions(*(data if info_key is None else select_rows(data, np.concatenate(informative))))
 
 

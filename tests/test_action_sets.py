@@ -1,0 +1,198 @@
+"""Changing action sets: actions added to a trained model, and actions retired."""
+
+import pickle
+
+import numpy as np
+import pytest
+import torch as th
+from conftest import random_obs_space
+from gymnasium import spaces
+from stable_baselines3 import A2C
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import VecMonitor
+
+from sb3_pgra import ActionRepresentation, ActionRepresentationCallback, MazeEnv, PGRAPolicy, VecActionEmbedding
+from sb3_pgra.trainer import RepresentationTrainer, grow_optimizer_state
+from sb3_pgra.transitions import Transitions, collect_random_transitions
+
+
+def growing_maze(active: int, n_envs: int = 2, seed: int = 0):
+    """The Maze of 12 actuators with ``active`` working, noise-free (moves are exact)."""
+    kwargs = dict(n_actuators=12, active_actuators=active, noise_probability=0.0)
+    return make_vec_env(MazeEnv, n_envs=n_envs, seed=seed, env_kwargs=kwargs)
+
+
+# --- the table ----------------------------------------------------------------------------------
+def test_added_rows_are_appended_and_mapped_exactly():
+    rep = ActionRepresentation(random_obs_space(2), 10, 3)
+    param, old = rep.raw_embeddings, rep.action_embeddings().detach().clone()
+    rep.map_to_actions(np.zeros((1, 3)))  # the mapping's cache now holds the 10 rows
+    rows = np.random.default_rng(0).uniform(-0.9, 0.9, (5, 3)).astype(np.float32)
+    ids = rep.add_actions(5, rows)
+    assert ids.tolist() == list(range(10, 15)) and rep.n_actions == 15
+    assert rep.raw_embeddings is param  # optimisers that hold the table keep it
+    th.testing.assert_close(rep.action_embeddings()[:10], old, rtol=0, atol=0)
+    th.testing.assert_close(rep.action_embeddings()[10:], th.as_tensor(rows), rtol=0, atol=1e-6)
+    assert rep.map_to_actions(rows).tolist() == ids.tolist()  # the cache was rebuilt
+    assert rep.add_actions(2).tolist() == [15, 16] and rep.action_embeddings().abs().max() <= 1
+    with pytest.raises(ValueError, match="n_new must be at least 1"):
+        rep.add_actions(0)
+    with pytest.raises(ValueError, match=r"shape \(n_actions, embedding_dim\) = \(2, 3\)"):
+        rep.add_actions(2, rows)
+
+
+def test_optimizer_state_grows_with_zero_moments_for_the_new_rows():
+    table = th.nn.Parameter(th.randn(4, 2))
+    optimizer = th.optim.Adam([table], lr=0.1)
+    (table**2).sum().backward()
+    optimizer.step()
+    moments = optimizer.state[table]["exp_avg"].clone()
+    table.data = th.cat([table.data, th.zeros(3, 2)])
+    grow_optimizer_state(optimizer, table, 4)
+    th.testing.assert_close(optimizer.state[table]["exp_avg"][:4], moments)
+    assert optimizer.state[table]["exp_avg"][4:].abs().sum() == 0
+    assert optimizer.state[table]["exp_avg_sq"].shape == (7, 2)
+    table.grad = th.ones(7, 2)
+    optimizer.step()  # runs: the state fits the grown table
+
+
+@pytest.mark.parametrize("negative_samples", [None, 3])
+def test_fitting_new_rows_moves_only_them(negative_samples):
+    rng = np.random.default_rng(0)
+    rep = ActionRepresentation(random_obs_space(2), 6, 2, g_net_arch=(8,))
+    trainer = RepresentationTrainer(rep, 0.05, 32, negative_samples, rng)
+    obs = rng.uniform(-1, 1, (64, 2)).astype(np.float32)
+    actions = rng.integers(6, size=64)
+    next_obs = obs + 0.1 * actions[:, None].astype(np.float32)
+    trainer.fit_until_plateau(Transitions(obs, actions, next_obs), 5, 1e-3, 2)
+    before = {name: value.detach().clone() for name, value in rep.named_parameters()}
+    rep.add_actions(4)
+    trainer.grow(6)
+    new_actions = rng.integers(6, 10, size=64)
+    epochs, _, _ = trainer.fit_new_rows(Transitions(obs, new_actions, obs + 0.1 * new_actions[:, None]), 6, 5, 1e-3, 2)
+    assert epochs >= 1
+    after = dict(rep.named_parameters())
+    for name, value in before.items():
+        if name == "raw_embeddings":
+            th.testing.assert_close(after[name][:6], value, rtol=0, atol=0)
+        else:
+            th.testing.assert_close(after[name], value, rtol=0, atol=0)  # ĝ and τ are fixed
+    assert all(value.requires_grad for value in rep.parameters())  # unfrozen again
+    trainer.fit_until_plateau(Transitions(obs, new_actions, obs + 0.1 * new_actions[:, None]), 1, 1e-3, 1)
+    assert not th.equal(dict(rep.named_parameters())["raw_embeddings"][:6], before["raw_embeddings"])
+
+
+def test_random_transitions_can_take_only_some_actions():
+    venv = growing_maze(4)
+    data = collect_random_transitions(venv, 200, np.random.default_rng(0), actions=np.array([3, 7, 11]))
+    assert set(np.unique(data.actions)) == {3, 7, 11}
+
+
+# --- the callback: a trained model that gains actions -------------------------------------------
+@pytest.fixture(scope="module")
+def grown_model():
+    """A2C + PG-RA on 2^3 actions, then given the env of 2^5 (the same 8 first actions, 24 new)."""
+    env = VecMonitor(VecActionEmbedding(growing_maze(3), embedding_dim=2))
+    model = A2C(PGRAPolicy, env, seed=0)
+    callback = ActionRepresentationCallback(initial_phase_steps=2000, freeze=True)
+    model.learn(200, callback=callback)
+    before = {name: value.detach().clone() for name, value in model.policy.named_parameters()}
+    stats = callback.add_actions(growing_maze(5), n_steps=3000)
+    after = {name: value.detach().clone() for name, value in model.policy.named_parameters()}  # later tests train on
+    return model, callback, (before, after), stats
+
+
+def test_adding_actions_keeps_the_policy_and_the_old_rows(grown_model):
+    model, _, (before, after), stats = grown_model
+    assert model.policy.action_representation.n_actions == 32 and stats["actions"] == 24 and stats["transitions"] == 3000
+    for name, value in after.items():
+        old = before[name]
+        th.testing.assert_close(value[:8] if name.endswith("raw_embeddings") else value, old, rtol=0, atol=0)
+    # The model's space and every wrapper's count the new actions: a save loads on the grown env.
+    assert model.action_space.n_actions == model.get_env().action_space.n_actions == 32
+    assert stats["accuracy"] > 1 / 32
+
+
+def test_added_actions_are_reachable_and_executed_exactly(grown_model):
+    model, _, _, _ = grown_model
+    rep = model.policy.action_representation
+    wrapper = model.get_env().venv
+    rows = rep.action_embeddings().detach().numpy()
+    truth = MazeEnv(12, active_actuators=5).action_displacements
+    reached = set()
+    for action in range(8, 32):
+        wrapper.reset()
+        start = np.array(wrapper.venv.get_attr("_position"))
+        _, _, _, infos = wrapper.step(np.repeat(rows[action][None], 2, axis=0))
+        assert infos[0]["discrete_action"] == action  # its own row maps to it
+        moved = np.array(wrapper.venv.get_attr("_position")) - start
+        direction = truth[action] / max(np.linalg.norm(truth[action]), 1e-12)
+        if np.linalg.norm(moved[0]) > 1e-9:  # not stopped by a wall: it moved along its own effect
+            np.testing.assert_allclose(moved[0] / np.linalg.norm(moved[0]), direction, atol=1e-6)
+        reached.add(infos[0]["discrete_action"])
+    assert reached == set(range(8, 32))
+
+
+def test_a_grown_model_saves_loads_and_trains_on(grown_model, tmp_path):
+    model, callback, _, _ = grown_model
+    model.learn(100, callback=callback, reset_num_timesteps=False)
+    model.save(tmp_path / "grown.zip")
+    loaded = A2C.load(tmp_path / "grown.zip", env=VecActionEmbedding(growing_maze(5), embedding_dim=2))
+    assert loaded.policy.action_representation.n_actions == 32
+    obs = np.array([[0.25, 0.1], [0.6, 0.5]], dtype=np.float32)
+    np.testing.assert_array_equal(loaded.policy.predict_discrete(obs), model.policy.predict_discrete(obs))
+
+
+def test_adding_actions_refuses_what_it_cannot_do(grown_model):
+    _, callback, _, _ = grown_model
+    with pytest.raises(ValueError, match="grows the action set"):
+        callback.add_actions(growing_maze(4))
+    with pytest.raises(ValueError, match="n_steps must be"):
+        callback.add_actions(growing_maze(6), n_steps=0)
+    with pytest.raises(RuntimeError, match="after a first learn"):
+        ActionRepresentationCallback().add_actions(growing_maze(6))
+
+
+# --- retired actions ----------------------------------------------------------------------------
+def test_retired_actions_are_never_executed_and_come_back():
+    wrapper = VecActionEmbedding(growing_maze(4, n_envs=4), embedding_dim=2)
+    wrapper.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        retired = rng.choice(16, size=rng.integers(1, 15), replace=False)
+        wrapper.retire_actions(retired)
+        _, _, _, infos = wrapper.step(rng.uniform(-1.2, 1.2, (4, 2)).astype(np.float32))
+        assert not {info["discrete_action"] for info in infos} & set(retired.tolist())
+        wrapper.restore_actions(retired)
+    assert wrapper.retired is None  # everything restored
+    row = wrapper.action_representation.action_embeddings()[5].detach().numpy()
+    wrapper.retire_actions([5])
+    assert wrapper.step(np.repeat(row[None], 4, axis=0))[3][0]["discrete_action"] != 5
+    wrapper.restore_actions([5])
+    assert wrapper.step(np.repeat(row[None], 4, axis=0))[3][0]["discrete_action"] == 5
+
+
+def test_retiring_is_checked_and_saved(tmp_path):
+    wrapper = VecActionEmbedding(growing_maze(2), embedding_dim=2)
+    with pytest.raises(ValueError, match="leave none to map to"):
+        wrapper.retire_actions([0, 1, 2, 3])
+    assert wrapper.retired is None  # a refused call changes nothing
+    with pytest.raises(ValueError, match=r"table rows 0..3"):
+        wrapper.retire_actions([4])
+    wrapper.retire_actions([1, 2])
+    wrapper.save(tmp_path / "wrapper.pkl")
+    loaded = VecActionEmbedding.load(tmp_path / "wrapper.pkl", growing_maze(2))
+    assert loaded.retired.tolist() == [False, True, True, False]
+    assert pickle.loads(pickle.dumps(loaded)).retired.tolist() == [False, True, True, False]
+
+
+def test_retired_actions_combine_with_the_env_masks():
+    wrapper = VecActionEmbedding(growing_maze(2), embedding_dim=2)
+    wrapper.retire_actions([0])
+    masks = np.array([[True, True, False, False], [False, False, True, True]])
+    embeddings = np.zeros((2, 2), dtype=np.float32)
+    rows = wrapper.action_representation.action_embeddings().detach().numpy()
+    distances = ((rows[None] - embeddings[:, None]) ** 2).sum(axis=2)
+    expected = np.where(masks & [False, True, True, True], distances, np.inf).argmin(axis=1)
+    np.testing.assert_array_equal(wrapper.embeddings_to_actions(embeddings, masks), expected)
+    assert spaces.Discrete(4).contains(int(expected[0])) and expected[0] == 1
