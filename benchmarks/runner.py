@@ -59,11 +59,24 @@ class EvaluationCurve(BaseCallback):
     :param n_episodes: Episodes per evaluation
     :param csv_path: Where the rows go
     :param seed: Seeds of the evaluation episodes start here
+    :param env_kwargs: Keyword arguments of the env's constructor (``gym.make``'s)
+    :param evaluate_at_start: Also evaluate when ``learn()`` starts (after the PG-RA callback's
+        initial phase, if it comes first in the callback list)
     """
 
-    def __init__(self, env_id: str, eval_freq: int, n_episodes: int, csv_path: Path, seed: int):
+    def __init__(
+        self,
+        env_id: str,
+        eval_freq: int,
+        n_episodes: int,
+        csv_path: Path,
+        seed: int,
+        env_kwargs: dict | None = None,
+        evaluate_at_start: bool = False,
+    ):
         super().__init__()
-        self.eval_env = gym.make(env_id)
+        self.evaluate_at_start = evaluate_at_start
+        self.eval_env = gym.make(env_id, **(env_kwargs or {}))
         self.eval_freq = eval_freq
         self.n_episodes = n_episodes
         self.csv_path = csv_path
@@ -115,6 +128,11 @@ class EvaluationCurve(BaseCallback):
             writer.writerows(self.rows)
         return row
 
+    def _on_training_start(self) -> None:
+        self._next = self.num_timesteps + self.eval_freq  # a learn() that goes on from an earlier one's steps
+        if self.evaluate_at_start:
+            self.evaluate()
+
     def _on_step(self) -> bool:
         if self.num_timesteps >= self._next:
             self._next += self.eval_freq
@@ -132,10 +150,15 @@ def prior_embeddings(env_id: str) -> np.ndarray:
     return features / max(float(np.abs(features).max()), 1e-8)
 
 
-def build_model(config: RunConfig, seed: int, tensorboard_dir: Path) -> tuple[BaseAlgorithm, list[BaseCallback]]:
-    """:return: The model for ``config`` and the PG-RA callback list (empty unless the table is learned)."""
+def build_model(
+    config: RunConfig, seed: int, tensorboard_dir: Path, env_kwargs: dict | None = None
+) -> tuple[BaseAlgorithm, list[BaseCallback]]:
+    """
+    :param env_kwargs: Keyword arguments of the env's constructor (e.g. the Maze's ``active_actuators``)
+    :return: The model for ``config`` and the PG-RA callback list (empty unless the table is learned)
+    """
     set_random_seed(seed)  # the wrapper draws its initial table before the model seeds torch
-    venv = make_vec_env(config.env_id, n_envs=config.n_envs, seed=seed)
+    venv = make_vec_env(config.env_id, n_envs=config.n_envs, seed=seed, env_kwargs=env_kwargs)
     policy_kwargs: dict[str, Any] = dict(config.policy_kwargs)
     if config.features == "fourier":
         policy_kwargs["features_extractor_class"] = FourierFeaturesExtractor
