@@ -43,7 +43,7 @@ def _invalidate_stepped_tables(optimizer: th.optim.Optimizer, args: Any, kwargs:
     # The RL optimiser holds the table too, but no gradient reaches it there: no rebuild.
     stepped = {id(param) for group in optimizer.param_groups for param in group["params"] if param.grad is not None}
     for representation in list(_LIVE_REPRESENTATIONS):
-        if id(representation.raw_embeddings) in stepped:
+        if any(id(param) in stepped for param in representation.table_parameters()):
             representation.invalidate_cache()
 
 
@@ -100,6 +100,12 @@ class ActionRepresentation(nn.Module):
     :param g_net_arch: Hidden layer sizes of ĝ before its output layer (empty: one layer)
     :param initial_embeddings: Optional a-priori table, shape ``(n_actions, embedding_dim)``,
         entries in ``[-1, 1]``; otherwise ``tanh`` of uniform ``[-1, 1]`` draws (torch's global RNG)
+    :param action_features: Optional per-action features, shape ``(n_actions, k)`` (a catalogue
+        item's metadata, a Maze action's actuator bits): the rows are then computed by a small
+        network, ``tanh(h(features))``, instead of being one free parameter each, so an action never
+        taken (a new item) still gets a meaningful row. An int ``k``: zero features of that width,
+        a placeholder to load saved weights into. ``None`` (the default): the free table
+    :param feature_net_arch: Hidden layer sizes of h (with ``action_features``)
     :param temperature: τ of the softmax: ``"learned"`` (the default): ``log τ`` is a parameter
         trained with ĝ, starting at τ = 1; or a fixed positive number (the paper's 1.0). Inside the
         ``[-1, 1]^d`` box distances are bounded, so a fixed τ = 1 can only sharpen the softmax by
@@ -112,6 +118,7 @@ class ActionRepresentation(nn.Module):
     input_mean: th.Tensor
     input_std: th.Tensor
     fitted: th.Tensor
+    action_features: th.Tensor | None
 
     def __init__(
         self,
@@ -122,9 +129,15 @@ class ActionRepresentation(nn.Module):
         g_net_arch: Sequence[int] = (),
         initial_embeddings: np.ndarray | None = None,
         temperature: float | str = "learned",
+        action_features: np.ndarray | int | None = None,
+        feature_net_arch: Sequence[int] = (64,),
     ):
         super().__init__()
         validate_table_spec(n_actions, embedding_dim, metric)
+        if action_features is not None and initial_embeddings is not None:
+            raise ValueError(
+                "Pass initial_embeddings (a free table's start) or action_features (rows from features), not both."
+            )
         self.temperature = validate_temperature(temperature)
         self.observation_space = observation_space
         self.n_actions = int(n_actions)
@@ -133,28 +146,32 @@ class ActionRepresentation(nn.Module):
         self.g_net_arch = tuple(int(width) for width in g_net_arch)
 
         self.random_table = initial_embeddings is None
-        if initial_embeddings is None:
-            raw = th.empty(self.n_actions, self.embedding_dim).uniform_(-1.0, 1.0)
+        self.feature_net_arch = tuple(int(width) for width in feature_net_arch)
+        self.register_buffer("action_features", None if action_features is None else self._checked_features(action_features))
+        if self.action_features is not None:  # rows = tanh(h(features)): no free table
+            self.raw_embeddings = None
+            self.row_encoder: nn.Sequential | None = mlp(
+                self.action_features.shape[1], self.feature_net_arch, self.embedding_dim
+            )
         else:
-            raw = raw_rows(validate_initial_embeddings(initial_embeddings, self.n_actions, self.embedding_dim))
-        self.raw_embeddings = nn.Parameter(raw)
+            if initial_embeddings is None:
+                raw = th.empty(self.n_actions, self.embedding_dim).uniform_(-1.0, 1.0)
+            else:
+                raw = raw_rows(validate_initial_embeddings(initial_embeddings, self.n_actions, self.embedding_dim))
+            self.raw_embeddings = nn.Parameter(raw)
+            self.row_encoder = None
 
-        layers: list[nn.Module] = []
         width = 2 * flat_observation_dim(observation_space)
         self.register_buffer("input_mean", th.zeros(width))
         self.register_buffer("input_std", th.ones(width))
         # Saved with the weights: a loaded, already fitted module skips the random initial phase.
         self.register_buffer("fitted", th.tensor(False))
-        for hidden in self.g_net_arch:
-            layers += [nn.Linear(width, hidden), nn.ReLU()]
-            width = hidden
-        layers += [nn.Linear(width, self.embedding_dim), nn.Tanh()]
-        self.transition_encoder = nn.Sequential(*layers)
+        self.transition_encoder = mlp(width, self.g_net_arch, self.embedding_dim)
         # Only a learned τ is state (saved with the weights); a fixed one is a setting.
         if self.temperature == "learned":
             self.log_temperature = nn.Parameter(th.zeros(()))
 
-        self._cache_version: tuple[int, th.device, int] | None = None
+        self._cache_version: tuple[tuple[int, th.device, int], ...] | None = None
         self._cached_matrix: th.Tensor | None = None
         # One chunk's scores, kept between calls: a fresh 16 MiB tensor per chunk cost more than
         # the matmul that fills it (page faults; RESULTS.md, section 14).
@@ -170,15 +187,42 @@ class ActionRepresentation(nn.Module):
         takes an unfitted module, so that the model's ``seed`` (applied after the wrapper was
         built) fixes them.
         """
-        if getattr(self, "random_table", True):  # modules pickled before the attribute existed drew theirs
+        if self.raw_embeddings is not None and getattr(self, "random_table", True):  # pickled before it existed: drawn
             self.raw_embeddings.uniform_(-1.0, 1.0)
-        for layer in self.transition_encoder:
+        for layer in [*self.transition_encoder, *(self.row_encoder or ())]:
             if isinstance(layer, nn.Linear):
                 layer.reset_parameters()
         self.invalidate_cache()
 
+    def _checked_features(self, features: np.ndarray | int, n_rows: int | None = None) -> th.Tensor:
+        n_rows = self.n_actions if n_rows is None else n_rows
+        if isinstance(features, (int, np.integer)):
+            return th.zeros(n_rows, int(features))
+        table = th.as_tensor(np.asarray(features, dtype=np.float32))
+        known = getattr(self, "action_features", None)  # None while the constructor builds it
+        width = None if known is None else known.shape[1]
+        if table.ndim != 2 or len(table) != n_rows or (width is not None and table.shape[1] != width):
+            raise ValueError(
+                f"action_features must have shape ({n_rows}, {'k' if width is None else width}): one row of features per "
+                f"action, got {tuple(table.shape)}."
+            )
+        if not bool(th.isfinite(table).all()):
+            raise ValueError("action_features contains NaN or inf values.")
+        return table
+
+    @property
+    def device(self) -> th.device:
+        """The device the module's tensors live on."""
+        return self.input_mean.device
+
+    def table_parameters(self) -> list[nn.Parameter]:
+        """:return: What the rows are made of: the free table ``W``, or the feature network h's weights."""
+        return (
+            [self.raw_embeddings] if self.raw_embeddings is not None else list(cast(nn.Module, self.row_encoder).parameters())
+        )
+
     @th.no_grad()
-    def add_actions(self, n_new: int, rows: np.ndarray | None = None) -> th.Tensor:
+    def add_actions(self, n_new: int, rows: np.ndarray | None = None, features: np.ndarray | None = None) -> th.Tensor:
         """
         Append ``n_new`` actions to the table (a catalogue that gained items, an agent that gained
         actuators); the existing rows, ĝ and τ are untouched. The table stays the same
@@ -189,18 +233,29 @@ class ActionRepresentation(nn.Module):
         :param n_new: How many actions to add, at least 1; they get the ids ``n_actions, ...``
         :param rows: Optional a-priori rows, shape ``(n_new, embedding_dim)``, entries in
             ``[-1, 1]``; otherwise drawn as the constructor draws them (torch's global RNG)
+        :param features: With ``action_features``: the new actions' features, ``(n_new, k)``
+            (required; their rows are h of them, at once meaningful)
         :return: The new actions' ids
         """
         if int(n_new) < 1:
             raise ValueError(f"n_new must be at least 1, got {n_new}.")
-        if rows is None:
-            raw = th.empty(int(n_new), self.embedding_dim).uniform_(-1.0, 1.0)
-        else:
-            raw = raw_rows(validate_initial_embeddings(rows, int(n_new), self.embedding_dim))
         first = self.n_actions
-        param = self.raw_embeddings
-        param.data = th.cat([param.data, raw.to(param.device)])
-        self.n_actions = len(param)
+        if self.action_features is not None:  # rows from features: the new actions' features are their rows
+            if features is None or rows is not None:
+                raise ValueError("Rows come from action_features here: pass the new actions' features, not rows.")
+            added = self._checked_features(features, int(n_new)).to(self.device)
+            self.action_features = th.cat([self.action_features, added])
+        else:
+            if features is not None:
+                raise ValueError("This table has one free row per action, no action_features: pass rows or nothing.")
+            raw = (
+                th.empty(int(n_new), self.embedding_dim).uniform_(-1.0, 1.0)
+                if rows is None
+                else (raw_rows(validate_initial_embeddings(rows, int(n_new), self.embedding_dim)))
+            )
+            param = cast(nn.Parameter, self.raw_embeddings)
+            param.data = th.cat([param.data, raw.to(param.device)])
+        self.n_actions = first + int(n_new)
         self.invalidate_cache()
         return th.arange(first, self.n_actions)
 
@@ -218,7 +273,10 @@ class ActionRepresentation(nn.Module):
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         super().__setstate__(state)
-        self.__dict__.setdefault("_scratch", None)  # pickled before it existed
+        self.__dict__.setdefault("_scratch", None)  # pickled before these existed
+        self.__dict__.setdefault("row_encoder", None)
+        self.__dict__.setdefault("feature_net_arch", (64,))
+        self._buffers.setdefault("action_features", None)
         _LIVE_REPRESENTATIONS.add(self)
 
     def __getstate__(self) -> dict[str, Any]:
@@ -229,8 +287,16 @@ class ActionRepresentation(nn.Module):
 
     # --- f̂ -----------------------------------------------------------------------------------
     def action_embeddings(self) -> th.Tensor:
-        """:return: The bounded table ``tanh(W)``, shape ``(n_actions, embedding_dim)``, differentiable."""
-        return th.tanh(self.raw_embeddings)
+        """:return: The rows, ``tanh(W)`` or ``tanh(h(features))``, shape ``(n_actions, embedding_dim)``, differentiable."""
+        if self.row_encoder is not None:
+            return self.row_encoder(self.action_features)
+        return th.tanh(cast(nn.Parameter, self.raw_embeddings))
+
+    def rows(self, action_ids: th.Tensor) -> th.Tensor:
+        """:return: The rows of these actions, differentiable; a sparse gradient for the free table."""
+        if self.row_encoder is not None:
+            return self.row_encoder(cast(th.Tensor, self.action_features)[action_ids])
+        return th.tanh(F.embedding(action_ids, cast(nn.Parameter, self.raw_embeddings), sparse=True))
 
     def score_matrix(self, table: th.Tensor) -> th.Tensor:
         """
@@ -249,6 +315,9 @@ class ActionRepresentation(nn.Module):
         scale = 2.0 if self.metric == "euclidean" else 1.0
         return th.cat([scale * emb, emb.new_ones(len(emb), 1)], dim=1)
 
+    def _row_sources(self) -> list[th.Tensor]:
+        return self.table_parameters() + ([] if self.action_features is None else [self.action_features])
+
     def invalidate_cache(self) -> None:
         """Rebuild the mapping's cached table on next use (needed only after writes through ``.data``)."""
         self._cache_version = None
@@ -257,8 +326,7 @@ class ActionRepresentation(nn.Module):
         # The mapping runs every env step: keep score_matrix(tanh(W)) until W changes. An
         # optimiser step (a fused one through the hook above) or load_state_dict bumps the version
         # counter; .to() moves the storage.
-        raw = self.raw_embeddings
-        version = (raw.data_ptr(), raw.device, raw._version)
+        version = tuple((part.data_ptr(), part.device, part._version) for part in self._row_sources())
         if version != self._cache_version:
             with th.no_grad():
                 table = self.action_embeddings()
@@ -296,7 +364,7 @@ class ActionRepresentation(nn.Module):
             yield start, scores
 
     def _scratch_view(self, batch: int, width: int) -> th.Tensor:
-        buffer, device = self._scratch, self.raw_embeddings.device
+        buffer, device = self._scratch, self.device
         if buffer is None or buffer.numel() < batch * width or buffer.device != device:
             buffer = self._scratch = th.empty(batch * mapping_chunk(batch), device=device)
         return buffer[: batch * width].view(batch, width)
@@ -312,7 +380,7 @@ class ActionRepresentation(nn.Module):
                 f"action_masks need one flag per action ({self.n_actions}) for each of the {batch} rows, "
                 f"got {masked.shape[1]}."
             )
-        return th.as_tensor(masked, device=self.raw_embeddings.device).view(th.uint8)
+        return th.as_tensor(masked, device=self.device).view(th.uint8)
 
     @staticmethod
     def _check_some_valid(best_score: th.Tensor) -> None:
@@ -383,7 +451,7 @@ class ActionRepresentation(nn.Module):
         return best_index
 
     def _checked_embeddings(self, embeddings: th.Tensor | np.ndarray) -> th.Tensor:
-        emb = th.as_tensor(embeddings, dtype=th.float32, device=self.raw_embeddings.device)
+        emb = th.as_tensor(embeddings, dtype=th.float32, device=self.device)
         if emb.ndim != 2 or emb.shape[1] != self.embedding_dim:
             raise ValueError(f"Expected embeddings of shape (batch, {self.embedding_dim}), got {tuple(emb.shape)}.")
         finite = th.isfinite(emb).all(dim=1)
@@ -467,7 +535,7 @@ class ActionRepresentation(nn.Module):
         if negatives is None:
             return F.cross_entropy(self.action_logits(obs, next_obs), actions)
         query = self.query(self.encode_transitions(obs, next_obs))
-        rows = th.tanh(F.embedding(th.cat([actions, negatives]), self.raw_embeddings, sparse=True))
+        rows = self.rows(th.cat([actions, negatives]))
         scale = self.logit_scale()
         positive = (query * self.score_matrix(rows[: len(actions)]).T).sum(dim=1, keepdim=True) * scale
         negative = (query @ self.score_matrix(rows[len(actions) :])) * scale
@@ -491,6 +559,15 @@ class ActionRepresentation(nn.Module):
         """
         predicted = self.map_to_actions(self.encode_transitions(obs, next_obs))
         return (predicted == actions.long().reshape(-1)).float().mean().item()
+
+
+def mlp(width: int, hidden: Sequence[int], out: int) -> nn.Sequential:
+    """:return: ReLU layers of the ``hidden`` sizes, then a linear layer to ``out`` and ``tanh`` (ĝ's and h's shape)."""
+    layers: list[nn.Module] = []
+    for size in hidden:
+        layers += [nn.Linear(width, size), nn.ReLU()]
+        width = size
+    return nn.Sequential(*layers, nn.Linear(width, out), nn.Tanh())
 
 
 def raw_rows(table: np.ndarray) -> th.Tensor:

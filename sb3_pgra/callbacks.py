@@ -356,29 +356,37 @@ class ActionRepresentationCallback(BaseCallback):
 
     # --- a growing action set ---------------------------------------------------------------------
     def add_actions(
-        self, venv: VecEnv, n_steps: int | str = "auto", rows: np.ndarray | None = None, progress_bar: bool = False
+        self,
+        venv: VecEnv,
+        n_steps: int | str = "auto",
+        rows: np.ndarray | None = None,
+        features: np.ndarray | None = None,
+        progress_bar: bool = False,
     ) -> dict[str, float]:
         """
         Continue on an env that has gained actions (a catalogue's new items, an agent's new
         actuators), between two ``learn()`` calls: the policy is kept as it is (it acts in the
-        embedding space), the table grows by one row per new action, and the new rows are fitted
-        on ``n_steps`` transitions that take them (uniformly random new actions) with ĝ, τ and
-        the old rows fixed, so the actions the policy already uses stay where they were. Later
-        updates (unless ``freeze``) then train the whole module on everything, new actions included.
+        embedding space), and the table grows by one row per new action. A free table's new rows
+        are fitted on ``n_steps`` transitions that take them (uniformly random new actions) with
+        ĝ, τ and the old rows fixed, so the actions the policy already uses stay where they were;
+        rows computed from ``action_features`` come from the new actions' ``features`` at once.
+        Later updates (unless ``freeze``) then train the whole module, new actions included.
 
         :param venv: The env to go on with, as the training env's :class:`~sb3_pgra.VecActionEmbedding`
             wraps it (what the wrapper's ``venv`` was): the same observations and its first
-            ``n_actions`` actions the same; the table's rows past them are the new ones
-        :param n_steps: Random-action env steps on the new actions; ``"auto"``: 50 per new action
-            (as :func:`auto_initial_phase_steps`, whose 20k floor is for a whole table)
+            ``n_actions`` actions the same; the actions past them are the new ones
+        :param n_steps: Random-action env steps on the new actions (free table); ``"auto"``: 50
+            per new action (as :func:`auto_initial_phase_steps`, whose 20k floor is for a whole table)
         :param rows: Optional a-priori rows for the new actions (``(n_new, d)``, in ``[-1, 1]``)
             to start their fitting from; random otherwise
+        :param features: The new actions' features, ``(n_new, k)``: required for rows from
+            ``action_features``, refused for a free table
         :param progress_bar: Show bars for the random steps and the fitting, as the initial phase does
         :return: The phase's statistics (also logged as ``pgra/added_...``)
         """
         if self.wrapper is None:
             raise RuntimeError("add_actions() needs a callback bound to its model: call it after a first learn().")
-        wrapper, representation = self.wrapper, self.representation
+        representation = self.representation
         n_before = representation.n_actions
         n_after = VecActionEmbedding._discrete_actions(venv)
         if n_after <= n_before:
@@ -386,38 +394,43 @@ class ActionRepresentationCallback(BaseCallback):
                 f"The new env has {n_after} actions and the table {n_before}: add_actions() grows the action set. "
                 "To take actions away, retire them (env.retire_actions(ids)) or mask them (the env's action_masks())."
             )
-        if n_steps != "auto" and (not isinstance(n_steps, int) or n_steps < 1):
-            raise ValueError(f"n_steps must be 'auto' or an int >= 1, got {n_steps!r}.")
-        new_ids = representation.add_actions(n_after - n_before, rows)
+        if n_steps != "auto" and (not isinstance(n_steps, int) or n_steps < 1 or representation.row_encoder is not None):
+            raise ValueError(f"n_steps must be 'auto' or an int >= 1 (and 'auto' for rows from features), got {n_steps!r}.")
+        new_ids = representation.add_actions(n_after - n_before, rows, features)
         self.trainer.grow(n_before)
-        policy = self.model.policy  # the RL optimisers may hold the table too (A2C's, PPO's; with no gradient into it)
-        for part in (policy, getattr(policy, "actor", None), getattr(policy, "critic", None)):
-            optimizer = getattr(part, "optimizer", None)
-            if isinstance(optimizer, th.optim.Optimizer):
-                grow_optimizer_state(optimizer, representation.raw_embeddings, n_before)
-        wrapper.set_venv(venv)
+        self._grow_rl_optimizers(n_before)
+        self.wrapper.set_venv(venv)
         self._refresh_action_spaces()
         self._init_callback()  # a loss that is now sampled (more actions) gets its optimisers
+        stats = {"actions": float(len(new_ids)), "transitions": 0.0}
+        if representation.row_encoder is None:
+            steps = 50 * len(new_ids) if n_steps == "auto" else int(n_steps)
+            stats.update(self._fit_new_rows(venv, new_ids.numpy(), steps, progress_bar))
+        self._restart_episodes()
+        for key, value in stats.items():
+            self.logger.record(f"pgra/added_{key}", value)
+        self._log_table()
+        self.added_actions_stats.append(stats)
+        return stats
+
+    def _fit_new_rows(self, venv: VecEnv, new_ids: np.ndarray, steps: int, progress_bar: bool) -> dict[str, float]:
+        assert self.wrapper is not None
         start = time.perf_counter()
-        steps = 50 * len(new_ids) if n_steps == "auto" else int(n_steps)
+        key = self.wrapper.informative_key
         with progress(progress_bar, total=steps, desc="PG-RA new actions: random steps", unit="step") as bar:
-            data = collect_random_transitions(
-                venv, steps, self._rng, wrapper.informative_key, None if bar is None else bar.update, new_ids.numpy()
-            )
+            data = collect_random_transitions(venv, steps, self._rng, key, None if bar is None else bar.update, new_ids)
         if data.size == 0:
             raise ValueError(
-                f"{steps} random steps on the new actions kept no transition under transition_filter="
-                f"{wrapper.informative_key!r}: take more steps (n_steps)."
+                f"{steps} random steps on the new actions kept no transition under transition_filter={key!r}: "
+                "take more steps (n_steps)."
             )
         collect_time = time.perf_counter() - start
         with progress(progress_bar, total=self.max_initial_epochs, desc="PG-RA new actions: fitting", unit="epoch") as bar:
             epochs, loss, accuracy = self.trainer.fit_new_rows(
-                data, n_before, self.max_initial_epochs, self.plateau_tolerance, self.plateau_patience, bar
+                data, int(new_ids[0]), self.max_initial_epochs, self.plateau_tolerance, self.plateau_patience, bar
             )
         self.buffer.add(data)
-        self._restart_episodes()
-        stats = {
-            "actions": float(len(new_ids)),
+        return {
             "transitions": float(data.size),
             "epochs": float(epochs),
             "loss": loss,
@@ -425,11 +438,16 @@ class ActionRepresentationCallback(BaseCallback):
             "collect_time_s": collect_time,
             "fit_time_s": time.perf_counter() - start - collect_time,
         }
-        for key, value in stats.items():
-            self.logger.record(f"pgra/added_{key}", value)
-        self._log_table()
-        self.added_actions_stats.append(stats)
-        return stats
+
+    def _grow_rl_optimizers(self, n_before: int) -> None:
+        # The RL optimisers may hold the table too (A2C's, PPO's; with no gradient into it).
+        policy, table = self.model.policy, self.representation.raw_embeddings
+        if table is None:
+            return
+        for part in (policy, getattr(policy, "actor", None), getattr(policy, "critic", None)):
+            optimizer = getattr(part, "optimizer", None)
+            if isinstance(optimizer, th.optim.Optimizer):
+                grow_optimizer_state(optimizer, table, n_before)
 
     def _refresh_action_spaces(self) -> None:
         # The wrapper's space now counts the new actions: so must the model's (saved, and checked on

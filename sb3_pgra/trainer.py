@@ -55,9 +55,9 @@ def representation_optimizers(
     :param learning_rate: Learning rate of both
     :param sampled: Whether the loss is the sampled softmax (its table gradient is sparse)
     """
-    if not sampled:
-        return [th.optim.Adam(representation.parameters(), lr=learning_rate)]
     table = representation.raw_embeddings
+    if not sampled or table is None:  # rows from features (h): dense gradients, sampled or not
+        return [th.optim.Adam(representation.parameters(), lr=learning_rate)]
     encoder = [param for param in representation.parameters() if param is not table]
     return [th.optim.SparseAdam([table], lr=learning_rate), th.optim.Adam(encoder, lr=learning_rate)]
 
@@ -137,14 +137,16 @@ class RepresentationTrainer:
         self.batch_size = batch_size
         self.negative_samples = negative_samples
         self.rng = rng
-        self.table = representation.raw_embeddings  # the tensor the optimisers were built for
+        self.table = representation.table_parameters()  # the tensors the optimisers were built for
         self.sampled = self.negative_count is not None
         self.optimizers = representation_optimizers(representation, learning_rate, sampled=self.sampled)
 
     def trains(self, representation: ActionRepresentation, negative_samples: int | Literal["auto"] | None) -> bool:
         """:return: Whether these optimisers fit ``representation``'s table under ``negative_samples``."""
         sampled = negative_count(negative_samples, representation.n_actions) is not None
-        return representation.raw_embeddings is self.table and sampled == self.sampled
+        table = representation.table_parameters()
+        same = len(table) == len(self.table) and all(mine is theirs for mine, theirs in zip(self.table, table))
+        return same and sampled == self.sampled
 
     @property
     def negative_count(self) -> int | None:
@@ -159,7 +161,7 @@ class RepresentationTrainer:
 
     def to_tensors(self, data: Transitions) -> tuple[PyTorchObs, th.Tensor, PyTorchObs]:
         """:return: ``data`` as tensors on the module's device."""
-        device = self.representation.raw_embeddings.device
+        device = self.representation.device
         return (
             obs_as_tensor(data.observations, device),
             th.as_tensor(data.actions, device=device),
@@ -180,8 +182,11 @@ class RepresentationTrainer:
 
     def grow(self, n_before: int) -> None:
         """Extend the optimisers' state to rows appended to the table, which had ``n_before`` rows."""
+        table = self.representation.raw_embeddings
+        if table is None:  # rows from features have no per-row state
+            return
         for optimizer in self.optimizers:
-            grow_optimizer_state(optimizer, self.table, n_before)
+            grow_optimizer_state(optimizer, table, n_before)
 
     def train_steps(self, buffer: TransitionBuffer, n_steps: int) -> tuple[float, float]:
         """
@@ -204,6 +209,10 @@ class RepresentationTrainer:
         keep their places. A fresh Adam (SparseAdam for the sampled loss) moves the new rows.
         """
         representation, table = self.representation, self.representation.raw_embeddings
+        if table is None:
+            raise ValueError(
+                "Rows computed from action_features have no rows of their own to fit: train h with fit_until_plateau."
+            )
         optimizer_class = th.optim.SparseAdam if self.sampled else th.optim.Adam
         optimizers = [optimizer_class([table], lr=self.learning_rate)]
         fixed = [param for param in representation.parameters() if param is not table and param.requires_grad]
@@ -258,4 +267,4 @@ class RepresentationTrainer:
         if k is None:
             return None
         negatives = self.rng.choice(self.representation.n_actions, size=k, replace=False)
-        return th.as_tensor(negatives, device=self.representation.raw_embeddings.device)
+        return th.as_tensor(negatives, device=self.representation.device)

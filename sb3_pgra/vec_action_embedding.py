@@ -66,6 +66,10 @@ class VecActionEmbedding(VecEnvWrapper):
         ``model.policy.action_representation`` for an evaluation env)
     :param action_bound: Half-width of the action box; SB3 clips samples to it. Keep it well
         outside the table's ``[-1, 1]`` (see :class:`EmbeddingSpace`)
+    :param action_features: Optional ``(n, k)`` per-action features: rows are then computed from
+        them by a small network, ``tanh(h(features))``, so that actions never taken get meaningful
+        rows (see :class:`~sb3_pgra.ActionRepresentation`); default: one free row per action
+    :param feature_net_arch: Hidden layers of h (default ``(64,)``)
     """
 
     action_space: EmbeddingSpace  # always set from _make_space()
@@ -80,6 +84,8 @@ class VecActionEmbedding(VecEnvWrapper):
         action_representation: ActionRepresentation | None = None,
         action_bound: float = 10.0,
         temperature: float | str | None = None,
+        action_features: np.ndarray | None = None,
+        feature_net_arch: Sequence[int] | None = None,
     ):
         if not np.isfinite(action_bound) or action_bound < 1.0:
             raise ValueError(f"action_bound must be finite and >= 1 (the table spans [-1, 1]), got {action_bound}.")
@@ -108,6 +114,8 @@ class VecActionEmbedding(VecEnvWrapper):
                 g_net_arch or (),
                 initial_embeddings,
                 "learned" if temperature is None else temperature,
+                action_features,
+                (64,) if feature_net_arch is None else feature_net_arch,
             )
         else:
             shared = action_representation
@@ -115,8 +123,12 @@ class VecActionEmbedding(VecEnvWrapper):
             settings = (("embedding_dim", embedding_dim, shared.embedding_dim), ("metric", metric, shared.metric),
                         ("g_net_arch", arch, shared.g_net_arch), ("temperature", temperature, shared.temperature))  # fmt: skip
             conflicts = [name for name, value, own in settings if value is not None and value != own]
-            if initial_embeddings is not None:
-                conflicts.append("initial_embeddings")
+            given = {
+                "initial_embeddings": initial_embeddings,
+                "action_features": action_features,
+                "feature_net_arch": feature_net_arch,
+            }
+            conflicts += [name for name, value in given.items() if value is not None]
             if conflicts:
                 raise ValueError(
                     f"{', '.join(conflicts)} conflict with the shared action_representation: pass only "
@@ -159,9 +171,11 @@ class VecActionEmbedding(VecEnvWrapper):
 
     def _make_space(self) -> EmbeddingSpace:
         rep = self.action_representation
-        kwargs = dict(
+        kwargs: dict[str, Any] = dict(
             observation_space=rep.observation_space, metric=rep.metric, g_net_arch=rep.g_net_arch, temperature=rep.temperature
         )
+        if rep.action_features is not None:  # the width only: the features are saved with the weights
+            kwargs.update(action_features=rep.action_features.shape[1], feature_net_arch=rep.feature_net_arch)
         return EmbeddingSpace(rep.n_actions, rep.embedding_dim, kwargs, bound=self.action_bound, wrapper=self)
 
     @property
