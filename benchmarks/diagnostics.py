@@ -30,6 +30,7 @@ Measurements behind the defaults (``python -m benchmarks.diagnostics table|obstr
 from __future__ import annotations
 
 import argparse
+import time
 from collections.abc import Callable
 
 import gymnasium as gym
@@ -53,7 +54,8 @@ from sb3_pgra.callbacks import auto_initial_phase_steps
 from sb3_pgra.diagnostics import nearest_rows
 from sb3_pgra.envs.click_logs import DOMAINS, synthetic_item_structure
 from sb3_pgra.envs.maze import SUB_STEP, SUB_STEPS
-from sb3_pgra.transitions import Transitions, collect_random_transitions
+from sb3_pgra.trainer import RepresentationTrainer
+from sb3_pgra.transitions import Transitions, collect_random_transitions, select_rows
 
 from .references import evaluate_policy_returns, most_likely_next, planned_policies, reference_policies
 
@@ -316,6 +318,57 @@ def recommender_table_report(env_ids: list[str], seeds: list[int], logged: int, 
                     )
 
 
+def held_out_items_report(env_ids: list[str], seeds: list[int], logged: int, held_fraction: float) -> None:
+    """
+    Rows for items the initial phase never saw: the click log's transitions of a random
+    ``held_fraction`` of the items are left out of the fitting. A free table cannot place them
+    (their rows stay random); rows computed from the items' features (``action_features``, the
+    env's item descriptors) can. Scored on held-out logged transitions of the held-out items:
+    accuracy over all items (top-1, top-10), and their rows' R² against the items' latent structure.
+    """
+    print("| env | seed | rows | fitted on | held-out items: top-1 accuracy | top-10 | R² of their rows "
+          "| seen items: top-1 | R² of all rows | fit s |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for env_id in env_ids:
+        for seed in seeds:
+            venv = make_vec_env(env_id, n_envs=1, seed=seed)
+            click_model, features = venv.get_attr("model", [0])[0], venv.get_attr("action_features", [0])[0]
+            n_items = len(features)
+            held = np.random.default_rng(seed).random(n_items) < held_fraction
+            data = click_model.logged_transitions(max_transitions=logged, seed=seed)
+            test = click_model.logged_transitions(max_transitions=20_000, seed=seed + 1000)
+            domain = DOMAINS[RECOMMENDER_DOMAINS[env_id]]
+            structure = synthetic_item_structure(domain.n_items, domain.n_groups, domain.seed)
+            angle = 2 * np.pi * structure["group"].to_numpy() / domain.n_groups
+            reference = np.column_stack(
+                [structure["depth"].to_numpy() / structure["depth"].max(), np.cos(angle), np.sin(angle)]
+            )
+            for rows, kwargs in (("free table", {}), ("h(item features)", {"action_features": features})):
+                for fitted_on, keep in (("all items", np.ones(data.size, bool)), ("seen items only", ~held[data.actions])):
+                    set_random_seed(seed)
+                    rep = ActionRepresentation(venv.observation_space, n_items, 16, **kwargs)
+                    trainer = RepresentationTrainer(rep, 1e-2, 512, None, np.random.default_rng(seed))
+                    fit = Transitions(*select_rows(data, keep))
+                    start = time.perf_counter()
+                    rep.fit_input_normalization(*trainer.to_tensors(fit)[::2])
+                    trainer.fit_until_plateau(fit, 100, 2e-3, 3)
+                    fit_time = time.perf_counter() - start
+                    table = rep.action_embeddings().detach().numpy()
+                    cells = [env_id, seed, rows, fitted_on]
+                    for items in (held, ~held):
+                        obs, actions, next_obs = select_rows(trainer.to_tensors(test), th.as_tensor(items[test.actions]))
+                        queries = rep.encode_transitions(obs, next_obs).detach()
+                        top10 = (rep.nearest_actions(queries, 10) == actions[:, None]).any(dim=1).float().mean().item()
+                        accuracy = rep.accuracy(obs, actions, next_obs)
+                        cells += (
+                            [f"{accuracy:.3f}", f"{top10:.3f}", f"{structure_r2(table[items], reference[items]):.3f}"]
+                            if (items is held)
+                            else [f"{accuracy:.3f}"]
+                        )
+                    cells += [f"{structure_r2(table, reference):.3f}", f"{fit_time:.1f}"]
+                    print("| " + " | ".join(map(str, cells)) + " |", flush=True)
+
+
 def logged_pgra_model(env_id: str, seed: int, logged: int) -> A2C:
     """:return: A2C + PG-RA (the benchmark's recommender setting) right after an initial phase on the click log."""
     set_random_seed(seed)
@@ -444,6 +497,11 @@ def main(argv: list[str] | None = None) -> None:
     recommender_table.add_argument("--seeds", nargs="+", type=int, default=[0])
     recommender_table.add_argument("--logged", type=int, default=100_000, help="logged transitions in the initial phase")
     recommender_table.add_argument("--online-steps", type=int, default=50_000, help="A2C steps of online updates")
+    held_out = sub.add_parser("held-out-items")
+    held_out.add_argument("--envs", nargs="+", default=list(RECOMMENDER_DOMAINS))
+    held_out.add_argument("--seeds", nargs="+", type=int, default=[0])
+    held_out.add_argument("--logged", type=int, default=100_000, help="logged transitions to fit on (before holding out)")
+    held_out.add_argument("--held-fraction", type=float, default=0.2, help="share of the items left out of the fitting")
     probe = sub.add_parser("recommender-probe")
     probe.add_argument("--envs", nargs="+", default=list(RECOMMENDER_DOMAINS))
     probe.add_argument("--seed", type=int, default=0)
@@ -462,6 +520,8 @@ def main(argv: list[str] | None = None) -> None:
         recommender_report(args.envs, args.episodes, args.seed)
     elif args.command == "recommender-probe":
         recommender_probe(args.envs, args.seed, args.states, args.epochs, args.episodes)
+    elif args.command == "held-out-items":
+        held_out_items_report(args.envs, args.seeds, args.logged, args.held_fraction)
     elif args.command == "recommender-table":
         recommender_table_report(args.envs, args.seeds, args.logged, args.online_steps)
     else:

@@ -198,7 +198,7 @@ class ActionRepresentation(nn.Module):
         n_rows = self.n_actions if n_rows is None else n_rows
         if isinstance(features, (int, np.integer)):
             return th.zeros(n_rows, int(features))
-        table = th.as_tensor(np.asarray(features, dtype=np.float32))
+        table = th.as_tensor(np.array(features, dtype=np.float32))  # a copy: the env may hand out a read-only view
         known = getattr(self, "action_features", None)  # None while the constructor builds it
         width = None if known is None else known.shape[1]
         if table.ndim != 2 or len(table) != n_rows or (width is not None and table.shape[1] != width):
