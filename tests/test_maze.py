@@ -4,7 +4,16 @@ import pytest
 from stable_baselines3.common.env_checker import check_env
 
 from sb3_pgra import MazeEnv
-from sb3_pgra.envs.maze import GOAL, START, SUB_STEP, SUB_STEPS, action_displacements, spread_order
+from sb3_pgra.envs.maze import (
+    GOAL,
+    START,
+    SUB_STEP,
+    SUB_STEPS,
+    action_displacements,
+    actuator_subsets,
+    spread_order,
+    subset_sums,
+)
 
 
 @pytest.mark.parametrize("n", [4, 8, 12])
@@ -24,6 +33,12 @@ def test_displacement_is_the_sum_of_switched_on_actuators():
     np.testing.assert_allclose(table[0b0001], [scale, 0], atol=1e-12)
     np.testing.assert_allclose(table[0b0011], [scale, scale], atol=1e-12)
     np.testing.assert_allclose(table[0b0101], [0, 0], atol=1e-12)  # opposite actuators cancel
+
+
+@pytest.mark.parametrize("n", [1, 5, 12])
+def test_subset_sums_are_the_bits_times_the_directions(n):
+    directions = np.random.default_rng(n).normal(size=(n, 2))
+    np.testing.assert_allclose(subset_sums(directions), actuator_subsets(n) @ directions, rtol=0, atol=1e-12)
 
 
 def test_spread_order_keeps_every_prefix_spread():
