@@ -40,7 +40,7 @@ _LIVE_REPRESENTATIONS: weakref.WeakSet[ActionRepresentation] = weakref.WeakSet()
 def _invalidate_stepped_tables(optimizer: th.optim.Optimizer, args: Any, kwargs: Any) -> None:
     # The mapping cache keys on the table's version counter, which fused optimisers
     # (Adam(fused=True)) write past: after a step that held a table with a gradient, rebuild it.
-    # The RL optimiser holds the table too, but no gradient reaches it there: no rebuild.
+    # Only the supervised optimisers hold it (the policies attach the module after building theirs).
     stepped = {id(param) for group in optimizer.param_groups for param in group["params"] if param.grad is not None}
     for representation in list(_LIVE_REPRESENTATIONS):
         if any(id(param) in stepped for param in representation.table_parameters()):
@@ -118,6 +118,7 @@ class ActionRepresentation(nn.Module):
     input_mean: th.Tensor
     input_std: th.Tensor
     fitted: th.Tensor
+    retired: th.Tensor
     action_features: th.Tensor | None
 
     def __init__(
@@ -166,6 +167,8 @@ class ActionRepresentation(nn.Module):
         self.register_buffer("input_std", th.ones(width))
         # Saved with the weights: a loaded, already fitted module skips the random initial phase.
         self.register_buffer("fitted", th.tensor(False))
+        # Per action, True: never mapped to (retire_actions); saved with the weights.
+        self.register_buffer("retired", th.zeros(self.n_actions, dtype=th.bool))
         self.transition_encoder = mlp(width, self.g_net_arch, self.embedding_dim)
         # Only a learned τ is state (saved with the weights); a fixed one is a setting.
         if self.temperature == "learned":
@@ -230,7 +233,9 @@ class ActionRepresentation(nn.Module):
         it (:func:`~sb3_pgra.trainer.grow_optimizer_state`). Fit the new rows on transitions that
         take them: :meth:`~sb3_pgra.ActionRepresentationCallback.add_actions` does all of this.
 
-        :param n_new: How many actions to add, at least 1; they get the ids ``n_actions, ...``
+        :param n_new: How many actions to add, at least 1; they get the ids ``n_actions, ...``.
+            Call it with no autograd graph of the table alive (between updates): a graph built on
+            the smaller table cannot back-propagate into the grown one
         :param rows: Optional a-priori rows, shape ``(n_new, embedding_dim)``, entries in
             ``[-1, 1]``; otherwise drawn as the constructor draws them (torch's global RNG)
         :param features: With ``action_features``: the new actions' features, ``(n_new, k)``
@@ -255,9 +260,42 @@ class ActionRepresentation(nn.Module):
             )
             param = cast(nn.Parameter, self.raw_embeddings)
             param.data = th.cat([param.data, raw.to(param.device)])
+        self.retired = th.cat([self.retired, self.retired.new_zeros(int(n_new))])
         self.n_actions = first + int(n_new)
         self.invalidate_cache()
         return th.arange(first, self.n_actions)
+
+    @th.no_grad()
+    def retire_actions(self, action_ids: Sequence[int] | np.ndarray | th.Tensor) -> None:
+        """
+        Never map to these actions again (items gone from a catalogue), in every state, on top of
+        any ``action_masks``: in every wrapper that maps through this module and in
+        ``predict_discrete``. Their rows stay, so :meth:`restore_actions` brings them back where
+        they were. Saved with the weights.
+
+        :param action_ids: Table rows (``0..n_actions-1``, whatever the env's ``start``)
+        """
+        self._set_retired(action_ids, True)
+
+    @th.no_grad()
+    def restore_actions(self, action_ids: Sequence[int] | np.ndarray | th.Tensor) -> None:
+        """:param action_ids: Retired actions to map to again."""
+        self._set_retired(action_ids, False)
+
+    def _set_retired(self, action_ids: Sequence[int] | np.ndarray | th.Tensor, value: bool) -> None:
+        ids = th.as_tensor(np.asarray(action_ids, dtype=np.int64).reshape(-1))
+        if len(ids) and (int(ids.min()) < 0 or int(ids.max()) >= self.n_actions):
+            raise ValueError(f"Action ids must be table rows 0..{self.n_actions - 1}, got {int(ids.min())}..{int(ids.max())}.")
+        retired = self.retired.clone()
+        retired[ids.to(retired.device)] = value
+        if bool(retired.all()):
+            raise ValueError("Retiring these actions would leave none to map to: keep at least one action available.")
+        self.retired.copy_(retired)
+
+    def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args: Any) -> None:
+        # Models saved before actions could be retired: none is.
+        state_dict.setdefault(prefix + "retired", th.zeros(self.n_actions, dtype=th.bool))
+        super()._load_from_state_dict(state_dict, prefix, *args)
 
     # --- ownership and pickling ----------------------------------------------------------------
     @property
@@ -274,9 +312,11 @@ class ActionRepresentation(nn.Module):
     def __setstate__(self, state: dict[str, Any]) -> None:
         super().__setstate__(state)
         self.__dict__.setdefault("_scratch", None)  # pickled before these existed
-        self.__dict__.setdefault("row_encoder", None)
+        if "row_encoder" not in self._modules:  # a plain None would shadow a pickled submodule
+            self.__dict__.setdefault("row_encoder", None)
         self.__dict__.setdefault("feature_net_arch", (64,))
         self._buffers.setdefault("action_features", None)
+        self._buffers.setdefault("retired", th.zeros(self.n_actions, dtype=th.bool))
         _LIVE_REPRESENTATIONS.add(self)
 
     def __getstate__(self) -> dict[str, Any]:
@@ -370,9 +410,10 @@ class ActionRepresentation(nn.Module):
         return buffer[: batch * width].view(batch, width)
 
     def _checked_masked(self, action_masks: th.Tensor | np.ndarray | None, batch: int) -> th.Tensor | None:
-        """:return: ``(batch, n_actions)`` uint8 flags, 1 where an action is *not* valid, or ``None`` without masks."""
+        """:return: ``(batch, n_actions)`` uint8 flags, 1 where an action is masked or retired, or ``None`` if none is."""
+        retired = self.retired if bool(self.retired.any()) else None
         if action_masks is None:
-            return None
+            return None if retired is None else retired.expand(batch, -1).to(th.uint8)
         # Inverted by numpy and viewed as uint8: both measured faster than torch's bool paths here.
         masked = np.logical_not(np.asarray(action_masks, dtype=bool)).reshape(batch, -1)
         if masked.shape[1] != self.n_actions:
@@ -380,6 +421,8 @@ class ActionRepresentation(nn.Module):
                 f"action_masks need one flag per action ({self.n_actions}) for each of the {batch} rows, "
                 f"got {masked.shape[1]}."
             )
+        if retired is not None:
+            masked |= retired.cpu().numpy()
         return th.as_tensor(masked, device=self.device).view(th.uint8)
 
     @staticmethod
@@ -389,8 +432,8 @@ class ActionRepresentation(nn.Module):
         if bool(empty.any()):
             raise ValueError(
                 f"Every action is masked in row(s) {th.nonzero(empty).flatten().tolist()} of the batch (one row per sub-env "
-                "or observation): the env's action_masks() left no valid action. An env must allow at least one action "
-                "in every state."
+                "or observation): the env's action_masks() left no valid action (or only retired ones). An env must allow "
+                "at least one action in every state."
             )
 
     @th.no_grad()

@@ -17,7 +17,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, unwrap_vec_w
 
 from sb3_pgra.action_representation import ActionRepresentation
 from sb3_pgra.diagnostics import table_geometry, table_image
-from sb3_pgra.trainer import RepresentationTrainer, grow_optimizer_state
+from sb3_pgra.trainer import RepresentationTrainer
 from sb3_pgra.transitions import (
     TransitionBuffer,
     Transitions,
@@ -392,13 +392,21 @@ class ActionRepresentationCallback(BaseCallback):
         if n_after <= n_before:
             raise ValueError(
                 f"The new env has {n_after} actions and the table {n_before}: add_actions() grows the action set. "
-                "To take actions away, retire them (env.retire_actions(ids)) or mask them (the env's action_masks())."
+                "To take actions away, retire them (model.policy.action_representation.retire_actions(ids)) or mask them "
+                "(the env's action_masks())."
             )
-        if n_steps != "auto" and (not isinstance(n_steps, int) or n_steps < 1 or representation.row_encoder is not None):
-            raise ValueError(f"n_steps must be 'auto' or an int >= 1 (and 'auto' for rows from features), got {n_steps!r}.")
+        if n_steps != "auto" and representation.row_encoder is not None:
+            raise ValueError(f"Rows from action_features need no fitting phase: leave n_steps at 'auto', got {n_steps!r}.")
+        if n_steps != "auto" and (not isinstance(n_steps, int) or n_steps < 1):
+            raise ValueError(f"n_steps must be 'auto' or an int >= 1, got {n_steps!r}.")
+        if venv.num_envs != self.wrapper.num_envs:
+            raise ValueError(
+                f"The new env has {venv.num_envs} sub-envs and the model's {self.wrapper.num_envs}: the model's rollout "
+                "buffer is sized for its own, so give the new env as many."
+            )
+        VecActionEmbedding._check_observations(representation, venv)  # before anything changes
         new_ids = representation.add_actions(n_after - n_before, rows, features)
         self.trainer.grow(n_before)
-        self._grow_rl_optimizers(n_before)
         self.wrapper.set_venv(venv)
         self._refresh_action_spaces()
         self._init_callback()  # a loss that is now sampled (more actions) gets its optimisers
@@ -438,16 +446,6 @@ class ActionRepresentationCallback(BaseCallback):
             "collect_time_s": collect_time,
             "fit_time_s": time.perf_counter() - start - collect_time,
         }
-
-    def _grow_rl_optimizers(self, n_before: int) -> None:
-        # The RL optimisers may hold the table too (A2C's, PPO's; with no gradient into it).
-        policy, table = self.model.policy, self.representation.raw_embeddings
-        if table is None:
-            return
-        for part in (policy, getattr(policy, "actor", None), getattr(policy, "critic", None)):
-            optimizer = getattr(part, "optimizer", None)
-            if isinstance(optimizer, th.optim.Optimizer):
-                grow_optimizer_state(optimizer, table, n_before)
 
     def _refresh_action_spaces(self) -> None:
         # The wrapper's space now counts the new actions: so must the model's (saved, and checked on

@@ -83,6 +83,9 @@ def grow_optimizer_state(optimizer: th.optim.Optimizer, param: th.Tensor, n_befo
     """
     After rows were appended to ``param`` (:meth:`~sb3_pgra.ActionRepresentation.add_actions`),
     give the new rows a fresh per-row state (zero moments) in ``optimizer``, the old rows keeping theirs.
+    Adam's step count is per parameter, so the new rows' first moments get no bias correction:
+    their first few steps are up to about 3x the learning rate (the fitting of new rows,
+    :meth:`RepresentationTrainer.fit_new_rows`, uses a fresh optimiser and is not affected).
 
     :param optimizer: Any optimiser whose state is per element (Adam, SparseAdam, RMSprop, SGD's momentum)
     :param param: The grown parameter

@@ -135,7 +135,6 @@ class VecActionEmbedding(VecEnvWrapper):
                     "action_representation (its table fixes them), or build a new table without it."
                 )
         self.recording = False
-        self.retired: np.ndarray | None = None  # per action, True: never mapped to (retire_actions)
         self.informative_key: str | None = None
         self._recorded: list[tuple[VecEnvObs, np.ndarray, VecEnvObs, np.ndarray, np.ndarray]] = []
         self._last_obs: VecEnvObs | None = None
@@ -163,6 +162,10 @@ class VecActionEmbedding(VecEnvWrapper):
                 f"The action-representation table has {representation.n_actions} rows but the wrapped env has "
                 f"{n_actions} actions: the model or table was trained on a different env (one row per action)."
             )
+        VecActionEmbedding._check_observations(representation, venv)
+
+    @staticmethod
+    def _check_observations(representation: ActionRepresentation, venv: VecEnv) -> None:
         if representation.observation_space.shape != venv.observation_space.shape:
             raise ValueError(
                 f"The action-representation module was built for observations of shape "
@@ -203,41 +206,9 @@ class VecActionEmbedding(VecEnvWrapper):
         :param embeddings: Shape ``(num_envs, d)``
         :param action_masks: Optional ``(num_envs, n)`` booleans, true for the valid actions
         :return: Discrete action ids (table rows), shape ``(num_envs,)``: the nearest valid row
-            that is not retired
+            that is not retired (:meth:`~sb3_pgra.ActionRepresentation.retire_actions`)
         """
-        if self.retired is not None:
-            available = ~self.retired
-            action_masks = (
-                np.broadcast_to(available, (len(embeddings), len(available)))
-                if action_masks is None
-                else (np.asarray(action_masks, dtype=bool) & available)
-            )
         return self.action_representation.map_to_actions(embeddings, action_masks).cpu().numpy()
-
-    def retire_actions(self, action_ids: Sequence[int] | np.ndarray) -> None:
-        """
-        Never map to these actions again (items gone from a catalogue), in every state and on top
-        of the env's own ``action_masks()``; their rows stay, so :meth:`restore_actions` brings
-        them back where they were. Saved with the wrapper.
-
-        :param action_ids: Table rows (``0..n-1``, whatever the env's ``start``)
-        """
-        self._set_retired(action_ids, True)
-
-    def restore_actions(self, action_ids: Sequence[int] | np.ndarray) -> None:
-        """:param action_ids: Retired actions to map to again."""
-        self._set_retired(action_ids, False)
-
-    def _set_retired(self, action_ids: Sequence[int] | np.ndarray, value: bool) -> None:
-        ids = np.asarray(action_ids, dtype=np.int64).reshape(-1)
-        n_actions = self.action_representation.n_actions
-        if ids.size and (ids.min() < 0 or ids.max() >= n_actions):
-            raise ValueError(f"Action ids must be table rows 0..{n_actions - 1}, got {ids.min()}..{ids.max()}.")
-        retired = np.zeros(n_actions, dtype=bool) if self.retired is None else self.retired.copy()
-        retired[ids] = value
-        if retired.all():
-            raise ValueError("Retiring these actions would leave none to map to: keep at least one action available.")
-        self.retired = retired if retired.any() else None
 
     # --- VecEnv API ------------------------------------------------------------------------------
     def reset(self) -> VecEnvObs:
@@ -247,6 +218,13 @@ class VecActionEmbedding(VecEnvWrapper):
 
     def step_async(self, actions: np.ndarray) -> None:
         self._adopt_owned_table()
+        if self.action_representation.n_actions != self.action_space.n_actions:
+            raise ValueError(
+                f"The table now has {self.action_representation.n_actions} actions and this wrapper's env "
+                f"{self.action_space.n_actions}: actions were added through another env "
+                "(ActionRepresentationCallback.add_actions). Re-point this wrapper at an env with all of them: "
+                "env.set_venv(venv)."
+            )
         embeddings = np.asarray(actions, dtype=np.float32)
         if embeddings.shape not in ((self.num_envs, self.embedding_dim), (self.num_envs * self.embedding_dim,)):
             transposed = embeddings.shape == (self.embedding_dim, self.num_envs)
@@ -336,7 +314,6 @@ class VecActionEmbedding(VecEnvWrapper):
         self.__dict__.update(state)
         self._recorded, self._last_obs, self._pending = [], None, None
         self.__dict__.setdefault("_warned_unfitted", False)  # pickled before it existed (set_venv sets the env's own)
-        self.__dict__.setdefault("retired", None)
 
     def set_venv(self, venv: VecEnv) -> None:
         """
@@ -348,8 +325,6 @@ class VecActionEmbedding(VecEnvWrapper):
         assert isinstance(venv.action_space, spaces.Discrete)  # checked by _discrete_actions
         self.action_start = int(venv.action_space.start)
         self.masked = bool(venv.has_attr("action_masks"))
-        if self.retired is not None and len(self.retired) < self.action_representation.n_actions:  # actions were added
-            self.retired = np.pad(self.retired, (0, self.action_representation.n_actions - len(self.retired)))
         VecEnvWrapper.__init__(self, venv, action_space=self._make_space())
 
     def save(self, save_path: str) -> None:

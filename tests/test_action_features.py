@@ -1,5 +1,8 @@
 """Rows computed from per-action features, rows = tanh(h(features)): actions never taken get meaningful rows."""
 
+import copy as copy_module
+import pickle
+
 import numpy as np
 import pytest
 import torch as th
@@ -34,6 +37,13 @@ def test_rows_are_the_feature_network_of_the_features():
     assert not th.allclose(moved, rows.detach())
     queries = th.rand(50, 3) * 2 - 1
     th.testing.assert_close(rep.map_to_actions(queries), th.cdist(queries, moved).argmin(dim=1))
+
+
+def test_a_feature_module_pickles_whole():
+    rep = ActionRepresentation(random_obs_space(2), 5, 2, action_features=np.eye(5), feature_net_arch=(4,))
+    for copy in (pickle.loads(pickle.dumps(rep)), copy_module.deepcopy(rep)):
+        assert copy.raw_embeddings is None and copy.row_encoder is not None
+        th.testing.assert_close(copy.action_embeddings(), rep.action_embeddings())
 
 
 def test_sampled_loss_and_its_optimisers_with_features():
@@ -95,7 +105,7 @@ def test_a_model_with_feature_rows_saves_loads_and_gains_actions(tmp_path):
     callback = ActionRepresentationCallback(initial_phase_steps=1000, freeze=True)
     model.learn(200, callback=callback)
     rep = model.policy.action_representation
-    with pytest.raises(ValueError, match="'auto' for rows from features"):
+    with pytest.raises(ValueError, match="need no fitting phase"):
         callback.add_actions(maze(12, 4), n_steps=100, features=bits[8:16])
     stats = callback.add_actions(maze(12, 4), features=bits[8:16])
     assert stats == {"actions": 8.0, "transitions": 0.0} and rep.n_actions == 16

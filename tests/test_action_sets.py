@@ -2,6 +2,7 @@
 
 import pickle
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
@@ -14,6 +15,19 @@ from stable_baselines3.common.vec_env import VecMonitor
 from sb3_pgra import ActionRepresentation, ActionRepresentationCallback, MazeEnv, PGRAPolicy, VecActionEmbedding
 from sb3_pgra.trainer import RepresentationTrainer, grow_optimizer_state
 from sb3_pgra.transitions import Transitions, collect_random_transitions
+
+
+class WideObservationEnv(gym.Env):
+    """64 actions, but 3-d observations: not an env the Maze's table can go on with."""
+
+    observation_space = spaces.Box(0.0, 1.0, (3,), dtype=np.float32)
+    action_space = spaces.Discrete(64)
+
+    def reset(self, *, seed=None, options=None):
+        return np.zeros(3, dtype=np.float32), {}
+
+    def step(self, action):
+        return np.zeros(3, dtype=np.float32), 0.0, False, False, {}
 
 
 def growing_maze(active: int, n_envs: int = 2, seed: int = 0):
@@ -133,6 +147,22 @@ def test_added_actions_are_reachable_and_executed_exactly(grown_model):
     assert reached == set(range(8, 32))
 
 
+def test_a_wrapper_sharing_the_table_refuses_to_step_on_its_old_env(grown_model):
+    model, _, _, _ = grown_model
+    rep = model.policy.action_representation
+    evaluation = VecActionEmbedding(growing_maze(5), action_representation=rep)
+    evaluation.reset()
+    rep.add_actions(1)  # as another env's add_actions() would
+    try:
+        with pytest.raises(ValueError, match="Re-point this wrapper"):
+            evaluation.step(np.zeros((2, 2), dtype=np.float32))
+    finally:  # the shared model stays as the other tests expect it
+        rep.raw_embeddings.data = rep.raw_embeddings.data[:32]
+        rep.retired = rep.retired[:32]
+        rep.n_actions = 32
+        rep.invalidate_cache()
+
+
 def test_a_grown_model_saves_loads_and_trains_on(grown_model, tmp_path):
     model, callback, _, _ = grown_model
     model.learn(100, callback=callback, reset_num_timesteps=False)
@@ -144,11 +174,17 @@ def test_a_grown_model_saves_loads_and_trains_on(grown_model, tmp_path):
 
 
 def test_adding_actions_refuses_what_it_cannot_do(grown_model):
-    _, callback, _, _ = grown_model
+    model, callback, _, _ = grown_model
+    rep = model.policy.action_representation
     with pytest.raises(ValueError, match="grows the action set"):
         callback.add_actions(growing_maze(4))
     with pytest.raises(ValueError, match="n_steps must be"):
         callback.add_actions(growing_maze(6), n_steps=0)
+    with pytest.raises(ValueError, match="3 sub-envs and the model's 2"):
+        callback.add_actions(growing_maze(6, n_envs=3))
+    with pytest.raises(ValueError, match="observations of shape"):
+        callback.add_actions(make_vec_env(WideObservationEnv, n_envs=2))
+    assert rep.n_actions == 32  # nothing changed
     with pytest.raises(RuntimeError, match="after a first learn"):
         ActionRepresentationCallback().add_actions(growing_maze(6))
 
@@ -156,43 +192,55 @@ def test_adding_actions_refuses_what_it_cannot_do(grown_model):
 # --- retired actions ----------------------------------------------------------------------------
 def test_retired_actions_are_never_executed_and_come_back():
     wrapper = VecActionEmbedding(growing_maze(4, n_envs=4), embedding_dim=2)
+    rep = wrapper.action_representation
     wrapper.reset()
     rng = np.random.default_rng(0)
     for _ in range(30):
         retired = rng.choice(16, size=rng.integers(1, 15), replace=False)
-        wrapper.retire_actions(retired)
+        rep.retire_actions(retired)
         _, _, _, infos = wrapper.step(rng.uniform(-1.2, 1.2, (4, 2)).astype(np.float32))
         assert not {info["discrete_action"] for info in infos} & set(retired.tolist())
-        wrapper.restore_actions(retired)
-    assert wrapper.retired is None  # everything restored
-    row = wrapper.action_representation.action_embeddings()[5].detach().numpy()
-    wrapper.retire_actions([5])
+        rep.restore_actions(retired)
+    assert not rep.retired.any()  # everything restored
+    row = rep.action_embeddings()[5].detach().numpy()
+    rep.retire_actions([5])
     assert wrapper.step(np.repeat(row[None], 4, axis=0))[3][0]["discrete_action"] != 5
-    wrapper.restore_actions([5])
+    rep.restore_actions([5])
     assert wrapper.step(np.repeat(row[None], 4, axis=0))[3][0]["discrete_action"] == 5
 
 
-def test_retiring_is_checked_and_saved(tmp_path):
-    wrapper = VecActionEmbedding(growing_maze(2), embedding_dim=2)
+def test_retiring_is_checked_and_saved_with_the_model(tmp_path):
+    env = VecActionEmbedding(growing_maze(2), embedding_dim=2)
+    model = A2C(PGRAPolicy, env, seed=0)
+    rep = model.policy.action_representation
     with pytest.raises(ValueError, match="leave none to map to"):
-        wrapper.retire_actions([0, 1, 2, 3])
-    assert wrapper.retired is None  # a refused call changes nothing
+        rep.retire_actions([0, 1, 2, 3])
+    assert not rep.retired.any()  # a refused call changes nothing
     with pytest.raises(ValueError, match=r"table rows 0..3"):
-        wrapper.retire_actions([4])
-    wrapper.retire_actions([1, 2])
-    wrapper.save(tmp_path / "wrapper.pkl")
-    loaded = VecActionEmbedding.load(tmp_path / "wrapper.pkl", growing_maze(2))
-    assert loaded.retired.tolist() == [False, True, True, False]
-    assert pickle.loads(pickle.dumps(loaded)).retired.tolist() == [False, True, True, False]
+        rep.retire_actions([4])
+    rep.retire_actions([1, 2])
+    obs = np.random.default_rng(0).uniform(0, 1, (50, 2)).astype(np.float32)
+    assert not set(model.policy.predict_discrete(obs).tolist()) & {1, 2}  # deployment too
+    model.save(tmp_path / "model.zip")
+    loaded = A2C.load(tmp_path / "model.zip")
+    assert loaded.policy.action_representation.retired.tolist() == [False, True, True, False]
+    assert pickle.loads(pickle.dumps(rep)).retired.tolist() == [False, True, True, False]
+    # A model saved before actions could be retired loads with none retired.
+    state = {key: value for key, value in rep.state_dict().items() if key != "retired"}
+    fresh = ActionRepresentation(rep.observation_space, 4, 2)
+    fresh.load_state_dict(state)
+    assert not fresh.retired.any()
 
 
 def test_retired_actions_combine_with_the_env_masks():
     wrapper = VecActionEmbedding(growing_maze(2), embedding_dim=2)
-    wrapper.retire_actions([0])
+    wrapper.action_representation.retire_actions([0])
     masks = np.array([[True, True, False, False], [False, False, True, True]])
     embeddings = np.zeros((2, 2), dtype=np.float32)
     rows = wrapper.action_representation.action_embeddings().detach().numpy()
     distances = ((rows[None] - embeddings[:, None]) ** 2).sum(axis=2)
     expected = np.where(masks & [False, True, True, True], distances, np.inf).argmin(axis=1)
     np.testing.assert_array_equal(wrapper.embeddings_to_actions(embeddings, masks), expected)
-    assert spaces.Discrete(4).contains(int(expected[0])) and expected[0] == 1
+    assert expected[0] == 1
+    with pytest.raises(ValueError, match="or only retired ones"):
+        wrapper.embeddings_to_actions(embeddings, np.array([[True, False, False, False]] * 2))
