@@ -101,7 +101,8 @@ def test_tiny_grid_writes_reports_and_resumes(tmp_path):
 def test_recommenders_use_the_paper_gamma_and_are_scored_by_return(tmp_path):
     assert resolve("software", "a2c-pgra").hyperparams["gamma"] == 0.9
     assert resolve("tutorials", "ddpg-pgra").hyperparams["gamma"] == 0.9
-    argv = ["--envs", "tutorials", "--algos", "a2c", "a2c-pgra", "ddpg-prior", "--seeds", "0", "--steps", "200",
+    # PG-RA and the fixed-table baseline: vanilla A2C runs in the Maze grid above.
+    argv = ["--envs", "tutorials", "--algos", "a2c-pgra", "ddpg-prior", "--seeds", "0", "--steps", "200",
             "--eval-freq", "200", "--eval-episodes", "2", "--workers", "2", "--output", str(tmp_path),
             "--set", "pgra.logged_transitions=500"]  # fmt: skip
     results = cli.run_grid(argv)

@@ -8,6 +8,8 @@ from pathlib import Path
 
 import pytest
 
+from benchmarks import cli
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -54,15 +56,14 @@ def test_maze_users_do_not_import_pandas_or_scipy():
     assert done.stdout.strip() == "[]"
 
 
-def test_the_benchmark_command_exits_zero_on_success_and_nonzero_with_a_message(tmp_path):
+def test_the_benchmark_command_exits_zero_on_success_and_nonzero_with_a_message(tmp_path, capsys):
     grid = ["--envs", "maze4", "--algos", "a2c", "--seeds", "0", "--steps", "100", "--eval-freq", "100",
             "--eval-episodes", "1", "--workers", "1", "--output", str(tmp_path)]  # fmt: skip
     done = subprocess.run([sys.executable, "-m", "benchmarks", *grid], cwd=ROOT, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     assert "Results:" in done.stdout and (tmp_path / "results.md").exists()
-    again = subprocess.run([sys.executable, "-m", "benchmarks", "--report-only", "--output", str(tmp_path)], cwd=ROOT,
-                           capture_output=True, text=True)  # fmt: skip
-    assert again.returncode == 0 and again.stderr.count("\n") <= 2, again.stderr  # no result list dumped to stderr
+    cli.main(["--report-only", "--output", str(tmp_path)])  # in this process: the exit plumbing is checked above and below
+    assert capsys.readouterr().err.count("\n") <= 2  # no result list dumped to stderr
     missing = subprocess.run([sys.executable, "-m", "benchmarks", "--report-only", "--output", str(tmp_path / "none")],
                              cwd=ROOT, capture_output=True, text=True)  # fmt: skip
     assert missing.returncode == 1 and "No finished runs" in missing.stderr
