@@ -43,7 +43,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from sb3_pgra import ActionRepresentationCallback
 
 from .config import resolve
-from .runner import EvaluationCurve, build_model
+from .runner import EvaluationCurve, build_model, evaluation_seed
 
 LEARNERS = ("pgra-continuing", "pgra-restarted", "a2c-restarted")
 ENV_ID = "sb3_pgra:sb3_pgra/Maze-v0"
@@ -59,6 +59,20 @@ def env_kwargs(active: int) -> dict[str, int]:
 def _steps_to_threshold(rows: list[dict[str, float]], phase_start: int) -> int | None:
     hits = [row["timesteps"] - phase_start for row in rows if row["success_rate"] >= THRESHOLD]
     return int(hits[0]) if hits else None
+
+
+def new_action_share(curve: EvaluationCurve, first_new: int, episodes: int) -> float:
+    """:return: The share of deterministic evaluation steps taking an action of id >= ``first_new`` (added by the change)."""
+    taken = []
+    for episode in range(episodes):
+        obs, _ = curve.eval_env.reset(seed=evaluation_seed(curve.seed, episode))
+        done = False
+        while not done:
+            action = curve.act(obs)
+            taken.append(action)
+            obs, _, terminated, truncated, _ = curve.eval_env.step(action)
+            done = terminated or truncated
+    return float(np.mean(np.array(taken) >= first_new))
 
 
 def run_learner(
@@ -104,6 +118,8 @@ def run_learner(
         phases.append(
             {
                 "actions": 2**active,
+                # Does the learner use what the change added? (the first phase's actions are all new)
+                "new_action_share": new_action_share(curve, 2 ** schedule[index - 1] if index else 0, eval_episodes),
                 "random_steps": random_steps,
                 "steps_to_threshold": _steps_to_threshold(curve.rows, phase_start),
                 "final_success_rate": curve.rows[-1]["success_rate"],
@@ -135,6 +151,9 @@ def summary_table(results: list[dict]) -> pd.DataFrame:
                     "per seed": ", ".join("never" if s is None else f"{s // 1000}k" for s in steps),
                     "final success (mean)": float(np.mean([run["phases"][index]["final_success_rate"] for run in runs])),
                     "random steps (mean)": float(np.mean([run["phases"][index]["random_steps"] for run in runs])),
+                    "new actions' share of final eval steps (mean)": float(
+                        np.mean([run["phases"][index].get("new_action_share", np.nan) for run in runs])
+                    ),
                     "wall time s (median)": float(np.median([run["phases"][index]["wall_time_s"] for run in runs])),
                 }
             )

@@ -94,7 +94,8 @@ class EvaluationCurve(BaseCallback):
             f"success {row['success_rate']:.2f}" if not np.isnan(row["success_rate"]) else f"return {row['mean_return']:.1f}"
         )
 
-    def _act(self, obs: np.ndarray) -> int:
+    def act(self, obs: np.ndarray) -> int:
+        """:return: The deployed agent's discrete action for one observation."""
         policy = self.model.policy
         if hasattr(policy, "predict_discrete"):
             return int(policy.predict_discrete(obs, deterministic=True))
@@ -106,7 +107,7 @@ class EvaluationCurve(BaseCallback):
             obs, _ = self.eval_env.reset(seed=evaluation_seed(self.seed, episode))
             total, done, info = 0.0, False, {}
             while not done:
-                obs, reward, terminated, truncated, info = self.eval_env.step(self._act(obs))
+                obs, reward, terminated, truncated, info = self.eval_env.step(self.act(obs))
                 total += float(reward)
                 done = terminated or truncated
             successes.append(info.get("is_success"))
