@@ -68,6 +68,7 @@ def test_a_grid_started_without_flags_says_its_size_and_asks(monkeypatch, capsys
     assert f"{3 * 10 * 5} runs: envs maze4 maze8 maze12 x 10 algorithms" in capsys.readouterr().out
 
 
+@pytest.mark.integration  # a whole grid in spawned processes: 12 s
 def test_tiny_grid_writes_reports_and_resumes(tmp_path):
     argv = ["--envs", "maze4", "--algos", "a2c", "a2c-pgra", "--seeds", "0", "--steps", "400",
             "--eval-freq", "200", "--eval-episodes", "1", "--workers", "2", "--output", str(tmp_path),
@@ -98,6 +99,7 @@ def test_tiny_grid_writes_reports_and_resumes(tmp_path):
         cli.run_grid(["--report-only", "--output", str(tmp_path / "empty")])
 
 
+@pytest.mark.integration  # a whole grid in spawned processes, references included: 18 s
 def test_recommenders_use_the_paper_gamma_and_are_scored_by_return(tmp_path):
     assert resolve("software", "a2c-pgra").hyperparams["gamma"] == 0.9
     assert resolve("tutorials", "ddpg-pgra").hyperparams["gamma"] == 0.9

@@ -56,6 +56,7 @@ def test_maze_users_do_not_import_pandas_or_scipy():
     assert done.stdout.strip() == "[]"
 
 
+@pytest.mark.integration  # the console command in fresh processes: 12 s
 def test_the_benchmark_command_exits_zero_on_success_and_nonzero_with_a_message(tmp_path, capsys):
     grid = ["--envs", "maze4", "--algos", "a2c", "--seeds", "0", "--steps", "100", "--eval-freq", "100",
             "--eval-episodes", "1", "--workers", "1", "--output", str(tmp_path)]  # fmt: skip
