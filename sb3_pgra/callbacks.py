@@ -405,15 +405,19 @@ class ActionRepresentationCallback(BaseCallback):
                 "buffer is sized for its own, so give the new env as many."
             )
         VecActionEmbedding._check_observations(representation, venv)  # before anything changes
-        new_ids = representation.add_actions(n_after - n_before, rows, features)
+        stats = {"actions": float(n_after - n_before), "transitions": 0.0}
+        data = None
+        if representation.row_encoder is None:  # collected first: a failure leaves the model as it was
+            steps = 50 * (n_after - n_before) if n_steps == "auto" else int(n_steps)
+            data, collect_stats = self._collect_new_transitions(venv, np.arange(n_before, n_after), steps, progress_bar)
+            stats.update(collect_stats)
+        representation.add_actions(n_after - n_before, rows, features)
         self.trainer.grow(n_before)
         self.wrapper.set_venv(venv)
         self._refresh_action_spaces()
         self._init_callback()  # a loss that is now sampled (more actions) gets its optimisers
-        stats = {"actions": float(len(new_ids)), "transitions": 0.0}
-        if representation.row_encoder is None:
-            steps = 50 * len(new_ids) if n_steps == "auto" else int(n_steps)
-            stats.update(self._fit_new_rows(venv, new_ids.numpy(), steps, progress_bar))
+        if data is not None:
+            stats.update(self._fit_new_rows(data, n_before, progress_bar))
         self._restart_episodes()
         for key, value in stats.items():
             self.logger.record(f"pgra/added_{key}", value)
@@ -421,7 +425,9 @@ class ActionRepresentationCallback(BaseCallback):
         self.added_actions_stats.append(stats)
         return stats
 
-    def _fit_new_rows(self, venv: VecEnv, new_ids: np.ndarray, steps: int, progress_bar: bool) -> dict[str, float]:
+    def _collect_new_transitions(
+        self, venv: VecEnv, new_ids: np.ndarray, steps: int, progress_bar: bool
+    ) -> tuple[Transitions, dict[str, float]]:
         assert self.wrapper is not None
         start = time.perf_counter()
         key = self.wrapper.informative_key
@@ -432,20 +438,17 @@ class ActionRepresentationCallback(BaseCallback):
                 f"{steps} random steps on the new actions kept no transition under transition_filter={key!r}: "
                 "take more steps (n_steps)."
             )
-        collect_time = time.perf_counter() - start
+        return data, {"transitions": float(data.size), "collect_time_s": time.perf_counter() - start}
+
+    def _fit_new_rows(self, data: Transitions, first: int, progress_bar: bool) -> dict[str, float]:
+        start = time.perf_counter()
         with progress(progress_bar, total=self.max_initial_epochs, desc="PG-RA new actions: fitting", unit="epoch") as bar:
             epochs, loss, accuracy = self.trainer.fit_new_rows(
-                data, int(new_ids[0]), self.max_initial_epochs, self.plateau_tolerance, self.plateau_patience, bar
+                data, first, self.max_initial_epochs, self.plateau_tolerance, self.plateau_patience, bar
             )
         self.buffer.add(data)
-        return {
-            "transitions": float(data.size),
-            "epochs": float(epochs),
-            "loss": loss,
-            "accuracy": accuracy,  # of the new actions' transitions, over all actions
-            "collect_time_s": collect_time,
-            "fit_time_s": time.perf_counter() - start - collect_time,
-        }
+        # The accuracy is of the new actions' transitions, over all actions.
+        return {"epochs": float(epochs), "loss": loss, "accuracy": accuracy, "fit_time_s": time.perf_counter() - start}
 
     def _refresh_action_spaces(self) -> None:
         # The wrapper's space now counts the new actions: so must the model's (saved, and checked on

@@ -10,7 +10,7 @@ from conftest import random_obs_space
 from gymnasium import spaces
 from stable_baselines3 import A2C
 from stable_baselines3.common.env_util import make_vec_env
-from stable_baselines3.common.vec_env import VecMonitor
+from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
 
 from sb3_pgra import ActionRepresentation, ActionRepresentationCallback, MazeEnv, PGRAPolicy, VecActionEmbedding
 from sb3_pgra.trainer import RepresentationTrainer, grow_optimizer_state
@@ -187,6 +187,50 @@ def test_adding_actions_refuses_what_it_cannot_do(grown_model):
     assert rep.n_actions == 32  # nothing changed
     with pytest.raises(RuntimeError, match="after a first learn"):
         ActionRepresentationCallback().add_actions(growing_maze(6))
+
+
+class EvenActionsShown(gym.Wrapper):
+    """Flags a transition informative (info["shown"]) when its action is even and below 16."""
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return obs, reward, terminated, truncated, {**info, "shown": int(action) % 2 == 0 and int(action) < 16}
+
+
+def shown_maze(active: int, n_envs: int = 2):
+    kwargs = dict(n_actuators=12, active_actuators=active, noise_probability=0.0)
+    return make_vec_env(MazeEnv, n_envs=n_envs, seed=0, env_kwargs=kwargs, wrapper_class=EvenActionsShown)
+
+
+def test_the_automatic_fitting_of_new_rows_reports_itself_and_keeps_to_the_filter(monkeypatch):
+    import stable_baselines3.common.callbacks as sb3_callbacks
+    from test_callback import RecordingBar
+
+    monkeypatch.setattr(sb3_callbacks, "tqdm", RecordingBar)
+    RecordingBar.made = []
+    # Two wrappers above the embedding wrapper: every level's space must count the new actions.
+    env = VecNormalize(VecMonitor(VecActionEmbedding(shown_maze(2), embedding_dim=2)), norm_obs=False)
+    model = A2C(PGRAPolicy, env, seed=0)
+    callback = ActionRepresentationCallback(initial_phase_steps=400, transition_filter="shown", freeze=True)
+    model.learn(40, callback=callback)
+    assert RecordingBar.made == []  # no bar unless asked
+    stats = callback.add_actions(shown_maze(3))  # 4 new actions: 50 random steps each by default
+    assert RecordingBar.made == []
+    assert set(stats) == {"actions", "transitions", "epochs", "loss", "accuracy", "collect_time_s", "fit_time_s"}
+    assert stats["actions"] == 4 and 0 < stats["transitions"] < 200  # only the even new actions (4, 6) were kept
+    assert callback.added_actions_stats == [stats] and stats["epochs"] >= 1 and stats["fit_time_s"] > 0
+    kept = callback.buffer.sample(len(callback.buffer), np.random.default_rng(0)).actions
+    assert set(np.unique(kept)) <= {0, 2, 4, 6} and {4, 6} <= set(np.unique(kept))
+    level = model.get_env()
+    while level is not None:
+        assert level.action_space.n_actions == 8, type(level).__name__
+        level = getattr(level, "venv", None) if not isinstance(level, VecActionEmbedding) else None
+    callback.add_actions(shown_maze(4), n_steps=100, progress_bar=True)
+    steps, fitting = [bar for bar in RecordingBar.made if bar.desc.startswith("PG-RA new actions")]
+    assert (steps.total, steps.done) == (100, 100) and fitting.total == fitting.done >= 1
+    with pytest.raises(ValueError, match="kept no transition"):
+        callback.add_actions(shown_maze(5), n_steps=10)  # the new actions 16..31 are never shown
+    assert model.policy.action_representation.n_actions == 16  # a failed call changes nothing
 
 
 # --- retired actions ----------------------------------------------------------------------------
