@@ -253,11 +253,10 @@ class ActionRepresentation(nn.Module):
         else:
             if features is not None:
                 raise ValueError("This table has one free row per action, no action_features: pass rows or nothing.")
-            raw = (
-                th.empty(int(n_new), self.embedding_dim).uniform_(-1.0, 1.0)
-                if rows is None
-                else (raw_rows(validate_initial_embeddings(rows, int(n_new), self.embedding_dim)))
-            )
+            if rows is None:
+                raw = th.empty(int(n_new), self.embedding_dim).uniform_(-1.0, 1.0)
+            else:
+                raw = raw_rows(validate_initial_embeddings(rows, int(n_new), self.embedding_dim))
             param = cast(nn.Parameter, self.raw_embeddings)
             param.data = th.cat([param.data, raw.to(param.device)])
         self.retired = th.cat([self.retired, self.retired.new_zeros(int(n_new))])
