@@ -238,3 +238,70 @@ def test_an_rl_step_that_leaves_the_table_alone_keeps_the_mapping_cache():
     optimizer.step()
     representation.map_to_actions(np.zeros((1, 2)))
     assert representation._cached_matrix is cached  # not rebuilt: the table had no gradient
+
+
+# --- behaviours the mutation run found untested (benchmarks/RESULTS.md, section 19) ---------------
+def test_a_fixed_temperature_divides_dot_product_logits():
+    rep = ActionRepresentation(random_obs_space(3), 8, 2, metric="dot", temperature=2.0)
+    obs, next_obs = th.rand(5, 3), th.rand(5, 3)
+    expected = rep.encode_transitions(obs, next_obs) @ rep.action_embeddings().T / 2.0
+    th.testing.assert_close(rep.action_logits(obs, next_obs), expected)
+    assert rep.logit_scale() == 0.5 and rep.current_temperature() == 2.0
+
+
+def test_encoder_inputs_are_standardised_and_deep_encoders_keep_every_layer():
+    rep = ActionRepresentation(random_obs_space(3), 6, 2, g_net_arch=(16, 8))
+    linears = [layer for layer in rep.transition_encoder if isinstance(layer, th.nn.Linear)]
+    assert [(layer.in_features, layer.out_features) for layer in linears] == [(6, 16), (16, 8), (8, 2)]
+    obs = th.rand(400, 3) + 5.0  # far from zero mean and unit scale
+    next_obs = obs + 0.1 * th.randn(400, 3)
+    rep.fit_input_normalization(obs, next_obs)
+    inputs = rep.encoder_inputs(obs, next_obs)
+    th.testing.assert_close(inputs.mean(dim=0), th.zeros(6), atol=1e-4, rtol=0)
+    th.testing.assert_close(inputs.std(dim=0), th.ones(6), atol=1e-4, rtol=0)
+    assert rep.encode_transitions(obs, next_obs).shape == (400, 2)
+
+
+def test_table_initialisation_stays_in_its_bounds():
+    raw = ActionRepresentation(random_obs_space(2), 500, 4).raw_embeddings
+    assert raw.min() >= -1.0 and raw.max() <= 1.0 and raw.min() < -0.9 and raw.max() > 0.9  # U(-1, 1), pre-tanh
+    table = np.array([[-1.0, 1.0], [0.5, 0.0]], dtype=np.float32)
+    rep = ActionRepresentation(random_obs_space(2), 2, 2, initial_embeddings=table)
+    assert th.isfinite(rep.raw_embeddings).all()  # ±1 clipped before atanh
+    th.testing.assert_close(rep.action_embeddings(), th.tensor([[-0.999, 0.999], [0.5, 0.0]]), atol=1e-6, rtol=0)
+
+
+def test_masked_chunked_mapping_grows_its_scratch_for_larger_batches(monkeypatch):
+    use_chunks(monkeypatch, 7)
+    rng = np.random.default_rng(0)
+    rep = ActionRepresentation(random_obs_space(2), 300, 3)
+    table = rep.action_embeddings().detach().numpy()
+    for batch in (1, 500):  # a larger batch after a smaller one needs a larger buffer
+        queries = rng.uniform(-1, 1, (batch, 3)).astype(np.float32)
+        masks = rng.random((batch, 300)) < 0.3
+        masks[:, 299] = True  # in the last, narrower chunk
+        distances = ((queries[:, None, :] - table[None]) ** 2).sum(axis=2)
+        np.testing.assert_array_equal(rep.map_to_actions(queries, masks).numpy(), np.where(masks, distances, np.inf).argmin(1))
+        np.testing.assert_array_equal(rep.map_to_actions(queries).numpy(), distances.argmin(axis=1))
+
+
+def test_pickling_drops_the_owner_and_the_cache_and_old_pickles_map():
+    import pickle
+
+    rep = ActionRepresentation(random_obs_space(2), 10, 2)
+    owner = th.nn.Linear(1, 1)
+    rep.set_owner(owner)
+    rep.map_to_actions(np.zeros((1, 2)))  # fills the cache
+    copy = pickle.loads(pickle.dumps(rep))
+    assert copy.owner is None and copy._cache_version is None and copy._cached_matrix is None
+    state = rep.__getstate__()
+    del state["_scratch"]  # as pickled before the scratch buffer existed
+    old = ActionRepresentation.__new__(ActionRepresentation)
+    old.__setstate__(state)
+    assert old.map_to_actions(rep.action_embeddings()[[3]].detach()).tolist() == [3]
+
+
+def test_images_are_scaled_to_the_unit_interval_when_flattened():
+    space = spaces.Box(0, 255, (1, 4, 4), dtype=np.uint8)
+    flat = ar_module.flatten_observation(th.full((2, 1, 4, 4), 255, dtype=th.uint8), space)
+    assert flat.shape == (2, 16) and bool((flat == 1.0).all())
