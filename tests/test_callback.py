@@ -1,3 +1,5 @@
+import json
+import time
 from typing import ClassVar
 
 import gymnasium as gym
@@ -337,3 +339,61 @@ def test_the_table_goes_to_the_embedding_projector_labelled_by_item_id(tmp_path)
     assert labels == [str(item) for item in recommender.item_ids]
     rows = next(tmp_path.rglob("tensors.tsv")).read_text().splitlines()
     assert len(rows) == len(labels) and len(rows[0].split("\t")) == 3
+
+
+# --- behaviours the mutation run found untested (benchmarks/RESULTS.md, section 19) ---------------
+class NamedActions(gym.Wrapper):
+    """The Maze-2^4 with item-style names for its actions."""
+
+    item_ids = np.array([f"item-{index}" for index in range(16)])
+
+
+def test_every_logger_format_takes_the_callbacks_records(tmp_path):
+    # One sub-env (the env's action_features read from index 0); stdout, log, json and csv cannot show an image.
+    model = A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4, n_envs=1), embedding_dim=2), n_steps=5, seed=0)
+    model.set_logger(configure(str(tmp_path), ["stdout", "log", "json", "csv", "tensorboard"]))
+    callback = ActionRepresentationCallback(initial_phase_steps=500, max_initial_epochs=3, table_image_every=1)
+    start = time.perf_counter()
+    model.learn(200, callback=callback, log_interval=1)
+    elapsed = time.perf_counter() - start
+    stats = callback.initial_phase_stats
+    assert min(stats["collect_time_s"], stats["fit_time_s"]) > 0
+    assert stats["collect_time_s"] + stats["fit_time_s"] <= elapsed
+    first = json.loads((tmp_path / "progress.json").read_text().splitlines()[0])
+    assert first["pgra/initial_loss"] == pytest.approx(stats["loss"]) and "pgra/table" not in first
+    assert "pgra/table" not in (tmp_path / "progress.csv").read_text().splitlines()[0].split(",")
+    assert not (tmp_path / "projector_config.pbtxt").exists()  # only when asked
+
+
+def test_the_projector_labels_rows_by_the_envs_names_or_action_ids(tmp_path):
+    for wrapper_class, expected in (
+        (NamedActions, [f"item-{index}" for index in range(16)]),
+        (None, [str(i) for i in range(16)]),
+    ):
+        folder = tmp_path / str(wrapper_class)
+        venv = maze_venv(4, n_envs=2, wrapper_class=wrapper_class)
+        model = A2C(PGRAPolicy, VecActionEmbedding(venv, embedding_dim=2), n_steps=5, seed=0)
+        model.set_logger(configure(str(folder), ["tensorboard"]))
+        model.learn(10, callback=ActionRepresentationCallback(initial_phase_steps=400, max_initial_epochs=2, projector=True))
+        assert (folder / "00000" / "pgra_table" / "metadata.tsv").read_text().split() == expected  # step 0, its tag
+
+
+def test_saturation_is_the_share_of_table_entries_on_the_box_edge():
+    table = np.array([[0.995, -0.995]] * 8 + [[0.5, 0.0]] * 8, dtype=np.float32)
+    env = VecActionEmbedding(maze_venv(4, n_envs=1), initial_embeddings=table)
+    model = A2C(PGRAPolicy, env, n_steps=5, seed=0)
+    callback = ActionRepresentationCallback(initial_phase_steps=0, freeze=True)
+    model.learn(5, callback=callback)  # no phase, frozen: the table is as given
+    callback._log_table()
+    assert model.logger.name_to_value["pgra/table_saturation"] == pytest.approx(0.5)
+
+
+def test_an_initial_phase_with_nothing_to_fit_says_so():
+    model = A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4, n_envs=2), embedding_dim=2), n_steps=5, seed=0)
+    callback = ActionRepresentationCallback(initial_phase_steps=0)
+    model.learn(10, callback=callback)
+    with pytest.raises(ValueError, match="no transition to fit"):
+        callback.run_initial_phase(0)
+    callback.wrapper.informative_key = "never"  # a filter that keeps nothing
+    with pytest.raises(KeyError, match="never"):
+        callback.run_initial_phase(10)
