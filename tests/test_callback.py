@@ -397,3 +397,36 @@ def test_an_initial_phase_with_nothing_to_fit_says_so():
     callback.wrapper.informative_key = "never"  # a filter that keeps nothing
     with pytest.raises(KeyError, match="never"):
         callback.run_initial_phase(10)
+
+
+def test_table_images_come_every_k_updates_and_the_input_standardisation_stays():
+    model = A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4, n_envs=4), embedding_dim=2), n_steps=5, seed=0)
+    callback = ActionRepresentationCallback(initial_phase_steps=1000, table_image_every=3, batch_size=64)
+    representation, pictured, standardisation = model.policy.action_representation, [], []
+    original = callback._log_table_image
+
+    def spy() -> None:
+        pictured.append(callback.n_updates)
+        standardisation.append(representation.input_mean.clone())
+        original()
+
+    callback._log_table_image = spy
+    model.learn(2000, callback=callback)
+    assert callback.n_updates >= 6
+    assert pictured == [0] + [update for update in range(1, callback.n_updates + 1) if update % 3 == 0]
+    th.testing.assert_close(representation.input_mean, standardisation[0])  # fitted once, in the initial phase
+
+
+def test_an_explicit_seed_fixes_the_random_phase_whatever_the_models():
+    actions = []
+    for model_seed in (0, 1):
+        model = A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4, n_envs=2), embedding_dim=2), n_steps=5, seed=model_seed)
+        callback = ActionRepresentationCallback(initial_phase_steps=200, max_initial_epochs=1, seed=7)
+        model.learn(10, callback=callback)
+        actions.append(callback.buffer.contents().actions[:200])
+    np.testing.assert_array_equal(actions[0], actions[1])
+
+
+def test_the_smallest_settings_are_accepted():
+    callback = ActionRepresentationCallback(negative_samples=1, table_image_every=0)
+    assert (callback.negative_samples, callback.table_image_every) == (1, 0)
