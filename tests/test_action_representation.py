@@ -276,7 +276,7 @@ def test_masked_chunked_mapping_grows_its_scratch_for_larger_batches(monkeypatch
     rng = np.random.default_rng(0)
     rep = ActionRepresentation(random_obs_space(2), 300, 3)
     table = rep.action_embeddings().detach().numpy()
-    for batch in (1, 500):  # a larger batch after a smaller one needs a larger buffer
+    for batch in (1, 5, 500):  # a larger batch after a smaller one needs a larger buffer
         queries = rng.uniform(-1, 1, (batch, 3)).astype(np.float32)
         masks = rng.random((batch, 300)) < 0.3
         masks[:, 299] = True  # in the last, narrower chunk
