@@ -179,6 +179,8 @@ class ActionRepresentation(nn.Module):
         # One chunk's scores, kept between calls: a fresh 16 MiB tensor per chunk cost more than
         # the matmul that fills it (page faults; RESULTS.md, section 14).
         self._scratch: th.Tensor | None = None
+        self._retired_key: tuple[int, int] | None = None  # what _any_retired last looked at
+        self._retired_any = False
         _LIVE_REPRESENTATIONS.add(self)
         self._owner_ref: weakref.ReferenceType | None = None
 
@@ -260,6 +262,7 @@ class ActionRepresentation(nn.Module):
             param = cast(nn.Parameter, self.raw_embeddings)
             param.data = th.cat([param.data, raw.to(param.device)])
         self.retired = th.cat([self.retired, self.retired.new_zeros(int(n_new))])
+        self._retired_key = None  # a new tensor: its address may be a freed one's
         self.n_actions = first + int(n_new)
         self.invalidate_cache()
         return th.arange(first, self.n_actions)
@@ -291,6 +294,13 @@ class ActionRepresentation(nn.Module):
             raise ValueError("Retiring these actions would leave none to map to: keep at least one action available.")
         self.retired.copy_(retired)
 
+    def _any_retired(self) -> bool:
+        # Every mapping asks; any() over 10^6 flags costs 0.6 ms, so it is kept until the flags change.
+        key = (self.retired.data_ptr(), self.retired._version)
+        if getattr(self, "_retired_key", None) != key:
+            self._retired_key, self._retired_any = key, bool(self.retired.any())
+        return self._retired_any
+
     def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args: Any) -> None:
         # Models saved before actions could be retired: none is.
         state_dict.setdefault(prefix + "retired", th.zeros(self.n_actions, dtype=th.bool))
@@ -321,7 +331,7 @@ class ActionRepresentation(nn.Module):
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
         # A weak reference cannot be pickled, and a copy is owned by nobody until adopted.
-        state.update(_owner_ref=None, _cache_version=None, _cached_matrix=None, _scratch=None)
+        state.update(_owner_ref=None, _cache_version=None, _cached_matrix=None, _scratch=None, _retired_key=None)
         return state
 
     # --- f̂ -----------------------------------------------------------------------------------
@@ -410,7 +420,7 @@ class ActionRepresentation(nn.Module):
 
     def _checked_masked(self, action_masks: th.Tensor | np.ndarray | None, batch: int) -> th.Tensor | None:
         """:return: ``(batch, n_actions)`` uint8 flags, 1 where an action is masked or retired, or ``None`` if none is."""
-        retired = self.retired if bool(self.retired.any()) else None
+        retired = self.retired if self._any_retired() else None
         if action_masks is None:
             return None if retired is None else retired.expand(batch, -1).to(th.uint8)
         # Inverted by numpy and viewed as uint8: both measured faster than torch's bool paths here.

@@ -288,3 +288,15 @@ def test_retired_actions_combine_with_the_env_masks():
     assert expected[0] == 1
     with pytest.raises(ValueError, match="or only retired ones"):
         wrapper.embeddings_to_actions(embeddings, np.array([[True, False, False, False]] * 2))
+
+
+def test_retired_flags_hold_across_growth_between_mappings():
+    rep = ActionRepresentation(random_obs_space(2), 4, 2)
+    rows = rep.action_embeddings().detach()
+    rep.map_to_actions(rows)  # the "nothing retired" answer is cached
+    rep.add_actions(2)
+    rep.retire_actions([1])
+    rep.add_actions(2)  # a new flags tensor, no mapping in between
+    assert 1 not in rep.map_to_actions(rows).tolist()
+    rep.restore_actions([1])
+    assert rep.map_to_actions(rows[[1]]).tolist() == [1]
