@@ -33,7 +33,8 @@ Submit = Callable[[RunConfig, int, int, int, int], "Future[dict]"]
 def local_processes(output: Path, workers: int) -> Iterator[tuple[Submit, MutableMapping[str, str]]]:
     """One spawned process per run, ``workers`` at a time; the runs report into a Manager dict."""
     context = get_context("spawn")
-    with context.Manager() as manager, ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=context, max_tasks_per_child=1)  # clean peak memory
+    with context.Manager() as manager, pool:
         status = manager.dict()
 
         def submit(config: RunConfig, seed: int, *budget: int) -> Future[dict]:
@@ -57,7 +58,7 @@ def ray_tasks(output: Path, workers: int, address: str | None = None) -> Iterato
         ray.init(address=address, num_cpus=workers if address is None else None, include_dashboard=False, log_to_driver=False)
     try:
         status = RemoteStatus(ray.remote(StatusBoard).remote())
-        task = ray.remote(num_cpus=1)(run_in_scratch)
+        task = ray.remote(num_cpus=1, max_calls=1)(run_in_scratch)  # a fresh worker per run, as local ones
 
         def submit(config: RunConfig, seed: int, *budget: int) -> Future[dict]:
             landed: Future[dict] = Future()

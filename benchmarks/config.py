@@ -26,7 +26,7 @@ ALGORITHMS = {
     "td3-pgra": "td3",
 }
 FIXED_EMBEDDINGS = {"ddpg": "random", "ddpg-prior": "prior"}
-MAZES = {"maze4": 4, "maze8": 8, "maze12": 12, "maze16": 16}
+MAZES = {"maze4": 4, "maze8": 8, "maze12": 12, "maze16": 16, "maze20": 20}
 RECOMMENDERS = {"tutorials": "Tutorials", "software": "SoftwareTools"}
 
 

@@ -76,6 +76,9 @@ def plot_learning_curves(out_dir: Path, results: list[dict]) -> list[Path]:
     return paths
 
 
+_MAX_POINTS = 2**16  # per scatter plot of the table
+
+
 def plot_embeddings(out_dir: Path, results: list[dict]) -> list[Path]:
     """For envs with known action structure: true displacements next to the learned table (Fig. 3)."""
     paths = []
@@ -87,6 +90,10 @@ def plot_embeddings(out_dir: Path, results: list[dict]) -> list[Path]:
             continue
         done.add(result["env"])
         truth, table = np.load(truth_path), np.load(table_path)
+        n_actions = len(truth)
+        if n_actions > _MAX_POINTS:  # a million dots are one blob: the same random subset on both sides
+            shown = np.sort(np.random.default_rng(0).choice(n_actions, _MAX_POINTS, replace=False))
+            truth, table = truth[shown], table[shown]
         span = truth.max(axis=0) - truth.min(axis=0)
         unit = (truth - truth.min(axis=0)) / np.where(span > 0, span, 1)
         colours = np.column_stack([unit[:, 0], unit[:, 1], np.full(len(unit), 0.5)])  # the paper's R, G, B
@@ -97,7 +104,8 @@ def plot_embeddings(out_dir: Path, results: list[dict]) -> list[Path]:
         axes[1].scatter(learned[:, 0], learned[:, 1], c=colours, s=6)
         r2 = result.get("table_r2")
         axes[1].set(title=f"learned embeddings ({result['algorithm']}, seed {result['seed']}, R² {r2:.2f})", aspect="equal")
-        fig.suptitle(f"{result['env']}: {len(truth)} actions")
+        shown_text = f" ({len(truth):,} shown)" if len(truth) < n_actions else ""
+        fig.suptitle(f"{result['env']}: {n_actions:,} actions{shown_text}")
         paths.append(_save(fig, out_dir / f"embeddings_{result['env']}.png"))
     return paths
 
@@ -168,6 +176,7 @@ def runs_table(out_dir: Path, results: list[dict], threshold: float = 0.8) -> pd
                 else "n/a",
                 "table R²": result.get("table_r2", float("nan")),
                 "wall time s": result["wall_time_s"],
+                "peak memory MiB": result.get("peak_rss_mib", float("nan")),
             }
         )
     return pd.DataFrame(rows)

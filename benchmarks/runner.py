@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import resource
 import shutil
 import time
 from collections.abc import MutableMapping
@@ -171,7 +172,10 @@ def build_model(
         table = prior_embeddings(config.env_id)
         env = VecActionEmbedding(venv, embedding_dim=table.shape[1], initial_embeddings=table, **config.wrapper)
     else:
-        env = VecActionEmbedding(venv, embedding_dim=config.embedding_dim, **config.wrapper)
+        wrapper = dict(config.wrapper)
+        if isinstance(wrapper.get("action_features"), str):  # names the env attribute that holds them
+            wrapper["action_features"] = venv.get_attr(wrapper["action_features"], [0])[0]
+        env = VecActionEmbedding(venv, embedding_dim=config.embedding_dim, **wrapper)
     if config.action_noise_std is not None:
         noise = np.full(env.embedding_dim, config.action_noise_std)
         common["action_noise"] = NormalActionNoise(np.zeros_like(noise), noise)
@@ -227,6 +231,8 @@ def run_one(
         "final_success_rate": final["success_rate"],
         "final_mean_return": final["mean_return"],
         "wall_time_s": time.perf_counter() - start,
+        # the process's high-water mark (Linux: KiB); one process per run (cluster.local_processes)
+        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "config": vars(config),
     }
     if callbacks:

@@ -27,8 +27,10 @@ from sb3_pgra.transitions import (
 )
 from sb3_pgra.vec_action_embedding import VecActionEmbedding
 
-# Uniform box points of the table's geometry after the initial phase (about 1 s at 2^16 actions).
+# Uniform box points of the table's geometry after the initial phase (about 1 s at 2^16 actions),
+# fewer beyond 2^16 so that the scores stay within 2^31 (at 2^20: 2,048 points, 7 s, not 70 s).
 _GEOMETRY_POINTS = 20_000
+_GEOMETRY_SCORES = 2**31
 # An initial phase whose loss is less than 1% below the untrained table's has learned nothing.
 _NO_GAIN = 0.01
 
@@ -519,7 +521,8 @@ class ActionRepresentationCallback(BaseCallback):
         return venv.get_attr("action_features", [0])[0] if venv.has_attr("action_features") else None
 
     def _table_geometry(self) -> dict[str, float]:
-        return table_geometry(self.representation, self._action_features(), n_points=_GEOMETRY_POINTS, seed=0)
+        n_points = min(_GEOMETRY_POINTS, max(_GEOMETRY_SCORES // self.representation.n_actions, 1))
+        return table_geometry(self.representation, self._action_features(), n_points=n_points, seed=0)
 
     def _log_table_image(self) -> None:
         picture = table_image(self.representation.action_embeddings(), self._action_features())

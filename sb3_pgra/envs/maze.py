@@ -123,6 +123,14 @@ class MazeEnv(gym.Env):
         """A-priori action features (the fixed-table baseline's table): the true displacements."""
         return self.action_displacements
 
+    @property
+    def actuator_bits(self) -> np.ndarray:
+        """
+        A-priori action metadata that does not reveal the effect: ``(|A|, k)`` float32 0/1, which of
+        the working actuators each action switches on (rows for ``action_features=``, RESULTS.md 21).
+        """
+        return actuator_subsets(self.active_actuators or self.n_actuators).astype(np.float32)
+
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         self._position = np.array(START, dtype=np.float64)
