@@ -67,10 +67,12 @@ def test_rl_starts_from_a_fresh_reset_after_the_initial_phase():
 
     def probe(locals_, globals_):
         observed.setdefault("first_obs", locals_["self"]._last_obs.copy())
+        observed.setdefault("starts", locals_["self"]._last_episode_starts.copy())
         return True
 
     model.learn(10, callback=[callback, probe_callback(probe)])
     np.testing.assert_allclose(observed["first_obs"], np.tile(START, (2, 1)), atol=1e-6)
+    assert observed["starts"].dtype == bool and observed["starts"].all()  # as SB3's own reset leaves them
 
 
 def probe_callback(fn):
@@ -96,7 +98,7 @@ def test_freeze_keeps_the_table_and_learning_moves_it(freeze):
     assert moved != freeze
     logged = model.logger.name_to_value
     assert "pgra/distinct_actions" in logged
-    assert ("pgra/loss" in logged) != freeze
+    assert ("pgra/loss" in logged) != freeze and ("pgra/accuracy" in logged) != freeze
 
 
 def test_switching_to_the_sampled_softmax_between_learn_calls_rebuilds_the_optimisers():
@@ -430,3 +432,95 @@ def test_an_explicit_seed_fixes_the_random_phase_whatever_the_models():
 def test_the_smallest_settings_are_accepted():
     callback = ActionRepresentationCallback(negative_samples=1, table_image_every=0)
     assert (callback.negative_samples, callback.table_image_every) == (1, 0)
+
+
+def test_a_one_step_initial_phase_runs_and_restarts_the_episode():
+    env = VecActionEmbedding(maze_venv(4, n_envs=1), embedding_dim=2)
+    model = A2C(PGRAPolicy, env, n_steps=5, seed=0)
+    callback = ActionRepresentationCallback(initial_phase_steps=1, max_initial_epochs=1)
+    observed = {}
+
+    def probe(locals_, globals_):  # at the first RL step
+        observed.setdefault("episode_steps", len(env.venv.get_attr("rewards")[0]))  # Monitor's count since the reset
+        return True
+
+    model.learn(5, callback=[callback, probe_callback(probe)])
+    assert callback.initial_phase_stats["transitions"] == 1 and bool(model.policy.action_representation.fitted)
+    assert observed["episode_steps"] == 1  # the random step's episode was reset: RL's first step is its episode's first
+
+
+def test_the_fitting_time_leaves_out_the_collection():
+    model = A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4, n_envs=2), embedding_dim=2), n_steps=5, seed=0)
+    callback = ActionRepresentationCallback(initial_phase_steps=4000, max_initial_epochs=2)
+    model.learn(10, callback=callback)
+    fitting = []
+    fit = callback.trainer.fit_until_plateau
+
+    def timed(*args, **kwargs):
+        start = time.perf_counter()
+        out = fit(*args, **kwargs)
+        fitting.append(time.perf_counter() - start)
+        return out
+
+    callback.trainer.fit_until_plateau = timed
+    stats = callback.run_initial_phase(4000)
+    # fit_time_s: the fitting and its input standardisation, not the collection before it
+    assert fitting[0] <= stats["fit_time_s"] < fitting[0] + stats["collect_time_s"]
+
+
+def test_a_phase_of_a_single_transition_is_fitted():
+    model = A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4, n_envs=1), embedding_dim=2), n_steps=5, seed=0)
+    callback = ActionRepresentationCallback(initial_phase_steps=0)
+    model.learn(5, callback=callback)
+    one = collect_random_transitions(maze_venv(4, n_envs=1), 1, np.random.default_rng(0))
+    callback.initial_transitions = one
+    assert callback.run_initial_phase(0)["transitions"] == 1
+
+
+def test_the_exploration_statistics_are_per_embedding():
+    model = A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4, n_envs=1), embedding_dim=2), n_steps=5, seed=0)
+    callback = ActionRepresentationCallback(initial_phase_steps=0, freeze=True)
+    model.learn(5, callback=callback)
+    model.logger.name_to_value.clear(), model.logger.name_to_count.clear()
+    transitions = collect_random_transitions(maze_venv(4, n_envs=1), 4, np.random.default_rng(0))
+    transitions = transitions._replace(actions=np.array([3, 3, 5, 3]))
+    callback._log_exploration(transitions, np.array([[3.0, 4.0], [0.0, 0.5], [0.6, 0.8], [0.0, -2.0]]))
+    logged = model.logger.name_to_value
+    assert logged["pgra/distinct_actions"] == pytest.approx(2 / 4)
+    assert logged["pgra/embedding_norm"] == pytest.approx((5.0 + 0.5 + 1.0 + 2.0) / 4)  # the norm of each embedding
+    assert logged["pgra/embedding_outside_table"] == pytest.approx(2 / 4)  # embeddings with a coordinate beyond ±1
+
+
+def test_the_projector_writes_each_pictured_update_at_its_own_step(tmp_path):
+    model = A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4, n_envs=4), embedding_dim=2), n_steps=5, seed=0)
+    model.set_logger(configure(str(tmp_path), ["tensorboard"]))
+    callback = ActionRepresentationCallback(
+        initial_phase_steps=500, max_initial_epochs=2, projector=True, table_image_every=1, batch_size=64
+    )
+    model.learn(200, callback=callback)
+    steps = sorted(path.name for path in tmp_path.iterdir() if path.is_dir() and path.name.isdigit())
+    assert callback.n_updates >= 2 and steps == [f"{update:05d}" for update in range(callback.n_updates + 1)]
+
+
+def test_an_off_policy_learner_under_vec_normalize_restarts_from_the_original_reset():
+    from stable_baselines3 import TD3
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from sb3_pgra import PGRATD3Policy
+
+    venv = make_vec_env("CartPole-v1", n_envs=4, seed=0)  # random starts, unlike the Maze's
+    env = VecNormalize(VecActionEmbedding(venv, embedding_dim=2, action_bound=1.0), norm_reward=False)
+    model = TD3(PGRATD3Policy, env, learning_starts=100, seed=0)
+    observed = {}
+
+    class AtRolloutStart(ActionRepresentationCallback):  # right after the restart, before any RL step
+        def _on_rollout_start(self) -> None:
+            super()._on_rollout_start()
+            observed.setdefault("original", model._last_original_obs.copy())
+            observed.setdefault("normalised", model._last_obs.copy())
+            observed.setdefault("renormalised", env.normalize_obs(model._last_original_obs))
+
+    model.learn(8, callback=AtRolloutStart(initial_phase_steps=400, max_initial_epochs=1))
+    starts = observed["original"]
+    assert len(np.unique(starts.round(4), axis=0)) > 1  # the resets differ, so a stale one would show
+    np.testing.assert_allclose(observed["renormalised"], observed["normalised"], atol=1e-5)
