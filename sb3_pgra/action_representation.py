@@ -55,6 +55,20 @@ def mapping_chunk(batch: int) -> int:
     return max(_MAPPING_CHUNK, _SCRATCH_SCORES // max(batch, 1))
 
 
+def row_max(scores: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+    """
+    :return: Each row's largest score and the first column that holds it, as ``scores.max(dim=1)``.
+        On the CPU through numpy's argmax, measured 4x faster there than torch's max with indices
+        (benchmarks/RESULTS.md, section 21)
+    """
+    if scores.device.type != "cpu":
+        values, indices = scores.max(dim=1)
+        return values, indices
+    array = scores.numpy()
+    indices = array.argmax(axis=1)
+    return th.from_numpy(array[np.arange(len(array)), indices]), th.from_numpy(indices.astype(np.int64, copy=False))
+
+
 def flatten_observation(obs: th.Tensor | dict[str, th.Tensor], observation_space: spaces.Space) -> th.Tensor:
     """
     Preprocess an observation batch the way SB3 does (one-hot for discrete, images to [0, 1])
@@ -461,9 +475,9 @@ class ActionRepresentation(nn.Module):
         emb = self._checked_embeddings(embeddings)
         masked = self._checked_masked(action_masks, len(emb))
         chunks = self._chunk_scores(emb, masked)
-        best_score, best_index = next(chunks)[1].max(dim=1)
+        best_score, best_index = row_max(next(chunks)[1])
         for start, scores in chunks:
-            chunk_score, chunk_index = scores.max(dim=1)
+            chunk_score, chunk_index = row_max(scores)
             better = chunk_score > best_score  # strict: an earlier chunk keeps its tie
             best_score = th.where(better, chunk_score, best_score)
             best_index = th.where(better, chunk_index + start, best_index)
