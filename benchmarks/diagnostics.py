@@ -67,10 +67,17 @@ def fitted_model(
     temperature: float | str = 1.0,
     g_net_arch: tuple[int, ...] = (),
     given: Transitions | None = None,
+    bit_rows: bool = False,
 ) -> tuple[A2C, ActionRepresentationCallback]:
-    """:return: A2C + PG-RA on the Maze right after the initial phase (on ``given`` transitions instead, if any)."""
+    """
+    :param bit_rows: Rows computed from the actions' actuator bits (``action_features``), not free
+    :return: A2C + PG-RA on the Maze right after the initial phase (on ``given`` transitions instead, if any)
+    """
     venv = make_vec_env(f"sb3_pgra/Maze{n_actuators}-v0", n_envs=8, seed=seed)
-    wrapper = VecActionEmbedding(venv, embedding_dim=2, temperature=temperature, g_net_arch=g_net_arch)
+    features = venv.get_attr("actuator_bits", [0])[0] if bit_rows else None
+    wrapper = VecActionEmbedding(
+        venv, embedding_dim=2, temperature=temperature, g_net_arch=g_net_arch, action_features=features
+    )
     model = A2C(PGRAPolicy, wrapper, seed=seed)
     steps = transitions if given is None else 0
     callback = ActionRepresentationCallback(initial_phase_steps=steps, initial_transitions=given, freeze=True, seed=seed)
@@ -79,7 +86,12 @@ def fitted_model(
 
 
 def table_report(
-    mazes: list[int], seeds: list[int], transitions: int | str, temperatures: list[float | str], g_net_arch: tuple[int, ...]
+    mazes: list[int],
+    seeds: list[int],
+    transitions: int | str,
+    temperatures: list[float | str],
+    g_net_arch: tuple[int, ...],
+    bit_rows: bool = False,
 ) -> None:
     """
     Per Maze size, seed and softmax temperature: the initial phase's loss and time, the table's R²,
@@ -93,7 +105,7 @@ def table_report(
     for n in mazes:
         for seed in seeds:
             for temperature in temperatures:
-                model, callback = fitted_model(n, seed, transitions, temperature, g_net_arch)
+                model, callback = fitted_model(n, seed, transitions, temperature, g_net_arch, bit_rows=bit_rows)
                 print(table_row(f"2^{n}", seed, temperature, callback, model), flush=True)
 
 
@@ -475,6 +487,7 @@ def main(argv: list[str] | None = None) -> None:
     table.add_argument("--temperatures", nargs="+", type=lambda t: t if t == "learned" else float(t), default=[1.0],
                        help="softmax temperatures τ: numbers or 'learned'")  # fmt: skip
     table.add_argument("--g-net-arch", nargs="*", type=int, default=[], help="hidden layers of ĝ (default: none)")
+    table.add_argument("--bit-rows", action="store_true", help="rows computed from the actions' actuator bits")
     obstruction = sub.add_parser("obstruction")
     obstruction.add_argument("--mazes", nargs="+", type=int, default=[8, 12])
     obstruction.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
@@ -511,7 +524,8 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     th.set_num_threads(1)
     if args.command == "table":
-        table_report(args.mazes, args.seeds, args.transitions or "auto", args.temperatures, tuple(args.g_net_arch))
+        transitions = args.transitions or "auto"
+        table_report(args.mazes, args.seeds, transitions, args.temperatures, tuple(args.g_net_arch), args.bit_rows)
     elif args.command == "obstruction":
         obstruction_report(args.mazes, args.seeds, tuple(args.g_net_arch))
     elif args.command == "box":
