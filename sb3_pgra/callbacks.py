@@ -39,12 +39,18 @@ _NO_GAIN = 0.01
 INFORMATIVE_TRANSITION_ATTR = "informative_transition_key"
 
 
-def auto_initial_phase_steps(n_actions: int) -> int:
+def auto_initial_phase_steps(n_actions: int, feature_rows: bool = False) -> int:
     """
-    Default size of the random-action phase: enough transitions to see every action ~50 times
-    (measured on the Maze: the table's structure needs tens of samples per action), at least 20k.
+    Default size of the random-action phase. A free table: enough transitions to see every action
+    ~50 times (measured on the Maze: its structure needs tens of samples per action), at least 20k.
+    Rows computed from ``action_features``: 20k whatever |A|, as their parameters do not grow with
+    it (measured on the Maze, rows from actuator bits: R² 0.94-0.97 from 20k at 2^12 to 2^20
+    actions, benchmarks/RESULTS.md section 21).
+
+    :param n_actions: |A|
+    :param feature_rows: The rows come from ``action_features``
     """
-    return max(20_000, 50 * int(n_actions))
+    return 20_000 if feature_rows else max(20_000, 50 * int(n_actions))
 
 
 @contextmanager
@@ -92,8 +98,9 @@ class ActionRepresentationCallback(BaseCallback):
     the last minibatch after each later update.
 
     :param initial_phase_steps: Random-action env steps for the initial phase; ``"auto"``
-        scales with |A| (:func:`auto_initial_phase_steps`), or is 0 when ``initial_transitions``
-        are given; 0 and no ``initial_transitions`` skips the phase
+        scales with |A| for a free table and is 20k for rows from ``action_features``
+        (:func:`auto_initial_phase_steps`), or is 0 when ``initial_transitions`` are given; 0 and
+        no ``initial_transitions`` skips the phase
     :param initial_transitions: (s, a, s') transitions to fit the initial phase on, in the
         env's own observation encoding, besides (or instead of) random ones
     :param transition_filter: Name of a boolean ``info`` entry: only transitions where it is true
@@ -303,7 +310,10 @@ class ActionRepresentationCallback(BaseCallback):
     # --- the initial phase ------------------------------------------------------------------------
     def _initial_phase_size(self) -> int:
         if self.initial_phase_steps == "auto":
-            return 0 if self.initial_transitions is not None else auto_initial_phase_steps(self.representation.n_actions)
+            if self.initial_transitions is not None:
+                return 0
+            representation = self.representation
+            return auto_initial_phase_steps(representation.n_actions, representation.action_features is not None)
         return int(self.initial_phase_steps)
 
     def run_initial_phase(self, n_steps: int, progress_bar: bool = False) -> dict[str, float]:

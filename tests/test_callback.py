@@ -114,6 +114,7 @@ def test_switching_to_the_sampled_softmax_between_learn_calls_rebuilds_the_optim
 def test_auto_initial_phase_scales_with_the_action_set():
     assert auto_initial_phase_steps(16) == 20_000
     assert auto_initial_phase_steps(4096) == 204_800
+    assert auto_initial_phase_steps(2**20, feature_rows=True) == 20_000  # rows from features: not per action
     assert auto_negative_samples(4096) is None and auto_negative_samples(65_536) == 1024
 
 

@@ -118,3 +118,14 @@ def test_the_border_stops_the_agent_inside_the_unit_square():
     for _ in range(5):
         obs, *_ = env.step(down)
     assert 0.0 <= obs[1] < SUB_STEP and obs[0] == pytest.approx(START[0])
+
+
+@pytest.mark.parametrize("active", [None, 3])
+def test_actuator_bits_say_which_working_actuators_each_action_switches_on(active):
+    env = MazeEnv(6, active_actuators=active)
+    bits = env.actuator_bits
+    k = active or 6
+    assert bits.shape == (2**k, k) and bits.dtype == np.float32 and set(np.unique(bits)) == {0.0, 1.0}
+    np.testing.assert_array_equal(bits @ (2.0 ** np.arange(k)), np.arange(2**k))  # action a is the bits of a
+    directions, *_ = np.linalg.lstsq(bits, env.action_displacements, rcond=None)  # an actuator's move, from the bits
+    np.testing.assert_allclose(bits @ directions, env.action_displacements, atol=1e-9)  # the sum of its actuators' moves

@@ -31,7 +31,7 @@ def cut(learn):
 
 on_policy.OnPolicyAlgorithm.learn = cut(on_policy.OnPolicyAlgorithm.learn)
 off_policy.OffPolicyAlgorithm.learn = cut(off_policy.OffPolicyAlgorithm.learn)
-callbacks.auto_initial_phase_steps = lambda n_actions: 4_000
+callbacks.auto_initial_phase_steps = lambda n_actions, feature_rows=False: 4_000
 init = callbacks.ActionRepresentationCallback.__init__
 
 
