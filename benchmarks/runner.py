@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import csv
 import json
-import resource
 import shutil
+import sys
 import time
 from collections.abc import MutableMapping
 from pathlib import Path
@@ -142,6 +142,16 @@ class EvaluationCurve(BaseCallback):
         return True
 
 
+def peak_memory_mib() -> float:
+    """:return: This process's peak resident memory so far, in MiB (NaN where the OS does not say: Windows)."""
+    try:
+        import resource
+    except ImportError:
+        return float("nan")
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / 2**20 if sys.platform == "darwin" else peak / 2**10  # bytes on macOS, KiB on Linux
+
+
 def prior_embeddings(env_id: str) -> np.ndarray:
     """The env's a-priori ``action_features`` (one row per action), scaled into the table's ``[-1, 1]``."""
     env = gym.make(env_id).unwrapped
@@ -231,8 +241,7 @@ def run_one(
         "final_success_rate": final["success_rate"],
         "final_mean_return": final["mean_return"],
         "wall_time_s": time.perf_counter() - start,
-        # the process's high-water mark (Linux: KiB); one process per run (cluster.local_processes)
-        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "peak_rss_mib": peak_memory_mib(),  # one process per run (cluster.local_processes)
         "config": vars(config),
     }
     if callbacks:

@@ -8,7 +8,7 @@ from benchmarks import cli, speed
 from benchmarks.config import resolve
 from benchmarks.runner import build_model, prior_embeddings
 from sb3_pgra import PGRATD3Policy
-from sb3_pgra.envs.maze import action_displacements
+from sb3_pgra.envs.maze import action_displacements, actuator_subsets
 
 
 def test_config_resolves_defaults_and_overrides():
@@ -138,6 +138,14 @@ def test_the_table_reports_the_interquartile_mean_of_the_final_scores():
     assert low < 0.55 < high and row["final return (mean)"] == pytest.approx(35.0) and row["seeds"] == 8
 
 
+def test_a_named_env_attribute_gives_the_rows_their_features(tmp_path):
+    config = resolve("maze4", "a2c-pgra", {"wrapper.action_features": "actuator_bits"})
+    model, _ = build_model(config, seed=0, tensorboard_dir=tmp_path)
+    features = model.policy.action_representation.action_features
+    np.testing.assert_array_equal(features.numpy(), actuator_subsets(4))
+    assert config.wrapper["action_features"] == "actuator_bits"  # the result's config keeps the name, not 16 rows
+
+
 def test_grid_progress_names_the_running_runs_in_plain_lines_off_a_terminal(tmp_path):
     import io
 
@@ -147,6 +155,7 @@ def test_grid_progress_names_the_running_runs_in_plain_lines_off_a_terminal(tmp_
     status: dict[str, str] = {}
     config = resolve("maze4", "a2c-pgra", {"pgra.initial_phase_steps": 500})
     result = run_one(config, 0, 3000, 1000, 1, tmp_path, status)
+    assert result["peak_rss_mib"] > 100  # this process's, with torch loaded
     assert status == {"maze4 a2c-pgra s0": "3k/3k, eval success " + f"{result['final_success_rate']:.2f}"}
     stream = io.StringIO()  # not a terminal: plain lines
     progress = GridProgress(2, status, stream=stream, log_every=0.0)
