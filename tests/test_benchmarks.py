@@ -165,3 +165,14 @@ def test_grid_progress_names_the_running_runs_in_plain_lines_off_a_terminal(tmp_
     lines = stream.getvalue().splitlines()
     assert len(lines) == 2 and "0/2 runs done; running maze4 a2c-pgra s0: 3k/3k, eval success" in lines[0]
     assert "1/2 runs done; finished maze4 a2c-pgra s0: success" in lines[1] and status == {}
+
+
+def test_the_index_comparison_scores_a_search_against_the_exact_rows():
+    from benchmarks.approximate_index import agreement, query_batches
+
+    table = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 2.0]], dtype=np.float32)
+    queries = np.array([[0.1, 0.0], [0.9, 0.0]], dtype=np.float32)
+    same, ratio = agreement(np.array([0, 0]), np.array([0, 1]), table, queries)  # the second query given row 0
+    assert same == 0.5 and ratio == pytest.approx(9.0)  # 0.9 away instead of 0.1
+    near = query_batches(table, batch=4, calls=3, kind="near", seed=0)
+    assert len(near) == 3 and all(np.abs(batch[:, None] - table[None]).sum(axis=2).min(axis=1).max() < 0.5 for batch in near)
