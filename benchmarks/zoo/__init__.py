@@ -11,9 +11,10 @@ from typing import Any
 
 from sb3_pgra import FourierFeaturesExtractor
 
-from ..config import MAZES, resolve
+from ..config import resolve
 
 # RL steps per Maze: the budgets of benchmarks/RESULTS.md (300k on 2^4, 2^8 and 2^16; 1M on 2^12).
+# Not Maze-2^20: its rows come from the env's actuator bits, an array rl-zoo3's settings cannot hold.
 BUDGETS = {"maze4": 300_000, "maze8": 300_000, "maze12": 1_000_000, "maze16": 300_000}
 
 
@@ -24,7 +25,7 @@ def zoo_hyperparams(algorithm: str) -> dict[str, dict[str, Any]]:
         ``vec_env_wrapper`` and the action-representation callback as ``callback``
     """
     hyperparams = {}
-    for env in MAZES:
+    for env in BUDGETS:
         config = resolve(env, algorithm)
         policy_kwargs = dict(config.policy_kwargs)
         if config.features == "fourier":
