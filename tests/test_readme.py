@@ -44,19 +44,31 @@ callbacks.ActionRepresentationCallback.__init__ = short_init
 """
 
 
-def python_blocks(text: str) -> list[str]:
-    """:return: The README's ```python blocks, list-item indentation removed, in order."""
-    return [textwrap.dedent(match.group(2)) for match in re.finditer(r"^( *)```python\n(.*?)^\1```", text, re.S | re.M)]
+def python_blocks(text: str) -> list[tuple[str, bool]]:
+    """
+    :return: The README's ```python blocks, list-item indentation removed, in order, each with
+        whether an ``<!-- integration -->`` line comes right before it (a block too slow for the
+        fast suite: it runs in the integration step)
+    """
+    pattern = r"^(<!-- integration -->\n)?( *)```python\n(.*?)^\2```"
+    return [(textwrap.dedent(match.group(3)), bool(match.group(1))) for match in re.finditer(pattern, text, re.S | re.M)]
 
 
 BLOCKS = python_blocks(README.read_text(encoding="utf-8"))
 
 
 def test_the_readme_has_its_snippets():
-    assert len(BLOCKS) >= 3 and all("import" in block for block in BLOCKS)  # each one is self-contained
+    assert len(BLOCKS) >= 3 and all("import" in block for block, _ in BLOCKS)  # each one is self-contained
+    assert sum(slow for _, slow in BLOCKS) <= 2  # the fast suite runs the others
 
 
-@pytest.mark.parametrize("block", BLOCKS, ids=[f"block{index}" for index in range(len(BLOCKS))])
+@pytest.mark.parametrize(
+    "block",
+    [
+        pytest.param(block, id=f"block{index}", marks=[pytest.mark.integration] if slow else [])
+        for index, (block, slow) in enumerate(BLOCKS)
+    ],
+)
 def test_readme_block_runs_as_written(block, tmp_path):
     # The recommender snippet reads the user's own log: here, a synthetic one under that name.
     log = synthetic_click_log(300, 20_000, seed=0)
