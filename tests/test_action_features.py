@@ -107,6 +107,9 @@ def test_a_model_with_feature_rows_saves_loads_and_gains_actions(tmp_path):
     rep = model.policy.action_representation
     with pytest.raises(ValueError, match="need no fitting phase"):
         callback.add_actions(maze(12, 4), n_steps=100, features=bits[8:16])
+    with pytest.raises(ValueError, match="not rows"):
+        callback.add_actions(maze(12, 4), rows=np.zeros((8, 2), dtype=np.float32), features=bits[8:16])
+    assert rep.n_actions == 8
     stats = callback.add_actions(maze(12, 4), features=bits[8:16])
     assert stats == {"actions": 8.0, "transitions": 0.0} and rep.n_actions == 16
     th.testing.assert_close(rep.action_features, th.as_tensor(bits[:16]))

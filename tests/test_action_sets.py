@@ -178,6 +178,8 @@ def test_adding_actions_refuses_what_it_cannot_do(grown_model):
     rep = model.policy.action_representation
     with pytest.raises(ValueError, match="grows the action set"):
         callback.add_actions(growing_maze(4))
+    with pytest.raises(ValueError, match="grows the action set"):
+        callback.add_actions(growing_maze(5))  # as many actions as the table
     with pytest.raises(ValueError, match="n_steps must be"):
         callback.add_actions(growing_maze(6), n_steps=0)
     with pytest.raises(ValueError, match="3 sub-envs and the model's 2"):
@@ -300,3 +302,24 @@ def test_retired_flags_hold_across_growth_between_mappings():
     assert 1 not in rep.map_to_actions(rows).tolist()
     rep.restore_actions([1])
     assert rep.map_to_actions(rows[[1]]).tolist() == [1]
+
+
+def test_an_unfrozen_model_gains_actions_fits_their_rows_and_trains_on():
+    import time
+
+    env = VecActionEmbedding(growing_maze(2), embedding_dim=2)
+    model = A2C(PGRAPolicy, env, seed=0)
+    callback = ActionRepresentationCallback(initial_phase_steps=1000, batch_size=64)
+    model.learn(200, callback=callback)
+    rows = np.random.default_rng(0).uniform(-0.5, 0.5, (4, 2)).astype(np.float32)
+    start = time.perf_counter()
+    stats = callback.add_actions(growing_maze(3), rows=rows)
+    elapsed = time.perf_counter() - start
+    assert stats["transitions"] == 50 * 4  # "auto": 50 random steps per new action
+    assert all(model.logger.name_to_value[f"pgra/added_{key}"] == value for key, value in stats.items())
+    assert stats["collect_time_s"] > 0 and stats["collect_time_s"] + stats["fit_time_s"] <= elapsed
+    rep = model.policy.action_representation
+    assert not np.allclose(rep.action_embeddings()[4:].detach().numpy(), rows, atol=1e-3)  # the given rows were fitted
+    model.learn(400, callback=callback, reset_num_timesteps=False)  # online updates over the grown table
+    assert callback.n_updates > 0 and rep.n_actions == 8
+    assert callback.add_actions(growing_maze(4), n_steps=1)["transitions"] == 2  # one step of each sub-env

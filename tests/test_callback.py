@@ -374,7 +374,7 @@ def test_the_projector_labels_rows_by_the_envs_names_or_action_ids(tmp_path):
         (None, [str(i) for i in range(16)]),
     ):
         folder = tmp_path / str(wrapper_class)
-        venv = maze_venv(4, n_envs=2, wrapper_class=wrapper_class)
+        venv = maze_venv(4, n_envs=1, wrapper_class=wrapper_class)  # names read from sub-env 0
         model = A2C(PGRAPolicy, VecActionEmbedding(venv, embedding_dim=2), n_steps=5, seed=0)
         model.set_logger(configure(str(folder), ["tensorboard"]))
         model.learn(10, callback=ActionRepresentationCallback(initial_phase_steps=400, max_initial_epochs=2, projector=True))
@@ -525,3 +525,26 @@ def test_an_off_policy_learner_under_vec_normalize_restarts_from_the_original_re
     starts = observed["original"]
     assert len(np.unique(starts.round(4), axis=0)) > 1  # the resets differ, so a stale one would show
     np.testing.assert_allclose(observed["renormalised"], observed["normalised"], atol=1e-5)
+
+
+def test_the_logged_geometry_and_picture_are_the_tables_own():
+    import sb3_pgra.callbacks as callbacks_module
+    from sb3_pgra import table_geometry
+    from sb3_pgra.diagnostics import table_image
+
+    venv = maze_venv(4, n_envs=1)
+    model = A2C(PGRAPolicy, VecActionEmbedding(venv, embedding_dim=2), n_steps=5, seed=0)
+    callback = ActionRepresentationCallback(initial_phase_steps=500, max_initial_epochs=2, freeze=True)
+    model.learn(5, callback=callback)
+    rep, features = model.policy.action_representation, venv.get_attr("action_features", [0])[0]
+    expected = table_geometry(rep, features, n_points=20_000, seed=0)
+    assert {key: callback.initial_phase_stats[key] for key in expected} == expected
+    callback._log_table_image()
+    picture = model.logger.name_to_value["pgra/table"].image
+    np.testing.assert_array_equal(picture, table_image(rep.action_embeddings(), features))  # coloured by the features
+    assert not np.array_equal(picture, table_image(rep.action_embeddings()))
+    callbacks_module._GEOMETRY_SCORES, saved = 24, callbacks_module._GEOMETRY_SCORES
+    try:  # a huge table gets fewer points: here 24 // 16 = 1
+        assert callback._table_geometry()["box_rows_reached"] == 1 / 16
+    finally:
+        callbacks_module._GEOMETRY_SCORES = saved
