@@ -548,3 +548,17 @@ def test_the_logged_geometry_and_picture_are_the_tables_own():
         assert callback._table_geometry()["box_rows_reached"] == 1 / 16
     finally:
         callbacks_module._GEOMETRY_SCORES = saved
+
+
+@pytest.mark.parametrize("loss, uniform, warns", [(2.0, 2.02, True), (1.99, 2.02, False), (4.0, 4.039, True)])
+def test_the_learned_nothing_warning_is_a_share_of_the_untrained_loss(loss, uniform, warns):
+    import warnings
+
+    model = A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4, n_envs=1), embedding_dim=2), n_steps=5, seed=0)
+    callback = ActionRepresentationCallback(initial_phase_steps=0)
+    model.learn(5, callback=callback)
+    callback.initial_phase_stats = {"loss": loss, "uniform_loss": uniform}  # a gain of less than 1% of it warns
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        callback._report_initial_phase()
+    assert any("learned nothing" in str(warning.message) for warning in caught) == warns
