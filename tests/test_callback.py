@@ -388,7 +388,10 @@ def test_saturation_is_the_share_of_table_entries_on_the_box_edge():
     callback = ActionRepresentationCallback(initial_phase_steps=0, freeze=True)
     model.learn(5, callback=callback)  # no phase, frozen: the table is as given
     callback._log_table()
-    assert model.logger.name_to_value["pgra/table_saturation"] == pytest.approx(0.5)
+    logged = model.logger.name_to_value
+    assert logged["pgra/table_saturation"] == pytest.approx(0.5)
+    assert logged["pgra/table_abs_mean"] == pytest.approx((0.995 * 2 * 8 + 0.5 * 8) / 32, abs=1e-5)
+    assert logged["pgra/temperature"] == model.policy.action_representation.current_temperature()
 
 
 def test_an_initial_phase_with_nothing_to_fit_says_so():
@@ -562,3 +565,16 @@ def test_the_learned_nothing_warning_is_a_share_of_the_untrained_loss(loss, unif
         warnings.simplefilter("always")
         callback._report_initial_phase()
     assert any("learned nothing" in str(warning.message) for warning in caught) == warns
+
+
+def test_online_updates_log_their_time_and_later_learn_calls_go_on_with_the_rng():
+    model = A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4, n_envs=4), embedding_dim=2), n_steps=5, seed=0)
+    model.set_logger(configure(None, ["csv"]))
+    callback = ActionRepresentationCallback(initial_phase_steps=500, max_initial_epochs=2, batch_size=64)
+    start = time.perf_counter()
+    model.learn(200, callback=callback)
+    elapsed = time.perf_counter() - start
+    assert callback.n_updates > 0 and 0 < model.logger.name_to_value["pgra/update_time_s"] < elapsed
+    rng = callback._rng  # seeded once from the model's seed...
+    model.learn(40, callback=callback, reset_num_timesteps=False)
+    assert callback._rng is rng  # ...and not re-seeded by a later learn(), which would repeat its draws
