@@ -28,7 +28,7 @@ from sb3_pgra.transitions import (
 from sb3_pgra.vec_action_embedding import VecActionEmbedding
 
 # Uniform box points of the table's geometry after the initial phase (about 1 s at 2^16 actions),
-# fewer beyond 2^16 so that the scores stay within 2^31 (at 2^20: 2,048 points, 7 s, not 70 s).
+# fewer beyond 2^16 so that the scores stay within 2^31 (at 2^20: 2,048 points; 20,000 took 70 s there).
 _GEOMETRY_POINTS = 20_000
 _GEOMETRY_SCORES = 2**31
 # An initial phase whose loss is less than 1% below the untrained table's has learned nothing.
