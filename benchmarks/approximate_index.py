@@ -18,16 +18,13 @@ from gymnasium import spaces
 
 from sb3_pgra import ActionRepresentation
 
+from .speed import seconds_per_call
+
 
 def median_ms(search: Callable[[np.ndarray], np.ndarray], queries: list[np.ndarray]) -> float:
     """:return: Median milliseconds per call of ``search`` over the query batches (after one warm-up call)."""
     search(queries[0])
-    times = []
-    for batch in queries:
-        start = time.perf_counter()
-        search(batch)
-        times.append(time.perf_counter() - start)
-    return 1e3 * float(np.median(times))
+    return 1e3 * float(np.median(seconds_per_call(search, queries)))
 
 
 def query_batches(table: np.ndarray, batch: int, calls: int, kind: str, seed: int) -> list[np.ndarray]:

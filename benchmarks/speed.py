@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import argparse
 import time
+from collections.abc import Callable, Iterable
+from typing import Any
 
 import numpy as np
 import torch as th
@@ -72,6 +74,16 @@ def throughput(n_actuators: int, n_envs: int, steps: int, seed: int = 0) -> list
     return rows
 
 
+def seconds_per_call(call: Callable[[Any], object], inputs: Iterable[Any]) -> np.ndarray:
+    """:return: The wall time of ``call(x)`` for each ``x`` of ``inputs``, in seconds."""
+    times = []
+    for x in inputs:
+        start = time.perf_counter()
+        call(x)
+        times.append(time.perf_counter() - start)
+    return np.array(times)
+
+
 def mapping_cost(action_counts: list[int], dims: list[int], batch: int, calls: int) -> list[dict]:
     rows = []
     space = spaces.Box(0, 1, shape=(2,), dtype=np.float32)
@@ -92,11 +104,7 @@ def mapping_cost(action_counts: list[int], dims: list[int], batch: int, calls: i
                 masked_times.append(time.perf_counter() - start)
             # The floor: one read of the cached score matrix, all an exact mapping must touch.
             matrix = representation._mapping_matrix()
-            floor = []
-            for _ in range(calls):
-                start = time.perf_counter()
-                matrix.sum()
-                floor.append(time.perf_counter() - start)
+            floor = seconds_per_call(th.Tensor.sum, [matrix] * calls)
             start = time.perf_counter()
             with th.no_grad():
                 representation.raw_embeddings.add_(0.0)  # as after an update: the cache is rebuilt
@@ -129,12 +137,7 @@ def median_step_ms(representation: ActionRepresentation, negatives: int | None, 
     trainer = RepresentationTrainer(representation, 1e-2, batch, negatives, rng)
     obs, next_obs = th.rand(batch, 2), th.rand(batch, 2)
     actions = th.as_tensor(rng.integers(representation.n_actions, size=batch))
-    times = []
-    for _ in range(steps):
-        start = time.perf_counter()
-        trainer.step(obs, actions, next_obs)
-        times.append(time.perf_counter() - start)
-    return 1e3 * float(np.median(times))
+    return 1e3 * float(np.median(seconds_per_call(lambda _: trainer.step(obs, actions, next_obs), range(steps))))
 
 
 def update_cost(action_counts: list[int], dims: list[int], batch: int, steps: int, negatives: int) -> list[dict]:
