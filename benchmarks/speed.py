@@ -74,12 +74,12 @@ def throughput(n_actuators: int, n_envs: int, steps: int, seed: int = 0) -> list
     return rows
 
 
-def seconds_per_call(call: Callable[[Any], object], inputs: Iterable[Any]) -> np.ndarray:
-    """:return: The wall time of ``call(x)`` for each ``x`` of ``inputs``, in seconds."""
+def seconds_per_call(call: Callable[..., object], *inputs: Iterable[Any]) -> np.ndarray:
+    """:return: The wall time of ``call(*x)`` for each ``x`` of ``zip(*inputs)``, in seconds."""
     times = []
-    for x in inputs:
+    for x in zip(*inputs, strict=True):
         start = time.perf_counter()
-        call(x)
+        call(*x)
         times.append(time.perf_counter() - start)
     return np.array(times)
 
@@ -93,15 +93,14 @@ def mapping_cost(action_counts: list[int], dims: list[int], batch: int, calls: i
             representation = ActionRepresentation(space, n, d)
             queries = rng.normal(size=(calls, batch, d)).astype(np.float32)
             representation.map_to_actions(queries[0])  # fill the table cache
-            times, masked_times = [], []
-            masks = rng.random((4, batch, n)) < 0.9  # a few action masks (10% masked), reused: (batch, n) each
-            for index, query in enumerate(queries):
-                start = time.perf_counter()
-                representation.map_to_actions(query)
-                times.append(time.perf_counter() - start)
-                start = time.perf_counter()
-                representation.map_to_actions(query, masks[index % len(masks)])
-                masked_times.append(time.perf_counter() - start)
+            # Four action masks per share of masked actions, (batch, n) each, reused: most actions
+            # valid (the bounded search's case) and most masked (the masked pass's)
+            masks = {share: rng.random((4, batch, n)) >= share for share in (0.1, 0.9)}
+            times = seconds_per_call(representation.map_to_actions, queries)
+            masked_times = {
+                share: seconds_per_call(representation.map_to_actions, queries, [share_masks[i % 4] for i in range(calls)])
+                for share, share_masks in masks.items()
+            }
             # The floor: one read of the cached score matrix, all an exact mapping must touch.
             matrix = representation._mapping_matrix()
             floor = seconds_per_call(th.Tensor.sum, [matrix] * calls)
@@ -111,23 +110,24 @@ def mapping_cost(action_counts: list[int], dims: list[int], batch: int, calls: i
             representation.map_to_actions(queries[0])
             refresh = time.perf_counter() - start
             table_bytes = (2 * d + 1) * n * 4  # W and the cached [tanh(W)ᵀ; -‖tanh(W)‖²], float32
-            scratch_bytes = batch * min(n, mapping_chunk(batch)) * 4  # one chunk's scores, kept between calls
-            rows.append(
-                {
-                    "actions": n,
-                    "d": d,
-                    "batch": batch,
-                    "median ms/call": 1e3 * float(np.median(times)),
-                    "p95 ms/call": 1e3 * float(np.percentile(times, 95)),
-                    "median ms/call, masked": 1e3 * float(np.median(masked_times)),
-                    "masked / unmasked": float(np.median(masked_times) / np.median(times)),
-                    "floor ms (one read of the matrix)": 1e3 * float(np.median(floor)),
-                    "unmasked / floor": float(np.median(times) / np.median(floor)),
-                    "ms after a table update": 1e3 * refresh,
-                    "table + cache MiB": table_bytes / 2**20,
-                    "scratch MiB": scratch_bytes / 2**20,
-                }
-            )
+            # One chunk's float32 scores and, when masked, its uint8 flags, kept between calls
+            scratch_bytes = batch * min(n, mapping_chunk(batch)) * 5
+            row = {
+                "actions": n,
+                "d": d,
+                "batch": batch,
+                "median ms/call": 1e3 * float(np.median(times)),
+                "p95 ms/call": 1e3 * float(np.percentile(times, 95)),
+            }
+            for share, share_times in masked_times.items():
+                row[f"median ms/call, {share:.0%} masked"] = 1e3 * float(np.median(share_times))
+                row[f"{share:.0%} masked / unmasked"] = float(np.median(share_times) / np.median(times))
+            row["floor ms (one read of the matrix)"] = 1e3 * float(np.median(floor))
+            row["unmasked / floor"] = float(np.median(times) / np.median(floor))
+            row["ms after a table update"] = 1e3 * refresh
+            row["table + cache MiB"] = table_bytes / 2**20
+            row["scratch MiB"] = scratch_bytes / 2**20
+            rows.append(row)
     return rows
 
 

@@ -22,6 +22,13 @@ METRICS = ("euclidean", "dot")
 # measured chunk sizes: benchmarks/RESULTS.md, section 5b).
 _MAPPING_CHUNK = 4096
 _SCRATCH_SCORES = 2**22
+# The first pass keeps each block's best score (a block of 256 measured fastest at 10^6 x 16,
+# RESULTS.md section 24); only the best blocks are searched for an index.
+_MAPPING_BLOCK = 256
+# With masks, the blocks searched exactly (by their unmasked best score) before a row takes the masked
+# pass, and about how many flags per row judge whether masks leave most actions valid.
+_SEARCHED_BLOCKS = 8
+_MASK_SAMPLE = 4096
 # A masked action's score is lowered by this much, inside the matmul: the chunk's output starts as
 # the masked flags and the matmul adds onto -_MASK_PENALTY times them (beta), one pass where a
 # select or a separate addition took two or three (benchmarks/RESULTS.md, section 14). Real scores
@@ -51,8 +58,13 @@ register_optimizer_step_post_hook(_invalidate_stepped_tables)
 
 
 def mapping_chunk(batch: int) -> int:
-    """:return: Actions scored at once when mapping ``batch`` embeddings."""
-    return max(_MAPPING_CHUNK, _SCRATCH_SCORES // max(batch, 1))
+    """:return: Actions scored at once when mapping ``batch`` embeddings, a multiple of ``_MAPPING_BLOCK``."""
+    return max(_MAPPING_CHUNK, _SCRATCH_SCORES // max(batch, 1) // _MAPPING_BLOCK * _MAPPING_BLOCK)
+
+
+def mapping_block(chunk: int) -> int:
+    """:return: Actions per block of the mapping's first pass, for chunks of ``chunk`` actions (a multiple of it)."""
+    return _MAPPING_BLOCK if chunk % _MAPPING_BLOCK == 0 else chunk
 
 
 def row_max(scores: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
@@ -190,9 +202,9 @@ class ActionRepresentation(nn.Module):
 
         self._cache_version: tuple[tuple[int, th.device, int], ...] | None = None
         self._cached_matrix: th.Tensor | None = None
-        # One chunk's scores, kept between calls: a fresh 16 MiB tensor per chunk cost more than
-        # the matmul that fills it (page faults; RESULTS.md, section 14).
-        self._scratch: th.Tensor | None = None
+        # One chunk's scores (and masked flags) by dtype, kept between calls: a fresh 16 MiB tensor
+        # per chunk cost more than the matmul that fills it (page faults; RESULTS.md, section 14).
+        self._scratch: dict[th.dtype, th.Tensor] = {}
         self._retired_key: tuple[int, int] | None = None  # what _any_retired last looked at
         self._retired_any = False
         _LIVE_REPRESENTATIONS.add(self)
@@ -334,7 +346,8 @@ class ActionRepresentation(nn.Module):
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         super().__setstate__(state)
-        self.__dict__.setdefault("_scratch", None)  # pickled before these existed
+        if self.__dict__.get("_scratch") is None:  # pickled before it existed, or as one tensor
+            self._scratch = {}
         if "row_encoder" not in self._modules:  # a plain None would shadow a pickled submodule
             self.__dict__.setdefault("row_encoder", None)
         self.__dict__.setdefault("feature_net_arch", (64,))
@@ -345,7 +358,7 @@ class ActionRepresentation(nn.Module):
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
         # A weak reference cannot be pickled, and a copy is owned by nobody until adopted.
-        state.update(_owner_ref=None, _cache_version=None, _cached_matrix=None, _scratch=None, _retired_key=None)
+        state.update(_owner_ref=None, _cache_version=None, _cached_matrix=None, _scratch={}, _retired_key=None)
         return state
 
     # --- f̂ -----------------------------------------------------------------------------------
@@ -406,11 +419,11 @@ class ActionRepresentation(nn.Module):
         assert self._cached_matrix is not None
         return self._cached_matrix
 
-    def _chunk_scores(self, emb: th.Tensor, masked: th.Tensor | None = None) -> Iterator[tuple[int, th.Tensor]]:
+    def _chunk_scores(self, emb: th.Tensor, valid: th.Tensor | None = None) -> Iterator[tuple[int, th.Tensor]]:
         """
-        :param masked: ``(batch, n_actions)`` flags, 1 for the actions to leave out (:meth:`_checked_masked`)
+        :param valid: ``(batch, n_actions)`` booleans, false for the actions to leave out (:meth:`_checked_valid`)
         :return: ``(first action id, scores of the chunk's actions)`` per chunk, in order, lowered by
-            ``_MASK_PENALTY`` where ``masked``. Each chunk's scores live in a scratch buffer that the
+            ``_MASK_PENALTY`` where not ``valid``. Each chunk's scores live in a scratch buffer that the
             next chunk overwrites: use them before asking for the next.
         """
         matrix = self._mapping_matrix()
@@ -418,35 +431,34 @@ class ActionRepresentation(nn.Module):
         batch, size = len(emb), mapping_chunk(len(emb))
         for start in range(0, self.n_actions, size):
             width = min(size, self.n_actions - start)
-            scores = self._scratch_view(batch, width)
-            if masked is None:
+            scores = self._scratch_view(batch, width, th.float32)
+            if valid is None:
                 th.mm(query, matrix[:, start : start + width], out=scores)
             else:  # scores = -_MASK_PENALTY * masked + query @ matrix, in one pass of the matmul
-                scores.copy_(masked[:, start : start + width])
+                # Flags as uint8 (kept: a fresh buffer page-faults): converted to float 3x faster than bools
+                masked = self._scratch_view(batch, width, th.uint8)
+                scores.copy_(th.bitwise_xor(valid[:, start : start + width].view(th.uint8), 1, out=masked))
                 scores.addmm_(query, matrix[:, start : start + width], beta=-_MASK_PENALTY)
             yield start, scores
 
-    def _scratch_view(self, batch: int, width: int) -> th.Tensor:
-        buffer, device = self._scratch, self.device
+    def _scratch_view(self, batch: int, width: int, dtype: th.dtype) -> th.Tensor:
+        buffer, device = self._scratch.get(dtype), self.device
         if buffer is None or buffer.numel() < batch * width or buffer.device != device:
-            buffer = self._scratch = th.empty(batch * mapping_chunk(batch), device=device)
+            buffer = self._scratch[dtype] = th.empty(batch * mapping_chunk(batch), dtype=dtype, device=device)
         return buffer[: batch * width].view(batch, width)
 
-    def _checked_masked(self, action_masks: th.Tensor | np.ndarray | None, batch: int) -> th.Tensor | None:
-        """:return: ``(batch, n_actions)`` uint8 flags, 1 where an action is masked or retired, or ``None`` if none is."""
+    def _checked_valid(self, action_masks: th.Tensor | np.ndarray | None, batch: int) -> th.Tensor | None:
+        """:return: ``(batch, n_actions)`` booleans, false where an action is masked or retired, or ``None`` if none is."""
         retired = self.retired if self._any_retired() else None
         if action_masks is None:
-            return None if retired is None else retired.expand(batch, -1).to(th.uint8)
-        # Inverted by numpy and viewed as uint8: both measured faster than torch's bool paths here.
-        masked = np.logical_not(np.asarray(action_masks, dtype=bool)).reshape(batch, -1)
-        if masked.shape[1] != self.n_actions:
+            return None if retired is None else retired.logical_not().expand(batch, -1)
+        # The caller's flags themselves, not a copy (inverted chunk by chunk while scoring).
+        valid = th.as_tensor(np.asarray(action_masks, dtype=bool), device=self.device).reshape(batch, -1)
+        if valid.shape[1] != self.n_actions:
             raise ValueError(
-                f"action_masks need one flag per action ({self.n_actions}) for each of the {batch} rows, "
-                f"got {masked.shape[1]}."
+                f"action_masks need one flag per action ({self.n_actions}) for each of the {batch} rows, got {valid.shape[1]}."
             )
-        if retired is not None:
-            masked |= retired.cpu().numpy()
-        return th.as_tensor(masked, device=self.device).view(th.uint8)
+        return valid if retired is None else valid & retired.logical_not()
 
     @staticmethod
     def _check_some_valid(best_score: th.Tensor) -> None:
@@ -473,17 +485,76 @@ class ActionRepresentation(nn.Module):
         :return: Long tensor of shape ``(batch,)``
         """
         emb = self._checked_embeddings(embeddings)
-        masked = self._checked_masked(action_masks, len(emb))
-        chunks = self._chunk_scores(emb, masked)
-        best_score, best_index = row_max(next(chunks)[1])
-        for start, scores in chunks:
-            chunk_score, chunk_index = row_max(scores)
-            better = chunk_score > best_score  # strict: an earlier chunk keeps its tie
-            best_score = th.where(better, chunk_score, best_score)
-            best_index = th.where(better, chunk_index + start, best_index)
-        if masked is not None:
-            self._check_some_valid(best_score)
+        valid = self._checked_valid(action_masks, len(emb))
+        if self.n_actions <= mapping_chunk(len(emb)):  # one chunk: its argmax, where two passes cost more
+            best_score, best_index = row_max(next(self._chunk_scores(emb, valid))[1])
+            if valid is not None:
+                self._check_some_valid(best_score)
+            return best_index
+        # Two passes, so that few scores are searched for an index: the best score of every block of
+        # actions (a max is a cheaper pass than an argmax), then the index within the best blocks.
+        block = mapping_block(mapping_chunk(len(emb)))
+        if valid is None:
+            return self._best_in_blocks(emb, None, self._best_blocks(emb, None, block), block)[1]
+        best_score, best_index = self._masked_search(emb, valid, block)
+        self._check_some_valid(best_score)
         return best_index
+
+    def _masked_search(self, emb: th.Tensor, valid: th.Tensor, block: int) -> tuple[th.Tensor, th.Tensor]:
+        """
+        The best valid action of each row. The unmasked maxima bound each block's valid ones, so
+        where masks leave most actions valid, the best valid action of a few best blocks is the
+        answer once it beats the next block's bound. Other rows take the masked pass, which costs
+        about 1.6x the unmasked one (benchmarks/RESULTS.md, section 24).
+
+        :return: As :meth:`_best_in_blocks`
+        """
+        sample = valid[:, :: max(1, self.n_actions // _MASK_SAMPLE)]
+        if 2 * int(th.count_nonzero(sample)) < sample.numel():  # mostly masked: the bounds would rarely settle a row
+            return self._best_in_blocks(emb, valid, self._best_blocks(emb, valid, block), block)
+        maxima = self._block_maxima(emb, None, block)
+        searched = min(_SEARCHED_BLOCKS, maxima.shape[1])
+        bounds, blocks = maxima.topk(min(searched + 1, maxima.shape[1]), dim=1)  # in any order among ties
+        best_score, best_index = self._best_in_blocks(emb, valid, blocks[:, :searched], block)
+        unsettled = best_score <= bounds[:, searched] if searched < maxima.shape[1] else best_score == -th.inf
+        if bool(unsettled.any()):
+            rows = th.nonzero(unsettled).flatten()
+            emb, valid = emb[rows], valid[rows]
+            best_score[rows], best_index[rows] = self._best_in_blocks(emb, valid, self._best_blocks(emb, valid, block), block)
+        return best_score, best_index
+
+    def _best_blocks(self, emb: th.Tensor, valid: th.Tensor | None, block: int) -> th.Tensor:
+        """:return: ``(batch, 1)``: each row's first block with the best score (of the ``valid`` actions if given)"""
+        return row_max(self._block_maxima(emb, valid, block))[1][:, None]
+
+    def _block_maxima(self, emb: th.Tensor, valid: th.Tensor | None, block: int) -> th.Tensor:
+        """:return: ``(batch, blocks)``: each block of ``block`` actions' best score, of the ``valid`` ones if given"""
+        maxima = []
+        for _, scores in self._chunk_scores(emb, valid):
+            full = scores.shape[1] // block * block
+            maxima.append(scores[:, :full].view(len(emb), -1, block).amax(dim=2))
+            if full < scores.shape[1]:  # the table's last, shorter block
+                maxima.append(scores[:, full:].amax(dim=1, keepdim=True))
+        return th.cat(maxima, dim=1)
+
+    def _best_in_blocks(
+        self, emb: th.Tensor, valid: th.Tensor | None, blocks: th.Tensor, block: int
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """
+        :param blocks: ``(batch, k)`` block numbers to search in each row
+        :return: Per row, the best score among those blocks' actions (of the ``valid`` ones; -inf if
+            none is) and the lowest action id that holds it
+        """
+        width = min(block, self.n_actions)
+        # The table's last block may be short: its window starts earlier, on actions of a block before it.
+        starts = (blocks * block).clamp_(max=self.n_actions - width).to(emb.device)
+        windows = self._mapping_matrix().unfold(1, width, 1)[:, starts].flatten(2)  # (d + 1, batch, k * width), a gather
+        scores = th.bmm(self.query(emb)[:, None, :], windows.transpose(0, 1)).squeeze(1)
+        ids = (starts[:, :, None] + th.arange(width, device=emb.device)).flatten(1)
+        if valid is not None:
+            scores.masked_fill_(valid.gather(1, ids).logical_not(), -th.inf)
+        best = scores.amax(dim=1)
+        return best, th.where(scores == best[:, None], ids, self.n_actions).amin(dim=1)
 
     @th.no_grad()
     def nearest_actions(
@@ -504,15 +575,15 @@ class ActionRepresentation(nn.Module):
         emb = self._checked_embeddings(embeddings)
         best_score = th.empty(emb.shape[0], 0, device=emb.device)
         best_index = th.empty(emb.shape[0], 0, dtype=th.long, device=emb.device)
-        masked = self._checked_masked(action_masks, len(emb))
-        for start, chunk in self._chunk_scores(emb, masked):
+        valid = self._checked_valid(action_masks, len(emb))
+        for start, chunk in self._chunk_scores(emb, valid):
             chunk_score, chunk_index = chunk.topk(min(k, chunk.shape[1]), dim=1)
             # Keep the k best of (the best so far, this chunk's best): memory O(batch * k).
             scores = th.cat([best_score, chunk_score], dim=1)
             indices = th.cat([best_index, chunk_index + start], dim=1)
             best_score, order = scores.topk(min(k, scores.shape[1]), dim=1)
             best_index = indices.gather(1, order)
-        if masked is not None:
+        if valid is not None:
             self._check_some_valid(best_score[:, 0])
         return best_index
 

@@ -94,3 +94,33 @@ def test_sb3_contribs_action_masker_and_training_and_deployment_with_masks():
     assert model.policy.predict_discrete(observations[0], action_masks=masks[0]) % 2 == 1
     unmasked = VecActionEmbedding(maze_venv(4), embedding_dim=2)
     assert not unmasked.masked
+
+
+def test_rows_whose_best_blocks_are_all_masked_still_get_the_nearest_valid_action(monkeypatch):
+    # Most actions valid, but the nearest 70 (ten blocks of 7) masked: every block searched first
+    # by its unmasked best is empty, so the row must take the masked pass.
+    from sb3_pgra import action_representation as ar_module
+
+    monkeypatch.setattr(ar_module, "_MAPPING_CHUNK", 7)
+    monkeypatch.setattr(ar_module, "_SCRATCH_SCORES", 0)
+    line = np.linspace(-0.9, 0.9, 300, dtype=np.float32)[:, None]
+    rep = ActionRepresentation(spaces.Box(0, 1, (2,)), 300, 1, initial_embeddings=line)
+    masks = np.ones((2, 300), dtype=bool)
+    masks[0, :70] = False
+    masks[1, 5] = False  # a sparse mask whose best block still settles the row
+    assert rep.map_to_actions(np.array([[-1.0], [-1.0]], dtype=np.float32), masks).tolist() == [70, 0]
+
+
+def test_a_tie_between_searched_blocks_goes_to_the_lowest_valid_id(monkeypatch):
+    # Block 21 (actions 147-153) is searched first: it holds the nearest action, 151, masked.
+    # Actions 150 and 20 tie behind it; 20 is in a block searched later, and wins.
+    from sb3_pgra import action_representation as ar_module
+
+    monkeypatch.setattr(ar_module, "_MAPPING_CHUNK", 7)
+    monkeypatch.setattr(ar_module, "_SCRATCH_SCORES", 0)
+    table = np.full((300, 1), 0.9, dtype=np.float32)
+    table[[20, 150]], table[151] = -0.49, -0.5
+    rep = ActionRepresentation(spaces.Box(0, 1, (2,)), 300, 1, initial_embeddings=table)
+    masks = np.ones((1, 300), dtype=bool)
+    masks[0, 151] = False
+    assert rep.map_to_actions(np.array([[-0.5]], dtype=np.float32), masks).tolist() == [20]
