@@ -19,10 +19,15 @@ from sb3_pgra.trainer import auto_negative_samples
 from sb3_pgra.transitions import collect_random_transitions
 
 
-def test_requires_the_wrapper():
+def test_requires_the_wrapper(tmp_path):
     model = A2C("MlpPolicy", maze_venv(4), n_steps=4)
     with pytest.raises(ValueError, match="wrapped in VecActionEmbedding"):
         model.learn(8, callback=ActionRepresentationCallback())
+    model = A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4), embedding_dim=2), n_steps=4)
+    model.save(tmp_path / "model.zip")
+    loaded = A2C.load(tmp_path / "model.zip")  # no env
+    with pytest.raises(ValueError, match="wrapped in VecActionEmbedding"):
+        ActionRepresentationCallback().init_callback(loaded)
 
 
 def test_rejects_bad_settings():
