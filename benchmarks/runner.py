@@ -182,10 +182,7 @@ def build_model(
         table = prior_embeddings(config.env_id)
         env = VecActionEmbedding(venv, embedding_dim=table.shape[1], initial_embeddings=table, **config.wrapper)
     else:
-        wrapper = dict(config.wrapper)
-        if isinstance(wrapper.get("action_features"), str):  # names the env attribute that holds them
-            wrapper["action_features"] = venv.get_attr(wrapper["action_features"], [0])[0]
-        env = VecActionEmbedding(venv, embedding_dim=config.embedding_dim, **wrapper)
+        env = VecActionEmbedding(venv, embedding_dim=config.embedding_dim, **config.wrapper)
     if config.action_noise_std is not None:
         noise = np.full(env.embedding_dim, config.action_noise_std)
         common["action_noise"] = NormalActionNoise(np.zeros_like(noise), noise)

@@ -68,7 +68,9 @@ class VecActionEmbedding(VecEnvWrapper):
         outside the table's ``[-1, 1]`` (see :class:`EmbeddingSpace`)
     :param action_features: Optional ``(n, k)`` per-action features: rows are then computed from
         them by a small network, ``tanh(h(features))``, so that actions never taken get meaningful
-        rows (see :class:`~sb3_pgra.ActionRepresentation`); default: one free row per action
+        rows (see :class:`~sb3_pgra.ActionRepresentation`); default: one free row per action. A
+        string names the env attribute that holds them (e.g. the Maze's ``"actuator_bits"``), for
+        settings files that cannot hold an array, such as rl-zoo3's
     :param feature_net_arch: Hidden layers of h (default ``(64,)``)
     """
 
@@ -84,7 +86,7 @@ class VecActionEmbedding(VecEnvWrapper):
         action_representation: ActionRepresentation | None = None,
         action_bound: float = 10.0,
         temperature: float | str | None = None,
-        action_features: np.ndarray | None = None,
+        action_features: np.ndarray | str | None = None,
         feature_net_arch: Sequence[int] | None = None,
     ):
         if not np.isfinite(action_bound) or action_bound < 1.0:
@@ -97,6 +99,8 @@ class VecActionEmbedding(VecEnvWrapper):
                 "normalisation keeps changing. Put VecNormalize on top instead: VecNormalize(VecActionEmbedding(venv, ...))."
             )
         n_actions = self._discrete_actions(venv)
+        if isinstance(action_features, str):
+            action_features = self._env_features(venv, action_features)
         assert isinstance(venv.action_space, spaces.Discrete)  # checked by _discrete_actions
         # Table row i is the env's action start + i (Discrete(n, start=1) envs act with 1..n).
         self.action_start = int(venv.action_space.start)
@@ -154,6 +158,16 @@ class VecActionEmbedding(VecEnvWrapper):
                 "(e.g. the Maze's 2^n actuator subsets)."
             )
         return int(venv.action_space.n)
+
+    @staticmethod
+    def _env_features(venv: VecEnv, name: str) -> np.ndarray:
+        """:return: The per-action features that sub-env 0 holds as attribute ``name``."""
+        if not venv.has_attr(name):
+            raise ValueError(
+                f"action_features={name!r} names no attribute of the env: pass the (n_actions, k) array itself, "
+                "or the name of an env attribute that holds it (the Maze's is 'actuator_bits')."
+            )
+        return np.asarray(venv.get_attr(name, [0])[0])
 
     @staticmethod
     def _check_representation(representation: ActionRepresentation, venv: VecEnv, n_actions: int) -> None:

@@ -124,9 +124,14 @@ def test_a_model_with_feature_rows_saves_loads_and_gains_actions(tmp_path):
 
 def test_the_automatic_initial_phase_of_feature_rows_does_not_grow_with_the_action_set():
     venv = maze(10)  # 1,024 actions: a free table's "auto" would take 51,200 random steps
-    env = VecActionEmbedding(venv, embedding_dim=2, action_features=venv.get_attr("actuator_bits", [0])[0])
+    env = VecActionEmbedding(venv, embedding_dim=2, action_features="actuator_bits")  # the env attribute that holds them
     model = A2C(PGRAPolicy, env, seed=0)
     callback = ActionRepresentationCallback(max_initial_epochs=1)
     model.learn(8, callback=callback)
     assert callback.initial_phase_stats["random_steps"] == 20_000
     np.testing.assert_array_equal(model.policy.action_representation.action_features.numpy(), actuator_subsets(10))
+
+
+def test_features_named_by_an_env_attribute_that_does_not_exist_get_a_clear_error():
+    with pytest.raises(ValueError, match="action_features='bits' names no attribute of the env"):
+        VecActionEmbedding(maze(4), embedding_dim=2, action_features="bits")

@@ -16,7 +16,11 @@ def test_the_zoo_files_are_the_benchmarks_settings():
     config = resolve("maze8", "a2c-pgra")
     assert maze8["policy_kwargs"]["log_std_init"] == config.policy_kwargs["log_std_init"]
     assert maze8["callback"] == [{"sb3_pgra.ActionRepresentationCallback": config.pgra}]
-    assert set(hyperparams) == {f"sb3_pgra/Maze{n}-v0" for n in (4, 8, 12, 16)}
+    assert set(hyperparams) == {f"sb3_pgra/Maze{n}-v0" for n in (4, 8, 12, 16, 20)}
+    # Maze-2^20's rows come from the env's actuator bits, named: the settings file holds no array.
+    maze20 = hyperparams["sb3_pgra/Maze20-v0"]
+    assert maze20["vec_env_wrapper"][0]["sb3_pgra.VecActionEmbedding"]["action_features"] == "actuator_bits"
+    assert maze20["callback"][0]["sb3_pgra.ActionRepresentationCallback"]["initial_phase_steps"] == 200_000
 
 
 @pytest.mark.integration

@@ -13,9 +13,10 @@ from sb3_pgra import FourierFeaturesExtractor
 
 from ..config import resolve
 
-# RL steps per Maze: the budgets of benchmarks/RESULTS.md (300k on 2^4, 2^8 and 2^16; 1M on 2^12).
-# Not Maze-2^20: its rows come from the env's actuator bits, an array rl-zoo3's settings cannot hold.
-BUDGETS = {"maze4": 300_000, "maze8": 300_000, "maze12": 1_000_000, "maze16": 300_000}
+# RL steps per Maze: the budgets of benchmarks/RESULTS.md (300k on 2^4, 2^8 and 2^16; 1M on 2^12 and 2^20).
+BUDGETS = {"maze4": 300_000, "maze8": 300_000, "maze12": 1_000_000, "maze16": 300_000, "maze20": 1_000_000}
+# Maze-2^20 as RESULTS.md section 21 ran it: rows from the env's actuator bits, a 200k-step initial phase.
+SETTINGS = {"maze20": {"wrapper.action_features": "actuator_bits", "pgra.initial_phase_steps": 200_000}}
 
 
 def zoo_hyperparams(algorithm: str) -> dict[str, dict[str, Any]]:
@@ -26,7 +27,7 @@ def zoo_hyperparams(algorithm: str) -> dict[str, dict[str, Any]]:
     """
     hyperparams = {}
     for env in BUDGETS:
-        config = resolve(env, algorithm)
+        config = resolve(env, algorithm, SETTINGS.get(env))
         policy_kwargs = dict(config.policy_kwargs)
         if config.features == "fourier":
             policy_kwargs["features_extractor_class"] = FourierFeaturesExtractor  # a class: rl-zoo3 does not import it
