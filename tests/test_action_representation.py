@@ -301,6 +301,22 @@ def test_pickling_drops_the_owner_and_the_cache_and_old_pickles_map():
     assert old.map_to_actions(rep.action_embeddings()[[3]].detach()).tolist() == [3]
 
 
+def test_a_pickle_from_before_feature_rows_and_retired_actions_loads_with_their_defaults():
+    import pickle
+
+    rep = ActionRepresentation(random_obs_space(2), 10, 2)
+    state = pickle.loads(pickle.dumps(rep)).__dict__
+    for name in ("row_encoder", "feature_net_arch"):
+        del state[name]
+    state["_buffers"] = {k: v for k, v in state["_buffers"].items() if k not in ("action_features", "retired")}
+    old = ActionRepresentation.__new__(ActionRepresentation)
+    old.__setstate__(state)
+    assert old.row_encoder is None and old.feature_net_arch == (64,) and old.action_features is None
+    assert old.retired.dtype == th.bool and old.retired.tolist() == [False] * 10
+    old.retire_actions([3])
+    assert old.map_to_actions(rep.action_embeddings()[[3]].detach()).tolist() != [3]
+
+
 def test_images_are_scaled_to_the_unit_interval_when_flattened():
     space = spaces.Box(0, 255, (1, 4, 4), dtype=np.uint8)
     flat = ar_module.flatten_observation(th.full((2, 1, 4, 4), 255, dtype=th.uint8), space)

@@ -264,7 +264,8 @@ def test_retiring_is_checked_and_saved_with_the_model(tmp_path):
     assert not rep.retired.any()  # a refused call changes nothing
     with pytest.raises(ValueError, match=r"table rows 0..3"):
         rep.retire_actions([4])
-    rep.retire_actions([1, 2])
+    rep.retire_actions(np.array([2, 1], dtype=np.uint8))  # ids, not a mask, whatever their integer type
+    assert rep.retired.tolist() == [False, True, True, False]
     obs = np.random.default_rng(0).uniform(0, 1, (50, 2)).astype(np.float32)
     assert not set(model.policy.predict_discrete(obs).tolist()) & {1, 2}  # deployment too
     model.save(tmp_path / "model.zip")
