@@ -96,6 +96,23 @@ def test_fitting_new_rows_moves_only_them(negative_samples):
     assert not th.equal(dict(rep.named_parameters())["raw_embeddings"][:6], before["raw_embeddings"])
 
 
+@pytest.mark.parametrize("negative_samples", [None, 3])
+def test_each_new_row_is_moved_by_the_trainers_learning_rate(negative_samples):
+    # Transitions take rows 6-8 of 10, never the last: each of them moves, the first new one too,
+    # by about Adam's first steps (2 steps of about lr = 0.05 per coordinate).
+    rng = np.random.default_rng(1)
+    rep = ActionRepresentation(random_obs_space(2), 6, 2)
+    trainer = RepresentationTrainer(rep, 0.05, 32, negative_samples, rng)
+    rep.add_actions(4)
+    trainer.grow(6)
+    before = rep.raw_embeddings.detach().clone()
+    obs = rng.uniform(-1, 1, (64, 2)).astype(np.float32)
+    new_actions = rng.integers(6, 9, size=64)
+    trainer.fit_new_rows(Transitions(obs, new_actions, obs + 0.1 * new_actions[:, None]), 6, 1, 1e-3, 1)
+    change = (rep.raw_embeddings.detach() - before).abs().amax(dim=1)
+    assert (change[:6] == 0).all() and (change[6:9] > 0.02).all() and (change <= 0.11).all()
+
+
 def test_random_transitions_can_take_only_some_actions():
     venv = growing_maze(4)
     data = collect_random_transitions(venv, 200, np.random.default_rng(0), actions=np.array([3, 7, 11]))
