@@ -111,6 +111,8 @@ def test_each_new_row_is_moved_by_the_trainers_learning_rate(negative_samples):
     trainer.fit_new_rows(Transitions(obs, new_actions, obs + 0.1 * new_actions[:, None]), 6, 1, 1e-3, 1)
     change = (rep.raw_embeddings.detach() - before).abs().amax(dim=1)
     assert (change[:6] == 0).all() and (change[6:9] > 0.02).all() and (change <= 0.11).all()
+    # No gradient left behind on ĝ either: the policy's RL update would clip it with its own.
+    assert all(param.grad is None for param in rep.parameters())
 
 
 def test_random_transitions_can_take_only_some_actions():
