@@ -477,7 +477,7 @@ class ActionRepresentation(nn.Module):
     ) -> th.Tensor:
         """
         Map a batch of embeddings to action ids: the most similar row of the table (of the valid
-        ones, with ``action_masks``). Ties go to the lowest action id.
+        ones, with ``action_masks``). Ties (equal float32 scores) go to the lowest action id.
 
         :param embeddings: Shape ``(batch, embedding_dim)``
         :param action_masks: Optional ``(batch, n_actions)`` booleans, true for the valid actions
