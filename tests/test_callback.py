@@ -132,7 +132,7 @@ def test_a_loaded_model_skips_the_initial_phase(tmp_path):
     table = loaded.policy.action_representation.action_embeddings().detach().clone()
     callback = ActionRepresentationCallback(initial_phase_steps=600, freeze=True)
     loaded.learn(16, callback=callback)  # reset_num_timesteps=True, SB3's default
-    assert callback.initial_phase_stats == {}
+    assert callback.initial_phase_stats == {} and callback.update_seconds == 0.0  # frozen: no update to time
     th.testing.assert_close(loaded.policy.action_representation.action_embeddings(), table)
 
 
