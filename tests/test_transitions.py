@@ -94,3 +94,28 @@ def test_terminal_observations_are_put_back_into_dict_observations():
     np.testing.assert_array_equal(next_obs["x"], [[10.0], [99.0]])
     np.testing.assert_array_equal(next_obs["y"], [[1], [7]])
     assert new_obs["x"][1, 0] == 20.0  # the caller's next-step observations are left alone
+
+
+class FixedMaskEnv(CounterEnv):
+    """CounterEnv whose action_masks() allow a fixed set of actions; a masked action raises."""
+
+    def __init__(self, allowed):
+        super().__init__(n_actions=6)
+        self.allowed = np.isin(np.arange(6), allowed)
+
+    def action_masks(self) -> np.ndarray:
+        return self.allowed.copy()
+
+    def step(self, action):
+        if not self.allowed[action]:
+            raise ValueError(f"masked action {action} executed")
+        return super().step(action)
+
+
+def test_random_actions_drawn_from_some_actions_keep_to_each_sub_envs_masks():
+    venv = DummyVecEnv([lambda: FixedMaskEnv([0, 2, 4]), lambda: FixedMaskEnv([3, 4])])
+    rng = np.random.default_rng(0)
+    taken = collect_random_transitions(venv, 200, rng, actions=[1, 2, 3, 4]).actions.reshape(-1, 2)
+    assert set(taken[:, 0]) == {2, 4} and set(taken[:, 1]) == {3, 4}
+    with pytest.raises(ValueError, match="allow none of the actions to draw from"):
+        collect_random_transitions(venv, 10, rng, actions=[2])  # sub-env 1 allows neither
