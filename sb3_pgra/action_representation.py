@@ -22,8 +22,9 @@ METRICS = ("euclidean", "dot")
 # measured chunk sizes: benchmarks/RESULTS.md, section 5b).
 _MAPPING_CHUNK = 4096
 _SCRATCH_SCORES = 2**22
-# The first pass keeps each block's best score (a block of 256 measured fastest at 10^6 x 16,
-# RESULTS.md section 24); only the best blocks are searched for an index.
+# The first pass keeps each block's best score; only the best blocks are searched for an index.
+# Blocks of 256 to 4096 cost the first pass the same at 10^6 x 16 (64: more); 256 keeps the
+# second pass's gather small (RESULTS.md, section 24).
 _MAPPING_BLOCK = 256
 # With masks, the blocks searched exactly (by their unmasked best score) before a row takes the masked
 # pass, and about how many flags per row judge whether masks leave most actions valid.
