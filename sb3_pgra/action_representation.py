@@ -496,7 +496,7 @@ class ActionRepresentation(nn.Module):
         # actions (a max is a cheaper pass than an argmax), then the index within the best blocks.
         block = mapping_block(mapping_chunk(len(emb)))
         if valid is None:
-            return self._best_in_blocks(emb, None, self._best_blocks(emb, None, block), block)[1]
+            return self._best_of_all_blocks(emb, None, block)[1]
         best_score, best_index = self._masked_search(emb, valid, block)
         self._check_some_valid(best_score)
         return best_index
@@ -512,7 +512,7 @@ class ActionRepresentation(nn.Module):
         """
         sample = valid[:, :: max(1, self.n_actions // _MASK_SAMPLE)]
         if 2 * int(th.count_nonzero(sample)) < sample.numel():  # mostly masked: the bounds would rarely settle a row
-            return self._best_in_blocks(emb, valid, self._best_blocks(emb, valid, block), block)
+            return self._best_of_all_blocks(emb, valid, block)
         maxima = self._block_maxima(emb, None, block)
         searched = min(_SEARCHED_BLOCKS, maxima.shape[1])
         bounds, blocks = maxima.topk(min(searched + 1, maxima.shape[1]), dim=1)  # in any order among ties
@@ -520,13 +520,13 @@ class ActionRepresentation(nn.Module):
         unsettled = best_score <= bounds[:, searched] if searched < maxima.shape[1] else best_score == -th.inf
         if bool(unsettled.any()):
             rows = th.nonzero(unsettled).flatten()
-            emb, valid = emb[rows], valid[rows]
-            best_score[rows], best_index[rows] = self._best_in_blocks(emb, valid, self._best_blocks(emb, valid, block), block)
+            best_score[rows], best_index[rows] = self._best_of_all_blocks(emb[rows], valid[rows], block)
         return best_score, best_index
 
-    def _best_blocks(self, emb: th.Tensor, valid: th.Tensor | None, block: int) -> th.Tensor:
-        """:return: ``(batch, 1)``: each row's first block with the best score (of the ``valid`` actions if given)"""
-        return row_max(self._block_maxima(emb, valid, block))[1][:, None]
+    def _best_of_all_blocks(self, emb: th.Tensor, valid: th.Tensor | None, block: int) -> tuple[th.Tensor, th.Tensor]:
+        """:return: As :meth:`_best_in_blocks`, in each row's first block with the best (valid) score"""
+        best_block = row_max(self._block_maxima(emb, valid, block))[1][:, None]
+        return self._best_in_blocks(emb, valid, best_block, block)
 
     def _block_maxima(self, emb: th.Tensor, valid: th.Tensor | None, block: int) -> th.Tensor:
         """:return: ``(batch, blocks)``: each block of ``block`` actions' best score, of the ``valid`` ones if given"""
