@@ -22,8 +22,8 @@ from gymnasium import spaces
 from stable_baselines3 import A2C
 from stable_baselines3.common.env_util import make_vec_env
 
-from sb3_pgra import ActionRepresentation, ActionRepresentationCallback, PGRAPolicy, VecActionEmbedding
-from sb3_pgra.action_representation import mapping_chunk
+from sb3_pgra import ActionRepresentation, ActionRepresentationCallback, PGRAPolicy, VecActionEmbedding, compiled_mapping
+from sb3_pgra.action_representation import mapping_block, mapping_chunk
 from sb3_pgra.trainer import RepresentationTrainer
 
 SECTIONS = ("throughput", "mapping", "update")
@@ -84,6 +84,15 @@ def seconds_per_call(call: Callable[..., object], *inputs: Iterable[Any]) -> np.
     return np.array(times)
 
 
+def first_pass(representation: ActionRepresentation, batch: int) -> str:
+    """:return: How the mapping finds each block's best score: compiled (SB3_PGRA_COMPILED_MAPPING=0 turns it off), or torch"""
+    if representation.n_actions <= mapping_chunk(batch):
+        return "torch, one pass"
+    probe = th.zeros(batch, representation.embedding_dim + 1)
+    block = mapping_block(mapping_chunk(batch))
+    return "torch" if compiled_mapping.block_maxima(representation._mapping_matrix(), probe, block, 1) is None else "compiled"
+
+
 def mapping_cost(action_counts: list[int], dims: list[int], batch: int, calls: int) -> list[dict]:
     rows = []
     space = spaces.Box(0, 1, shape=(2,), dtype=np.float32)
@@ -116,6 +125,7 @@ def mapping_cost(action_counts: list[int], dims: list[int], batch: int, calls: i
                 "actions": n,
                 "d": d,
                 "batch": batch,
+                "first pass": first_pass(representation, batch),
                 "median ms/call": 1e3 * float(np.median(times)),
                 "p95 ms/call": 1e3 * float(np.percentile(times, 95)),
             }

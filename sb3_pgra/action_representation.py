@@ -15,6 +15,8 @@ from torch import nn
 from torch.nn import functional as F
 from torch.optim.optimizer import register_optimizer_step_post_hook
 
+from sb3_pgra import compiled_mapping
+
 METRICS = ("euclidean", "dot")
 # Actions are scored in chunks, so no (batch, |A|) score matrix exists for 10^6 actions: each chunk
 # holds about _SCRATCH_SCORES scores (16 MiB of float32), at least _MAPPING_CHUNK actions: each chunk
@@ -375,7 +377,7 @@ class ActionRepresentation(nn.Module):
             return self.row_encoder(cast(th.Tensor, self.action_features)[action_ids])
         return th.tanh(F.embedding(action_ids, cast(nn.Parameter, self.raw_embeddings), sparse=True))
 
-    def score_matrix(self, table: th.Tensor) -> th.Tensor:
+    def score_matrix(self, table: th.Tensor, out: th.Tensor | None = None) -> th.Tensor:
         """
         The similarity z_a of every action as one matmul: ``query(e) @ score_matrix(W)``, with the
         ``(d + 1, |A|)`` matrix ``[Wᵀ; -‖w‖²]`` and the query ``[2e, 1]`` (Euclidean:
@@ -383,9 +385,10 @@ class ActionRepresentation(nn.Module):
         neither the argmax nor the softmax), or ``[Wᵀ; 0]`` and ``[e, 1]`` (dot product).
 
         :param table: ``(n_actions, d)`` rows
+        :param out: Where to write it (no gradient flows through), else a new tensor
         """
         last = -(table * table).sum(dim=1) if self.metric == "euclidean" else table.new_zeros(len(table))
-        return th.cat([table.T, last[None, :]], dim=0)
+        return th.cat([table.T, last[None, :]], dim=0, out=out)
 
     def query(self, emb: th.Tensor) -> th.Tensor:
         """:return: ``[2e, 1]`` (Euclidean) or ``[e, 1]`` (dot), the left factor of :meth:`score_matrix`."""
@@ -415,7 +418,11 @@ class ActionRepresentation(nn.Module):
                         "training diverged, e.g. on NaN/inf observations. Check the env's observations (VecCheckNan) "
                         "or lower ActionRepresentationCallback's learning_rate, and reload a saved model."
                     )
-                self._cached_matrix = self.score_matrix(table).contiguous()
+                shape = (self.embedding_dim + 1, len(table))
+                old = self._cached_matrix
+                reusable = old is not None and old.shape == shape and old.device == table.device  # no new pages to fault
+                out = old if reusable else compiled_mapping.staggered_empty(*shape, table.device)
+                self._cached_matrix = self.score_matrix(table, out=out)
             self._cache_version = version
         assert self._cached_matrix is not None
         return self._cached_matrix
@@ -530,6 +537,14 @@ class ActionRepresentation(nn.Module):
 
     def _block_maxima(self, emb: th.Tensor, valid: th.Tensor | None, block: int) -> th.Tensor:
         """:return: ``(batch, blocks)``: each block of ``block`` actions' best score, of the ``valid`` ones if given"""
+        if valid is None:
+            full = self.n_actions // block
+            compiled = compiled_mapping.block_maxima(self._mapping_matrix(), self.query(emb), block, full)
+            if compiled is not None:
+                if full * block == self.n_actions:
+                    return compiled
+                last = self.query(emb) @ self._mapping_matrix()[:, full * block :]  # the table's last, shorter block
+                return th.cat([compiled, last.amax(dim=1, keepdim=True)], dim=1)
         maxima = []
         for _, scores in self._chunk_scores(emb, valid):
             full = scores.shape[1] // block * block

@@ -41,6 +41,7 @@ def test_the_wheel_carries_the_benchmark_defaults_and_the_console_script(wheel):
     assert "sb3_pgra_benchmarks/hyperparams.yml" in names  # the benchmarks' config reads it at run time
     assert "sb3-pgra-benchmark = sb3_pgra_benchmarks.cli:main" in entry_points
     assert "sb3_pgra/py.typed" in names
+    assert "sb3_pgra/kernels/block_maxima.cpp" in names  # the mapping's kernel, compiled at first use
     # Every module of the checkout, under the wheel's names (benchmarks/ installs as sb3_pgra_benchmarks/).
     modules = {str(path.relative_to(ROOT)) for folder in ("sb3_pgra", "benchmarks") for path in (ROOT / folder).rglob("*.py")}
     assert {module.replace("benchmarks/", "sb3_pgra_benchmarks/", 1) for module in modules} <= set(names)

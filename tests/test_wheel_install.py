@@ -49,6 +49,13 @@ def test_the_installed_package_is_the_wheels_and_owns_no_top_level_benchmarks(fr
     assert location.startswith(str(fresh_venv)) and benchmarks == "None"
 
 
+def test_the_mapping_kernel_compiles_from_the_wheels_source(fresh_venv, tmp_path):
+    probe = "import warnings; warnings.simplefilter('error'); from sb3_pgra import compiled_mapping as c; print(c.kernel(17))"
+    done = run([str(fresh_venv / "bin" / "python"), "-c", probe], tmp_path)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "CDLL" in done.stdout
+
+
 def test_the_console_script_runs_a_tiny_grid_from_the_wheel(fresh_venv, tmp_path):
     grid = ["--envs", "maze4", "--algos", "a2c", "a2c-pgra", "--seeds", "0", "--steps", "2000", "--eval-freq", "1000",
             "--eval-episodes", "2", "--workers", "1", "--set", "pgra.initial_phase_steps=1000", "--output", "out"]  # fmt: skip

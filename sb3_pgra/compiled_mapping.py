@@ -1,0 +1,118 @@
+"""
+The exact mapping's first pass as one compiled loop (``kernels/block_maxima.cpp``): every block of
+actions' best score, computed without the ``(batch, chunk)`` score matrices that a matmul writes and
+its max reads again. Compiled with the system's C++ compiler at first use in a process (about 0.1 s);
+where there is none, or ``SB3_PGRA_COMPILED_MAPPING=0``, the mapping runs on torch alone (measured in
+benchmarks/RESULTS.md, section 27).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import os
+import shutil
+import subprocess
+import tempfile
+import warnings
+from importlib import resources
+from pathlib import Path
+
+import torch as th
+
+SWITCH = "SB3_PGRA_COMPILED_MAPPING"
+# Queries scored at once: one AVX-512 register of float32 (kernels/block_maxima.cpp).
+LANES = 16
+# block_maxima(matrix, ld, blocks, block, queries, groups, out, threads)
+_POINTER, _LONG = ctypes.c_void_p, ctypes.c_long
+_ARGTYPES = (_POINTER, _LONG, _LONG, _LONG, _POINTER, _LONG, _POINTER, ctypes.c_int)
+# -march=native first (the library is built for this machine only), then without, for compilers that lack it.
+_FLAG_SETS = (["-march=native", "-fopenmp"], ["-fopenmp"])
+
+
+def enabled() -> bool:
+    """:return: Whether the mapping may use the compiled kernel (``SB3_PGRA_COMPILED_MAPPING`` is not ``0``)."""
+    return os.environ.get(SWITCH, "1") != "0"
+
+
+def compiler() -> str | None:
+    """:return: The C++ compiler's path: ``$CXX`` if set, else the first of c++, g++ and clang++ on the PATH"""
+    if os.environ.get("CXX"):
+        return shutil.which(os.environ["CXX"])
+    return shutil.which("c++") or shutil.which("g++") or shutil.which("clang++")
+
+
+@functools.cache
+def kernel(score_rows: int) -> ctypes.CDLL | None:
+    """
+    :param score_rows: Rows of the score matrix (d + 1), fixed at compile time so the queries stay in registers
+    :return: The library, built once per process and size, or ``None`` (with a warning) where it cannot be built
+    """
+    cxx = compiler()
+    if cxx is None:
+        warnings.warn(
+            f"No C++ compiler found ($CXX, c++, g++ or clang++): the exact mapping runs on torch alone, about 2x slower "
+            f"at 10^6 actions. Install one (e.g. apt install g++) or set {SWITCH}=0 to silence this.",
+            stacklevel=3,
+        )
+        return None
+    source = resources.files("sb3_pgra") / "kernels" / "block_maxima.cpp"
+    with resources.as_file(source) as path, tempfile.TemporaryDirectory(prefix="sb3-pgra-") as directory:
+        library = Path(directory) / f"block_maxima_{score_rows}.so"
+        for flags in _FLAG_SETS:
+            command = [cxx, "-O3", *flags, "-ffp-contract=fast", "-shared", "-fPIC", f"-DSCORE_ROWS={score_rows}"]
+            built = subprocess.run([*command, str(path), "-o", str(library)], capture_output=True, text=True)
+            if built.returncode == 0:
+                break
+        else:
+            warnings.warn(
+                f"{cxx} could not build the mapping's kernel, so the exact mapping runs on torch alone, about 2x "
+                f"slower at 10^6 actions ({built.stderr.strip()[-500:]}). Set {SWITCH}=0 to silence this.",
+                stacklevel=3,
+            )
+            return None
+        loaded = ctypes.CDLL(str(library))  # stays mapped once the file is gone
+    loaded.block_maxima.argtypes = _ARGTYPES
+    loaded.block_maxima.restype = None
+    return loaded
+
+
+def block_maxima(matrix: th.Tensor, query: th.Tensor, block: int, n_blocks: int) -> th.Tensor | None:
+    """
+    :param matrix: ``(d + 1, n_actions)`` float32 score matrix on the CPU, unit stride along the actions
+    :param query: ``(batch, d + 1)`` queries, as ``ActionRepresentation.query`` makes them
+    :param block: Actions per block (the kernel scores four at a time: other sizes return ``None``)
+    :param n_blocks: Blocks to score: the first ``n_blocks * block`` actions
+    :return: ``(batch, n_blocks)``: each block's best score ``query @ matrix``, or ``None`` where the
+        kernel does not apply (switched off, no compiler, not a float32 CPU matrix, a block size
+        not a multiple of 4, fewer than ``LANES // 2`` queries)
+    """
+    cpu_float32 = matrix.device.type == "cpu" and matrix.dtype == th.float32 and matrix.stride(1) == 1
+    if not enabled() or not cpu_float32 or block % 4 != 0:
+        return None
+    if len(query) < LANES // 2:  # a pass costs the same for 1 query as for LANES: the matmul is cheaper here
+        return None
+    library = kernel(matrix.shape[0])
+    if library is None:
+        return None
+    batch, rows = query.shape
+    groups = -(-batch // LANES)
+    # Each group of LANES queries as the columns of a (rows, LANES) matrix; the padding's lanes are dropped.
+    padded = query.new_zeros(groups * LANES, rows)
+    padded[:batch] = query
+    lanes = padded.view(groups, LANES, rows).transpose(1, 2).contiguous()
+    out = th.empty(groups * LANES, n_blocks)
+    threads = max(1, min(th.get_num_threads(), n_blocks))
+    matrix_pointer, queries_pointer = matrix.data_ptr(), lanes.data_ptr()
+    library.block_maxima(matrix_pointer, matrix.stride(0), n_blocks, block, queries_pointer, groups, out.data_ptr(), threads)
+    return out[:batch]
+
+
+def staggered_empty(rows: int, n: int, device: th.device) -> th.Tensor:
+    """
+    :return: An uninitialised float32 ``(rows, n)`` view whose rows start one cache line apart
+        modulo 4 KiB (a row stride of 16 floats past a multiple of 1024). The kernel streams every
+        row at once, and rows a multiple of 4 KiB apart (n = 2^20) would share cache sets and evict
+        each other.
+    """
+    return th.empty(rows, n + (16 - n) % 1024, device=device)[:, :n]

@@ -1,0 +1,119 @@
+"""The mapping's compiled first pass: each block's best score, against torch, and the mapping through it."""
+
+import numpy as np
+import pytest
+import torch as th
+from conftest import random_obs_space
+
+from sb3_pgra import ActionRepresentation, compiled_mapping
+from sb3_pgra import action_representation as ar_module
+
+needs_compiler = pytest.mark.skipif(compiled_mapping.compiler() is None, reason="no C++ compiler to build the kernel")
+
+
+def torch_block_maxima(matrix: th.Tensor, query: th.Tensor, block: int, n_blocks: int) -> th.Tensor:
+    return (query.double() @ matrix.double())[:, : n_blocks * block].view(len(query), n_blocks, block).amax(dim=2)
+
+
+@needs_compiler
+@pytest.mark.parametrize("rows", [2, 3, 17, 33])
+@pytest.mark.parametrize("batch", [8, 15, 16, 17, 40])
+@pytest.mark.parametrize("threads", [1, 2])
+def test_block_maxima_match_torch(rows, batch, threads, monkeypatch):
+    monkeypatch.setattr(th, "get_num_threads", lambda: threads)
+    generator = th.Generator().manual_seed(rows * 100 + batch)
+    n_blocks, block = 37, 8
+    matrix = compiled_mapping.staggered_empty(rows, n_blocks * block + 5, th.device("cpu"))  # a tail left out
+    matrix.copy_(th.randn(matrix.shape, generator=generator))
+    query = th.randn(batch, rows, generator=generator)
+    maxima = compiled_mapping.block_maxima(matrix, query, block, n_blocks)
+    assert maxima is not None and maxima.shape == (batch, n_blocks)
+    th.testing.assert_close(maxima.double(), torch_block_maxima(matrix, query, block, n_blocks), rtol=1e-5, atol=1e-5)
+
+
+@needs_compiler
+def test_block_maxima_read_a_plain_contiguous_matrix_and_an_offset_view():
+    matrix, query = th.randn(5, 4 * 64 + 4), th.randn(16, 5)
+    for view in (matrix[:, : 4 * 64], matrix[:, 4:]):
+        maxima = compiled_mapping.block_maxima(view, query, 64, 4)
+        assert maxima is not None
+        th.testing.assert_close(maxima.double(), torch_block_maxima(view, query, 64, 4), rtol=1e-5, atol=1e-5)
+
+
+def test_staggered_rows_start_one_cache_line_past_4_kib():
+    cpu = th.device("cpu")
+    for n in (2**12, 1000, 2**20 - 16):
+        matrix = compiled_mapping.staggered_empty(3, n, cpu)
+        assert matrix.shape == (3, n) and matrix.stride(0) * 4 % 4096 == 64 and 0 <= matrix.stride(0) - n < 1024
+
+
+@pytest.mark.parametrize(
+    "case",
+    ["switched off", "few queries", "odd block", "float64", "strided actions"],
+)
+def test_the_kernel_declines_what_it_does_not_cover(case, monkeypatch):
+    matrix, query, block = th.randn(3, 64), th.randn(16, 3), 8
+    if case == "switched off":
+        monkeypatch.setenv(compiled_mapping.SWITCH, "0")
+    elif case == "few queries":
+        query = query[: compiled_mapping.LANES // 2 - 1]
+    elif case == "odd block":
+        block = 7
+    elif case == "float64":
+        matrix, query = matrix.double(), query.double()
+    else:
+        matrix = th.randn(64, 3).T
+    monkeypatch.setattr(compiled_mapping, "kernel", lambda rows: pytest.fail("the kernel was not to be built"))
+    assert compiled_mapping.block_maxima(matrix, query, block, 64 // block) is None
+
+
+@pytest.mark.parametrize("cxx", ["false", "no-such-compiler-here"])
+def test_without_a_working_compiler_the_kernel_warns_once_and_declines(cxx, monkeypatch):
+    monkeypatch.setenv("CXX", cxx)
+    compiled_mapping.kernel.cache_clear()
+    try:
+        with pytest.warns(UserWarning, match="runs on torch alone"):
+            assert compiled_mapping.kernel(3) is None
+        assert compiled_mapping.block_maxima(th.randn(3, 64), th.randn(16, 3), 8, 8) is None  # no second warning
+    finally:
+        compiled_mapping.kernel.cache_clear()
+
+
+def brute_force_nearest(embeddings: np.ndarray, table: np.ndarray) -> np.ndarray:
+    emb, tab = embeddings.astype(np.float64), table.astype(np.float64)
+    return np.argmin(((emb[:, None, :] - tab[None, :, :]) ** 2).sum(axis=2), axis=1)
+
+
+@needs_compiler
+@pytest.mark.parametrize("batch", [8, 16, 37])
+def test_the_mapping_takes_the_kernel_for_large_tables_and_finds_the_nearest_rows(batch, monkeypatch):
+    # 2,000 actions in chunks of 512: two passes with blocks of 256, and a short last block of 208.
+    monkeypatch.setattr(ar_module, "_MAPPING_CHUNK", 512)
+    monkeypatch.setattr(ar_module, "_SCRATCH_SCORES", 0)
+    calls = []
+    real = compiled_mapping.block_maxima
+    monkeypatch.setattr(compiled_mapping, "block_maxima", lambda *args: calls.append(real(*args)) or calls[-1])
+    th.manual_seed(batch)
+    rep = ActionRepresentation(random_obs_space(), n_actions=2000, embedding_dim=4)
+    embeddings = np.random.default_rng(batch).normal(size=(batch, 4)).astype(np.float32)
+    found = rep.map_to_actions(embeddings).numpy()
+    assert calls and calls[0] is not None and calls[0].shape == (batch, 2000 // 256)
+    np.testing.assert_array_equal(found, brute_force_nearest(embeddings, rep.action_embeddings().detach().numpy()))
+    masks = np.random.default_rng(0).random((batch, 2000)) < 0.9  # most valid: the bounded search on the kernel's maxima
+    table = rep.action_embeddings().detach().numpy().astype(np.float64)
+    masked = rep.map_to_actions(embeddings, masks).numpy()
+    assert masks[np.arange(batch), masked].all()
+    distances = ((embeddings[:, None, :].astype(np.float64) - table[None]) ** 2).sum(axis=2)
+    np.testing.assert_allclose(distances[np.arange(batch), masked], np.where(masks, distances, np.inf).min(axis=1), atol=1e-5)
+    monkeypatch.setenv(compiled_mapping.SWITCH, "0")
+    np.testing.assert_array_equal(rep.map_to_actions(embeddings, masks).numpy(), masked)
+
+
+@needs_compiler
+def test_through_the_kernel_equal_rows_in_two_blocks_go_to_the_lowest_id(monkeypatch):
+    monkeypatch.setattr(ar_module, "_MAPPING_CHUNK", 512)
+    monkeypatch.setattr(ar_module, "_SCRATCH_SCORES", 0)
+    rows = np.random.default_rng(3).uniform(-0.9, 0.9, size=(1024, 2))
+    rows[900] = rows[100] = [0.5, 0.5]  # blocks 0 and 3, the later one first in no order
+    rep = ActionRepresentation(random_obs_space(), n_actions=1024, embedding_dim=2, initial_embeddings=rows)
+    assert rep.map_to_actions(np.full((16, 2), 0.5, dtype=np.float32)).tolist() == [100] * 16
