@@ -28,10 +28,11 @@ _SCRATCH_SCORES = 2**22
 # Blocks of 256 to 4096 cost the first pass the same at 10^6 x 16 (64: more); 256 keeps the
 # second pass's gather small (RESULTS.md, section 24).
 _MAPPING_BLOCK = 256
-# With masks, the blocks searched exactly (by their unmasked best score) before a row takes the masked
-# pass, and about how many flags per row judge whether masks leave most actions valid.
-_SEARCHED_BLOCKS = 8
-_MASK_SAMPLE = 4096
+# With masks, the rounds of blocks searched exactly (by their unmasked best score) before a row takes
+# the masked pass: its best block settles most rows when few actions are masked, and the rest search 8
+# (RESULTS.md, section 27). About this many flags per row judge whether masks leave most actions valid.
+_SEARCHED_BLOCKS = (1, 8)
+_MASK_SAMPLE = 1024
 # A masked action's score is lowered by this much, inside the matmul: the chunk's output starts as
 # the masked flags and the matmul adds onto -_MASK_PENALTY times them (beta), one pass where a
 # select or a separate addition took two or three (benchmarks/RESULTS.md, section 14). Real scores
@@ -511,9 +512,10 @@ class ActionRepresentation(nn.Module):
     def _masked_search(self, emb: th.Tensor, valid: th.Tensor, block: int) -> tuple[th.Tensor, th.Tensor]:
         """
         The best valid action of each row. The unmasked maxima bound each block's valid ones, so
-        where masks leave most actions valid, the best valid action of a few best blocks is the
-        answer once it beats the next block's bound. Other rows take the masked pass, which costs
-        about 1.6x the unmasked one (benchmarks/RESULTS.md, section 24).
+        where masks leave most actions valid, the best valid action of a row's best blocks is the
+        answer once it beats the next block's bound: its best block first, then its 8 best. Other
+        rows take the masked pass, which costs about 1.6x the unmasked torch pass (benchmarks/RESULTS.md,
+        section 24).
 
         :return: As :meth:`_best_in_blocks`
         """
@@ -521,13 +523,18 @@ class ActionRepresentation(nn.Module):
         if 2 * int(th.count_nonzero(sample)) < sample.numel():  # mostly masked: the bounds would rarely settle a row
             return self._best_of_all_blocks(emb, valid, block)
         maxima = self._block_maxima(emb, None, block)
-        searched = min(_SEARCHED_BLOCKS, maxima.shape[1])
-        bounds, blocks = maxima.topk(min(searched + 1, maxima.shape[1]), dim=1)  # in any order among ties
-        best_score, best_index = self._best_in_blocks(emb, valid, blocks[:, :searched], block)
-        unsettled = best_score <= bounds[:, searched] if searched < maxima.shape[1] else best_score == -th.inf
-        if bool(unsettled.any()):
-            rows = th.nonzero(unsettled).flatten()
-            best_score[rows], best_index[rows] = self._best_of_all_blocks(emb[rows], valid[rows], block)
+        best_score = th.full((len(emb),), -th.inf, device=emb.device)
+        best_index = th.full((len(emb),), self.n_actions, dtype=th.long, device=emb.device)
+        rows = th.arange(len(emb), device=emb.device)
+        for searched in _SEARCHED_BLOCKS:
+            searched = min(searched, maxima.shape[1])
+            bounds, blocks = maxima[rows].topk(min(searched + 1, maxima.shape[1]), dim=1)  # in any order among ties
+            score, index = self._best_in_blocks(emb[rows], valid, blocks[:, :searched], block, rows)
+            best_score[rows], best_index[rows] = score, index
+            rows = rows[score <= bounds[:, searched] if searched < maxima.shape[1] else score == -th.inf]
+            if len(rows) == 0:
+                return best_score, best_index
+        best_score[rows], best_index[rows] = self._best_of_all_blocks(emb[rows], valid[rows], block)
         return best_score, best_index
 
     def _best_of_all_blocks(self, emb: th.Tensor, valid: th.Tensor | None, block: int) -> tuple[th.Tensor, th.Tensor]:
@@ -554,10 +561,11 @@ class ActionRepresentation(nn.Module):
         return th.cat(maxima, dim=1)
 
     def _best_in_blocks(
-        self, emb: th.Tensor, valid: th.Tensor | None, blocks: th.Tensor, block: int
+        self, emb: th.Tensor, valid: th.Tensor | None, blocks: th.Tensor, block: int, rows: th.Tensor | None = None
     ) -> tuple[th.Tensor, th.Tensor]:
         """
         :param blocks: ``(batch, k)`` block numbers to search in each row
+        :param rows: The rows of ``valid`` that ``emb``'s rows are, if not all (not copied out: masks are large)
         :return: Per row, the best score among those blocks' actions (of the ``valid`` ones; -inf if
             none is) and the lowest action id that holds it
         """
@@ -568,7 +576,8 @@ class ActionRepresentation(nn.Module):
         scores = th.bmm(self.query(emb)[:, None, :], windows.transpose(0, 1)).squeeze(1)
         ids = (starts[:, :, None] + th.arange(width, device=emb.device)).flatten(1)
         if valid is not None:
-            scores.masked_fill_(valid.gather(1, ids).logical_not(), -th.inf)
+            flags = valid.gather(1, ids) if rows is None else valid[rows[:, None], ids]
+            scores.masked_fill_(flags.logical_not(), -th.inf)
         best = scores.amax(dim=1)
         return best, th.where(scores == best[:, None], ids, self.n_actions).amin(dim=1)
 

@@ -26,8 +26,9 @@ LANES = 16
 # block_maxima(matrix, ld, blocks, block, queries, groups, out, threads)
 _POINTER, _LONG = ctypes.c_void_p, ctypes.c_long
 _ARGTYPES = (_POINTER, _LONG, _LONG, _LONG, _POINTER, _LONG, _POINTER, ctypes.c_int)
-# -march=native first (the library is built for this machine only), then without, for compilers that lack it.
-_FLAG_SETS = (["-march=native", "-fopenmp"], ["-fopenmp"])
+# -march=native first (the library is built for this machine only), then without it for compilers that
+# lack it, then without OpenMP (Apple's clang): one thread, still faster than torch on one (RESULTS.md, section 27).
+_FLAG_SETS: tuple[list[str], ...] = (["-march=native", "-fopenmp"], ["-fopenmp"], [])
 
 
 def enabled() -> bool:

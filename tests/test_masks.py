@@ -111,6 +111,20 @@ def test_rows_whose_best_blocks_are_all_masked_still_get_the_nearest_valid_actio
     assert rep.map_to_actions(np.array([[-1.0], [-1.0]], dtype=np.float32), masks).tolist() == [70, 0]
 
 
+def test_a_row_that_searches_its_8_best_blocks_reads_its_own_masks(monkeypatch):
+    # Row 0 settles in its best block (block 0, actions 0-6). Row 1 has that block masked, so it alone
+    # searches its 8 best blocks, with its own flags: action 7, where row 0's flags would give 0.
+    from sb3_pgra import action_representation as ar_module
+
+    monkeypatch.setattr(ar_module, "_MAPPING_CHUNK", 7)
+    monkeypatch.setattr(ar_module, "_SCRATCH_SCORES", 0)
+    line = np.linspace(-0.9, 0.9, 300, dtype=np.float32)[:, None]
+    rep = ActionRepresentation(spaces.Box(0, 1, (2,)), 300, 1, initial_embeddings=line)
+    masks = np.ones((2, 300), dtype=bool)
+    masks[1, :7] = False
+    assert rep.map_to_actions(np.array([[-1.0], [-1.0]], dtype=np.float32), masks).tolist() == [0, 7]
+
+
 def test_a_tie_between_searched_blocks_goes_to_the_lowest_valid_id(monkeypatch):
     # Block 21 (actions 147-153) is searched first: it holds the nearest action, 151, masked.
     # Actions 150 and 20 tie behind it; 20 is in a block searched later, and wins.
