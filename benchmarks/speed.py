@@ -93,6 +93,22 @@ def first_pass(representation: ActionRepresentation, batch: int) -> str:
     return "torch" if compiled_mapping.block_maxima(representation._mapping_matrix(), probe, block, 1) is None else "compiled"
 
 
+def interleaved_seconds(calls: dict[str, tuple[Callable[..., object], list[tuple]]]) -> dict[str, np.ndarray]:
+    """
+    :param calls: Per name, a function and its argument tuples (as many for every name)
+    :return: Per name, the wall time of each call, in seconds. The i-th call of every name runs
+        before the (i + 1)-th of any, so that the machine's drift (noisy VMs) weighs on all alike
+        and their ratios hold.
+    """
+    times: dict[str, list[float]] = {name: [] for name in calls}
+    for round_inputs in zip(*(inputs for _, inputs in calls.values()), strict=True):
+        for (name, (call, _)), x in zip(calls.items(), round_inputs, strict=True):
+            start = time.perf_counter()
+            call(*x)
+            times[name].append(time.perf_counter() - start)
+    return {name: np.array(seconds) for name, seconds in times.items()}
+
+
 def mapping_cost(action_counts: list[int], dims: list[int], batch: int, calls: int) -> list[dict]:
     rows = []
     space = spaces.Box(0, 1, shape=(2,), dtype=np.float32)
@@ -104,15 +120,15 @@ def mapping_cost(action_counts: list[int], dims: list[int], batch: int, calls: i
             representation.map_to_actions(queries[0])  # fill the table cache
             # Four action masks per share of masked actions, (batch, n) each, reused: most actions
             # valid (the bounded search's case) and most masked (the masked pass's)
-            masks = {share: rng.random((4, batch, n)) >= share for share in (0.1, 0.9)}
-            times = seconds_per_call(representation.map_to_actions, queries)
-            masked_times = {
-                share: seconds_per_call(representation.map_to_actions, queries, [share_masks[i % 4] for i in range(calls)])
-                for share, share_masks in masks.items()
-            }
+            masks = {f"{share:.0%} masked": rng.random((4, batch, n)) >= share for share in (0.1, 0.9)}
+            mapping = representation.map_to_actions
+            variants = {"unmasked": (mapping, [(query,) for query in queries])}
+            for name, four in masks.items():
+                variants[name] = (mapping, [(query, four[i % 4]) for i, query in enumerate(queries)])
             # The floor: one read of the cached score matrix, all an exact mapping must touch.
-            matrix = representation._mapping_matrix()
-            floor = seconds_per_call(th.Tensor.sum, [matrix] * calls)
+            variants["floor"] = (th.Tensor.sum, [(representation._mapping_matrix(),)] * calls)
+            timed = interleaved_seconds(variants)
+            times, floor = timed["unmasked"], timed["floor"]
             start = time.perf_counter()
             with th.no_grad():
                 representation.raw_embeddings.add_(0.0)  # as after an update: the cache is rebuilt
@@ -129,9 +145,9 @@ def mapping_cost(action_counts: list[int], dims: list[int], batch: int, calls: i
                 "median ms/call": 1e3 * float(np.median(times)),
                 "p95 ms/call": 1e3 * float(np.percentile(times, 95)),
             }
-            for share, share_times in masked_times.items():
-                row[f"median ms/call, {share:.0%} masked"] = 1e3 * float(np.median(share_times))
-                row[f"{share:.0%} masked / unmasked"] = float(np.median(share_times) / np.median(times))
+            for name in masks:
+                row[f"median ms/call, {name}"] = 1e3 * float(np.median(timed[name]))
+                row[f"{name} / unmasked"] = float(np.median(timed[name]) / np.median(times))
             row["floor ms (one read of the matrix)"] = 1e3 * float(np.median(floor))
             row["unmasked / floor"] = float(np.median(times) / np.median(floor))
             row["ms after a table update"] = 1e3 * refresh

@@ -7,7 +7,7 @@ from stable_baselines3 import DDPG, TD3
 from benchmarks import cli, speed
 from benchmarks.config import resolve
 from benchmarks.runner import build_model, prior_embeddings
-from sb3_pgra import PGRATD3Policy
+from sb3_pgra import PGRATD3Policy, compiled_mapping
 from sb3_pgra.envs.maze import action_displacements, actuator_subsets
 
 
@@ -124,6 +124,24 @@ def test_speed_update_cost_compares_the_full_and_sampled_softmax_where_both_fit(
         (2**17, "sampled, 8 negatives"),  # no (batch, |A|) scores above 2^16
     ]
     assert all(row["median ms/step"] > 0 for row in rows)
+
+
+def test_interleaved_timings_run_round_by_round():
+    order = []
+    times = speed.interleaved_seconds({"a": (order.append, [("a0",), ("a1",)]), "b": (order.append, [("b0",), ("b1",)])})
+    assert order == ["a0", "b0", "a1", "b1"] and all(len(seconds) == 2 for seconds in times.values())
+
+
+def test_speed_mapping_cost_names_the_first_pass_and_the_floor(monkeypatch):
+    from sb3_pgra import action_representation as ar_module
+
+    small = speed.mapping_cost([300], dims=[2], batch=8, calls=2)[0]
+    monkeypatch.setattr(ar_module, "_MAPPING_CHUNK", 256)  # 300 actions past one chunk: two passes
+    monkeypatch.setattr(ar_module, "_SCRATCH_SCORES", 0)
+    large = speed.mapping_cost([300], dims=[2], batch=8, calls=2)[0]
+    expected = "compiled" if compiled_mapping.compiler() else "torch"
+    assert (small["first pass"], large["first pass"]) == ("torch, one pass", expected)
+    assert all(row["floor ms (one read of the matrix)"] > 0 and row["10% masked / unmasked"] > 0 for row in (small, large))
 
 
 def test_the_table_reports_the_interquartile_mean_of_the_final_scores():
