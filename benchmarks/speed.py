@@ -125,10 +125,12 @@ def mapping_cost(action_counts: list[int], dims: list[int], batch: int, calls: i
             variants = {"unmasked": (mapping, [(query,) for query in queries])}
             for name, four in masks.items():
                 variants[name] = (mapping, [(query, four[i % 4]) for i, query in enumerate(queries)])
-            # The floor: one read of the cached score matrix, all an exact mapping must touch.
-            variants["floor"] = (th.Tensor.sum, [(representation._mapping_matrix(),)] * calls)
+            # The floor: one read of the cached score matrix, all an exact mapping must touch. Read
+            # back to back it stays warm in the cache; read between mapping calls, less so.
+            matrix = representation._mapping_matrix()
+            variants["floor"] = (th.Tensor.sum, [(matrix,)] * calls)
             timed = interleaved_seconds(variants)
-            times, floor = timed["unmasked"], timed["floor"]
+            times, floor = timed["unmasked"], seconds_per_call(th.Tensor.sum, [matrix] * calls)
             start = time.perf_counter()
             with th.no_grad():
                 representation.raw_embeddings.add_(0.0)  # as after an update: the cache is rebuilt
@@ -150,6 +152,7 @@ def mapping_cost(action_counts: list[int], dims: list[int], batch: int, calls: i
                 row[f"{name} / unmasked"] = float(np.median(timed[name]) / np.median(times))
             row["floor ms (one read of the matrix)"] = 1e3 * float(np.median(floor))
             row["unmasked / floor"] = float(np.median(times) / np.median(floor))
+            row["floor ms, read between calls"] = 1e3 * float(np.median(timed["floor"]))
             row["ms after a table update"] = 1e3 * refresh
             row["table + cache MiB"] = table_bytes / 2**20
             row["scratch MiB"] = scratch_bytes / 2**20

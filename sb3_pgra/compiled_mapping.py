@@ -51,12 +51,21 @@ def kernel(score_rows: int) -> ctypes.CDLL | None:
     """
     cxx = compiler()
     if cxx is None:
-        warnings.warn(
-            f"No C++ compiler found ($CXX, c++, g++ or clang++): the exact mapping runs on torch alone, about 2x slower "
-            f"at 10^6 actions. Install one (e.g. apt install g++) or set {SWITCH}=0 to silence this.",
-            stacklevel=3,
-        )
-        return None
+        problem = "No C++ compiler found ($CXX, c++, g++ or clang++). Install one (e.g. apt install g++)"
+    else:
+        try:
+            return _build(cxx, score_rows)
+        except (OSError, RuntimeError) as error:  # OSError: a compiler that cannot run, a temp dir mounted noexec
+            problem = f"{cxx} could not build or load the mapping's kernel ({error})"
+    warnings.warn(
+        f"{problem}: the exact mapping runs on torch alone, 1.5-2.5x slower at 10^6 actions "
+        f"(benchmarks/RESULTS.md, section 27). Set {SWITCH}=0 to silence this.",
+        stacklevel=3,
+    )
+    return None
+
+
+def _build(cxx: str, score_rows: int) -> ctypes.CDLL:
     source = resources.files("sb3_pgra") / "kernels" / "block_maxima.cpp"
     with resources.as_file(source) as path, tempfile.TemporaryDirectory(prefix="sb3-pgra-") as directory:
         library = Path(directory) / f"block_maxima_{score_rows}.so"
@@ -66,12 +75,7 @@ def kernel(score_rows: int) -> ctypes.CDLL | None:
             if built.returncode == 0:
                 break
         else:
-            warnings.warn(
-                f"{cxx} could not build the mapping's kernel, so the exact mapping runs on torch alone, about 2x "
-                f"slower at 10^6 actions ({built.stderr.strip()[-500:]}). Set {SWITCH}=0 to silence this.",
-                stacklevel=3,
-            )
-            return None
+            raise RuntimeError(built.stderr.strip()[-500:])
         loaded = ctypes.CDLL(str(library))  # stays mapped once the file is gone
     loaded.block_maxima.argtypes = _ARGTYPES
     loaded.block_maxima.restype = None

@@ -141,7 +141,9 @@ def test_speed_mapping_cost_names_the_first_pass_and_the_floor(monkeypatch):
     large = speed.mapping_cost([300], dims=[2], batch=8, calls=2)[0]
     expected = "compiled" if compiled_mapping.compiler() else "torch"
     assert (small["first pass"], large["first pass"]) == ("torch, one pass", expected)
-    assert all(row["floor ms (one read of the matrix)"] > 0 and row["10% masked / unmasked"] > 0 for row in (small, large))
+    for row in (small, large):
+        assert row["floor ms (one read of the matrix)"] > 0 and row["floor ms, read between calls"] > 0
+        assert row["10% masked / unmasked"] > 0 and row["90% masked / unmasked"] > 0
 
 
 def test_the_table_reports_the_interquartile_mean_of_the_final_scores():

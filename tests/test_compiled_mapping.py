@@ -1,5 +1,7 @@
 """The mapping's compiled first pass: each block's best score, against torch, and the mapping through it."""
 
+import warnings
+
 import numpy as np
 import pytest
 import torch as th
@@ -67,14 +69,25 @@ def test_the_kernel_declines_what_it_does_not_cover(case, monkeypatch):
     assert compiled_mapping.block_maxima(matrix, query, block, 64 // block) is None
 
 
-@pytest.mark.parametrize("cxx", ["false", "no-such-compiler-here"])
-def test_without_a_working_compiler_the_kernel_warns_once_and_declines(cxx, monkeypatch):
-    monkeypatch.setenv("CXX", cxx)
+def refuse_to_load(path):
+    raise OSError(f"{path}: failed to map segment from shared object")  # as from a temp dir mounted noexec
+
+
+@pytest.mark.parametrize("case", ["failing compiler", "no compiler", "unloadable library"])
+def test_without_a_working_kernel_the_mapping_warns_once_and_declines(case, monkeypatch):
+    if case == "unloadable library":
+        if compiled_mapping.compiler() is None:
+            pytest.skip("no C++ compiler to build the kernel")
+        monkeypatch.setattr(compiled_mapping.ctypes, "CDLL", refuse_to_load)
+    else:
+        monkeypatch.setenv("CXX", "false" if case == "failing compiler" else "no-such-compiler-here")
     compiled_mapping.kernel.cache_clear()
     try:
-        with pytest.warns(UserWarning, match="runs on torch alone"):
+        with pytest.warns(UserWarning, match="the exact mapping runs on torch alone"):
             assert compiled_mapping.kernel(3) is None
-        assert compiled_mapping.block_maxima(th.randn(3, 64), th.randn(16, 3), 8, 8) is None  # no second warning
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # the warning came once; the next call declines quietly
+            assert compiled_mapping.block_maxima(th.randn(3, 64), th.randn(16, 3), 8, 8) is None
     finally:
         compiled_mapping.kernel.cache_clear()
 
