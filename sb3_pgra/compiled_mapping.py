@@ -58,7 +58,7 @@ def kernel(score_rows: int) -> ctypes.CDLL | None:
         except (OSError, RuntimeError) as error:  # OSError: a compiler that cannot run, a temp dir mounted noexec
             problem = f"{cxx} could not build or load the mapping's kernel ({error})"
     warnings.warn(
-        f"{problem}: the exact mapping runs on torch alone, 1.5-2.5x slower at 10^6 actions "
+        f"{problem}: the exact mapping runs on torch alone, about 2x slower at 10^6 actions "
         f"(benchmarks/RESULTS.md, section 27). Set {SWITCH}=0 to silence this.",
         stacklevel=3,
     )
