@@ -421,8 +421,9 @@ class ActionRepresentation(nn.Module):
                     )
                 shape = (self.embedding_dim + 1, len(table))
                 old = self._cached_matrix
-                reusable = old is not None and old.shape == shape and old.device == table.device  # no new pages to fault
-                out = old if reusable else compiled_mapping.staggered_empty(*shape, table.device)
+                reusable = old is not None and (old.shape, old.dtype, old.device) == (shape, table.dtype, table.device)
+                # Rewritten in place where it can be: a fresh buffer's pages fault on first write.
+                out = old if reusable else compiled_mapping.staggered_empty(*shape, table.dtype, table.device)
                 self._cached_matrix = self.score_matrix(table, out=out)
             self._cache_version = version
         assert self._cached_matrix is not None
@@ -526,8 +527,8 @@ class ActionRepresentation(nn.Module):
         best_score = th.full((len(emb),), -th.inf, device=emb.device)
         best_index = th.full((len(emb),), self.n_actions, dtype=th.long, device=emb.device)
         rows = th.arange(len(emb), device=emb.device)
-        for searched in _SEARCHED_BLOCKS:
-            searched = min(searched, maxima.shape[1])
+        for round_blocks in _SEARCHED_BLOCKS:
+            searched = min(round_blocks, maxima.shape[1])
             bounds, blocks = maxima[rows].topk(min(searched + 1, maxima.shape[1]), dim=1)  # in any order among ties
             score, index = self._best_in_blocks(emb[rows], valid, blocks[:, :searched], block, rows)
             best_score[rows], best_index[rows] = score, index
@@ -545,13 +546,12 @@ class ActionRepresentation(nn.Module):
     def _block_maxima(self, emb: th.Tensor, valid: th.Tensor | None, block: int) -> th.Tensor:
         """:return: ``(batch, blocks)``: each block of ``block`` actions' best score, of the ``valid`` ones if given"""
         if valid is None:
-            full = self.n_actions // block
-            compiled = compiled_mapping.block_maxima(self._mapping_matrix(), self.query(emb), block, full)
+            matrix, query, full = self._mapping_matrix(), self.query(emb), self.n_actions // block
+            compiled = compiled_mapping.block_maxima(matrix, query, block, full)
             if compiled is not None:
-                if full * block == self.n_actions:
-                    return compiled
-                last = self.query(emb) @ self._mapping_matrix()[:, full * block :]  # the table's last, shorter block
-                return th.cat([compiled, last.amax(dim=1, keepdim=True)], dim=1)
+                if full * block < self.n_actions:  # the table's last, shorter block
+                    compiled = th.cat([compiled, (query @ matrix[:, full * block :]).amax(dim=1, keepdim=True)], dim=1)
+                return compiled
         maxima = []
         for _, scores in self._chunk_scores(emb, valid):
             full = scores.shape[1] // block * block

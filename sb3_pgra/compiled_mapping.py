@@ -113,11 +113,11 @@ def block_maxima(matrix: th.Tensor, query: th.Tensor, block: int, n_blocks: int)
     return out[:batch]
 
 
-def staggered_empty(rows: int, n: int, device: th.device) -> th.Tensor:
+def staggered_empty(rows: int, n: int, dtype: th.dtype, device: th.device) -> th.Tensor:
     """
-    :return: An uninitialised float32 ``(rows, n)`` view whose rows start one cache line apart
+    :return: An uninitialised ``(rows, n)`` view whose rows start one cache line apart
         modulo 4 KiB (a row stride of 16 floats past a multiple of 1024). The kernel streams every
         row at once, and rows a multiple of 4 KiB apart (n = 2^20) would share cache sets and evict
         each other.
     """
-    return th.empty(rows, n + (16 - n) % 1024, device=device)[:, :n]
+    return th.empty(rows, n + (16 - n) % 1024, dtype=dtype, device=device)[:, :n]

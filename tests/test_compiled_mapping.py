@@ -25,7 +25,7 @@ def test_block_maxima_match_torch(rows, batch, threads, monkeypatch):
     monkeypatch.setattr(th, "get_num_threads", lambda: threads)
     generator = th.Generator().manual_seed(rows * 100 + batch)
     n_blocks, block = 37, 8
-    matrix = compiled_mapping.staggered_empty(rows, n_blocks * block + 5, th.device("cpu"))  # a tail left out
+    matrix = compiled_mapping.staggered_empty(rows, n_blocks * block + 5, th.float32, th.device("cpu"))  # a tail left out
     matrix.copy_(th.randn(matrix.shape, generator=generator))
     query = th.randn(batch, rows, generator=generator)
     maxima = compiled_mapping.block_maxima(matrix, query, block, n_blocks)
@@ -45,7 +45,7 @@ def test_block_maxima_read_a_plain_contiguous_matrix_and_an_offset_view():
 def test_staggered_rows_start_one_cache_line_past_4_kib():
     cpu = th.device("cpu")
     for n in (2**12, 1000, 2**20 - 16):
-        matrix = compiled_mapping.staggered_empty(3, n, cpu)
+        matrix = compiled_mapping.staggered_empty(3, n, th.float32, cpu)
         assert matrix.shape == (3, n) and matrix.stride(0) * 4 % 4096 == 64 and 0 <= matrix.stride(0) - n < 1024
 
 
@@ -130,3 +130,16 @@ def test_through_the_kernel_equal_rows_in_two_blocks_go_to_the_lowest_id(monkeyp
     rows[900] = rows[100] = [0.5, 0.5]  # blocks 0 and 3, the later one first in no order
     rep = ActionRepresentation(random_obs_space(), n_actions=1024, embedding_dim=2, initial_embeddings=rows)
     assert rep.map_to_actions(np.full((16, 2), 0.5, dtype=np.float32)).tolist() == [100] * 16
+
+
+def test_a_changed_table_is_rewritten_into_the_same_staggered_buffer():
+    rep = ActionRepresentation(random_obs_space(), n_actions=300, embedding_dim=3)
+    first = rep._mapping_matrix()
+    pointer, stride = first.data_ptr(), first.stride()
+    with th.no_grad():
+        rep.raw_embeddings.add_(0.5)
+    second = rep._mapping_matrix()
+    assert (second.data_ptr(), second.stride()) == (pointer, stride) and stride[0] * 4 % 4096 == 64
+    th.testing.assert_close(second, rep.score_matrix(rep.action_embeddings().detach()))
+    rep.add_actions(5)  # a new shape: a new buffer
+    assert rep._mapping_matrix().shape == (4, 305)
