@@ -96,15 +96,22 @@ def test_sb3_contribs_action_masker_and_training_and_deployment_with_masks():
     assert not unmasked.masked
 
 
-def test_rows_whose_best_blocks_are_all_masked_still_get_the_nearest_valid_action(monkeypatch):
-    # Most actions valid, but the nearest 70 (ten blocks of 7) masked: every block searched first
-    # by its unmasked best is empty, so the row must take the masked pass.
+def blocks_of_seven(monkeypatch, table: np.ndarray) -> ActionRepresentation:
+    """A 1-d table mapped in two passes with blocks of 7 actions."""
     from sb3_pgra import action_representation as ar_module
 
     monkeypatch.setattr(ar_module, "_MAPPING_CHUNK", 7)
     monkeypatch.setattr(ar_module, "_SCRATCH_SCORES", 0)
-    line = np.linspace(-0.9, 0.9, 300, dtype=np.float32)[:, None]
-    rep = ActionRepresentation(spaces.Box(0, 1, (2,)), 300, 1, initial_embeddings=line)
+    return ActionRepresentation(spaces.Box(0, 1, (2,)), len(table), 1, initial_embeddings=table)
+
+
+LINE = np.linspace(-0.9, 0.9, 300, dtype=np.float32)[:, None]
+
+
+def test_rows_whose_best_blocks_are_all_masked_still_get_the_nearest_valid_action(monkeypatch):
+    # Most actions valid, but the nearest 70 (ten blocks of 7) masked: every block searched first
+    # by its unmasked best is empty, so the row must take the masked pass.
+    rep = blocks_of_seven(monkeypatch, LINE)
     masks = np.ones((2, 300), dtype=bool)
     masks[0, :70] = False
     masks[1, 5] = False  # a sparse mask whose best block still settles the row
@@ -114,12 +121,7 @@ def test_rows_whose_best_blocks_are_all_masked_still_get_the_nearest_valid_actio
 def test_a_row_that_searches_its_8_best_blocks_reads_its_own_masks(monkeypatch):
     # Row 0 settles in its best block (block 0, actions 0-6). Row 1 has that block masked, so it alone
     # searches its 8 best blocks, with its own flags: action 7, where row 0's flags would give 0.
-    from sb3_pgra import action_representation as ar_module
-
-    monkeypatch.setattr(ar_module, "_MAPPING_CHUNK", 7)
-    monkeypatch.setattr(ar_module, "_SCRATCH_SCORES", 0)
-    line = np.linspace(-0.9, 0.9, 300, dtype=np.float32)[:, None]
-    rep = ActionRepresentation(spaces.Box(0, 1, (2,)), 300, 1, initial_embeddings=line)
+    rep = blocks_of_seven(monkeypatch, LINE)
     masks = np.ones((2, 300), dtype=bool)
     masks[1, :7] = False
     assert rep.map_to_actions(np.array([[-1.0], [-1.0]], dtype=np.float32), masks).tolist() == [0, 7]
@@ -128,13 +130,9 @@ def test_a_row_that_searches_its_8_best_blocks_reads_its_own_masks(monkeypatch):
 def test_a_tie_between_searched_blocks_goes_to_the_lowest_valid_id(monkeypatch):
     # Block 21 (actions 147-153) is searched first: it holds the nearest action, 151, masked.
     # Actions 150 and 20 tie behind it; 20 is in a block searched later, and wins.
-    from sb3_pgra import action_representation as ar_module
-
-    monkeypatch.setattr(ar_module, "_MAPPING_CHUNK", 7)
-    monkeypatch.setattr(ar_module, "_SCRATCH_SCORES", 0)
     table = np.full((300, 1), 0.9, dtype=np.float32)
     table[[20, 150]], table[151] = -0.49, -0.5
-    rep = ActionRepresentation(spaces.Box(0, 1, (2,)), 300, 1, initial_embeddings=table)
+    rep = blocks_of_seven(monkeypatch, table)
     masks = np.ones((1, 300), dtype=bool)
     masks[0, 151] = False
     assert rep.map_to_actions(np.array([[-0.5]], dtype=np.float32), masks).tolist() == [20]
