@@ -35,17 +35,18 @@ class TimedMapping:
     def __init__(self, wrapper: VecActionEmbedding):
         self.seconds = 0.0
         self._inner = wrapper.embeddings_to_actions
-        wrapper.embeddings_to_actions = self  # instance attribute shadows the method
+        # An instance attribute shadows the method.
+        wrapper.embeddings_to_actions = self  # type: ignore[method-assign, assignment]
 
-    def __call__(self, embeddings: np.ndarray) -> np.ndarray:
+    def __call__(self, embeddings: np.ndarray, action_masks: np.ndarray | None = None) -> np.ndarray:
         start = time.perf_counter()
-        actions = self._inner(embeddings)
+        actions = self._inner(embeddings, action_masks)
         self.seconds += time.perf_counter() - start
         return actions
 
 
 def throughput(n_actuators: int, n_envs: int, steps: int, seed: int = 0) -> list[dict]:
-    rows = []
+    rows: list[dict[str, Any]] = []
     for variant in ("vanilla A2C", "A2C + PG-RA (frozen)", "A2C + PG-RA (learning)"):
         venv = make_vec_env(f"sb3_pgra/Maze{n_actuators}-v0", n_envs=n_envs, seed=seed)
         mapping = callback = None
@@ -122,7 +123,7 @@ def mapping_cost(action_counts: list[int], dims: list[int], batch: int, calls: i
             # valid (the bounded search's case) and most masked (the masked pass's)
             masks = {f"{share:.0%} masked": rng.random((4, batch, n)) >= share for share in (0.1, 0.9)}
             mapping = representation.map_to_actions
-            variants = {"unmasked": (mapping, [(query,) for query in queries])}
+            variants: dict[str, tuple[Callable[..., object], list[tuple]]] = {"unmasked": (mapping, [(q,) for q in queries])}
             for name, four in masks.items():
                 variants[name] = (mapping, [(query, four[i % 4]) for i, query in enumerate(queries)])
             # The floor: one read of the cached score matrix, all an exact mapping must touch. Read
@@ -133,7 +134,7 @@ def mapping_cost(action_counts: list[int], dims: list[int], batch: int, calls: i
             times, floor = timed["unmasked"], seconds_per_call(th.Tensor.sum, [matrix] * calls)
             start = time.perf_counter()
             with th.no_grad():
-                representation.raw_embeddings.add_(0.0)  # as after an update: the cache is rebuilt
+                representation.table_parameters()[0].add_(0.0)  # as after an update: the cache is rebuilt
             representation.map_to_actions(queries[0])
             refresh = time.perf_counter() - start
             table_bytes = (2 * d + 1) * n * 4  # W and the cached [tanh(W)ᵀ; -‖tanh(W)‖²], float32
@@ -175,7 +176,7 @@ def update_cost(action_counts: list[int], dims: list[int], batch: int, steps: in
     for n in action_counts:
         for d in dims:
             # Above 2^16 the full softmax's (batch, |A|) scores and gradient alone take GiBs: not run.
-            losses = {"full softmax": None} if n <= 2**16 else {}
+            losses: dict[str, int | None] = {"full softmax": None} if n <= 2**16 else {}
             if negatives < n:
                 losses[f"sampled, {negatives} negatives"] = negatives
             for name, k in losses.items():

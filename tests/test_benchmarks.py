@@ -126,6 +126,13 @@ def test_speed_update_cost_compares_the_full_and_sampled_softmax_where_both_fit(
     assert all(row["median ms/step"] > 0 for row in rows)
 
 
+def test_speed_throughput_times_the_mapping_inside_the_wrapper():
+    rows = speed.throughput(n_actuators=4, n_envs=2, steps=600)  # past the first supervised update
+    assert [row["variant"] for row in rows] == ["vanilla A2C", "A2C + PG-RA (frozen)", "A2C + PG-RA (learning)"]
+    assert rows[0]["mapping share"] == 0 and all(0 < row["mapping share"] < 1 for row in rows[1:])
+    assert rows[1]["update share"] == 0 < rows[2]["update share"] and rows[0]["ratio"] == 1
+
+
 def test_interleaved_timings_run_round_by_round():
     order = []
     times = speed.interleaved_seconds({"a": (order.append, [("a0",), ("a1",)]), "b": (order.append, [("b0",), ("b1",)])})
