@@ -515,8 +515,8 @@ class ActionRepresentation(nn.Module):
         The best valid action of each row. The unmasked maxima bound each block's valid ones, so
         where masks leave most actions valid, the best valid action of a row's best blocks is the
         answer once it beats the next block's bound: its best block first, then its 8 best. Other
-        rows take the masked pass, which costs about 1.6x the unmasked torch pass (benchmarks/RESULTS.md,
-        section 24).
+        rows, and batches whose masks leave fewer than half valid, take the masked first pass over
+        every block (benchmarks/RESULTS.md, sections 24 and 27).
 
         :return: As :meth:`_best_in_blocks`
         """
@@ -545,13 +545,15 @@ class ActionRepresentation(nn.Module):
 
     def _block_maxima(self, emb: th.Tensor, valid: th.Tensor | None, block: int) -> th.Tensor:
         """:return: ``(batch, blocks)``: each block of ``block`` actions' best score, of the ``valid`` ones if given"""
-        if valid is None:
-            matrix, query, full = self._mapping_matrix(), self.query(emb), self.n_actions // block
-            compiled = compiled_mapping.block_maxima(matrix, query, block, full)
-            if compiled is not None:
-                if full * block < self.n_actions:  # the table's last, shorter block
-                    compiled = th.cat([compiled, (query @ matrix[:, full * block :]).amax(dim=1, keepdim=True)], dim=1)
-                return compiled
+        matrix, query, full = self._mapping_matrix(), self.query(emb), self.n_actions // block
+        compiled = compiled_mapping.block_maxima(matrix, query, block, full, valid)
+        if compiled is not None:
+            if full * block < self.n_actions:  # the table's last, shorter block
+                last = query @ matrix[:, full * block :]
+                if valid is not None:
+                    last.masked_fill_(valid[:, full * block :].logical_not(), -th.inf)
+                compiled = th.cat([compiled, last.amax(dim=1, keepdim=True)], dim=1)
+            return compiled
         maxima = []
         for _, scores in self._chunk_scores(emb, valid):
             full = scores.shape[1] // block * block

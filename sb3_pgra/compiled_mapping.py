@@ -23,9 +23,13 @@ import torch as th
 SWITCH = "SB3_PGRA_COMPILED_MAPPING"
 # Queries scored at once: one AVX-512 register of float32 (kernels/block_maxima.cpp).
 LANES = 16
-# block_maxima(matrix, ld, blocks, block, queries, groups, out, threads)
+# block_maxima(matrix, ld, blocks, block, queries, groups, out, threads), and masked_block_maxima(the
+# same, valid, valid_ld, batch)
 _POINTER, _LONG = ctypes.c_void_p, ctypes.c_long
 _ARGTYPES = (_POINTER, _LONG, _LONG, _LONG, _POINTER, _LONG, _POINTER, ctypes.c_int)
+_MASKED_ARGTYPES = (*_ARGTYPES, _POINTER, _LONG, _LONG)
+# The masked kernel keeps a block's flags on the stack (kernels/block_maxima.cpp).
+MAX_BLOCK = 4096
 # -march=native first (the library is built for this machine only), then without it for compilers that
 # lack it, then without OpenMP (Apple's clang): one thread, still faster than torch on one (RESULTS.md, section 27).
 _FLAG_SETS: tuple[list[str], ...] = (["-march=native", "-fopenmp"], ["-fopenmp"], [])
@@ -78,22 +82,29 @@ def _build(cxx: str, score_rows: int) -> ctypes.CDLL:
             raise RuntimeError(built.stderr.strip()[-500:])
         loaded = ctypes.CDLL(str(library))  # stays mapped once the file is gone
     loaded.block_maxima.argtypes = _ARGTYPES
-    loaded.block_maxima.restype = None
+    loaded.masked_block_maxima.argtypes = _MASKED_ARGTYPES
+    loaded.block_maxima.restype = loaded.masked_block_maxima.restype = None
     return loaded
 
 
-def block_maxima(matrix: th.Tensor, query: th.Tensor, block: int, n_blocks: int) -> th.Tensor | None:
+def block_maxima(
+    matrix: th.Tensor, query: th.Tensor, block: int, n_blocks: int, valid: th.Tensor | None = None
+) -> th.Tensor | None:
     """
     :param matrix: ``(d + 1, n_actions)`` float32 score matrix on the CPU, unit stride along the actions
     :param query: ``(batch, d + 1)`` queries, as ``ActionRepresentation.query`` makes them
-    :param block: Actions per block (the kernel scores four at a time: other sizes return ``None``)
+    :param block: Actions per block (the kernel scores four at a time, up to ``MAX_BLOCK``: other sizes
+        return ``None``)
     :param n_blocks: Blocks to score: the first ``n_blocks * block`` actions
+    :param valid: Optional ``(batch, >= n_blocks * block)`` booleans, unit stride along the actions
+        (a row stride of 0 repeats one row): each block's best is then over its valid actions, -inf if none
     :return: ``(batch, n_blocks)``: each block's best score ``query @ matrix``, or ``None`` where the
         kernel does not apply (switched off, no compiler, not a float32 CPU matrix, a block size
-        not a multiple of 4, fewer than ``LANES // 2`` queries)
+        it does not take, fewer than ``LANES // 2`` queries)
     """
     cpu_float32 = matrix.device.type == "cpu" and matrix.dtype == th.float32 and matrix.stride(1) == 1
-    if not enabled() or not cpu_float32 or block % 4 != 0:
+    flags_ok = valid is None or (valid.device.type == "cpu" and valid.dtype == th.bool and valid.stride(1) == 1)
+    if not enabled() or not cpu_float32 or not flags_ok or block % 4 != 0 or block > MAX_BLOCK:
         return None
     if len(query) < LANES // 2:  # a pass costs the same for 1 query as for LANES: the matmul is cheaper here
         return None
@@ -108,8 +119,11 @@ def block_maxima(matrix: th.Tensor, query: th.Tensor, block: int, n_blocks: int)
     lanes = padded.view(groups, LANES, rows).transpose(1, 2).contiguous()
     out = th.empty(groups * LANES, n_blocks)
     threads = max(1, min(th.get_num_threads(), n_blocks))
-    matrix_pointer, queries_pointer = matrix.data_ptr(), lanes.data_ptr()
-    library.block_maxima(matrix_pointer, matrix.stride(0), n_blocks, block, queries_pointer, groups, out.data_ptr(), threads)
+    arguments = (matrix.data_ptr(), matrix.stride(0), n_blocks, block, lanes.data_ptr(), groups, out.data_ptr(), threads)
+    if valid is None:
+        library.block_maxima(*arguments)
+    else:
+        library.masked_block_maxima(*arguments, valid.data_ptr(), valid.stride(0), batch)
     return out[:batch]
 
 

@@ -13,24 +13,36 @@ from sb3_pgra import action_representation as ar_module
 needs_compiler = pytest.mark.skipif(compiled_mapping.compiler() is None, reason="no C++ compiler to build the kernel")
 
 
-def torch_block_maxima(matrix: th.Tensor, query: th.Tensor, block: int, n_blocks: int) -> th.Tensor:
-    return (query.double() @ matrix.double())[:, : n_blocks * block].view(len(query), n_blocks, block).amax(dim=2)
+def torch_block_maxima(
+    matrix: th.Tensor, query: th.Tensor, block: int, n_blocks: int, valid: th.Tensor | None = None
+) -> th.Tensor:
+    scores = query.double() @ matrix.double()
+    if valid is not None:
+        scores.masked_fill_(valid.logical_not(), -th.inf)
+    return scores[:, : n_blocks * block].view(len(query), n_blocks, block).amax(dim=2)
 
 
 @needs_compiler
 @pytest.mark.parametrize("rows", [2, 3, 17, 33])
 @pytest.mark.parametrize("batch", [8, 15, 16, 17, 40])
 @pytest.mark.parametrize("threads", [1, 2])
-def test_block_maxima_match_torch(rows, batch, threads, monkeypatch):
+@pytest.mark.parametrize("masks", [None, "per row", "one row for all"])
+def test_block_maxima_match_torch(rows, batch, threads, masks, monkeypatch):
     monkeypatch.setattr(th, "get_num_threads", lambda: threads)
     generator = th.Generator().manual_seed(rows * 100 + batch)
     n_blocks, block = 37, 8
     matrix = compiled_mapping.staggered_empty(rows, n_blocks * block + 5, th.float32, th.device("cpu"))  # a tail left out
     matrix.copy_(th.randn(matrix.shape, generator=generator))
     query = th.randn(batch, rows, generator=generator)
-    maxima = compiled_mapping.block_maxima(matrix, query, block, n_blocks)
+    valid = None
+    if masks is not None:
+        valid = th.rand(batch if masks == "per row" else 1, matrix.shape[1], generator=generator) < 0.3
+        valid[0, :block] = False  # a block with no valid action: -inf
+        valid = valid.expand(batch, -1)  # "one row for all": a row stride of 0, as for retired actions
+    maxima = compiled_mapping.block_maxima(matrix, query, block, n_blocks, valid)
     assert maxima is not None and maxima.shape == (batch, n_blocks)
-    th.testing.assert_close(maxima.double(), torch_block_maxima(matrix, query, block, n_blocks), rtol=1e-5, atol=1e-5)
+    expected = torch_block_maxima(matrix, query, block, n_blocks, valid)
+    th.testing.assert_close(maxima.double(), expected, rtol=1e-5, atol=1e-5)
 
 
 @needs_compiler
@@ -51,11 +63,17 @@ def test_staggered_rows_start_one_cache_line_past_4_kib():
 
 @pytest.mark.parametrize(
     "case",
-    ["switched off", "few queries", "odd block", "float64", "strided actions"],
+    ["switched off", "few queries", "odd block", "large block", "float64", "strided actions", "uint8 flags", "strided flags"],
 )
 def test_the_kernel_declines_what_it_does_not_cover(case, monkeypatch):
-    matrix, query, block = th.randn(3, 64), th.randn(16, 3), 8
-    if case == "switched off":
+    matrix, query, block, valid = th.randn(3, 2 * compiled_mapping.MAX_BLOCK), th.randn(16, 3), 8, None
+    if case == "large block":
+        block = 2 * compiled_mapping.MAX_BLOCK
+    elif case == "uint8 flags":
+        valid = th.ones(16, matrix.shape[1], dtype=th.uint8)
+    elif case == "strided flags":
+        valid = th.ones(matrix.shape[1], 16, dtype=th.bool).T
+    elif case == "switched off":
         monkeypatch.setenv(compiled_mapping.SWITCH, "0")
     elif case == "few queries":
         query = query[: compiled_mapping.LANES // 2 - 1]
@@ -63,10 +81,10 @@ def test_the_kernel_declines_what_it_does_not_cover(case, monkeypatch):
         block = 7
     elif case == "float64":
         matrix, query = matrix.double(), query.double()
-    else:
-        matrix = th.randn(64, 3).T
+    elif case == "strided actions":
+        matrix = th.randn(matrix.shape[1], 3).T
     monkeypatch.setattr(compiled_mapping, "kernel", lambda rows: pytest.fail("the kernel was not to be built"))
-    assert compiled_mapping.block_maxima(matrix, query, block, 64 // block) is None
+    assert compiled_mapping.block_maxima(matrix, query, block, matrix.shape[1] // block, valid) is None
 
 
 def refuse_to_load(path):
@@ -118,8 +136,17 @@ def test_the_mapping_takes_the_kernel_for_large_tables_and_finds_the_nearest_row
     assert masks[np.arange(batch), masked].all()
     distances = ((embeddings[:, None, :].astype(np.float64) - table[None]) ** 2).sum(axis=2)
     np.testing.assert_allclose(distances[np.arange(batch), masked], np.where(masks, distances, np.inf).min(axis=1), atol=1e-5)
+    dense = np.random.default_rng(1).random((batch, 2000)) < 0.1  # mostly masked: the masked kernel over every block
+    calls.clear()
+    masked_dense = rep.map_to_actions(embeddings, dense).numpy()
+    assert any(maxima is not None for maxima in calls)
+    assert dense[np.arange(batch), masked_dense].all()
+    np.testing.assert_allclose(
+        distances[np.arange(batch), masked_dense], np.where(dense, distances, np.inf).min(axis=1), atol=1e-5
+    )
     monkeypatch.setenv(compiled_mapping.SWITCH, "0")
     np.testing.assert_array_equal(rep.map_to_actions(embeddings, masks).numpy(), masked)
+    np.testing.assert_array_equal(rep.map_to_actions(embeddings, dense).numpy(), masked_dense)
 
 
 @needs_compiler
