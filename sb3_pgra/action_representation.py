@@ -487,7 +487,8 @@ class ActionRepresentation(nn.Module):
     ) -> th.Tensor:
         """
         Map a batch of embeddings to action ids: the most similar row of the table (of the valid
-        ones, with ``action_masks``). Ties (equal float32 scores) go to the lowest action id.
+        ones, with ``action_masks``). Ties (equal float32 scores) go to the lowest action id. Not
+        thread-safe: calls share scratch buffers and the cached matrix, rewritten in place.
 
         :param embeddings: Shape ``(batch, embedding_dim)``
         :param action_masks: Optional ``(batch, n_actions)`` booleans, true for the valid actions
@@ -524,6 +525,9 @@ class ActionRepresentation(nn.Module):
         if 2 * int(th.count_nonzero(sample)) < sample.numel():  # mostly masked: the bounds would rarely settle a row
             return self._best_of_all_blocks(emb, valid, block)
         maxima = self._block_maxima(emb, None, block)
+        # A row settles only where its best beats the bound by more than rounding: the bound and the score
+        # come from different passes, so exact copies of a row in two blocks could otherwise settle on the later.
+        slack = self._rounding_slack(self.query(emb))
         best_score = th.full((len(emb),), -th.inf, device=emb.device)
         best_index = th.full((len(emb),), self.n_actions, dtype=th.long, device=emb.device)
         rows = th.arange(len(emb), device=emb.device)
@@ -532,11 +536,22 @@ class ActionRepresentation(nn.Module):
             bounds, blocks = maxima[rows].topk(min(searched + 1, maxima.shape[1]), dim=1)  # in any order among ties
             score, index = self._best_in_blocks(emb[rows], valid, blocks[:, :searched], block, rows)
             best_score[rows], best_index[rows] = score, index
-            rows = rows[score <= bounds[:, searched] if searched < maxima.shape[1] else score == -th.inf]
+            rows = rows[score <= bounds[:, searched] + slack[rows] if searched < maxima.shape[1] else score == -th.inf]
             if len(rows) == 0:
                 return best_score, best_index
         best_score[rows], best_index[rows] = self._best_of_all_blocks(emb[rows], valid[rows], block)
         return best_score, best_index
+
+    def _rounding_slack(self, query: th.Tensor) -> th.Tensor:
+        """
+        :param query: ``(batch, d + 1)`` queries
+        :return: Per query, a bound on how far two float32 sums of one score ``query @ matrix`` (in
+            different orders) can differ: 2 (d + 1) eps sum_k |q_k| max|m_k|, where the rows are
+            tanh-bounded (|w_k| <= 1, so ||w||^2 <= d)
+        """
+        magnitudes = query.new_ones(query.shape[1])
+        magnitudes[-1] = self.embedding_dim if self.metric == "euclidean" else 0.0
+        return 2 * query.shape[1] * th.finfo(th.float32).eps * (query.abs() @ magnitudes)
 
     def _best_of_all_blocks(self, emb: th.Tensor, valid: th.Tensor | None, block: int) -> tuple[th.Tensor, th.Tensor]:
         """:return: As :meth:`_best_in_blocks`, in each row's first block with the best (valid) score"""

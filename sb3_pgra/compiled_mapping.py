@@ -41,7 +41,7 @@ def enabled() -> bool:
 
 
 def compiler() -> str | None:
-    """:return: The C++ compiler's path: ``$CXX`` if set, else the first of c++, g++ and clang++ on the PATH"""
+    """:return: The C++ compiler's path: ``$CXX`` if set, else the first of c++, g++ and clang++ on the PATH."""
     if os.environ.get("CXX"):
         return shutil.which(os.environ["CXX"])
     return shutil.which("c++") or shutil.which("g++") or shutil.which("clang++")
@@ -99,10 +99,11 @@ def block_maxima(
     :param valid: Optional ``(batch, >= n_blocks * block)`` booleans, unit stride along the actions
         (a row stride of 0 repeats one row): each block's best is then over its valid actions, -inf if none
     :return: ``(batch, n_blocks)``: each block's best score ``query @ matrix``, or ``None`` where the
-        kernel does not apply (switched off, no compiler, not a float32 CPU matrix, a block size
-        it does not take, fewer than ``LANES // 2`` queries)
+        kernel does not apply (switched off, no compiler, not float32 on the CPU, a block size it
+        does not take, fewer than ``LANES // 2`` queries)
     """
-    cpu_float32 = matrix.device.type == "cpu" and matrix.dtype == th.float32 and matrix.stride(1) == 1
+    _check_shapes(matrix, query, block * n_blocks, valid)
+    cpu_float32 = all(x.device.type == "cpu" and x.dtype == th.float32 for x in (matrix, query)) and matrix.stride(1) == 1
     flags_ok = valid is None or (valid.device.type == "cpu" and valid.dtype == th.bool and valid.stride(1) == 1)
     if not enabled() or not cpu_float32 or not flags_ok or block % 4 != 0 or block > MAX_BLOCK:
         return None
@@ -117,7 +118,7 @@ def block_maxima(
     padded = query.new_zeros(groups * LANES, rows)
     padded[:batch] = query
     lanes = padded.view(groups, LANES, rows).transpose(1, 2).contiguous()
-    out = th.empty(groups * LANES, n_blocks)
+    out = th.empty(groups * LANES, n_blocks, dtype=th.float32)
     threads = max(1, min(th.get_num_threads(), n_blocks))
     arguments = (matrix.data_ptr(), matrix.stride(0), n_blocks, block, lanes.data_ptr(), groups, out.data_ptr(), threads)
     if valid is None:
@@ -127,8 +128,25 @@ def block_maxima(
     return out[:batch]
 
 
+def _check_shapes(matrix: th.Tensor, query: th.Tensor, actions: int, valid: th.Tensor | None) -> None:
+    # The kernel reads through raw pointers: a short operand would be read past its end.
+    problems = []
+    if query.ndim != 2 or matrix.ndim != 2 or query.shape[1] != matrix.shape[0]:
+        problems.append(f"queries of shape {tuple(query.shape)} for a matrix of shape {tuple(matrix.shape)}")
+    if matrix.shape[-1] < actions:
+        problems.append(f"{actions} actions asked of a matrix of {matrix.shape[-1]}")
+    if valid is not None and (valid.ndim != 2 or valid.shape[0] != len(query) or valid.shape[1] < actions):
+        problems.append(f"flags of shape {tuple(valid.shape)} for {len(query)} queries and {actions} actions")
+    if problems:
+        raise ValueError("block_maxima got " + "; ".join(problems) + ".")
+
+
 def staggered_empty(rows: int, n: int, dtype: th.dtype, device: th.device) -> th.Tensor:
     """
+    :param rows: Rows of the matrix
+    :param n: Columns (actions)
+    :param dtype: Its dtype
+    :param device: Its device
     :return: An uninitialised ``(rows, n)`` view whose rows start one cache line apart
         modulo 4 KiB (a row stride of 16 floats past a multiple of 1024). The kernel streams every
         row at once, and rows a multiple of 4 KiB apart (n = 2^20) would share cache sets and evict

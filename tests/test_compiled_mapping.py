@@ -63,7 +63,17 @@ def test_staggered_rows_start_one_cache_line_past_4_kib():
 
 @pytest.mark.parametrize(
     "case",
-    ["switched off", "few queries", "odd block", "large block", "float64", "strided actions", "uint8 flags", "strided flags"],
+    [
+        "switched off",
+        "few queries",
+        "odd block",
+        "large block",
+        "float64",
+        "float64 queries",
+        "strided actions",
+        "uint8 flags",
+        "strided flags",
+    ],
 )
 def test_the_kernel_declines_what_it_does_not_cover(case, monkeypatch):
     matrix, query, block, valid = th.randn(3, 2 * compiled_mapping.MAX_BLOCK), th.randn(16, 3), 8, None
@@ -81,10 +91,34 @@ def test_the_kernel_declines_what_it_does_not_cover(case, monkeypatch):
         block = 7
     elif case == "float64":
         matrix, query = matrix.double(), query.double()
+    elif case == "float64 queries":
+        query = query.double()
     elif case == "strided actions":
         matrix = th.randn(matrix.shape[1], 3).T
     monkeypatch.setattr(compiled_mapping, "kernel", lambda rows: pytest.fail("the kernel was not to be built"))
     assert compiled_mapping.block_maxima(matrix, query, block, matrix.shape[1] // block, valid) is None
+
+
+def test_block_maxima_refuse_operands_the_kernel_would_read_past():
+    matrix, query = th.randn(3, 64), th.randn(16, 3)
+    with pytest.raises(ValueError, match="queries of shape"):
+        compiled_mapping.block_maxima(matrix, query[:, :2], 8, 8)
+    with pytest.raises(ValueError, match="72 actions asked of a matrix of 64"):
+        compiled_mapping.block_maxima(matrix, query, 8, 9)
+    with pytest.raises(ValueError, match="flags of shape"):
+        compiled_mapping.block_maxima(matrix, query, 8, 8, th.ones(15, 64, dtype=th.bool))
+
+
+@needs_compiler
+def test_block_maxima_are_float32_whatever_torchs_default_dtype():
+    matrix, query = th.randn(3, 64), th.randn(16, 3)
+    th.set_default_dtype(th.float64)
+    try:
+        maxima = compiled_mapping.block_maxima(matrix, query, 8, 8)
+    finally:
+        th.set_default_dtype(th.float32)
+    assert maxima is not None and maxima.dtype == th.float32
+    th.testing.assert_close(maxima.double(), torch_block_maxima(matrix, query, 8, 8), rtol=1e-5, atol=1e-5)
 
 
 def refuse_to_load(path):
@@ -170,3 +204,25 @@ def test_a_changed_table_is_rewritten_into_the_same_staggered_buffer():
     th.testing.assert_close(second, rep.score_matrix(rep.action_embeddings().detach()))
     rep.add_actions(5)  # a new shape: a new buffer
     assert rep._mapping_matrix().shape == (4, 305)
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_under_masks_an_exact_copy_of_the_nearest_row_in_a_later_block_never_wins(compiled, monkeypatch):
+    # Rows 100 and 1900 are equal, in blocks 0 and 7, and nearest; a masked action sends the rows through
+    # the bounded search. Its first round may take either tied block first (topk's order), and scores it
+    # with another sum than the other's bound: a row may settle only beyond rounding, else 1900 won for 22
+    # of these 640 queries.
+    if not compiled:
+        monkeypatch.setenv(compiled_mapping.SWITCH, "0")
+    elif compiled_mapping.compiler() is None:
+        pytest.skip("no C++ compiler to build the kernel")
+    monkeypatch.setattr(ar_module, "_MAPPING_CHUNK", 512)
+    monkeypatch.setattr(ar_module, "_SCRATCH_SCORES", 0)
+    rows = np.random.default_rng(0).uniform(-0.9, 0.9, size=(2048, 16))
+    rows[1900] = rows[100]
+    rep = ActionRepresentation(random_obs_space(), n_actions=2048, embedding_dim=16, initial_embeddings=rows)
+    table = rep.action_embeddings().detach()
+    embeddings = (table[100] + 0.05 * th.randn(640, 16, generator=th.Generator().manual_seed(0))).numpy()
+    masks = np.ones((640, 2048), dtype=bool)
+    masks[:, 5] = False
+    assert (rep.map_to_actions(embeddings, masks).numpy() == 100).all()

@@ -32,7 +32,8 @@ static void score_blocks(const float* matrix, long ld, long blocks, long block, 
     unsigned int bits[MASKED ? MAX_BLOCK : 1];
     for (long g = 0; g < groups; g++) {
       lanes q[SCORE_ROWS];
-      for (int k = 0; k < SCORE_ROWS; k++) q[k] = *(const lanes*)(queries + (g * SCORE_ROWS + k) * LANES);
+      // memcpy: the queries need not be 64-byte aligned, as a vector load through a pointer would assume.
+      for (int k = 0; k < SCORE_ROWS; k++) __builtin_memcpy(&q[k], queries + (g * SCORE_ROWS + k) * LANES, sizeof(lanes));
       if constexpr (MASKED) {
         // Each action's 16 flags gathered in one pass over the block (padding lanes read NO_FLAGS).
         const unsigned char* flags[LANES];
