@@ -77,12 +77,7 @@ def throughput(n_actuators: int, n_envs: int, steps: int, seed: int = 0) -> list
 
 def seconds_per_call(call: Callable[..., object], *inputs: Iterable[Any]) -> np.ndarray:
     """:return: The wall time of ``call(*x)`` for each ``x`` of ``zip(*inputs)``, in seconds."""
-    times = []
-    for x in zip(*inputs, strict=True):
-        start = time.perf_counter()
-        call(*x)
-        times.append(time.perf_counter() - start)
-    return np.array(times)
+    return interleaved_seconds({"call": (call, list(zip(*inputs, strict=True)))})["call"]
 
 
 def first_pass(representation: ActionRepresentation, batch: int) -> str:
