@@ -2,7 +2,7 @@
 The exact mapping's first pass as one compiled loop (``kernels/block_maxima.cpp``): every block of
 actions' best score (of the valid ones, given masks), computed without the ``(batch, chunk)`` score
 matrices that a matmul writes and its max reads again. Compiled with the system's C++ compiler at
-first use in a process (about 0.1 s); where there is none, or ``SB3_PGRA_COMPILED_MAPPING=0``, the
+first use in a process (0.2-0.3 s); where there is none, or ``SB3_PGRA_COMPILED_MAPPING=0``, the
 mapping runs on torch alone (measured in benchmarks/RESULTS.md, sections 27 and 27b).
 """
 
