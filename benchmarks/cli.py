@@ -10,7 +10,7 @@ from concurrent.futures import FIRST_COMPLETED, wait
 from pathlib import Path
 
 from .cluster import local_processes, ray_tasks
-from .config import ALGORITHMS, env_id_for, parse_override, resolve
+from .config import ALGORITHMS, env_id_for, env_kwargs_for, parse_override, resolve
 from .progress import GridProgress
 from .references import reference_results
 from .report import write_report
@@ -45,7 +45,10 @@ def build_parser() -> argparse.ArgumentParser:
         "output benchmark-results/quick; flags given beside it override its values",
     )
     parser.add_argument(
-        "--envs", nargs="+", default=["maze4", "maze8", "maze12"], help="maze4/8/12/16, tutorials, software or gymnasium ids"
+        "--envs",
+        nargs="+",
+        default=["maze4", "maze8", "maze12"],
+        help="maze4/8/12/16/20, tutorials, software, tutorials-choice[-sigma<σ>], software-choice[-sigma<σ>] or gymnasium ids",
     )
     parser.add_argument("--algos", nargs="+", default=list(ALGORITHMS), choices=ALGORITHMS, metavar="ALGO",
                         help=f"from: {', '.join(ALGORITHMS)}")  # fmt: skip
@@ -151,7 +154,7 @@ def run_grid(argv: list[str] | None = None) -> list[dict]:
         finally:
             progress.close()
     for env in args.envs:  # reference policies for envs with a known model (the recommenders)
-        results += reference_results(env, env_id_for(env), args.seeds, args.eval_episodes, args.output)
+        results += reference_results(env, env_id_for(env), args.seeds, args.eval_episodes, args.output, env_kwargs_for(env))
     report = write_report(args.output, results)
     print(f"Results: {report}\nTensorBoard: tensorboard --logdir {args.output / 'runs'}")
     return results

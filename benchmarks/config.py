@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,7 +28,15 @@ ALGORITHMS = {
 }
 FIXED_EMBEDDINGS = {"ddpg": "random", "ddpg-prior": "prior"}
 MAZES = {"maze4": 4, "maze8": 8, "maze12": 12, "maze16": 16, "maze20": 20}
-RECOMMENDERS = {"tutorials": "Tutorials", "software": "SoftwareTools"}
+# "-choice": the same logs with a choice-model user (sb3_pgra.envs.responses.ChoiceResponse); a name
+# may end in "-sigma<σ>", its per-item bias (e.g. tutorials-choice-sigma4), 0 without it.
+RECOMMENDERS = {
+    "tutorials": "Tutorials",
+    "software": "SoftwareTools",
+    "tutorials-choice": "TutorialsChoice",
+    "software-choice": "SoftwareToolsChoice",
+}
+_SIGMA = re.compile(r"^(?P<base>(tutorials|software)-choice)-sigma(?P<sigma>\d+(\.\d+)?)$")
 
 
 @dataclass
@@ -45,6 +54,7 @@ class RunConfig:
     pgra: dict[str, Any] = field(default_factory=dict)
     wrapper: dict[str, Any] = field(default_factory=dict)
     action_noise_std: float | None = None
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
 
     @property
     def uses_pgra(self) -> bool:
@@ -66,9 +76,16 @@ class RunConfig:
         return ALGORITHMS[self.algorithm]
 
 
+def split_env_name(env: str) -> tuple[str, dict[str, Any]]:
+    """:return: A benchmark env name without its ``-sigma<σ>`` suffix, and the env kwargs the suffix sets"""
+    match = _SIGMA.match(env)
+    return (match["base"], {"item_bias_std": float(match["sigma"])}) if match else (env, {})
+
+
 def env_id_for(env: str) -> str:
     """:return: The gymnasium id of a benchmark env name (``maze8``, ``tutorials``) or the name itself (any id)."""
     # "module:" so that subprocesses register the built-in envs
+    env = split_env_name(env)[0]
     if env in MAZES:
         return f"sb3_pgra:sb3_pgra/Maze{MAZES[env]}-v0"
     if env in RECOMMENDERS:
@@ -76,8 +93,14 @@ def env_id_for(env: str) -> str:
     return env
 
 
+def env_kwargs_for(env: str) -> dict[str, Any]:
+    """:return: The env constructor's keyword arguments that a benchmark env name sets (``-sigma<σ>``)"""
+    return split_env_name(env)[1]
+
+
 def family_of(env: str) -> str:
     """:return: The section of ``hyperparams.yml`` that holds an env's defaults."""
+    env = split_env_name(env)[0]
     if env in MAZES:
         return "maze"
     return "recommender" if env in RECOMMENDERS else "default"
@@ -105,13 +128,14 @@ def resolve(env: str, algorithm: str, overrides: dict[str, Any] | None = None, p
         "pgra": algo.get("pgra", {}),
         "wrapper": algo.get("wrapper", {}),
         "action_noise_std": algo.get("action_noise_std"),
+        "env_kwargs": env_kwargs_for(env),
     }
     for dotted, value in (overrides or {}).items():
         head, _, tail = dotted.partition(".")
         if head not in merged or (tail and not isinstance(merged[head], dict)) or "." in tail:
             raise ValueError(
                 f"Unknown setting {dotted!r}: use n_envs, features, embedding_dim, action_noise_std or "
-                "hyperparams./policy_kwargs./pgra./wrapper."
+                "hyperparams./policy_kwargs./pgra./wrapper./env_kwargs."
             )
         if tail:
             merged[head][tail] = value

@@ -27,10 +27,8 @@ def most_likely_next(env: NGramRecommenderEnv) -> int:
 
 
 def one_step_greedy(env: NGramRecommenderEnv) -> int:
-    """Recommend the item with the largest immediate expected reward: acceptance probability × reward."""
-    likely = env.next_event_distribution()[: env.action_space.n]
-    accept = np.minimum(1.0, env.acceptance_floor + env.acceptance_boost * likely)
-    return int(np.argmax(accept * env.model.rewards))
+    """Recommend the item with the largest immediate expected reward if followed: acceptance probability × reward."""
+    return int(np.argmax(env.acceptance_probabilities() * env.model.rewards))
 
 
 def planned_policies(env: NGramRecommenderEnv) -> tuple[dict[str, Policy], float]:
@@ -78,13 +76,17 @@ def evaluate_policy_returns(env: NGramRecommenderEnv, policy: Policy, seed: int,
     return {"return": float(np.mean(totals)), "followed": float(np.mean(followed)), "length": len(followed) / episodes}
 
 
-def reference_results(env_name: str, env_id: str, seeds: list[int], episodes: int, out_dir: Path) -> list[dict]:
+def reference_results(
+    env_name: str, env_id: str, seeds: list[int], episodes: int, out_dir: Path, env_kwargs: dict | None = None
+) -> list[dict]:
     """
     The reference policies' results for one env, one per policy and seed, shaped like the
     learners' ``result.json`` (``algorithm`` prefixed ``ref:``); cached in ``<out_dir>/references``.
     Empty for envs that are not :class:`~sb3_pgra.NGramRecommenderEnv`.
+
+    :param env_kwargs: Keyword arguments of the env's constructor (``gym.make``'s)
     """
-    env = gym.make(env_id).unwrapped
+    env = gym.make(env_id, **(env_kwargs or {})).unwrapped
     if not isinstance(env, NGramRecommenderEnv):
         return []
     path = Path(out_dir) / "references" / f"{env_name}__seeds{'-'.join(map(str, seeds))}__episodes{episodes}.json"

@@ -152,9 +152,9 @@ def peak_memory_mib() -> float:
     return peak / 2**20 if sys.platform == "darwin" else peak / 2**10  # bytes on macOS, KiB on Linux
 
 
-def prior_embeddings(env_id: str) -> np.ndarray:
+def prior_embeddings(env_id: str, env_kwargs: dict | None = None) -> np.ndarray:
     """The env's a-priori ``action_features`` (one row per action), scaled into the table's ``[-1, 1]``."""
-    env = gym.make(env_id).unwrapped
+    env = gym.make(env_id, **(env_kwargs or {})).unwrapped
     features = getattr(env, "action_features", None)
     if features is None:
         raise ValueError(f"{env_id} exposes no a-priori action features (action_features): use 'ddpg' (random) instead.")
@@ -166,10 +166,12 @@ def build_model(
     config: RunConfig, seed: int, tensorboard_dir: Path, env_kwargs: dict | None = None
 ) -> tuple[BaseAlgorithm, list[BaseCallback]]:
     """
-    :param env_kwargs: Keyword arguments of the env's constructor (e.g. the Maze's ``active_actuators``)
+    :param env_kwargs: Keyword arguments of the env's constructor (e.g. the Maze's ``active_actuators``),
+        over the config's own
     :return: The model for ``config`` and the PG-RA callback list (empty unless the table is learned)
     """
     set_random_seed(seed)  # the wrapper draws its initial table before the model seeds torch
+    env_kwargs = {**config.env_kwargs, **(env_kwargs or {})}
     venv = make_vec_env(config.env_id, n_envs=config.n_envs, seed=seed, env_kwargs=env_kwargs)
     policy_kwargs: dict[str, Any] = dict(config.policy_kwargs)
     if config.features == "fourier":
@@ -179,7 +181,7 @@ def build_model(
     if not config.uses_embeddings:
         return algorithm("MlpPolicy", venv, **common), []
     if config.fixed_embeddings == "prior":
-        table = prior_embeddings(config.env_id)
+        table = prior_embeddings(config.env_id, env_kwargs)
         env = VecActionEmbedding(venv, embedding_dim=table.shape[1], initial_embeddings=table, **config.wrapper)
     else:
         env = VecActionEmbedding(venv, embedding_dim=config.embedding_dim, **config.wrapper)
@@ -222,7 +224,7 @@ def run_one(
     th.set_num_threads(1)  # one core per worker
     start = time.perf_counter()
     model, callbacks = build_model(config, seed, run_dir / "tb")
-    curve = EvaluationCurve(config.env_id, eval_freq, eval_episodes, run_dir / "eval.csv", seed)
+    curve = EvaluationCurve(config.env_id, eval_freq, eval_episodes, run_dir / "eval.csv", seed, config.env_kwargs)
     watchers: list[BaseCallback] = [curve]
     if status is not None:
         name = f"{config.env} {config.algorithm} s{seed}"

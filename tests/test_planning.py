@@ -8,6 +8,7 @@ import pytest
 from sb3_pgra import NGramRecommenderEnv
 from sb3_pgra.envs.click_model import build_click_model
 from sb3_pgra.envs.planning import PlannedPolicy, plan_recommender
+from sb3_pgra.envs.responses import ChoiceResponse, context_interests
 
 A, B, C = 0, 1, 2  # action ids of the items "a" < "b" < "c"
 
@@ -26,11 +27,32 @@ def small_n3_env(**env_kwargs) -> NGramRecommenderEnv:
     return recommender(*sessions, n=3, rewards={"a": 1.0, "b": 0.0, "c": 5.0}, **env_kwargs)
 
 
+def documented_acceptance(env: NGramRecommenderEnv, context: tuple[int, ...], action: int) -> float:
+    """p(c, r) from the response models' documented formulas, computed here rather than by the library."""
+    p_next = env.model.ngram.distribution(list(context))
+    if not isinstance(env.response, ChoiceResponse):
+        return min(1.0, env.acceptance_floor + env.acceptance_boost * p_next[action])
+    choice, items = env.response, p_next[:-1]
+    interest = items @ choice.features / items.sum() if items.sum() else np.zeros(choice.features.shape[1])
+    bias = choice.item_biases(np.array([env.model.ngram.row(list(context))]))[0, action]  # μ of the context's row
+    logit = choice.intercept - choice.slope * np.sum((interest - choice.features[action]) ** 2) + bias
+    follow = 1.0 / (1.0 + np.exp(-logit))
+    return follow + (1.0 - follow) * p_next[action]
+
+
+def choice_env(item_bias_std: float = 0.0, **env_kwargs) -> NGramRecommenderEnv:
+    """``small_n3_env`` with a choice-model user of hand-set b and β over 1-D features."""
+    env = small_n3_env()
+    features = np.array([[0.0], [0.5], [1.0]])
+    choice = ChoiceResponse(context_interests(env.model.ngram, features), features, 0.5, 2.0, item_bias_std, bias_seed=3)
+    return NGramRecommenderEnv(env.model, response=choice, **env_kwargs)
+
+
 def transitions(env: NGramRecommenderEnv, context: tuple[int, ...], action: int) -> list[tuple[float, int]]:
     """(probability, next event) of recommending ``action`` in ``context``, from the env's documented model."""
     ngram = env.model.ngram
     p_next = ngram.distribution(list(context))
-    accept = min(1.0, env.acceptance_floor + env.acceptance_boost * p_next[action])
+    accept = documented_acceptance(env, context, action)
     outcomes = [(accept, action)]
     if accept < 1.0:
         outcomes += [
@@ -106,9 +128,13 @@ def test_hand_computed_horizon_one_and_two():
     assert plan.action([start], 0) == B
 
 
+@pytest.mark.parametrize("response", ["boost", "choice", "choice with item bias"])
 @pytest.mark.parametrize("gamma", [1.0, 0.7])
-def test_horizon_plans_match_brute_force_expectimax(gamma):
-    env = small_n3_env(acceptance_boost=2.0, acceptance_floor=0.1)
+def test_horizon_plans_match_brute_force_expectimax(gamma, response):
+    if response == "boost":
+        env = small_n3_env(acceptance_boost=2.0, acceptance_floor=0.1)
+    else:
+        env = choice_env(item_bias_std=1.5 if "bias" in response else 0.0)
     for horizon in range(1, 5):
         plan = plan_recommender(env, gamma=gamma, horizon=horizon)
         assert plan.start_value == pytest.approx(brute_force_value(env, (3, 3), horizon, gamma), rel=1e-12)
@@ -117,8 +143,12 @@ def test_horizon_plans_match_brute_force_expectimax(gamma):
             assert plan.values[plan.state(list(context))] == pytest.approx(expected, rel=1e-12, abs=1e-12)
 
 
-def test_planned_policy_reaches_the_planned_return_in_the_env():
-    env = small_n3_env(acceptance_boost=2.0, acceptance_floor=0.1, max_steps=5)
+@pytest.mark.parametrize("response", ["boost", "choice"])
+def test_planned_policy_reaches_the_planned_return_in_the_env(response):
+    if response == "boost":
+        env = small_n3_env(acceptance_boost=2.0, acceptance_floor=0.1, max_steps=5)
+    else:
+        env = choice_env(1.0, max_steps=5)
     plan = plan_recommender(env, gamma=1.0, horizon=env.max_steps)
     policy = PlannedPolicy(plan)
     returns = []
@@ -135,8 +165,9 @@ def test_planned_policy_reaches_the_planned_return_in_the_env():
     assert abs(np.mean(returns) - plan.start_value) < 3 * standard_error
 
 
-def test_value_iteration_is_the_limit_of_horizon_plans_and_beats_fixed_policies():
-    env = small_n3_env(acceptance_boost=2.0, acceptance_floor=0.1)
+@pytest.mark.parametrize("response", ["boost", "choice"])
+def test_value_iteration_is_the_limit_of_horizon_plans_and_beats_fixed_policies(response):
+    env = small_n3_env(acceptance_boost=2.0, acceptance_floor=0.1) if response == "boost" else choice_env(1.0)
     plan = plan_recommender(env, gamma=0.9)
     assert plan.horizon is None and plan.iterations > 1
     assert plan_recommender(env, gamma=0.9, horizon=200).start_value == pytest.approx(plan.start_value, abs=1e-6)

@@ -15,6 +15,7 @@ if TYPE_CHECKING:
     from sb3_pgra.envs.ngrams import NGramModel
     from sb3_pgra.envs.planning import PlannedPolicy, PlanningResult, plan_recommender
     from sb3_pgra.envs.recommender import NGramRecommenderEnv
+    from sb3_pgra.envs.responses import BoostResponse, ChoiceResponse, ResponseModel
 
 # The recommender side needs pandas and scipy (about 1 s to import): loaded on first use, so
 # that Maze users never pay for it.
@@ -24,6 +25,7 @@ _LAZY = {
     **dict.fromkeys(["ClickModel", "build_click_model"], "click_model"),
     "NGramModel": "ngrams",
     "NGramRecommenderEnv": "recommender",
+    **dict.fromkeys(["BoostResponse", "ChoiceResponse", "ResponseModel"], "responses"),
 }
 
 
@@ -38,9 +40,11 @@ MAZE_MAX_EPISODE_STEPS = 150
 
 def register_envs() -> None:
     """
-    Register ``sb3_pgra/Maze-v0`` (kwarg ``n_actuators``), ``sb3_pgra/Maze{4,8,12,16,20}-v0`` and the
+    Register ``sb3_pgra/Maze-v0`` (kwarg ``n_actuators``), ``sb3_pgra/Maze{4,8,12,16,20}-v0``, the
     synthetic recommender domains ``sb3_pgra/Tutorials-v0`` (1498 items) and
-    ``sb3_pgra/SoftwareTools-v0`` (1843 items). Idempotent.
+    ``sb3_pgra/SoftwareTools-v0`` (1843 items), and the same with a choice-model user,
+    ``sb3_pgra/TutorialsChoice-v0`` and ``sb3_pgra/SoftwareToolsChoice-v0`` (kwarg
+    ``item_bias_std``, the per-item bias σ; 0 by default). Idempotent.
     """
     entry_point = "sb3_pgra.envs.maze:MazeEnv"
     if "sb3_pgra/Maze-v0" in gym.registry:
@@ -54,20 +58,24 @@ def register_envs() -> None:
             kwargs={"n_actuators": n_actuators},
         )
     for domain in ("Tutorials", "SoftwareTools"):  # the env truncates at its own max_steps
-        gym.register(
-            f"sb3_pgra/{domain}-v0",
-            entry_point="sb3_pgra.envs.click_logs:make_synthetic_recommender",
-            kwargs={"domain": domain},
-        )
+        for suffix, response in (("", "boost"), ("Choice", "choice")):
+            gym.register(
+                f"sb3_pgra/{domain}{suffix}-v0",
+                entry_point="sb3_pgra.envs.click_logs:make_synthetic_recommender",
+                kwargs={"domain": domain, "response": response},
+            )
 
 
 __all__ = [
+    "BoostResponse",
+    "ChoiceResponse",
     "ClickModel",
     "MazeEnv",
     "NGramModel",
     "NGramRecommenderEnv",
     "PlannedPolicy",
     "PlanningResult",
+    "ResponseModel",
     "build_click_model",
     "make_synthetic_recommender",
     "plan_recommender",

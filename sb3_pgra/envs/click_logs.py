@@ -21,6 +21,7 @@ from sb3_pgra.envs.click_model import (
     ranked_rewards,
 )
 from sb3_pgra.envs.recommender import NGramRecommenderEnv
+from sb3_pgra.envs.responses import ChoiceResponse
 
 
 def synthetic_click_log(
@@ -178,17 +179,42 @@ def synthetic_click_model(domain: SyntheticDomain, n: int = 3, feature_dim: int 
     )
 
 
+@lru_cache(maxsize=16)
+def synthetic_choice_response(domain: SyntheticDomain, n: int, feature_dim: int, item_bias_std: float) -> ChoiceResponse:
+    """One calibrated :class:`~sb3_pgra.envs.responses.ChoiceResponse` per process and argument set (a few seconds each)."""
+    model = synthetic_click_model(domain, n, feature_dim)
+    return ChoiceResponse.calibrate(model, item_bias_std=item_bias_std, seed=domain.seed)
+
+
 def make_synthetic_recommender(
-    domain: str = "Tutorials", n: int = 3, feature_dim: int = 16, **env_kwargs: Any
+    domain: str = "Tutorials",
+    n: int = 3,
+    feature_dim: int = 16,
+    response: str = "boost",
+    item_bias_std: float = 0.0,
+    **env_kwargs: Any,
 ) -> NGramRecommenderEnv:
     """
-    Entry point of ``sb3_pgra/Tutorials-v0`` and ``sb3_pgra/SoftwareTools-v0``.
+    Entry point of ``sb3_pgra/Tutorials-v0``, ``sb3_pgra/SoftwareTools-v0`` (Shani et al.'s boost,
+    the paper's domains) and ``sb3_pgra/TutorialsChoice-v0``, ``sb3_pgra/SoftwareToolsChoice-v0``
+    (the same logs with a choice-model user over the items' SVD features,
+    :class:`~sb3_pgra.envs.responses.ChoiceResponse`; ``item_bias_std`` is its σ).
 
     :param domain: A key of ``DOMAINS``
     :param n: n-gram order
     :param feature_dim: Dimension of the SVD item features
+    :param response: ``"boost"`` or ``"choice"``
+    :param item_bias_std: σ of the choice model's per-item bias
     :param env_kwargs: Passed to :class:`NGramRecommenderEnv`
     """
     if domain not in DOMAINS:
         raise KeyError(f"Unknown domain {domain!r}; choose one of {sorted(DOMAINS)}.")
-    return NGramRecommenderEnv(synthetic_click_model(DOMAINS[domain], n, feature_dim), **env_kwargs)
+    model = synthetic_click_model(DOMAINS[domain], n, feature_dim)
+    if response == "boost":
+        if item_bias_std:
+            raise ValueError("item_bias_std is the choice model's: use response='choice' (the *Choice-v0 ids) with it.")
+        return NGramRecommenderEnv(model, **env_kwargs)
+    if response != "choice":
+        raise ValueError(f"Unknown response {response!r}: use 'boost' or 'choice'.")
+    choice = synthetic_choice_response(DOMAINS[domain], n, feature_dim, float(item_bias_std))
+    return NGramRecommenderEnv(model, response=choice, **env_kwargs)

@@ -3,8 +3,9 @@ The planning optimum of :class:`~sb3_pgra.envs.recommender.NGramRecommenderEnv`:
 programming on the env's known user model, the best any learner could do on it.
 
 The env's dynamics, in context c (the last n-1 tokens) with P(x|c) the n-gram row of c: recommending
-item r is followed with probability ``p_r = min(1, ε + α·P(r|c))``; otherwise the next event is
-``x ≠ r`` with probability ``P(x|c) / (1 - P(r|c))``. Clicking item x pays ``R(x)`` and moves to
+item r is followed with probability ``p_r`` of the env's response model (the boost's
+``min(1, ε + α·P(r|c))``, or a choice model's); otherwise the next event is ``x ≠ r`` with
+probability ``P(x|c) / (1 - P(r|c))``. Clicking item x pays ``R(x)`` and moves to
 the context ``c[1:] + [x]``; the end event pays 0 and terminates. With
 ``G(c, x) = R(x) + γ·V(c[1:] + [x])`` (0 for the end) and ``B(c) = Σ_x P(x|c)·G(c, x)``::
 
@@ -27,9 +28,12 @@ import numpy as np
 
 from sb3_pgra.envs.ngrams import NGramModel, _ranges
 from sb3_pgra.envs.recommender import NGramRecommenderEnv
+from sb3_pgra.envs.responses import ResponseModel, next_item_probabilities
 
 MAX_PLANNING_ORDER = 3
 CHUNK_STATES = 2048  # states per dense block of Q: a (2048, K) float64 array, ~30 MB for K ≈ 1800
+# The dense acceptance of every (state, item) is kept: n_states × K × 16 bytes, about 216 MB for the
+# SoftwareTools domain (7,335 states × 1,843 items); a sweep then reads it once.
 
 
 @dataclass(frozen=True)
@@ -133,7 +137,7 @@ def plan_recommender(
     ``horizon=H``: backward induction over H clicks, a time-dependent policy; with
     ``H = env.max_steps`` and ``gamma=1`` the start value is the best expected episode return.
 
-    :param env: The env (wrappers are looked through); only its model, ε and α matter
+    :param env: The env (wrappers are looked through); only its model and response model matter
     :param gamma: Discount; below 1 for an infinite horizon, up to 1 for a horizon plan
     :param horizon: Clicks to plan for, or ``None`` for an infinite horizon
     :param tolerance: Stopping threshold on the largest value change of a sweep
@@ -160,7 +164,7 @@ def plan_recommender(
         horizon = int(horizon)
     if horizon is None and int(max_iterations) < 1:
         raise ValueError(f"max_iterations must be at least 1, got {max_iterations}.")
-    model = _StateModel.build(ngram, env.acceptance_floor, env.acceptance_boost)
+    model = _StateModel.build(ngram, env.response)
     rewards = np.asarray(env.model.rewards, dtype=np.float64)
     values = np.zeros(model.n_states)
     if horizon is not None:
@@ -187,39 +191,34 @@ def plan_recommender(
 @dataclass(frozen=True)
 class _StateModel:
     """
-    The reduced MDP. P(·|s) is kept sparse, as the rows' (state, item, P) entries in state order:
-    an item a row never saw has P = 0, so Q = ε·G + (1-ε)·B for it, and only the entries need
-    their own Q.
+    The reduced MDP. P(·|s) is kept sparse, as the rows' (state, item, P) entries in state order, for
+    the mean gain B(s); the response's weights of every (state, item) are dense.
 
     :param seen_keys: Keys of the seen contexts, states ``0 .. len-1``
     :param last_tokens: ``(n_states,)`` the last token of every state
     :param next_states: ``(K + 1, K)``: the state after a click on item x from a state ending in t
-    :param entry_starts: ``(n_states + 1,)``: the entries of state s are ``entry_starts[s] .. entry_starts[s+1]-1``
     :param entry_states: State of every entry (items only: the end's G is 0)
     :param entry_items: Item of every entry
     :param entry_probabilities: P(item | state) of every entry
-    :param entry_gain_weights: ``p - w·P`` of every entry (see :meth:`sweep`)
-    :param entry_mean_weights: ``w = (1-p)/(1-P)`` of every entry, 0 where p = 1
-    :param floor: ε
+    :param gain_weights: ``(n_states, K)`` ``p - w·P`` (see :meth:`sweep`)
+    :param mean_weights: ``(n_states, K)`` ``w = (1-p)/(1-P)``, 0 where P = 1
     """
 
     seen_keys: np.ndarray
     last_tokens: np.ndarray
     next_states: np.ndarray
-    entry_starts: np.ndarray
     entry_states: np.ndarray
     entry_items: np.ndarray
     entry_probabilities: np.ndarray
-    entry_gain_weights: np.ndarray
-    entry_mean_weights: np.ndarray
-    floor: float
+    gain_weights: np.ndarray
+    mean_weights: np.ndarray
 
     @property
     def n_states(self) -> int:
         return len(self.last_tokens)
 
     @classmethod
-    def build(cls, ngram: NGramModel, floor: float, boost: float) -> _StateModel:
+    def build(cls, ngram: NGramModel, response: ResponseModel) -> _StateModel:
         n_items, base = ngram.n_items, ngram.n_items + 1
         seen_keys = ngram.context_keys[2] if ngram.n == 3 else np.zeros(0, dtype=np.int64)
         n_seen = len(seen_keys)
@@ -236,9 +235,15 @@ class _StateModel:
         probabilities = ngram.counts[positions] / np.repeat(ngram.cum_counts[ngram.indptr[rows + 1] - 1], lengths)
         items = ngram.next_tokens[positions]
         is_item = items < n_items
-        states, items, probabilities = states[is_item], items[is_item], probabilities[is_item]
-        accept = np.minimum(1.0, floor + boost * probabilities)
-        mean_weights = np.divide(1.0 - accept, 1.0 - probabilities, out=np.zeros_like(accept), where=accept < 1.0)
+        gain_weights = np.empty((len(rows), n_items))
+        mean_weights = np.empty((len(rows), n_items))
+        for lo in range(0, len(rows), CHUNK_STATES):
+            block = rows[lo : lo + CHUNK_STATES]
+            likely = next_item_probabilities(ngram, block)
+            accept = response.acceptance_table(ngram, block)
+            ignored = np.divide(1.0 - accept, 1.0 - likely, out=np.zeros_like(accept), where=likely < 1.0)
+            mean_weights[lo : lo + len(block)] = ignored
+            gain_weights[lo : lo + len(block)] = accept - ignored * likely
         next_states = np.broadcast_to(n_seen + np.arange(n_items, dtype=np.int64), (base, n_items)).copy()
         first, second = seen_keys // base, seen_keys % base
         is_next = second < n_items  # only (start, start) ends in the start token, and no click leads to it
@@ -247,19 +252,17 @@ class _StateModel:
             seen_keys=seen_keys,
             last_tokens=np.r_[second, tokens],
             next_states=next_states,
-            entry_starts=np.searchsorted(states, np.arange(len(rows) + 1)),
-            entry_states=states,
-            entry_items=items,
-            entry_probabilities=probabilities,
-            entry_gain_weights=accept - mean_weights * probabilities,
-            entry_mean_weights=mean_weights,
-            floor=float(floor),
+            entry_states=states[is_item],
+            entry_items=items[is_item],
+            entry_probabilities=probabilities[is_item],
+            gain_weights=gain_weights,
+            mean_weights=mean_weights,
         )
 
     def sweep(self, next_values: np.ndarray, rewards: np.ndarray, gamma: float) -> tuple[np.ndarray, np.ndarray]:
         """
         One Bellman sweep: ``Q(s, r) = p·G + (1-p)·(B - P·G)/(1-P) = (p - w·P)·G + w·B`` with
-        ``w = (1-p)/(1-P)`` (0 where p = 1, the only case where P(r|s) can be 1).
+        ``w = (1-p)/(1-P)`` (0 where P = 1, where the response must follow: p = 1).
 
         :param next_values: Values of the next states
         :return: ``max_r Q(s, r)`` and its argmax for every state
@@ -268,16 +271,13 @@ class _StateModel:
         gains = rewards + gamma * next_values[self.next_states]
         entry_gains = gains[self.last_tokens[self.entry_states], self.entry_items]
         mean_gains = np.bincount(self.entry_states, self.entry_probabilities * entry_gains, minlength=self.n_states)
-        entry_q = self.entry_gain_weights * entry_gains + self.entry_mean_weights * mean_gains[self.entry_states]
         values = np.empty(self.n_states)
         policy = np.empty(self.n_states, dtype=np.int32)
         for lo in range(0, self.n_states, CHUNK_STATES):
             hi = min(lo + CHUNK_STATES, self.n_states)
             q = gains[self.last_tokens[lo:hi]]  # a fresh (chunk, K) array
-            q *= self.floor
-            q += (1.0 - self.floor) * mean_gains[lo:hi, None]  # items with P(r|s) = 0
-            entries = slice(self.entry_starts[lo], self.entry_starts[hi])
-            q[self.entry_states[entries] - lo, self.entry_items[entries]] = entry_q[entries]
+            q *= self.gain_weights[lo:hi]
+            q += self.mean_weights[lo:hi] * mean_gains[lo:hi, None]
             best = q.argmax(axis=1)
             policy[lo:hi] = best
             values[lo:hi] = q[np.arange(hi - lo), best]

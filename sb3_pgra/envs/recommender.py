@@ -31,6 +31,13 @@ from sb3_pgra.envs.click_model import (
     transition_svd_features,
 )
 from sb3_pgra.envs.ngrams import NGramModel
+from sb3_pgra.envs.responses import (
+    RANDOM_FOLLOW_RATE,
+    BoostResponse,
+    ChoiceResponse,
+    ResponseModel,
+    make_response,
+)
 
 # The env's module before the split: its parts stay importable from here (pickles, user code).
 __all__ = [
@@ -39,9 +46,12 @@ __all__ = [
     "PAPER_MIN_CLICKS",
     "PAPER_REWARD_FRACTION",
     "REWARD_RULES",
+    "BoostResponse",
+    "ChoiceResponse",
     "ClickModel",
     "NGramModel",
     "NGramRecommenderEnv",
+    "ResponseModel",
     "build_click_model",
     "ranked_rewards",
     "sparse_rewards",
@@ -60,14 +70,18 @@ class NGramRecommenderEnv(gym.Env):
     for the start padding of a fresh session). Action ``a``: recommend item ``a``. Each episode
     starts at a session's start (context all "start").
 
-    Acceptance model, after Shani et al. (2005), who raise the predicted probability of
-    the recommended item by a constant factor and scale the others down so they still sum to one:
-    in context c, recommending r makes the user click r with probability
-    ``p = min(1, ε + α·P̂(r|c))`` (``α = acceptance_boost`` ≥ 1, so a recommendation never makes
-    an item less likely; ``ε = acceptance_floor`` lets a user follow a recommendation the log never
-    saw in this context, which is how an agent can steer users to new contexts). Otherwise the user
-    ignores it and moves on by the log's statistics without r: next event x ≠ r (an item or the
-    end of the session) with probability ``(1 - p)·P̂(x|c) / (1 - P̂(r|c))``.
+    Response to a recommendation (``response``, :mod:`sb3_pgra.envs.responses`): in context c,
+    recommending r makes the user click r with probability ``p(c, r)``. Otherwise the user ignores
+    it and moves on by the log's statistics without r: next event x ≠ r (an item or the end of the
+    session) with probability ``(1 - p)·P̂(x|c) / (1 - P̂(r|c))``. The default is Shani et al.'s
+    (2005) boost, the paper's domains: ``p = min(1, ε + α·P̂(r|c))`` (``α = acceptance_boost`` ≥ 1,
+    so a recommendation never makes an item less likely; ``ε = acceptance_floor`` lets a user
+    follow a recommendation the log never saw in this context, which is how an agent can steer
+    users to new contexts). Only the items the log saw after this very context are worth
+    recommending there, so the value of an item does not carry over to similar items.
+    :class:`~sb3_pgra.envs.responses.ChoiceResponse` is a choice-model user who takes
+    recommendations close to the context's interest in feature space, plus a per-item bias of
+    std σ: smooth in the features at σ = 0 (PG-RA's premise), item-specific as σ grows.
 
     Reward: the reward of the item the user clicks next (recommended or not); 0 when the session
     ends. The episode terminates at the end-of-session event and is truncated after
@@ -75,9 +89,13 @@ class NGramRecommenderEnv(gym.Env):
     pass ``gamma=NGramRecommenderEnv.gamma`` to it.
 
     :param model: Built by :func:`build_click_model` (or use :meth:`from_log`)
-    :param acceptance_boost: α, the factor on P̂(r|c) of a recommended item
-    :param acceptance_floor: ε, the chance a user follows any recommendation
+    :param acceptance_boost: α, the factor on P̂(r|c) of a recommended item (the boost only)
+    :param acceptance_floor: ε, the chance a user follows any recommendation (the boost only)
     :param max_steps: Session-length limit (clicks per episode)
+    :param response: How the user responds to a recommendation: ``None`` for the boost of
+        ``acceptance_boost`` and ``acceptance_floor``, or a
+        :class:`~sb3_pgra.envs.responses.ResponseModel` built on this ``model`` (e.g.
+        ``ChoiceResponse.calibrate(model, item_bias_std=1.0)``)
     """
 
     # gymnasium annotates Env.metadata as an instance variable, though it is a class attribute (ruff's RUF012 wants ClassVar).
@@ -87,20 +105,28 @@ class NGramRecommenderEnv(gym.Env):
     # ones reveal their action, so ActionRepresentationCallback trains on those ("auto" filter).
     informative_transition_key: ClassVar[str] = "accepted"
 
-    def __init__(self, model: ClickModel, acceptance_boost: float = 3.0, acceptance_floor: float = 0.02, max_steps: int = 50):
-        if acceptance_boost < 1.0:
-            raise ValueError(
-                f"acceptance_boost must be >= 1 (a recommendation never lowers a click's odds), got {acceptance_boost}."
-            )
-        if not 0.0 <= acceptance_floor <= 1.0:
-            raise ValueError(f"acceptance_floor must be in [0, 1], got {acceptance_floor}.")
+    def __init__(
+        self,
+        model: ClickModel,
+        acceptance_boost: float = 3.0,
+        acceptance_floor: float = RANDOM_FOLLOW_RATE,
+        max_steps: int = 50,
+        response: ResponseModel | None = None,
+    ):
         if max_steps < 1:
             raise ValueError(f"max_steps must be at least 1, got {max_steps}.")
         self.model = model
         self.acceptance_boost = float(acceptance_boost)
         self.acceptance_floor = float(acceptance_floor)
+        boost = BoostResponse(self.acceptance_boost, self.acceptance_floor)  # checks them, whichever model is used
+        self.response: ResponseModel = boost if response is None else response
         self.max_steps = int(max_steps)
         n_items = model.features.shape[0]
+        if isinstance(self.response, ChoiceResponse) and self.response.features.shape[0] != n_items:
+            raise ValueError(
+                f"The choice model covers {self.response.features.shape[0]} items but the click model has {n_items}: "
+                "calibrate it on this model (ChoiceResponse.calibrate(model, ...))."
+            )
         context = model.ngram.n - 1
         low = np.minimum(model.features.min(axis=0), 0.0)  # the start token's features are zeros
         high = np.maximum(model.features.max(axis=0), 0.0)
@@ -121,21 +147,33 @@ class NGramRecommenderEnv(gym.Env):
         n: int = 3,
         *,
         acceptance_boost: float = 3.0,
-        acceptance_floor: float = 0.02,
+        acceptance_floor: float = RANDOM_FOLLOW_RATE,
         max_steps: int = 50,
+        response: str | ResponseModel = "boost",
+        response_kwargs: dict[str, Any] | None = None,
         **model_kwargs: Any,
     ) -> NGramRecommenderEnv:
         """
         Build the env from a click log: :func:`build_click_model`, which documents the log's
         arguments and ``model_kwargs`` (``min_clicks``, ``features``, ``rewards``...), then the env.
 
-        :param acceptance_boost: α (see the class)
-        :param acceptance_floor: ε (see the class)
+        :param acceptance_boost: α (see the class; the boost only)
+        :param acceptance_floor: ε (see the class; the boost only)
         :param max_steps: Session-length limit
+        :param response: ``"boost"`` (Shani et al.'s, the default), ``"choice"`` (a
+            :class:`~sb3_pgra.envs.responses.ChoiceResponse` calibrated on the log, over the
+            model's item features) or a response model
+        :param response_kwargs: For ``"choice"``: :meth:`ChoiceResponse.calibrate`'s
+            ``item_bias_std`` (σ), ``random_rate``, ``likely_rate`` and ``seed`` (default: the
+            model's ``seed``)
         :return: The env; build more like it (for a VecEnv) from its :attr:`env_kwargs`
         """
+        if response == "boost" and response_kwargs:
+            raise ValueError(f"response_kwargs {sorted(response_kwargs)} are the choice model's: pass response='choice'.")
         model = build_click_model(log, session_col, item_col, order_col, n, **model_kwargs)
-        return cls(model, acceptance_boost, acceptance_floor, max_steps)
+        settings = {"seed": int(model_kwargs.get("seed", 0)), **(response_kwargs or {})}
+        chosen = None if response == "boost" else make_response(model, response, **settings)
+        return cls(model, acceptance_boost, acceptance_floor, max_steps, chosen)
 
     @property
     def env_kwargs(self) -> dict[str, Any]:
@@ -149,6 +187,7 @@ class NGramRecommenderEnv(gym.Env):
             "acceptance_boost": self.acceptance_boost,
             "acceptance_floor": self.acceptance_floor,
             "max_steps": self.max_steps,
+            "response": self.response,
         }
 
     @property
@@ -175,9 +214,11 @@ class NGramRecommenderEnv(gym.Env):
 
     def acceptance_probability(self, action: int) -> float:
         """:return: The chance that the user clicks ``action`` if it is recommended now."""
-        ngram = self.model.ngram
-        count, _ = ngram.count(self._row, int(action))
-        return min(1.0, self.acceptance_floor + self.acceptance_boost * count / ngram.total(self._row))
+        return self.response.acceptance(self.model.ngram, self._row, int(action))
+
+    def acceptance_probabilities(self) -> np.ndarray:
+        """:return: ``(K,)`` the chance that the user clicks each item if it is recommended now."""
+        return self.response.acceptance_table(self.model.ngram, np.array([self._row]))[0]
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
