@@ -55,6 +55,7 @@ class RunConfig:
     wrapper: dict[str, Any] = field(default_factory=dict)
     action_noise_std: float | None = None
     env_kwargs: dict[str, Any] = field(default_factory=dict)
+    normalize_reward: bool = False
 
     @property
     def uses_pgra(self) -> bool:
@@ -129,13 +130,14 @@ def resolve(env: str, algorithm: str, overrides: dict[str, Any] | None = None, p
         "wrapper": algo.get("wrapper", {}),
         "action_noise_std": algo.get("action_noise_std"),
         "env_kwargs": env_kwargs_for(env),
+        "normalize_reward": family.get("normalize_reward", False),
     }
     for dotted, value in (overrides or {}).items():
         head, _, tail = dotted.partition(".")
         if head not in merged or (tail and not isinstance(merged[head], dict)) or "." in tail:
             raise ValueError(
-                f"Unknown setting {dotted!r}: use n_envs, features, embedding_dim, action_noise_std or "
-                "hyperparams./policy_kwargs./pgra./wrapper./env_kwargs."
+                f"Unknown setting {dotted!r}: use n_envs, features, embedding_dim, action_noise_std, normalize_reward "
+                "or hyperparams./policy_kwargs./pgra./wrapper./env_kwargs."
             )
         if tail:
             merged[head][tail] = value

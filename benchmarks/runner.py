@@ -21,6 +21,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.noise import NormalActionNoise
 from stable_baselines3.common.utils import set_random_seed
+from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_pgra import (
     ActionRepresentationCallback,
@@ -173,6 +174,8 @@ def build_model(
     set_random_seed(seed)  # the wrapper draws its initial table before the model seeds torch
     env_kwargs = {**config.env_kwargs, **(env_kwargs or {})}
     venv = make_vec_env(config.env_id, n_envs=config.n_envs, seed=seed, env_kwargs=env_kwargs)
+    if config.normalize_reward:  # rewards scaled by the running std of the discounted return; observations as they are
+        venv = VecNormalize(venv, norm_obs=False, norm_reward=True, gamma=config.hyperparams.get("gamma", 0.99))
     policy_kwargs: dict[str, Any] = dict(config.policy_kwargs)
     if config.features == "fourier":
         policy_kwargs["features_extractor_class"] = FourierFeaturesExtractor

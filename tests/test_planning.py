@@ -40,11 +40,12 @@ def documented_acceptance(env: NGramRecommenderEnv, context: tuple[int, ...], ac
     return follow + (1.0 - follow) * p_next[action]
 
 
-def choice_env(item_bias_std: float = 0.0, **env_kwargs) -> NGramRecommenderEnv:
+def choice_env(item_bias_std: float = 0.0, scope: str = "item", **env_kwargs) -> NGramRecommenderEnv:
     """``small_n3_env`` with a choice-model user of hand-set b and β over 1-D features."""
     env = small_n3_env()
     features = np.array([[0.0], [0.5], [1.0]])
-    choice = ChoiceResponse(context_interests(env.model.ngram, features), features, 0.5, 2.0, item_bias_std, bias_seed=3)
+    interests = context_interests(env.model.ngram, features)
+    choice = ChoiceResponse(interests, features, 0.5, 2.0, item_bias_std, bias_seed=3, bias_scope=scope)
     return NGramRecommenderEnv(env.model, response=choice, **env_kwargs)
 
 
@@ -128,13 +129,15 @@ def test_hand_computed_horizon_one_and_two():
     assert plan.action([start], 0) == B
 
 
-@pytest.mark.parametrize("response", ["boost", "choice", "choice with item bias"])
+@pytest.mark.parametrize("response", ["boost", "choice", "choice with item bias", "choice with context bias"])
 @pytest.mark.parametrize("gamma", [1.0, 0.7])
 def test_horizon_plans_match_brute_force_expectimax(gamma, response):
     if response == "boost":
         env = small_n3_env(acceptance_boost=2.0, acceptance_floor=0.1)
     else:
-        env = choice_env(item_bias_std=1.5 if "bias" in response else 0.0)
+        env = choice_env(
+            item_bias_std=1.5 if "bias" in response else 0.0, scope="context" if "context" in response else "item"
+        )
     for horizon in range(1, 5):
         plan = plan_recommender(env, gamma=gamma, horizon=horizon)
         assert plan.start_value == pytest.approx(brute_force_value(env, (3, 3), horizon, gamma), rel=1e-12)

@@ -84,18 +84,23 @@ def test_calibration_hits_both_rates_and_sigma_keeps_the_random_rate():
             assert choice.feature_share(rows) < 0.9
 
 
-def test_item_biases_are_deterministic_normal_and_their_own_in_every_context():
-    features = np.zeros((500, 2))
-    choice = ChoiceResponse(np.zeros((300, 2)), features, 0.0, 1.0, item_bias_std=2.0, bias_seed=5)
-    rows = np.arange(300)
-    mu = choice.item_biases(rows)
-    np.testing.assert_array_equal(mu, choice.item_biases(rows))  # the same draws on every call
-    np.testing.assert_array_equal(mu[[7, 3]], choice.item_biases(np.array([7, 3])))  # whatever the other rows
-    assert mu.mean() == pytest.approx(0.0, abs=0.02) and mu.std() == pytest.approx(2.0, rel=0.02)
-    assert abs(np.corrcoef(mu[:-1].ravel(), mu[1:].ravel())[0, 1]) < 0.01  # no item keeps its μ across contexts
-    other_seed = ChoiceResponse(np.zeros((300, 2)), features, 0.0, 1.0, item_bias_std=2.0, bias_seed=6).item_biases(rows)
-    assert abs(np.corrcoef(mu.ravel(), other_seed.ravel())[0, 1]) < 0.01
-    assert not ChoiceResponse(np.zeros((300, 2)), features, 0.0, 1.0).item_biases(rows).any()  # σ = 0
+@pytest.mark.parametrize("scope", ["item", "context"])
+def test_item_biases_are_deterministic_normal_and_shared_or_not_across_contexts(scope):
+    def biases(seed: int, sigma: float = 2.0) -> np.ndarray:
+        choice = ChoiceResponse(np.zeros((300, 2)), np.zeros((500, 2)), 0.0, 1.0, sigma, bias_seed=seed, bias_scope=scope)
+        return choice.item_biases(np.arange(300))
+
+    mu = biases(5)
+    np.testing.assert_array_equal(mu, biases(5))  # the same draws on every call
+    assert mu.mean() == pytest.approx(0.0, abs=0.2) and mu.std() == pytest.approx(2.0, rel=0.1)
+    assert abs(np.corrcoef(mu.ravel(), biases(6).ravel())[0, 1]) < 0.1  # another seed, other draws
+    if scope == "item":  # one μ per item, in every context
+        np.testing.assert_array_equal(mu, np.broadcast_to(mu[0], mu.shape))
+    else:  # no item keeps its μ across contexts
+        assert abs(np.corrcoef(mu[:-1].ravel(), mu[1:].ravel())[0, 1]) < 0.01
+    assert not biases(5, sigma=0.0).any()
+    with pytest.raises(ValueError, match="bias_scope must be one of"):
+        ChoiceResponse(np.zeros((3, 2)), np.zeros((5, 2)), 0.0, 1.0, bias_scope="session")
 
 
 def test_env_follows_recommendations_at_the_response_models_rate():

@@ -16,6 +16,7 @@ if TYPE_CHECKING:
     from sb3_pgra.envs.planning import PlannedPolicy, PlanningResult, plan_recommender
     from sb3_pgra.envs.recommender import NGramRecommenderEnv
     from sb3_pgra.envs.responses import BoostResponse, ChoiceResponse, ResponseModel
+    from sb3_pgra.envs.transfer import NeighbourTransfer, neighbour_transfer
 
 # The recommender side needs pandas and scipy (about 1 s to import): loaded on first use, so
 # that Maze users never pay for it.
@@ -26,6 +27,7 @@ _LAZY = {
     "NGramModel": "ngrams",
     "NGramRecommenderEnv": "recommender",
     **dict.fromkeys(["BoostResponse", "ChoiceResponse", "ResponseModel"], "responses"),
+    **dict.fromkeys(["NeighbourTransfer", "neighbour_transfer"], "transfer"),
 }
 
 
@@ -73,11 +75,13 @@ __all__ = [
     "MazeEnv",
     "NGramModel",
     "NGramRecommenderEnv",
+    "NeighbourTransfer",
     "PlannedPolicy",
     "PlanningResult",
     "ResponseModel",
     "build_click_model",
     "make_synthetic_recommender",
+    "neighbour_transfer",
     "plan_recommender",
     "register_envs",
     "synthetic_click_log",

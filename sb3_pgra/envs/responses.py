@@ -29,6 +29,7 @@ if TYPE_CHECKING:
     from sb3_pgra.envs.click_model import ClickModel
 
 RESPONSES = ("boost", "choice")
+BIAS_SCOPES = ("item", "context")
 RANDOM_FOLLOW_RATE = 0.02  # the boost's floor ε; random recommendations were followed 2.1-2.4% of the time there
 LIKELY_FOLLOW_RATE = 0.85  # "the most likely next item at a high rate" (the boost: 0.98); measured: on the
 # synthetic domains the rate saturates near 0.9-0.92 as β grows, so 0.9 would leave β ill-determined
@@ -99,7 +100,7 @@ class ChoiceResponse:
     """
     A choice-model user. In context c the user takes recommendation r with chance
 
-        q(c, r) = sigmoid(b - β·‖u_c - φ_r‖² + μ_{c,r}),   μ_{c,r} ~ N(0, σ²)
+        q(c, r) = sigmoid(b - β·‖u_c - φ_r‖² + μ_r),   μ_r ~ N(0, σ²)
 
     and otherwise clicks as the log says, which may still be r: ``p = q + (1 - q)·P̂(r|c)``. So a
     recommendation never lowers an item's click chance (as the boost's α ≥ 1), an item the log never
@@ -107,11 +108,11 @@ class ChoiceResponse:
     are followed equally often when σ = 0. ``u_c`` is the context's interest: the mean feature
     vector of its next click under the log, ``Σ_x P̂(x|c)·φ_x / Σ_x P̂(x|c)`` over items x.
 
-    μ is the item's own appeal in this context, drawn independently for every (n-gram row, item)
-    pair, deterministically from ``bias_seed`` (a hash of the pair, so no table is stored). It is
-    RecoGym's per-item bias drawn per context: measured, a bias shared by all contexts made a few
-    rewarded items followed almost everywhere at σ ≥ 4, so that recommending one item at every step
-    came within 2% of the planning optimum (RESULTS.md, "Recommenders with a choice-model user").
+    μ is the item's own appeal, RecoGym's per-item bias: one draw per item, shared by all contexts
+    (``bias_scope="item"``, the default). With ``bias_scope="context"`` it is drawn anew for every
+    (n-gram row, item) pair instead, so nothing about an item's appeal carries over to other
+    contexts either, as with the boost. The draws are deterministic in ``bias_seed`` (a hash of the
+    item, or of the pair: no table is stored).
 
     Build it with :meth:`calibrate`, which solves for b and β.
 
@@ -121,6 +122,7 @@ class ChoiceResponse:
     :param slope: β ≥ 0
     :param item_bias_std: σ ≥ 0
     :param bias_seed: Seeds μ
+    :param bias_scope: ``"item"`` (μ_r) or ``"context"`` (μ_{c,r})
     """
 
     interests: np.ndarray
@@ -129,13 +131,24 @@ class ChoiceResponse:
     slope: float
     item_bias_std: float = 0.0
     bias_seed: int = 0
+    bias_scope: str = "item"
+
+    def __post_init__(self) -> None:
+        if self.bias_scope not in BIAS_SCOPES:
+            raise ValueError(f"bias_scope must be one of {list(BIAS_SCOPES)}, got {self.bias_scope!r}.")
 
     def item_biases(self, rows: np.ndarray) -> np.ndarray:
         """:return: ``(len(rows), K)`` μ of every item in the contexts of ``rows``"""
         rows = np.asarray(rows, dtype=np.int64)
         if self.item_bias_std == 0:
             return np.zeros((len(rows), len(self.features)))
-        return self.item_bias_std * pair_normals(rows, len(self.features), self.bias_seed)
+        if self.bias_scope == "item":
+            draws = np.broadcast_to(
+                pair_normals(np.zeros(1, dtype=np.int64), len(self.features), self.bias_seed), (len(rows), len(self.features))
+            )
+        else:
+            draws = pair_normals(rows, len(self.features), self.bias_seed)
+        return self.item_bias_std * draws
 
     def follow_logits(self, rows: np.ndarray) -> np.ndarray:
         """:return: ``(len(rows), K)`` the logits of q"""
@@ -148,7 +161,8 @@ class ChoiceResponse:
 
     def acceptance(self, ngram: NGramModel, row: int, item: int) -> float:
         u, phi = self.interests[row], self.features[item]
-        bias = self.item_bias_std * float(pair_normals(np.array([row]), len(self.features), self.bias_seed, item)[0, 0])
+        key = np.array([row if self.bias_scope == "context" else 0])
+        bias = self.item_bias_std * float(pair_normals(key, len(self.features), self.bias_seed, item)[0, 0])
         q = float(expit(self.intercept - self.slope * float(((u - phi) ** 2).sum()) + bias))
         return q + (1.0 - q) * _probability(ngram, row, item)
 
@@ -170,6 +184,7 @@ class ChoiceResponse:
         likely_rate: float = LIKELY_FOLLOW_RATE,
         seed: int = 0,
         n_contexts: int = CALIBRATION_CONTEXTS,
+        bias_scope: str = "item",
     ) -> ChoiceResponse:
         """
         Solve for b and β with σ = 0 so that, over contexts drawn as the log's clicks see them, a
@@ -187,6 +202,7 @@ class ChoiceResponse:
         :param likely_rate: Mean p of the most likely next item
         :param seed: Seeds μ (``bias_seed``) and the calibration contexts
         :param n_contexts: Contexts drawn from the log for the two averages
+        :param bias_scope: ``"item"`` (μ_r) or ``"context"`` (μ_{c,r})
         """
         if item_bias_std < 0 or not np.isfinite(item_bias_std):
             raise ValueError(f"item_bias_std (σ) must be a finite number >= 0, got {item_bias_std}.")
@@ -231,8 +247,8 @@ class ChoiceResponse:
                     "likely_rate or σ, or give the items features that describe what follows them."
                 )
         slope = optimize.brentq(likely_gap, low, high, xtol=1e-8) if likely_gap(low) < 0 else low
-        biases = cls(interests, features, 0.0, slope, float(item_bias_std), seed).item_biases(rows)
-        return cls(interests, features, intercept_for(slope), float(slope), float(item_bias_std), seed)
+        biases = cls(interests, features, 0.0, slope, float(item_bias_std), seed, bias_scope).item_biases(rows)
+        return cls(interests, features, intercept_for(slope), float(slope), float(item_bias_std), seed, bias_scope)
 
 
 def pair_normals(rows: np.ndarray, n_items: int, seed: int, item: int | None = None) -> np.ndarray:

@@ -1,0 +1,93 @@
+"""
+Will PG-RA help on my log? How much of the value of recommending the best item in a context carries
+over to the items nearest it in a table (the item features, or a learned table). PG-RA's policy
+gradient moves the embedding it recommends through, so what it learns about one item reaches the
+items whose rows lie near it: that pays only where those items are nearly as good.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sb3_pgra.diagnostics import as_array, nearest_rows
+from sb3_pgra.envs.click_model import ClickModel
+from sb3_pgra.envs.responses import ResponseModel, logged_context_rows, next_item_probabilities
+
+
+@dataclass(frozen=True)
+class NeighbourTransfer:
+    """
+    The result of :func:`neighbour_transfer`, means over the contexts.
+
+    :param best: Value of the best item of each context
+    :param neighbours: Value of that item's ``k`` nearest rows
+    :param random: Value of a uniformly random item
+    :param carry_over: ``(neighbours - random) / (best - random)``: 1 where the nearest rows are as
+        good as the best item, 0 where they are no better than random items
+    :param value: What was measured: ``"next-click mass"`` (the log's P̂(item | context)) or
+        ``"acceptance"`` (the response model's chance to follow a recommendation)
+    :param k: Neighbours per item
+    :param contexts: Contexts measured
+    """
+
+    best: float
+    neighbours: float
+    random: float
+    carry_over: float
+    value: str
+    k: int
+    contexts: int
+
+    def __str__(self) -> str:
+        return (
+            f"{self.value}: best item {self.best:.3f}, its {self.k} nearest rows {self.neighbours:.3f}, a random item "
+            f"{self.random:.3f}; carry-over {self.carry_over:.2f} ({self.contexts} contexts)"
+        )
+
+
+def neighbour_transfer(
+    model: ClickModel,
+    table: np.ndarray | None = None,
+    response: ResponseModel | None = None,
+    k: int = 10,
+    n_contexts: int = 1000,
+    seed: int = 0,
+) -> NeighbourTransfer:
+    """
+    In contexts drawn as the log's clicks see them, compare the best item's value with that of its
+    ``k`` nearest rows in ``table`` and of a uniformly random item.
+
+    Without ``response`` the value is the log's next-click mass P̂(item | context): do users click
+    items near the one they click most, in the same context? That is all a log of organic clicks
+    can say. Under Shani et al.'s boost the chance to follow a recommendation grows with that mass,
+    so it answers the question; a user who takes recommendations by their features
+    (:class:`~sb3_pgra.envs.responses.ChoiceResponse`) may follow neighbours the log never shows
+    clicked, which only logged responses to recommendations (or a simulator's ``response``) reveal.
+    With ``response`` the value is its acceptance probability.
+
+    :param model: The click model (from :func:`~sb3_pgra.envs.click_model.build_click_model`)
+    :param table: ``(K, d)`` rows whose neighbourhoods are measured: a learned table
+        (``policy.action_representation.action_embeddings()``) or the item features (``None``)
+    :param response: Measure acceptance under this response model instead of the next-click mass
+    :param k: Neighbours per item
+    :param n_contexts: Contexts drawn from the log
+    :param seed: Seeds the contexts
+    """
+    rows = np.asarray(model.features if table is None else as_array(table), dtype=np.float64)
+    if rows.shape[0] != model.ngram.n_items:
+        raise ValueError(f"The table has {rows.shape[0]} rows but the log has {model.ngram.n_items} items: one row per item.")
+    neighbours = nearest_rows(rows, k)
+    contexts = logged_context_rows(model, n_contexts, np.random.default_rng(seed))
+    if response is None:
+        values, name = next_item_probabilities(model.ngram, contexts), "next-click mass"
+    else:
+        values, name = response.acceptance_table(model.ngram, contexts), "acceptance"
+    best = values.argmax(axis=1)
+    best_value = float(values[np.arange(len(contexts)), best].mean())
+    neighbour_value = float(np.take_along_axis(values, neighbours[best], axis=1).mean())
+    random_value = float(values.mean())
+    spread = best_value - random_value
+    carry_over = (neighbour_value - random_value) / spread if spread > 0 else float("nan")
+    return NeighbourTransfer(best_value, neighbour_value, random_value, carry_over, name, k, len(contexts))
