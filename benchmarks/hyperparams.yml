@@ -61,7 +61,7 @@ maze:                      # maze4, maze8, maze12, maze16, maze20 (sb3_pgra/Maze
       pgra:
         freeze: true
 
-recommender:               # tutorials, software (sb3_pgra/Tutorials-v0, SoftwareTools-v0)
+recommender:               # tutorials, software and their -choice[-sigma<σ>] twins (sb3_pgra/Tutorials-v0, ...)
   n_envs: 8
   features: none           # the state is already item features (SVD of the transition matrix)
   embedding_dim: 16        # paper, Appendix D: {16, 32, 64} on the real domains
@@ -72,7 +72,10 @@ recommender:               # tutorials, software (sb3_pgra/Tutorials-v0, Softwar
       hyperparams: *recommender
     a2c-pgra:
       hyperparams: *recommender
-      policy_kwargs: {squash_mean: true}
+      # std 0.5 (variance 0.25, of the paper's Appendix D grid {0.1, 0.25, 1, learned}); measured
+      # (RESULTS.md, "Recommenders with a choice-model user"): with std 1 the followed share stayed at the
+      # random 2% for 200k steps; 0.5 maps 79% of samples around a row of the learned table to that row
+      policy_kwargs: &recommender_policy {squash_mean: true, log_std_init: -0.693}
       pgra: &recommender_pgra
         freeze: false         # paper, Appendix D: the representation keeps learning on these domains
         # ours: the initial phase fits on 100k of the click log's transitions, not on random
@@ -83,13 +86,13 @@ recommender:               # tutorials, software (sb3_pgra/Tutorials-v0, Softwar
         logged_transitions: 100000
     ppo-pgra:
       hyperparams: *recommender
-      policy_kwargs: {squash_mean: true}
+      policy_kwargs: *recommender_policy
       pgra: *recommender_pgra
     trpo:
       hyperparams: *recommender
     trpo-pgra:
       hyperparams: *recommender
-      policy_kwargs: {squash_mean: true}
+      policy_kwargs: *recommender_policy
       pgra: *recommender_pgra
     ddpg: &ddpg_recommender
       <<: *ddpg

@@ -33,7 +33,8 @@ def test_carry_over_by_hand():
     assert (transfer.best, transfer.neighbours, transfer.random) == pytest.approx((0.9, 0.6, 0.45))
     assert transfer.carry_over == pytest.approx(1 / 3) and transfer.value == "acceptance"
     # Another table reverses the neighbourhoods: a's nearest row is now c (0.1), below random
-    flipped = neighbour_transfer(model, table=np.array([[0.0], [5.0], [0.5], [9.0]]), response=FixedResponse([0.9, 0.6, 0.1, 0.2]), k=1)
+    table = np.array([[0.0], [5.0], [0.5], [9.0]])
+    flipped = neighbour_transfer(model, table=table, response=FixedResponse([0.9, 0.6, 0.1, 0.2]), k=1)
     assert flipped.carry_over == pytest.approx((0.1 - 0.45) / (0.9 - 0.45))
     assert "carry-over -0.78" in str(flipped)
 
@@ -53,7 +54,8 @@ def test_the_choice_model_carries_value_over_and_the_boost_does_not():
     boost = gym.make("sb3_pgra/Tutorials-v0").unwrapped
     smooth = gym.make("sb3_pgra/TutorialsChoice-v0").unwrapped
     specific = gym.make("sb3_pgra/TutorialsChoice-v0", item_bias_std=8.0).unwrapped
-    carry = [neighbour_transfer(env.model, response=env.response, n_contexts=300).carry_over for env in (boost, smooth, specific)]
+    envs = (boost, smooth, specific)
+    carry = [neighbour_transfer(env.model, response=env.response, n_contexts=300).carry_over for env in envs]
     assert carry[0] < 0.1 and carry[1] > 0.7 and 0.1 < carry[2] < carry[1] - 0.3
 
 

@@ -1,0 +1,126 @@
+"""
+PG-RA against vanilla across the choice-model user's dial (``python -m benchmarks.choice_sweep``):
+the recommender domains with a choice-model user at several per-item bias σ, and with Shani et al.'s
+boost, every learner and the reference policies, then a table and a figure of PG-RA's return over
+vanilla's against σ and against the neighbour-transfer diagnostic (``sb3_pgra.envs.neighbour_transfer``).
+The grid is the benchmark's own (``python -m benchmarks``): a killed sweep resumes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import gymnasium as gym
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+
+import sb3_pgra  # noqa: F401 (registers the envs)
+from sb3_pgra.envs import neighbour_transfer
+
+from .cli import run_grid
+from .config import env_id_for, env_kwargs_for
+from .report import aggregate_table
+
+DOMAINS = ("tutorials", "software")
+PAIRS = (("a2c-pgra", "a2c"), ("ppo-pgra", "ppo"))  # PG-RA learner, its vanilla counterpart
+REFERENCES = ("ref: uniformly random", "ref: one-step greedy", "ref: planning optimum")
+
+
+def env_names(sigmas: list[float], boost: bool) -> list[str]:
+    """:return: The benchmark env names of the sweep: each domain with the boost (if asked) and at each σ"""
+    names = []
+    for domain in DOMAINS:
+        names += [domain] if boost else []
+        names += [f"{domain}-choice-sigma{sigma:g}" for sigma in sigmas]
+    return names
+
+
+def transfer_of(env: str, out_dir: Path) -> float:
+    """:return: The neighbour-transfer carry-over of the env's user model over the item features (cached in ``out_dir``)"""
+    path = out_dir / "transfer" / f"{env}.json"
+    if path.exists():
+        return json.loads(path.read_text())["carry_over"]
+    recommender = gym.make(env_id_for(env), **env_kwargs_for(env)).unwrapped
+    transfer = neighbour_transfer(recommender.model, response=recommender.response)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(vars(transfer), indent=2))
+    return transfer.carry_over
+
+
+def sweep_table(results: list[dict], out_dir: Path) -> pd.DataFrame:
+    """One row per env: σ, the carry-over, every algorithm's IQM, the references, and PG-RA over vanilla."""
+    scores = aggregate_table(results)
+    rows = []
+    for env, group in scores.groupby("env", sort=False):
+        iqm = dict(zip(group["algorithm"], group["IQM"]))
+        sigma = env_kwargs_for(env).get("item_bias_std", 0.0) if "-choice" in env else float("nan")
+        row: dict = {"env": env, "user": "choice" if "-choice" in env else "boost", "σ": sigma}
+        row["carry-over"] = transfer_of(env, out_dir)
+        row.update(iqm)
+        for learner, vanilla in PAIRS:
+            if learner in iqm and vanilla in iqm:
+                row[f"{learner} / {vanilla}"] = iqm[learner] / iqm[vanilla]
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def plot_sweep(table: pd.DataFrame, out_dir: Path) -> Path:
+    """PG-RA's IQM over vanilla's against σ (choice users; the boost as a line) and against the carry-over."""
+    fig, (by_sigma, by_transfer) = plt.subplots(1, 2, figsize=(11, 4))
+    for domain, marker in zip(DOMAINS, ("o", "s")):
+        rows = table[table["env"].str.startswith(domain)]
+        choice, boost = rows[rows["user"] == "choice"].sort_values("σ"), rows[rows["user"] == "boost"]
+        for learner, vanilla in PAIRS:
+            column = f"{learner} / {vanilla}"
+            if column not in rows or rows[column].isna().all():
+                continue
+            label = f"{domain}: {column}"
+            line = by_sigma.plot(choice["σ"], choice[column], marker=marker, label=label)[0]
+            if len(boost) and np.isfinite(boost[column]).all():
+                by_sigma.axhline(float(boost[column].iloc[0]), color=line.get_color(), linestyle=":", linewidth=1)
+            by_transfer.scatter(rows["carry-over"], rows[column], marker=marker, color=line.get_color(), label=label)
+    for ax in (by_sigma, by_transfer):
+        ax.axhline(1.0, color="k", linewidth=0.8)
+        ax.set_ylabel("IQM return, PG-RA / vanilla")
+    by_sigma.set(xlabel="σ, the choice model's per-item bias (dotted: Shani's boost)", title="against the dial")
+    by_transfer.set(xlabel="carry-over to the 10 nearest items (acceptance)", title="against the diagnostic")
+    by_sigma.legend(fontsize=7)
+    fig.tight_layout()
+    path = out_dir / "choice_sweep.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.choice_sweep", description=__doc__)
+    parser.add_argument("--sigmas", nargs="+", type=float, default=[0.0, 2.0, 4.0, 8.0], help="the choice model's σ values")
+    parser.add_argument("--no-boost", action="store_true", help="leave out the domains with Shani's boost")
+    parser.add_argument("--algos", nargs="+", default=["a2c", "a2c-pgra", "ppo", "ppo-pgra", "ddpg-pgra"])
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
+    parser.add_argument("--steps", type=int, default=200_000)
+    parser.add_argument("--eval-episodes", type=int, default=100)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--output", type=Path, default=Path("benchmark-results/choice_sweep"))
+    parser.add_argument("--report-only", action="store_true", help="run nothing: report the finished runs in --output")
+    args = parser.parse_args(argv)
+    grid = ["--envs", *env_names(args.sigmas, not args.no_boost), "--algos", *args.algos, "--seeds", *map(str, args.seeds)]
+    grid += ["--steps", str(args.steps), "--eval-freq", str(args.steps // 10), "--eval-episodes", str(args.eval_episodes)]
+    grid += ["--workers", str(args.workers), "--output", str(args.output), "--yes"]
+    grid += [f"--set={override}" for override in args.overrides] + (["--report-only"] if args.report_only else [])
+    results = run_grid(grid)
+    table = sweep_table(results, args.output)
+    (args.output / "choice_sweep.md").write_text(table.to_markdown(index=False, floatfmt=".2f") + "\n")
+    print(table.to_markdown(index=False, floatfmt=".2f"))
+    print(f"Figure: {plot_sweep(table, args.output)}")
+
+
+if __name__ == "__main__":
+    main()
