@@ -63,6 +63,10 @@ maze:                      # maze4, maze8, maze12, maze16, maze20 (sb3_pgra/Maze
 
 recommender:               # tutorials, software and their -choice[-sigma<σ>] twins (sb3_pgra/Tutorials-v0, ...)
   n_envs: 8
+  # ours, every learner alike: rewards scaled by VecNormalize (observations not). Rewards of up to 100
+  # make returns of ~1000 at γ 0.9, and A2C clips the whole gradient to norm 0.5, value head included;
+  # measured on tutorials-choice, seed 0, A2C + PG-RA: eval return 102 at 200k steps without, 446 at 118k with
+  normalize_reward: true
   features: none           # the state is already item features (SVD of the transition matrix)
   embedding_dim: 16        # paper, Appendix D: {16, 32, 64} on the real domains
   algorithms:
