@@ -3,8 +3,9 @@ import json
 import numpy as np
 import pytest
 from stable_baselines3 import DDPG, TD3
+from stable_baselines3.common.vec_env import VecNormalize
 
-from benchmarks import cli, speed
+from benchmarks import choice_sweep, cli, speed
 from benchmarks.config import resolve
 from benchmarks.runner import build_model, prior_embeddings
 from sb3_pgra import PGRATD3Policy, compiled_mapping
@@ -203,3 +204,35 @@ def test_the_index_comparison_scores_a_search_against_the_exact_rows():
     assert same == 0.5 and ratio == pytest.approx(9.0)  # 0.9 away instead of 0.1
     near = query_batches(table, batch=4, calls=3, kind="near", seed=0)
     assert len(near) == 3 and all(np.abs(batch[:, None] - table[None]).sum(axis=2).min(axis=1).max() < 0.5 for batch in near)
+
+
+def test_choice_domains_carry_their_sigma_and_share_the_recommender_defaults(tmp_path):
+    config = resolve("software-choice-sigma2.5", "a2c-pgra")
+    assert config.env_id == "sb3_pgra:sb3_pgra/SoftwareToolsChoice-v0" and config.env_kwargs == {"item_bias_std": 2.5}
+    assert config.hyperparams["gamma"] == 0.9 and config.normalize_reward and config.policy_kwargs["log_std_init"] < 0
+    assert resolve("tutorials-choice", "a2c").env_kwargs == {} and resolve("tutorials", "a2c").normalize_reward
+    assert not resolve("maze4", "a2c").normalize_reward
+    model, _ = build_model(resolve("tutorials-choice-sigma4", "a2c"), seed=0, tensorboard_dir=tmp_path)
+    venv = model.get_env()
+    assert isinstance(venv, VecNormalize) and not venv.norm_obs and venv.gamma == 0.9  # rewards scaled, obs as they are
+    assert venv.get_attr("response")[0].item_bias_std == 4.0
+    assert choice_sweep.env_names([0.0, 2.0], boost=True) == [
+        "tutorials", "tutorials-choice-sigma0", "tutorials-choice-sigma2",
+        "software", "software-choice-sigma0", "software-choice-sigma2",
+    ]  # fmt: skip
+
+
+def test_the_sweep_table_divides_pgra_by_vanilla_and_reads_the_carry_over(tmp_path):
+    results = [
+        {"env": env, "algorithm": algorithm, "seed": seed, "final_success_rate": float("nan"), "final_mean_return": value}
+        for env, scale in (("tutorials", 1.0), ("tutorials-choice-sigma4", 3.0))
+        for algorithm, base in (("a2c", 10.0), ("a2c-pgra", 20.0))
+        for seed, value in enumerate(np.array([1.0, 1.0, 1.0]) * base * scale)
+    ]
+    (tmp_path / "transfer").mkdir()
+    for env, carry in (("tutorials", 0.01), ("tutorials-choice-sigma4", 0.44)):
+        (tmp_path / "transfer" / f"{env}.json").write_text(json.dumps({"carry_over": carry}))
+    table = choice_sweep.sweep_table(results, tmp_path)
+    assert table["a2c-pgra / a2c"].tolist() == pytest.approx([2.0, 2.0])
+    assert table["σ"].tolist()[1] == 4.0 and np.isnan(table["σ"].tolist()[0]) and table["carry-over"].tolist() == [0.01, 0.44]
+    assert choice_sweep.plot_sweep(table, tmp_path).exists()
