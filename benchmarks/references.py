@@ -1,7 +1,7 @@
 """
 Reference policies that read a recommender env's user model, evaluated like the learners, to
-place their returns: uniformly random, the most likely next item, one-step greedy, and the
-planning optimum (dynamic programming on the known n-gram model).
+place their returns: uniformly random, the most likely next item, one-step greedy, the best
+constant recommendation, and the planning optimum (dynamic programming on the known model).
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ from sb3_pgra.envs.planning import PlannedPolicy, plan_recommender
 from .runner import evaluation_seed
 
 Policy = Callable[[NGramRecommenderEnv], int]
+SELECTION_SEED = 10_000  # offsets the episodes a reference policy is chosen on from the evaluation's
 
 
 def most_likely_next(env: NGramRecommenderEnv) -> int:
@@ -29,6 +30,21 @@ def most_likely_next(env: NGramRecommenderEnv) -> int:
 def one_step_greedy(env: NGramRecommenderEnv) -> int:
     """Recommend the item with the largest immediate expected reward if followed: acceptance probability × reward."""
     return int(np.argmax(env.acceptance_probabilities() * env.model.rewards))
+
+
+def one_item_for_everyone(env: NGramRecommenderEnv, seed: int, episodes: int = 20) -> Policy:
+    """
+    The best constant recommendation: every rewarded item recommended at every step, on ``episodes``
+    episodes of their own (not the evaluation's), and the one of the largest mean return kept. Where
+    a few items are followed almost anywhere (a choice-model user's large per-item bias), this one
+    item earns much of the optimum without reading the state.
+    """
+    rewarded = np.flatnonzero(env.model.rewards > 0)
+    returns = [
+        evaluate_policy_returns(env, lambda e, r=int(r): r, SELECTION_SEED + seed, episodes)["return"] for r in rewarded
+    ]
+    best = int(rewarded[int(np.argmax(returns))])
+    return lambda e: best
 
 
 def planned_policies(env: NGramRecommenderEnv) -> tuple[dict[str, Policy], float]:
@@ -49,12 +65,13 @@ def planned_policies(env: NGramRecommenderEnv) -> tuple[dict[str, Policy], float
 
 
 def reference_policies(env: NGramRecommenderEnv, seed: int) -> dict[str, Policy]:
-    """:return: Name -> policy: uniformly random (seeded), most likely next item, one-step greedy."""
+    """:return: Name -> policy: uniformly random (seeded), most likely next item, one-step greedy, one item for everyone."""
     rng = np.random.default_rng(seed)
     return {
         "uniformly random": lambda e: int(rng.integers(e.action_space.n)),
         "most likely next item": most_likely_next,
         "one-step greedy": one_step_greedy,
+        "one item for everyone": one_item_for_everyone(env, seed),
     }
 
 

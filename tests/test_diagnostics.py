@@ -35,6 +35,17 @@ def test_reference_policies_are_ordered_up_to_the_planning_optimum(tmp_path):
     assert reference_results("maze4", "sb3_pgra/Maze4-v0", [0], 60, tmp_path) == []  # no known model
 
 
+def test_one_item_for_everyone_finds_the_item_a_large_item_bias_makes_followed_everywhere(tmp_path):
+    # σ = 8: recommending item 492 at every step returned 4900 of the 5000 a session can (100 episodes)
+    results = reference_results("tc8", "sb3_pgra/TutorialsChoice-v0", [0], 30, tmp_path, {"item_bias_std": 8.0})
+    returns = {result["algorithm"]: result["final_mean_return"] for result in results}
+    assert returns["ref: one item for everyone"] > 0.8 * returns["ref: planning optimum"]
+    assert returns["ref: one item for everyone"] > 20 * returns["ref: uniformly random"]
+    boost = reference_results("tutorials", "sb3_pgra/Tutorials-v0", [0], 30, tmp_path)  # the boost: no such item
+    returns = {result["algorithm"]: result["final_mean_return"] for result in boost}
+    assert returns["ref: one item for everyone"] < 0.5 * returns["ref: planning optimum"]
+
+
 def test_neighbour_agreement_counts_shared_labels_among_the_nearest_rows():
     table = np.array([[0.0, 0.0], [0.1, 0.0], [5.0, 5.0], [5.1, 5.0]])
     assert neighbour_agreement(table, np.array([0, 0, 1, 1]), k=1) == 1.0
