@@ -20,6 +20,8 @@ Measurements behind the defaults (``python -m benchmarks.diagnostics table|obstr
   transitions, or only the followed recommendations) or from the click log's transitions, and
   after online updates on all transitions vs the followed ones: loss, accuracy on held-out
   logged transitions, and how well the rows recover the synthetic items' structure.
+- ``choice``: the choice-model user's calibration along its dial σ (b, β, how often random items
+  and the most likely next item are followed) and the neighbour-transfer carry-over of each σ.
 - ``recommender-probe``: does a recommendation's value generalise to its neighbours in the learned
   table, as PG-RA assumes? The acceptance probability of the most likely next item, of its 10
   nearest rows and of random items. And can the policies express a good recommender: A2C + PG-RA's
@@ -54,6 +56,8 @@ from sb3_pgra.callbacks import auto_initial_phase_steps
 from sb3_pgra.diagnostics import nearest_rows
 from sb3_pgra.envs.click_logs import DOMAINS, synthetic_item_structure
 from sb3_pgra.envs.maze import SUB_STEP, SUB_STEPS
+from sb3_pgra.envs.responses import logged_context_rows, next_item_probabilities
+from sb3_pgra.envs.transfer import neighbour_transfer
 from sb3_pgra.trainer import RepresentationTrainer
 from sb3_pgra.transitions import Transitions, collect_random_transitions, select_rows
 
@@ -476,6 +480,30 @@ def recommender_probe(env_ids: list[str], seed: int, states: int, epochs: int, e
             print(f"| {env_id} | {name} | {fitted_by} | {epochs} | {hit:.3f} | {cells[0]} | {cells[1]} |", flush=True)
 
 
+def choice_report(domains: list[str], sigmas: list[float], contexts: int, seed: int) -> None:
+    """
+    The choice-model user's calibration along its dial: b and β, how often random items and the most
+    likely next item are followed, and the neighbour-transfer carry-over (acceptance, and the log's
+    next-click mass), on contexts other than the calibration's.
+    """
+    print("| domain | σ | b | β | random item followed | most likely next item | best item | its 10 nearest rows "
+          "| carry-over (acceptance) | carry-over (log only) | feature share |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for domain in domains:
+        for sigma in sigmas:
+            env = gym.make(f"sb3_pgra/{domain}Choice-v0", item_bias_std=sigma).unwrapped
+            model, choice = env.model, env.response
+            rows = logged_context_rows(model, contexts, np.random.default_rng([seed, 29]))
+            accept = choice.acceptance_table(model.ngram, rows)
+            likely = next_item_probabilities(model.ngram, rows).argmax(axis=1)
+            transfer = neighbour_transfer(model, response=choice, n_contexts=contexts, seed=seed)
+            log_only = neighbour_transfer(model, n_contexts=contexts, seed=seed)
+            print(f"| {domain} | {sigma:g} | {choice.intercept:.2f} | {choice.slope:.2f} | {accept.mean():.4f} "
+                  f"| {accept[np.arange(len(rows)), likely].mean():.3f} | {transfer.best:.3f} | {transfer.neighbours:.3f} "
+                  f"| {transfer.carry_over:.2f} | {log_only.carry_over:.2f} | {choice.feature_share(rows):.2f} |",
+                  flush=True)  # fmt: skip
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog=f"python -m {__package__}.diagnostics", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
@@ -521,6 +549,11 @@ def main(argv: list[str] | None = None) -> None:
     probe.add_argument("--states", type=int, default=20_000)
     probe.add_argument("--epochs", type=int, default=30)
     probe.add_argument("--episodes", type=int, default=100)
+    choice = sub.add_parser("choice")
+    choice.add_argument("--domains", nargs="+", default=list(RECOMMENDER_DOMAINS.values()))
+    choice.add_argument("--sigmas", nargs="+", type=float, default=[0.0, 1.0, 2.0, 4.0, 8.0])
+    choice.add_argument("--contexts", type=int, default=2000)
+    choice.add_argument("--seed", type=int, default=7)
     args = parser.parse_args(argv)
     th.set_num_threads(1)
     if args.command == "table":
@@ -536,6 +569,8 @@ def main(argv: list[str] | None = None) -> None:
         recommender_probe(args.envs, args.seed, args.states, args.epochs, args.episodes)
     elif args.command == "held-out-items":
         held_out_items_report(args.envs, args.seeds, args.logged, args.held_fraction)
+    elif args.command == "choice":
+        choice_report(args.domains, args.sigmas, args.contexts, args.seed)
     elif args.command == "recommender-table":
         recommender_table_report(args.envs, args.seeds, args.logged, args.online_steps)
     else:
