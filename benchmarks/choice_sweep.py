@@ -23,7 +23,7 @@ import pandas as pd
 import sb3_pgra  # noqa: F401 (registers the envs)
 from sb3_pgra.envs import neighbour_transfer
 
-from .cli import run_grid
+from .cli import finished_results, run_grid
 from .config import env_id_for, env_kwargs_for
 from .report import aggregate_table
 
@@ -110,13 +110,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--output", type=Path, default=Path("benchmark-results/choice_sweep"))
     parser.add_argument("--report-only", action="store_true", help="run nothing: report the finished runs in --output")
+    # The table and figure always cover every finished run in --output, so sweeps run in parts add up.
     args = parser.parse_args(argv)
     grid = ["--envs", *env_names(args.sigmas, not args.no_boost), "--algos", *args.algos, "--seeds", *map(str, args.seeds)]
     grid += ["--steps", str(args.steps), "--eval-freq", str(args.steps // 10), "--eval-episodes", str(args.eval_episodes)]
     grid += ["--workers", str(args.workers), "--output", str(args.output), "--yes"]
     grid += [f"--set={override}" for override in args.overrides] + (["--report-only"] if args.report_only else [])
-    results = run_grid(grid)
-    table = sweep_table(results, args.output)
+    run_grid(grid)
+    table = sweep_table(finished_results(args.output), args.output)  # every run the folder holds, as --report-only reads it
     (args.output / "choice_sweep.md").write_text(table.to_markdown(index=False, floatfmt=".2f") + "\n")
     print(table.to_markdown(index=False, floatfmt=".2f"))
     print(f"Figure: {plot_sweep(table, args.output)}")

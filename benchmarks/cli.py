@@ -120,16 +120,22 @@ def confirm_grid(args: argparse.Namespace, argv: list[str]) -> None:
         raise SystemExit("Not run.")
 
 
+def finished_results(out_dir: Path) -> list[dict]:
+    """:return: Every finished run's result under ``out_dir`` and the cached reference policies' results"""
+    results = [json.loads(path.read_text()) for path in sorted(out_dir.glob("runs/*/result.json"))]
+    if not results:
+        raise SystemExit(f"No finished runs under {out_dir / 'runs'}.")
+    for path in sorted(out_dir.glob("references/*.json")):
+        results += json.loads(path.read_text())
+    return results
+
+
 def run_grid(argv: list[str] | None = None) -> list[dict]:
     """Run (or with ``--report-only``, report) the grid the arguments describe; :return: every result."""
     argv = sys.argv[1:] if argv is None else list(argv)
     args = parse_args(argv)
     if args.report_only:
-        results = [json.loads(path.read_text()) for path in sorted(args.output.glob("runs/*/result.json"))]
-        if not results:
-            raise SystemExit(f"No finished runs under {args.output / 'runs'}.")
-        for path in sorted(args.output.glob("references/*.json")):
-            results += json.loads(path.read_text())
+        results = finished_results(args.output)
         print(f"Results: {write_report(args.output, results)}")
         return results
     confirm_grid(args, argv)
