@@ -29,7 +29,6 @@ from .report import aggregate_table
 
 DOMAINS = ("tutorials", "software")
 PAIRS = (("a2c-pgra", "a2c"), ("ppo-pgra", "ppo"))  # PG-RA learner, its vanilla counterpart
-REFERENCES = ("ref: uniformly random", "ref: one-step greedy", "ref: planning optimum")
 
 
 def env_names(sigmas: list[float], boost: bool) -> list[str]:
@@ -112,6 +111,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--report-only", action="store_true", help="run nothing: report the finished runs in --output")
     # The table and figure always cover every finished run in --output, so sweeps run in parts add up.
     args = parser.parse_args(argv)
+    if any(not sigma >= 0 for sigma in args.sigmas):
+        parser.error(f"--sigmas must be numbers >= 0, got {args.sigmas}")
     grid = ["--envs", *env_names(args.sigmas, not args.no_boost), "--algos", *args.algos, "--seeds", *map(str, args.seeds)]
     grid += ["--steps", str(args.steps), "--eval-freq", str(args.steps // 10), "--eval-episodes", str(args.eval_episodes)]
     grid += ["--workers", str(args.workers), "--output", str(args.output), "--yes"]

@@ -36,7 +36,7 @@ RECOMMENDERS = {
     "tutorials-choice": "TutorialsChoice",
     "software-choice": "SoftwareToolsChoice",
 }
-_SIGMA = re.compile(r"^(?P<base>(tutorials|software)-choice)-sigma(?P<sigma>\d+(\.\d+)?)$")
+_SIGMA = re.compile(r"^(?P<base>(tutorials|software)-choice)-sigma(?P<sigma>.*)$")
 
 
 @dataclass
@@ -80,7 +80,15 @@ class RunConfig:
 def split_env_name(env: str) -> tuple[str, dict[str, Any]]:
     """:return: A benchmark env name without its ``-sigma<σ>`` suffix, and the env kwargs the suffix sets"""
     match = _SIGMA.match(env)
-    return (match["base"], {"item_bias_std": float(match["sigma"])}) if match else (env, {})
+    if not match:
+        return env, {}
+    try:
+        sigma = float(match["sigma"])
+    except ValueError:
+        sigma = float("nan")
+    if not sigma >= 0:  # NaN too
+        raise ValueError(f"{env!r}: the choice domains take -sigma<σ> with a number σ >= 0, e.g. {match['base']}-sigma2.")
+    return match["base"], {"item_bias_std": sigma}
 
 
 def env_id_for(env: str) -> str:

@@ -106,7 +106,8 @@ def reference_results(
     env = gym.make(env_id, **(env_kwargs or {})).unwrapped
     if not isinstance(env, NGramRecommenderEnv):
         return []
-    path = Path(out_dir) / "references" / f"{env_name}__seeds{'-'.join(map(str, seeds))}__episodes{episodes}.json"
+    settings = "".join(f"__{key}{value}" for key, value in sorted((env_kwargs or {}).items()))
+    path = Path(out_dir) / "references" / f"{env_name}{settings}__seeds{'-'.join(map(str, seeds))}__episodes{episodes}.json"
     if path.exists():
         return json.loads(path.read_text())
     results = []

@@ -212,6 +212,10 @@ def test_choice_domains_carry_their_sigma_and_share_the_recommender_defaults(tmp
     assert config.hyperparams["gamma"] == 0.9 and config.normalize_reward and config.policy_kwargs["log_std_init"] < 0
     assert resolve("tutorials-choice", "a2c").env_kwargs == {} and resolve("tutorials", "a2c").normalize_reward
     assert not resolve("maze4", "a2c").normalize_reward
+    for bad in ("tutorials-choice-sigma-1", "software-choice-sigmax"):
+        with pytest.raises(ValueError, match="take -sigma<σ> with a number σ >= 0"):
+            resolve(bad, "a2c")
+    assert resolve("tutorials-choice-sigma1e-05", "a2c").env_kwargs == {"item_bias_std": 1e-5}
     model, _ = build_model(resolve("tutorials-choice-sigma4", "a2c"), seed=0, tensorboard_dir=tmp_path)
     venv = model.get_env()
     assert isinstance(venv, VecNormalize) and not venv.norm_obs and venv.gamma == 0.9  # rewards scaled, obs as they are

@@ -1,3 +1,5 @@
+import pickle
+
 import gymnasium as gym
 import numpy as np
 import pandas as pd
@@ -124,7 +126,7 @@ def test_bad_response_arguments_name_the_fix():
     model = model_of("ab", "ba", "ab", features={"a": [0.0], "b": [1.0]})
     with pytest.raises(ValueError, match="Unknown response model 'logit'"):
         make_response(model, "logit")
-    with pytest.raises(ValueError, match=r"response_kwargs \['item_bias_std'\] are the choice model's"):
+    with pytest.raises(ValueError, match=r"response_kwargs \['item_bias_std'\] calibrate a choice model"):
         NGramRecommenderEnv.from_log(pd.DataFrame({"session": [0, 0], "item": ["a", "b"]}), min_clicks=0,
                                      feature_dim=1, response_kwargs={"item_bias_std": 1.0})  # fmt: skip
     with pytest.raises(ValueError, match="σ\\) must be a finite number >= 0"):
@@ -133,7 +135,11 @@ def test_bad_response_arguments_name_the_fix():
         ChoiceResponse.calibrate(model)
     other = model_of("abc", "cab", features={"a": [0.0], "b": [1.0], "c": [2.0]})
     choice = ChoiceResponse.calibrate(other, random_rate=0.7, likely_rate=0.9)
-    with pytest.raises(ValueError, match="covers 3 items but the click model has 2"):
+    with pytest.raises(ValueError, match=r"covers 3 items and \d+ n-gram rows, but the click model has 2"):
+        NGramRecommenderEnv(model, response=choice)
+    longer = model_of("abab", "baab", "abba", features={"a": [0.0], "b": [1.0]}, n=3)  # 2 items, more contexts
+    choice = ChoiceResponse.calibrate(longer, random_rate=0.7, likely_rate=0.9)
+    with pytest.raises(ValueError, match=r"covers 2 items and \d+ n-gram rows, but the click model has 2 and \d+"):
         NGramRecommenderEnv(model, response=choice)
     with pytest.raises(ValueError, match="acceptance_boost must be >= 1"):
         BoostResponse(0.5)
@@ -146,5 +152,13 @@ def test_from_log_builds_a_choice_user_and_its_env_kwargs_rebuild_it():
     settings = {"item_bias_std": 0.5, "random_rate": 0.4, "likely_rate": 0.8}  # 4 items: 0.02 is below P̂
     env = NGramRecommenderEnv.from_log(log, min_clicks=0, feature_dim=2, response="choice", response_kwargs=settings)
     assert isinstance(env.response, ChoiceResponse) and env.response.item_bias_std == 0.5
-    again = NGramRecommenderEnv(**env.env_kwargs)
-    assert again.response is env.response
+    copy = pickle.loads(pickle.dumps(env))  # what SubprocVecEnv sends to its workers
+    for recommender in (env, copy):
+        recommender.reset(seed=0)
+    np.testing.assert_array_equal(copy.acceptance_probabilities(), env.acceptance_probabilities())
+    with pytest.raises(ValueError, match="calibrate a choice model: pass response='choice'"):
+        NGramRecommenderEnv.from_log(log, min_clicks=0, feature_dim=2, response=env.response, response_kwargs=settings)
+    context = NGramRecommenderEnv.from_log(
+        log, min_clicks=0, feature_dim=2, response="choice", response_kwargs={**settings, "bias_scope": "context"}
+    )
+    assert context.response.bias_scope == "context"

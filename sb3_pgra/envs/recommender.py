@@ -122,11 +122,14 @@ class NGramRecommenderEnv(gym.Env):
         self.response: ResponseModel = boost if response is None else response
         self.max_steps = int(max_steps)
         n_items = model.features.shape[0]
-        if isinstance(self.response, ChoiceResponse) and self.response.features.shape[0] != n_items:
-            raise ValueError(
-                f"The choice model covers {self.response.features.shape[0]} items but the click model has {n_items}: "
-                "calibrate it on this model (ChoiceResponse.calibrate(model, ...))."
-            )
+        if isinstance(self.response, ChoiceResponse):
+            covered = (self.response.features.shape[0], self.response.interests.shape[0])
+            if covered != (n_items, len(model.ngram.indptr) - 1):
+                raise ValueError(
+                    f"The choice model covers {covered[0]} items and {covered[1]} n-gram rows, but the click model has "
+                    f"{n_items} and {len(model.ngram.indptr) - 1}: calibrate it on this model "
+                    "(ChoiceResponse.calibrate(model, ...))."
+                )
         context = model.ngram.n - 1
         low = np.minimum(model.features.min(axis=0), 0.0)  # the start token's features are zeros
         high = np.maximum(model.features.max(axis=0), 0.0)
@@ -157,19 +160,22 @@ class NGramRecommenderEnv(gym.Env):
         Build the env from a click log: :func:`build_click_model`, which documents the log's
         arguments and ``model_kwargs`` (``min_clicks``, ``features``, ``rewards``...), then the env.
 
-        :param acceptance_boost: α (see the class; the boost only)
-        :param acceptance_floor: ε (see the class; the boost only)
+        :param acceptance_boost: α (see the class; the boost only, ignored otherwise)
+        :param acceptance_floor: ε (see the class; the boost only, ignored otherwise)
         :param max_steps: Session-length limit
         :param response: ``"boost"`` (Shani et al.'s, the default), ``"choice"`` (a
             :class:`~sb3_pgra.envs.responses.ChoiceResponse` calibrated on the log, over the
             model's item features) or a response model
         :param response_kwargs: For ``"choice"``: :meth:`ChoiceResponse.calibrate`'s
-            ``item_bias_std`` (σ), ``random_rate``, ``likely_rate`` and ``seed`` (default: the
-            model's ``seed``)
+            ``item_bias_std`` (σ), ``random_rate``, ``likely_rate``, ``bias_scope``, ``n_contexts``
+            and ``seed`` (default: the model's ``seed``)
         :return: The env; build more like it (for a VecEnv) from its :attr:`env_kwargs`
         """
-        if response == "boost" and response_kwargs:
-            raise ValueError(f"response_kwargs {sorted(response_kwargs)} are the choice model's: pass response='choice'.")
+        if response_kwargs and response != "choice":
+            raise ValueError(
+                f"response_kwargs {sorted(response_kwargs)} calibrate a choice model: pass response='choice' with them "
+                "(a response model instance comes calibrated already)."
+            )
         model = build_click_model(log, session_col, item_col, order_col, n, **model_kwargs)
         settings = {"seed": int(model_kwargs.get("seed", 0)), **(response_kwargs or {})}
         chosen = None if response == "boost" else make_response(model, response, **settings)

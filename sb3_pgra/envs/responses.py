@@ -95,7 +95,7 @@ class BoostResponse:
         return np.minimum(1.0, self.floor + self.boost * next_item_probabilities(ngram, rows))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # array fields: compared and hashed by identity
 class ChoiceResponse:
     """
     A choice-model user. In context c the user takes recommendation r with chance
@@ -243,8 +243,8 @@ class ChoiceResponse:
             if high > 1e4:
                 raise ValueError(
                     f"No choice model follows random items at {random_rate} and the most likely next item at "
-                    f"{likely_rate} with σ={item_bias_std}: the features do not set those items apart. Lower "
-                    "likely_rate or σ, or give the items features that describe what follows them."
+                    f"{likely_rate}: the features do not set those items apart. Lower likely_rate, or give the "
+                    "items features that describe what follows them."
                 )
         slope = optimize.brentq(likely_gap, low, high, xtol=1e-8) if likely_gap(low) < 0 else low
         biases = cls(interests, features, 0.0, slope, float(item_bias_std), seed, bias_scope).item_biases(rows)
@@ -309,12 +309,14 @@ def make_response(
     seed: int = 0,
     random_rate: float = RANDOM_FOLLOW_RATE,
     likely_rate: float = LIKELY_FOLLOW_RATE,
+    bias_scope: str = "item",
+    n_contexts: int = CALIBRATION_CONTEXTS,
 ) -> ResponseModel:
     """
     :param response: ``"boost"`` (:class:`BoostResponse` of ``acceptance_boost`` and
         ``acceptance_floor``), ``"choice"`` (:meth:`ChoiceResponse.calibrate` with
-        ``item_bias_std``, ``seed``, ``random_rate`` and ``likely_rate``), or a response model,
-        returned as it is
+        ``item_bias_std``, ``seed``, ``random_rate``, ``likely_rate``, ``bias_scope`` and
+        ``n_contexts``), or a response model, returned as it is
     """
     if not isinstance(response, str):
         return response
@@ -322,6 +324,6 @@ def make_response(
         return BoostResponse(acceptance_boost, acceptance_floor)
     if response == "choice":
         return ChoiceResponse.calibrate(
-            model, item_bias_std=item_bias_std, random_rate=random_rate, likely_rate=likely_rate, seed=seed
+            model, item_bias_std, random_rate, likely_rate, seed, n_contexts=n_contexts, bias_scope=bias_scope
         )
     raise ValueError(f"Unknown response model {response!r}: use one of {list(RESPONSES)} or a ResponseModel instance.")
