@@ -101,13 +101,14 @@ def reference_results(
     learners' ``result.json`` (``algorithm`` prefixed ``ref:``); cached in ``<out_dir>/references``.
     Empty for envs that are not :class:`~sb3_pgra.NGramRecommenderEnv`.
 
-    :param env_kwargs: Keyword arguments of the env's constructor (``gym.make``'s)
+    :param env_kwargs: Keyword arguments of the env's constructor (``gym.make``'s); the cache is
+        named by ``env_name``, so a name must stand for one set of them (the benchmark's names
+        carry them, e.g. ``tutorials-choice-sigma2``)
     """
     env = gym.make(env_id, **(env_kwargs or {})).unwrapped
     if not isinstance(env, NGramRecommenderEnv):
         return []
-    settings = "".join(f"__{key}{value}" for key, value in sorted((env_kwargs or {}).items()))
-    path = Path(out_dir) / "references" / f"{env_name}{settings}__seeds{'-'.join(map(str, seeds))}__episodes{episodes}.json"
+    path = Path(out_dir) / "references" / f"{env_name}__seeds{'-'.join(map(str, seeds))}__episodes{episodes}.json"
     if path.exists():
         return json.loads(path.read_text())
     results = []
