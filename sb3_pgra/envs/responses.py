@@ -16,7 +16,9 @@ whatever the response model.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from functools import cached_property
 from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
@@ -137,18 +139,26 @@ class ChoiceResponse:
         if self.bias_scope not in BIAS_SCOPES:
             raise ValueError(f"bias_scope must be one of {list(BIAS_SCOPES)}, got {self.bias_scope!r}.")
 
+    @cached_property
+    def _shared_biases(self) -> np.ndarray:
+        """``(K,)`` μ_r of the item scope, drawn once (every step reads it)."""
+        return self.item_bias_std * pair_normals(np.zeros(1, dtype=np.int64), len(self.features), self.bias_seed)[0]
+
     def item_biases(self, rows: np.ndarray) -> np.ndarray:
         """:return: ``(len(rows), K)`` μ of every item in the contexts of ``rows``"""
         rows = np.asarray(rows, dtype=np.int64)
         if self.item_bias_std == 0:
             return np.zeros((len(rows), len(self.features)))
         if self.bias_scope == "item":
-            draws = np.broadcast_to(
-                pair_normals(np.zeros(1, dtype=np.int64), len(self.features), self.bias_seed), (len(rows), len(self.features))
-            )
-        else:
-            draws = pair_normals(rows, len(self.features), self.bias_seed)
-        return self.item_bias_std * draws
+            return np.broadcast_to(self._shared_biases, (len(rows), len(self.features)))
+        return self.item_bias_std * pair_normals(rows, len(self.features), self.bias_seed)
+
+    def _item_bias(self, row: int, item: int) -> float:
+        if self.item_bias_std == 0:
+            return 0.0
+        if self.bias_scope == "item":
+            return float(self._shared_biases[item])
+        return self.item_bias_std * float(pair_normals(np.array([row]), len(self.features), self.bias_seed, item)[0, 0])
 
     def follow_logits(self, rows: np.ndarray) -> np.ndarray:
         """:return: ``(len(rows), K)`` the logits of q"""
@@ -160,10 +170,9 @@ class ChoiceResponse:
         return expit(self.follow_logits(rows))
 
     def acceptance(self, ngram: NGramModel, row: int, item: int) -> float:
-        u, phi = self.interests[row], self.features[item]
-        key = np.array([row if self.bias_scope == "context" else 0])
-        bias = self.item_bias_std * float(pair_normals(key, len(self.features), self.bias_seed, item)[0, 0])
-        q = float(expit(self.intercept - self.slope * float(((u - phi) ** 2).sum()) + bias))
+        difference = self.interests[row] - self.features[item]
+        logit = self.intercept - self.slope * float(difference @ difference) + self._item_bias(row, item)
+        q = 1.0 / (1.0 + math.exp(-logit)) if logit > -700 else 0.0  # exp overflows below -709
         return q + (1.0 - q) * _probability(ngram, row, item)
 
     def acceptance_table(self, ngram: NGramModel, rows: np.ndarray) -> np.ndarray:
