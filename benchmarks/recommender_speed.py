@@ -44,12 +44,18 @@ def main() -> None:
     rows.append(
         {"env": label, "log s": generated - start, "build s": built - generated, "steps/s": steps_per_second(env, args.steps)}
     )
-    for env_id in ("sb3_pgra/Tutorials-v0", "sb3_pgra/SoftwareTools-v0"):
+    registered = [("sb3_pgra/Tutorials-v0", {}), ("sb3_pgra/SoftwareTools-v0", {})]
+    registered += [
+        (f"sb3_pgra/{domain}Choice-v0", {"item_bias_std": sigma})
+        for domain in ("Tutorials", "SoftwareTools")
+        for sigma in (0.0, 2.0)
+    ]
+    for env_id, kwargs in registered:
         start = time.perf_counter()
-        env = gym.make(env_id).unwrapped  # the plain env, as the spec says: no checker wrappers
+        env = gym.make(env_id, **kwargs).unwrapped  # the plain env, as the spec says: no checker wrappers
         rows.append(
             {
-                "env": env_id,
+                "env": env_id + "".join(f" {key}={value:g}" for key, value in kwargs.items()),
                 "log s": np.nan,
                 "build s": time.perf_counter() - start,
                 "steps/s": steps_per_second(env, args.steps),
