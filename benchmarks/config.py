@@ -29,7 +29,9 @@ ALGORITHMS = {
 FIXED_EMBEDDINGS = {"ddpg": "random", "ddpg-prior": "prior"}
 MAZES = {"maze4": 4, "maze8": 8, "maze12": 12, "maze16": 16, "maze20": 20}
 # "-choice": the same logs with a choice-model user (sb3_pgra.envs.responses.ChoiceResponse); a name
-# may end in "-sigma<σ>", its per-item bias (e.g. tutorials-choice-sigma4), 0 without it.
+# may end in "-sigma<σ>", its per-item bias (e.g. tutorials-choice-sigma4), 0 without it. Any
+# recommender's name may end in "-echo": its observation echoes the recommended item's id
+# (NGramRecommenderEnv's echo_recommendation, a Dict observation; e.g. tutorials-choice-sigma0-echo).
 RECOMMENDERS = {
     "tutorials": "Tutorials",
     "software": "SoftwareTools",
@@ -37,6 +39,7 @@ RECOMMENDERS = {
     "software-choice": "SoftwareToolsChoice",
 }
 _SIGMA = re.compile(r"^(?P<base>(tutorials|software)-choice)-sigma(?P<sigma>.*)$")
+_ECHO = "-echo"
 
 
 @dataclass
@@ -78,17 +81,20 @@ class RunConfig:
 
 
 def split_env_name(env: str) -> tuple[str, dict[str, Any]]:
-    """:return: A benchmark env name without its ``-sigma<σ>`` suffix, and the env kwargs the suffix sets"""
+    """:return: A benchmark env name without its ``-sigma<σ>`` and ``-echo`` suffixes, and the env kwargs they set"""
+    echo = {}
+    if env.endswith(_ECHO) and (env[: -len(_ECHO)] in RECOMMENDERS or _SIGMA.match(env[: -len(_ECHO)])):
+        env, echo = env[: -len(_ECHO)], {"echo_recommendation": True}
     match = _SIGMA.match(env)
     if not match:
-        return env, {}
+        return env, echo
     try:
         sigma = float(match["sigma"])
     except ValueError:
         sigma = float("nan")
     if not sigma >= 0:  # NaN too
         raise ValueError(f"{env!r}: the choice domains take -sigma<σ> with a number σ >= 0, e.g. {match['base']}-sigma2.")
-    return match["base"], {"item_bias_std": sigma}
+    return match["base"], {"item_bias_std": sigma, **echo}
 
 
 def env_id_for(env: str) -> str:

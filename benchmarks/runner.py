@@ -14,6 +14,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch as th
+from gymnasium import spaces
 from sb3_contrib import TRPO
 from stable_baselines3 import A2C, DDPG, PPO, TD3
 from stable_baselines3.common.base_class import BaseAlgorithm
@@ -26,6 +27,8 @@ from stable_baselines3.common.vec_env import VecNormalize
 from sb3_pgra import (
     ActionRepresentationCallback,
     FourierFeaturesExtractor,
+    MultiInputPGRAPolicy,
+    MultiInputPGRATD3Policy,
     PGRAPolicy,
     PGRATD3Policy,
     VecActionEmbedding,
@@ -181,8 +184,9 @@ def build_model(
         policy_kwargs["features_extractor_class"] = FourierFeaturesExtractor
     algorithm = ALGORITHM_CLASSES[config.base_algorithm]
     common = dict(seed=seed, tensorboard_log=str(tensorboard_dir), policy_kwargs=policy_kwargs, **config.hyperparams)
+    dict_observations = isinstance(venv.observation_space, spaces.Dict)  # e.g. a recommender's -echo variant
     if not config.uses_embeddings:
-        return algorithm("MlpPolicy", venv, **common), []
+        return algorithm("MultiInputPolicy" if dict_observations else "MlpPolicy", venv, **common), []
     if config.fixed_embeddings == "prior":
         table = prior_embeddings(config.env_id, env_kwargs)
         env = VecActionEmbedding(venv, embedding_dim=table.shape[1], initial_embeddings=table, **config.wrapper)
@@ -191,7 +195,10 @@ def build_model(
     if config.action_noise_std is not None:
         noise = np.full(env.embedding_dim, config.action_noise_std)
         common["action_noise"] = NormalActionNoise(np.zeros_like(noise), noise)
-    policy = PGRATD3Policy if config.base_algorithm in ("ddpg", "td3") else PGRAPolicy
+    if config.base_algorithm in ("ddpg", "td3"):
+        policy = MultiInputPGRATD3Policy if dict_observations else PGRATD3Policy
+    else:
+        policy = MultiInputPGRAPolicy if dict_observations else PGRAPolicy
     model = algorithm(policy, env, **common)
     if not config.uses_pgra:
         return model, []

@@ -108,6 +108,40 @@ def flat_observation_dim(observation_space: spaces.Space) -> int:
     return get_flattened_obs_dim(observation_space)
 
 
+def observation_columns(observation_space: spaces.Space, inputs: Sequence[str] | Sequence[int]) -> np.ndarray:
+    """
+    The columns of the flattened observation (:func:`flatten_observation`) that ``inputs`` name.
+
+    :param observation_space: The observation space
+    :param inputs: Keys of a Dict space, or indices into the flattened observation
+    :return: Sorted column indices, without repeats
+    """
+    width = flat_observation_dim(observation_space)
+    inputs = list(inputs)
+    if not inputs:
+        raise ValueError("g_inputs names no part of the observation: leave it None for all of it.")
+    if all(isinstance(name, str) for name in inputs):
+        if not isinstance(observation_space, spaces.Dict):
+            raise ValueError(
+                f"g_inputs {inputs} are Dict keys, but the observation space is {observation_space}: pass column "
+                "indices into the flattened observation instead."
+            )
+        unknown = sorted(set(inputs) - set(observation_space.spaces))
+        if unknown:
+            keys = list(observation_space.spaces)
+            raise ValueError(f"g_inputs {unknown} are not keys of the observation space (it has {keys}).")
+        widths = [get_flattened_obs_dim(sub) for sub in observation_space.spaces.values()]
+        starts = np.r_[0, np.cumsum(widths)[:-1]]
+        spans = zip(observation_space.spaces, starts, widths)
+        return np.concatenate([np.arange(start, start + size) for key, start, size in spans if key in inputs])
+    if not all(isinstance(index, (int, np.integer)) and not isinstance(index, bool) for index in inputs):
+        raise TypeError(f"g_inputs takes Dict keys or integer column indices, not a mix: got {inputs}.")
+    columns = np.unique(np.asarray(inputs, dtype=np.int64))
+    if columns[0] < 0 or columns[-1] >= width:
+        raise ValueError(f"g_inputs indices must lie in 0..{width - 1} (the flattened observation's width), got {inputs}.")
+    return columns
+
+
 class ActionRepresentation(nn.Module):
     """
     PG-RA's action-representation module (Chandak et al., 2019, Sec. 4.2 and Appendix D).
@@ -115,9 +149,9 @@ class ActionRepresentation(nn.Module):
     - f̂: a learnable table ``W`` of shape ``(n_actions, embedding_dim)``; rows are bounded in
       ``[-1, 1]`` by ``tanh``. An embedding is mapped to the action whose row is the most similar
       (smallest squared Euclidean distance by default, largest dot product as an option).
-    - ĝ(s, s'): the flattened features of ``s`` and ``s'`` concatenated (as ``[s, s' - s]``,
-      standardised: see :meth:`encoder_inputs`), then an MLP (``g_net_arch``; the paper's single
-      layer by default) and ``tanh``.
+    - ĝ(s, s'): the flattened features of ``s`` and ``s'`` (or the parts ``g_inputs`` names)
+      concatenated (as ``[s, s' - s]``, standardised: see :meth:`encoder_inputs`), then an MLP
+      (``g_net_arch``; the paper's single layer by default) and ``tanh``.
 
     Both are trained by minimising ``-log P̂(a | s, s')`` with ``P̂`` a softmax over the
     similarities between ĝ(s, s') and every row divided by a temperature τ (the paper fixes τ = 1;
@@ -128,6 +162,10 @@ class ActionRepresentation(nn.Module):
     :param embedding_dim: Dimension d of the embedding space
     :param metric: ``"euclidean"`` (squared Euclidean distance, the paper's best) or ``"dot"``
     :param g_net_arch: Hidden layer sizes of ĝ before its output layer (empty: one layer)
+    :param g_inputs: The parts of the observation ĝ reads: keys of a Dict space, or column indices
+        into the flattened observation; ``None`` (the default): all of it. Leave out a part that is
+        a function of the action alone (a recommender's echo of the recommended id): ĝ would read
+        the action off it and the table learn nothing (:func:`~sb3_pgra.diagnostics.action_echo`)
     :param initial_embeddings: Optional a-priori table, shape ``(n_actions, embedding_dim)``,
         entries in ``[-1, 1]``; otherwise ``tanh`` of uniform ``[-1, 1]`` draws (torch's global RNG)
     :param action_features: Optional per-action features, shape ``(n_actions, k)`` (a catalogue
@@ -149,6 +187,7 @@ class ActionRepresentation(nn.Module):
     input_std: th.Tensor
     fitted: th.Tensor
     retired: th.Tensor
+    g_columns: th.Tensor | None
     action_features: th.Tensor | None
 
     def __init__(
@@ -162,6 +201,7 @@ class ActionRepresentation(nn.Module):
         temperature: float | str = "learned",
         action_features: np.ndarray | int | None = None,
         feature_net_arch: Sequence[int] = (64,),
+        g_inputs: Sequence[str] | Sequence[int] | None = None,
     ):
         super().__init__()
         validate_table_spec(n_actions, embedding_dim, metric)
@@ -192,7 +232,10 @@ class ActionRepresentation(nn.Module):
             self.raw_embeddings = nn.Parameter(raw)
             self.row_encoder = None
 
-        width = 2 * flat_observation_dim(observation_space)
+        self.g_inputs = None if g_inputs is None else tuple(g_inputs)
+        columns = None if g_inputs is None else th.as_tensor(observation_columns(observation_space, g_inputs))
+        self.register_buffer("g_columns", columns, persistent=False)  # derived from g_inputs, not saved
+        width = 2 * (flat_observation_dim(observation_space) if columns is None else len(columns))
         self.register_buffer("input_mean", th.zeros(width))
         self.register_buffer("input_std", th.ones(width))
         # Saved with the weights: a loaded, already fitted module skips the random initial phase.
@@ -355,6 +398,8 @@ class ActionRepresentation(nn.Module):
         if "row_encoder" not in self._modules:  # a plain None would shadow a pickled submodule
             self.__dict__.setdefault("row_encoder", None)
         self.__dict__.setdefault("feature_net_arch", (64,))
+        self.__dict__.setdefault("g_inputs", None)
+        self._buffers.setdefault("g_columns", None)
         self._buffers.setdefault("action_features", None)
         self._buffers.setdefault("retired", th.zeros(self.n_actions, dtype=th.bool))
         _LIVE_REPRESENTATIONS.add(self)
@@ -652,6 +697,8 @@ class ActionRepresentation(nn.Module):
         """
         flat_obs = flatten_observation(obs, self.observation_space).float()
         flat_next = flatten_observation(next_obs, self.observation_space).float()
+        if self.g_columns is not None:
+            flat_obs, flat_next = flat_obs[:, self.g_columns], flat_next[:, self.g_columns]
         return (th.cat([flat_obs, flat_next - flat_obs], dim=1) - self.input_mean) / self.input_std
 
     @th.no_grad()

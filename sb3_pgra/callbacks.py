@@ -16,7 +16,7 @@ from stable_baselines3.common.logger import Image
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, unwrap_vec_wrapper
 
 from sb3_pgra.action_representation import ActionRepresentation
-from sb3_pgra.diagnostics import table_geometry, table_image
+from sb3_pgra.diagnostics import action_echo, table_geometry, table_image
 from sb3_pgra.trainer import RepresentationTrainer
 from sb3_pgra.transitions import (
     TransitionBuffer,
@@ -340,6 +340,7 @@ class ActionRepresentationCallback(BaseCallback):
                 f"transition_filter={self.wrapper.informative_key!r}. Take more steps, or pass initial_transitions."
             )
         collect_time = time.perf_counter() - start
+        self._check_action_echo(data)
         self.buffer.add(data)
         self.representation.fit_input_normalization(*self.trainer.to_tensors(data)[::2])
         with progress(progress_bar, total=self.max_initial_epochs, desc="PG-RA initial phase: fitting", unit="epoch") as bar:
@@ -472,6 +473,12 @@ class ActionRepresentationCallback(BaseCallback):
         while isinstance(env, VecEnvWrapper) and env is not self.wrapper:
             env.action_space = space
             env = env.venv
+
+    def _check_action_echo(self, data: Transitions) -> None:
+        representation = self.representation
+        echo = action_echo(representation.observation_space, data, representation.g_inputs, seed=self.seed or 0)
+        if echo.decodes_actions:
+            warnings.warn(f"PG-RA's initial phase: {echo.describe()}", stacklevel=4)
 
     def _report_initial_phase(self) -> None:
         stats = self.initial_phase_stats

@@ -1,9 +1,16 @@
-"""Measuring the quality of a learned table against a known action structure."""
+"""Measuring the quality of a learned table against a known action structure, and what ĝ learns it from."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import NamedTuple
+
 import numpy as np
 import torch as th
+from gymnasium import spaces
+
+from sb3_pgra.action_representation import flat_observation_dim, flatten_observation, observation_columns
+from sb3_pgra.transitions import Transitions, map_observation
 
 
 def as_array(table: np.ndarray | th.Tensor) -> np.ndarray:
@@ -180,3 +187,103 @@ def _hsv_to_rgb(hue: np.ndarray, value: np.ndarray, saturation: float = 0.85) ->
     p, q, t = value * (1 - saturation), value * (1 - saturation * fraction), value * (1 - saturation * (1 - fraction))
     choices = [(value, t, p), (q, value, p), (p, value, t), (p, q, value), (t, p, value), (value, p, q)]
     return np.stack([np.choose(sector, [choice[channel] for choice in choices]) for channel in range(3)], axis=1)
+
+
+class ActionEcho(NamedTuple):
+    """What :func:`action_echo` found."""
+
+    columns: np.ndarray  # columns of ĝ's flattened observation whose value in s' is fixed by the action alone
+    keys: tuple[str, ...]  # the Dict keys those columns belong to (empty for other spaces)
+    actions: int  # distinct actions whose codes were compared
+    rank: int  # rank of those actions' codes in ``columns``
+    other_keys: tuple[str, ...] = ()  # the Dict keys ĝ reads besides ``keys``
+
+    @property
+    def decodes_actions(self) -> bool:
+        """The codes tell every action apart linearly: ĝ can read the action off them and meet the loss with any table."""
+        return self.actions >= ECHO_MIN_ACTIONS and self.rank >= ECHO_RANK_SHARE * self.actions
+
+    def describe(self) -> str:
+        """:return: One sentence on the finding, naming the parts and the remedy."""
+        where = f"the observation key(s) {list(self.keys)}" if self.keys else f"{len(self.columns)} observation column(s)"
+        if not self.decodes_actions:
+            return f"No echo of the action: {where} of s' set by the action alone, rank {self.rank} of {self.actions} actions."
+        remedy = f"leave them out with g_inputs={list(self.other_keys)}" if self.other_keys else "leave them out (g_inputs=)"
+        return (
+            f"{where} of s' echo the action: fixed by the action alone, and their codes tell all {self.actions} actions "
+            f"sampled apart (rank {self.rank}). ĝ can read the action off them, so any table meets the supervised loss and "
+            f"the table learns no similarity between actions. On VecActionEmbedding, {remedy}, or compute the rows from "
+            "the actions' features (action_features=)."
+        )
+
+
+ECHO_MIN_ACTIONS = 16  # fewer distinct actions say nothing about a rank
+ECHO_RANK_SHARE = 0.9  # codes of rank ≥ 90% of the actions compared: (nearly) one free code per action
+
+
+def action_echo(
+    observation_space: spaces.Space,
+    transitions: Transitions,
+    g_inputs: Sequence[str] | Sequence[int] | None = None,
+    max_transitions: int = 20_000,
+    max_actions: int = 256,
+    seed: int = 0,
+) -> ActionEcho:
+    """
+    Does ĝ see a part of the observation that echoes the action, such as a recommender's
+    "recommended item" field? Such a part lets ĝ decode the action without learning anything
+    about what the action does, and the table then stays unstructured (``benchmarks/RESULTS.md``,
+    "The action echo"). The test: the columns of the flattened s' that are constant within each
+    action (among actions taken more than once) yet vary across actions are a function of the
+    action alone; they echo it when their codes for distinct actions are (nearly) linearly
+    independent, rank ≥ 90% of the actions compared (a one-hot id: full rank). A real effect of the
+    action has low rank instead: an item's 16 features in a recommender's next state, shared
+    structure that the table learns from. Codes from more than ~230 features can reach full rank
+    over 256 actions: raise ``max_actions`` for such envs.
+
+    :param observation_space: The env's observation space
+    :param transitions: (s, a, s') transitions, e.g. the initial phase's
+    :param g_inputs: The parts ĝ reads (see :class:`~sb3_pgra.ActionRepresentation`); default: all
+    :param max_transitions: Test a random subset of at most this many (fewer for wide observations,
+        down to 1,000, to keep the test within about 100 MB)
+    :param max_actions: Compare the codes of at most this many distinct actions
+    :param seed: Seeds the subsets
+    :return: The columns, their keys, and the rank of their codes
+    """
+    rng = np.random.default_rng(seed)
+    max_transitions = min(max_transitions, max(1000, 25_000_000 // flat_observation_dim(observation_space)))
+    index = np.arange(transitions.size)
+    if transitions.size > max_transitions:
+        index = np.sort(rng.choice(transitions.size, size=max_transitions, replace=False))
+    actions = np.asarray(transitions.actions)[index]
+    next_obs = map_observation(lambda value: th.as_tensor(np.asarray(value)[index]), transitions.next_observations)
+    flat = flatten_observation(next_obs, observation_space).numpy()
+    columns = np.arange(flat.shape[1]) if g_inputs is None else observation_columns(observation_space, g_inputs)
+    flat = flat[:, columns]
+    order = np.argsort(actions, kind="stable")
+    actions, flat = actions[order], flat[order]
+    repeated = actions[1:] == actions[:-1]
+    varies_within = (flat[1:][repeated] != flat[:-1][repeated]).any(axis=0)
+    fixed = ~varies_within & (flat != flat[:1]).any(axis=0) if repeated.any() else np.zeros(flat.shape[1], dtype=bool)
+    firsts = np.flatnonzero(np.r_[True, ~repeated])
+    if len(firsts) > max_actions:
+        firsts = np.sort(rng.choice(firsts, size=max_actions, replace=False))
+    codes = flat[firsts][:, fixed]
+    rank = _code_rank(codes)
+    echoed = columns[fixed]
+    keys: tuple[str, ...] = ()
+    others: tuple[str, ...] = ()
+    if isinstance(observation_space, spaces.Dict):  # name the keys that echo on their own, else all that hold such columns
+        spans = {key: np.isin(echoed, observation_columns(observation_space, [key])) for key in observation_space.spaces}
+        keys = tuple(key for key, inside in spans.items() if inside.any())
+        alone = tuple(key for key in keys if _code_rank(codes[:, spans[key]]) >= ECHO_RANK_SHARE * len(firsts))
+        keys = alone or keys
+        read = observation_space.spaces if g_inputs is None else [key for key in observation_space.spaces if key in g_inputs]
+        others = tuple(key for key in read if key not in keys)
+    return ActionEcho(echoed, keys, len(firsts), rank, others)
+
+
+def _code_rank(codes: np.ndarray) -> int:
+    """:return: The rank of ``(actions, columns)`` codes, through their Gram matrix (columns can be many)."""
+    codes = codes.astype(np.float64)
+    return int(np.linalg.matrix_rank(codes @ codes.T)) if codes.size else 0

@@ -72,6 +72,9 @@ class VecActionEmbedding(VecEnvWrapper):
         string names the env attribute that holds them (e.g. the Maze's ``"actuator_bits"``), for
         settings files that cannot hold an array, such as rl-zoo3's
     :param feature_net_arch: Hidden layers of h (default ``(64,)``)
+    :param g_inputs: The parts of the observation ĝ(s, s') reads: Dict keys, or column indices into
+        the flattened observation (default: all of it). Leave out an echo of the action (a
+        recommender's "recommended" id), which the callback warns about
     """
 
     action_space: EmbeddingSpace  # always set from _make_space()
@@ -88,6 +91,7 @@ class VecActionEmbedding(VecEnvWrapper):
         temperature: float | str | None = None,
         action_features: np.ndarray | str | None = None,
         feature_net_arch: Sequence[int] | None = None,
+        g_inputs: Sequence[str] | Sequence[int] | None = None,
     ):
         if not np.isfinite(action_bound) or action_bound < 1.0:
             raise ValueError(f"action_bound must be finite and >= 1 (the table spans [-1, 1]), got {action_bound}.")
@@ -120,12 +124,15 @@ class VecActionEmbedding(VecEnvWrapper):
                 "learned" if temperature is None else temperature,
                 action_features,
                 (64,) if feature_net_arch is None else feature_net_arch,
+                g_inputs,
             )
         else:
             shared = action_representation
             arch = None if g_net_arch is None else tuple(g_net_arch)
+            inputs = None if g_inputs is None else tuple(g_inputs)
             settings = (("embedding_dim", embedding_dim, shared.embedding_dim), ("metric", metric, shared.metric),
-                        ("g_net_arch", arch, shared.g_net_arch), ("temperature", temperature, shared.temperature))  # fmt: skip
+                        ("g_net_arch", arch, shared.g_net_arch), ("temperature", temperature, shared.temperature),
+                        ("g_inputs", inputs, shared.g_inputs))  # fmt: skip
             conflicts = [name for name, value, own in settings if value is not None and value != own]
             given = {
                 "initial_embeddings": initial_embeddings,
@@ -191,6 +198,8 @@ class VecActionEmbedding(VecEnvWrapper):
         kwargs: dict[str, Any] = dict(
             observation_space=rep.observation_space, metric=rep.metric, g_net_arch=rep.g_net_arch, temperature=rep.temperature
         )
+        if rep.g_inputs is not None:
+            kwargs["g_inputs"] = rep.g_inputs
         if rep.action_features is not None:  # the width only: the features are saved with the weights
             kwargs.update(action_features=rep.action_features.shape[1], feature_net_arch=rep.feature_net_arch)
         return EmbeddingSpace(rep.n_actions, rep.embedding_dim, kwargs, bound=self.action_bound, wrapper=self)

@@ -1,3 +1,5 @@
+import pickle
+
 import numpy as np
 import pytest
 import torch as th
@@ -321,3 +323,33 @@ def test_images_are_scaled_to_the_unit_interval_when_flattened():
     space = spaces.Box(0, 255, (1, 4, 4), dtype=np.uint8)
     flat = ar_module.flatten_observation(th.full((2, 1, 4, 4), 255, dtype=th.uint8), space)
     assert flat.shape == (2, 16) and bool((flat == 1.0).all())
+
+
+def test_g_inputs_name_the_parts_g_reads_by_key_or_column():
+    space = spaces.Dict({"pos": spaces.Box(-1, 1, (2,)), "echo": spaces.Discrete(3)})  # sorted: echo, pos
+    np.testing.assert_array_equal(ar_module.observation_columns(space, ["pos"]), [3, 4])
+    np.testing.assert_array_equal(ar_module.observation_columns(space, ["pos", "echo"]), [0, 1, 2, 3, 4])
+    np.testing.assert_array_equal(ar_module.observation_columns(spaces.Box(-1, 1, (4,)), [3, 1, 1]), [1, 3])
+    for bad, error, message in [
+        (["speed"], ValueError, "not keys of the observation space"),
+        ([5], ValueError, r"must lie in 0..4"),
+        (["pos", 1], TypeError, "not a mix"),
+        ([], ValueError, "names no part"),
+    ]:
+        with pytest.raises(error, match=message):
+            ar_module.observation_columns(space, bad)
+    with pytest.raises(ValueError, match="are Dict keys"):
+        ar_module.observation_columns(spaces.Box(-1, 1, (4,)), ["pos"])
+
+    rep = ActionRepresentation(space, n_actions=3, embedding_dim=2, g_inputs=["pos"])
+    assert rep.transition_encoder[0].in_features == 4  # [s, s' - s] of the two "pos" columns
+    obs = {"pos": th.rand(5, 2), "echo": th.tensor([0, 1, 2, 0, 1])}
+    next_obs = {"pos": th.rand(5, 2), "echo": th.tensor([2, 2, 0, 1, 0])}
+    other_echo = {"pos": next_obs["pos"], "echo": th.tensor([0, 0, 0, 0, 0])}
+    th.testing.assert_close(rep.encode_transitions(obs, next_obs), rep.encode_transitions(obs, other_echo))
+    full = ActionRepresentation(space, n_actions=3, embedding_dim=2)
+    assert full.transition_encoder[0].in_features == 10
+    assert not th.allclose(full.encode_transitions(obs, next_obs), full.encode_transitions(obs, other_echo))
+    restored = pickle.loads(pickle.dumps(rep))
+    assert restored.g_inputs == ("pos",)
+    th.testing.assert_close(restored.encode_transitions(obs, next_obs), rep.encode_transitions(obs, next_obs))

@@ -8,7 +8,7 @@ from stable_baselines3.common.vec_env import VecNormalize
 from benchmarks import choice_sweep, cli, speed
 from benchmarks.config import resolve
 from benchmarks.runner import build_model, prior_embeddings
-from sb3_pgra import PGRATD3Policy, compiled_mapping
+from sb3_pgra import MultiInputPGRAPolicy, PGRATD3Policy, compiled_mapping
 from sb3_pgra.envs.maze import action_displacements, actuator_subsets
 
 
@@ -216,10 +216,20 @@ def test_choice_domains_carry_their_sigma_and_share_the_recommender_defaults(tmp
         with pytest.raises(ValueError, match="take -sigma<σ> with a number σ >= 0"):
             resolve(bad, "a2c")
     assert resolve("tutorials-choice-sigma1e-05", "a2c").env_kwargs == {"item_bias_std": 1e-5}
+    echo = resolve("tutorials-choice-sigma2-echo", "a2c")
+    assert echo.env_kwargs == {"item_bias_std": 2.0, "echo_recommendation": True} and echo.normalize_reward
+    assert resolve("software-echo", "a2c").env_kwargs == {"echo_recommendation": True}
+    assert resolve("maze4-echo", "a2c").env_id == "maze4-echo"  # not a recommender: no suffix to read
     model, _ = build_model(resolve("tutorials-choice-sigma4", "a2c"), seed=0, tensorboard_dir=tmp_path)
     venv = model.get_env()
     assert isinstance(venv, VecNormalize) and not venv.norm_obs and venv.gamma == 0.9  # rewards scaled, obs as they are
     assert venv.get_attr("response")[0].item_bias_std == 4.0
+    vanilla, _ = build_model(resolve("tutorials-echo", "a2c"), seed=0, tensorboard_dir=tmp_path)
+    assert type(vanilla.policy).__name__ == "MultiInputActorCriticPolicy"  # the echo's Dict observation
+    overrides = {"wrapper.g_inputs": ["context"], "pgra.logged_transitions": 100}
+    pgra, callbacks = build_model(resolve("tutorials-echo", "a2c-pgra", overrides), seed=0, tensorboard_dir=tmp_path)
+    assert isinstance(pgra.policy, MultiInputPGRAPolicy) and pgra.policy.action_representation.g_inputs == ("context",)
+    assert set(callbacks[0].initial_transitions.observations) == {"context", "recommended"}
     assert choice_sweep.env_names([0.0, 2.0], boost=True) == [
         "tutorials", "tutorials-choice-sigma0", "tutorials-choice-sigma2",
         "software", "software-choice-sigma0", "software-choice-sigma2",

@@ -583,3 +583,31 @@ def test_online_updates_log_their_time_and_later_learn_calls_go_on_with_the_rng(
     rng = callback._rng  # seeded once from the model's seed...
     model.learn(40, callback=callback, reset_num_timesteps=False)
     assert callback._rng is rng  # ...and not re-seeded by a later learn(), which would repeat its draws
+
+
+def test_the_initial_phase_warns_when_g_can_read_the_action_off_an_echo_and_g_inputs_silence_it(tmp_path):
+    import warnings
+
+    from sb3_pgra import MultiInputPGRAPolicy, NGramRecommenderEnv, synthetic_click_log
+
+    log = synthetic_click_log(80, 2000, seed=0)
+    recommender = NGramRecommenderEnv.from_log(
+        log, order_col="position", min_clicks=1, feature_dim=4, echo_recommendation=True
+    )
+    logged = recommender.logged_transitions()
+    for g_inputs in (None, ["context"]):
+        venv = make_vec_env(NGramRecommenderEnv, n_envs=2, seed=0, env_kwargs=recommender.env_kwargs)
+        model = A2C(MultiInputPGRAPolicy, VecActionEmbedding(venv, embedding_dim=2, g_inputs=g_inputs), n_steps=4, seed=0)
+        callback = ActionRepresentationCallback(initial_transitions=logged, max_initial_epochs=2)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            model.learn(8, callback=callback)
+        echoes = [str(warning.message) for warning in caught if "echo the action" in str(warning.message)]
+        if g_inputs is None:
+            assert len(echoes) == 1 and "['recommended']" in echoes[0] and "g_inputs=['context']" in echoes[0]
+        else:
+            assert echoes == []
+    model.save(tmp_path / "model.zip")  # the setting travels with the model: ĝ keeps reading the context only
+    loaded = A2C.load(tmp_path / "model.zip", env=model.get_env())
+    assert loaded.policy.action_representation.g_inputs == ("context",)
+    assert loaded.policy.action_representation.transition_encoder[0].in_features == 16

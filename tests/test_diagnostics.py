@@ -6,7 +6,8 @@ from gymnasium import spaces
 from benchmarks.diagnostics import walk_through_table
 from benchmarks.references import reference_results
 from sb3_pgra import ActionRepresentation, MazeEnv, neighbour_agreement, structure_r2, table_geometry
-from sb3_pgra.diagnostics import table_image
+from sb3_pgra.diagnostics import action_echo, table_image
+from sb3_pgra.transitions import Transitions
 
 
 def test_structure_r2_is_one_for_any_affine_image_and_low_for_noise():
@@ -107,3 +108,52 @@ def test_obstruction_report_counts_the_transitions_that_hide_their_action(capsys
     assert 0.25 < still < 0.4 and 0.3 < hidden < 0.6
     transitions = [int(row.split(" | ")[7]) for row in rows]
     assert transitions[0] == 20_000 and abs(transitions[1] - (1 - hidden) * 20_000) <= 10  # the share is rounded
+
+
+def _small_recommender(echo: bool):
+    from sb3_pgra import NGramRecommenderEnv, synthetic_click_log
+
+    log = synthetic_click_log(80, 2000, seed=0)
+    return NGramRecommenderEnv.from_log(log, order_col="position", min_clicks=1, feature_dim=4, echo_recommendation=echo)
+
+
+def test_action_echo_fires_on_an_echoed_id_and_is_silent_on_real_effects():
+    echoed = _small_recommender(echo=True)
+    found = action_echo(echoed.observation_space, echoed.logged_transitions())
+    assert found.decodes_actions and found.keys == ("recommended",) and found.other_keys == ("context",)
+    assert found.actions >= 64 and found.rank == found.actions
+    assert "g_inputs=['context']" in found.describe()
+    # What ĝ reads without the echo: the next state's newest item features, a function of the action of rank 4.
+    without = action_echo(echoed.observation_space, echoed.logged_transitions(), g_inputs=["context"])
+    assert not without.decodes_actions and without.rank == 4 and without.keys == ("context",)
+    plain = _small_recommender(echo=False)
+    found = action_echo(plain.observation_space, plain.logged_transitions())
+    assert not found.decodes_actions and len(found.columns) == 4 and found.keys == ()
+    assert found.describe().startswith("No echo of the action")
+
+    # The Maze: s' depends on where the agent was, never on the action alone.
+    maze = MazeEnv(n_actuators=6)
+    rng = np.random.default_rng(0)
+    obs, _ = maze.reset(seed=0)
+    rows = []
+    for _ in range(3000):
+        action = int(rng.integers(64))
+        next_obs, *_ = maze.step(action)
+        rows.append((obs, action, next_obs))
+        obs = next_obs
+    data = Transitions(*(np.array(part) for part in zip(*rows)))
+    assert not action_echo(maze.observation_space, data).decodes_actions
+
+
+def test_action_echo_finds_an_echo_inside_a_box_by_its_columns():
+    rng = np.random.default_rng(0)
+    actions = rng.integers(40, size=2000)
+    state = rng.normal(size=(2000, 3)).astype(np.float32)
+    one_hot = np.eye(40, dtype=np.float32)[actions]
+    space = spaces.Box(-10, 10, (43,))
+    data = Transitions(np.zeros((2000, 43), np.float32), actions, np.hstack([state, one_hot]))
+    found = action_echo(space, data)
+    assert found.decodes_actions and list(found.columns) == list(range(3, 43)) and found.rank == 40
+    assert not action_echo(space, data, g_inputs=[0, 1, 2]).decodes_actions
+    few = Transitions(data.observations[:12], actions[:12], data.next_observations[:12])  # too few actions to judge
+    assert not action_echo(space, few).decodes_actions

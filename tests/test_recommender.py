@@ -286,3 +286,26 @@ def test_interleaved_sessions_without_an_order_column_keep_file_order_within_eac
     b = model_of(interleaved.drop(columns="t"), order_col=None)
     np.testing.assert_array_equal(a.ngram.counts, b.ngram.counts)
     np.testing.assert_array_equal(a.ngram.counts, model_of(ordered).ngram.counts)
+
+
+def test_the_echo_variant_observes_the_last_recommended_item_and_logs_like_it():
+    features = {"a": [1.0], "b": [2.0], "c": [3.0]}
+    model = model_of(clicks("abc", "ab"), features=features)
+    env = NGramRecommenderEnv(model, acceptance_floor=1.0, echo_recommendation=True)
+    assert isinstance(env.observation_space, gym.spaces.Dict) and env.observation_space["recommended"].n == 4
+    obs, _ = env.reset(seed=0)
+    assert obs["recommended"] == 3  # K: nothing recommended yet
+    np.testing.assert_array_equal(obs["context"], [0, 0])
+    obs = env.step(B)[0]
+    assert obs["recommended"] == B
+    np.testing.assert_array_equal(obs["context"], [0, 2])  # followed: the plain env's state beside the echo
+    data = env.logged_transitions()
+    plain = model.logged_transitions()
+    np.testing.assert_array_equal(data.observations["context"], plain.observations)
+    np.testing.assert_array_equal(data.next_observations["context"], plain.next_observations)
+    np.testing.assert_array_equal(data.next_observations["recommended"], data.actions)  # each logged click was "recommended"
+    np.testing.assert_array_equal(data.observations["recommended"], [3, A, B, 3, A])  # the click before (K at a start)
+    rebuilt = NGramRecommenderEnv(**env.env_kwargs)
+    assert rebuilt.echo_recommendation and rebuilt.observation_space == env.observation_space
+    gym_check_env(env, skip_render_check=True)
+    sb3_check_env(env, warn=True)

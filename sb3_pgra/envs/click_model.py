@@ -90,6 +90,18 @@ class ClickModel:
         """
         from sb3_pgra.transitions import Transitions  # the envs do not depend on torch otherwise
 
+        windows = self.logged_windows(max_transitions, seed)
+        return Transitions(self.observations(windows[:, :-1]), windows[:, -1], self.observations(windows[:, 1:]))
+
+    def logged_windows(self, max_transitions: int | None = None, seed: int = 0) -> np.ndarray:
+        """
+        The tokens behind :meth:`logged_transitions`: per logged click, the n-1 tokens before it
+        and the click itself.
+
+        :param max_transitions: Keep a uniform random subset of this many (``None``: all)
+        :param seed: Seeds the subset
+        :return: ``(clicks, n)`` tokens, the click last
+        """
         pad = self.ngram.n - 1
         lengths = self._session_lengths()
         padded_starts = np.r_[0, np.cumsum(lengths + pad)[:-1]]
@@ -100,8 +112,7 @@ class ClickModel:
             rng = np.random.default_rng(seed)
             click_positions = np.sort(rng.choice(click_positions, size=max_transitions, replace=False))
         # Context of the click at p: padded[p - pad : p]; the next context: padded[p - pad + 1 : p + 1].
-        windows = padded[click_positions[:, None] + np.arange(-pad, 1)]
-        return Transitions(self.observations(windows[:, :-1]), padded[click_positions], self.observations(windows[:, 1:]))
+        return padded[click_positions[:, None] + np.arange(-pad, 1)]
 
 
 def build_click_model(

@@ -88,6 +88,14 @@ class NGramRecommenderEnv(gym.Env):
     ``max_steps`` clicks. The paper used γ = 0.9 (``gamma``); SB3 takes γ from the algorithm, so
     pass ``gamma=NGramRecommenderEnv.gamma`` to it.
 
+    With ``echo_recommendation`` the observation is a Dict: ``"context"``, the state above, and
+    ``"recommended"``, the id of the last recommended item (``K`` before the first), as many
+    recommender simulators echo the slate back. That echo is a function of the action alone: ĝ
+    can read the action off it, any table then meets the supervised loss, and no similarity is
+    learned. :class:`~sb3_pgra.ActionRepresentationCallback` warns about such a part
+    (:func:`~sb3_pgra.diagnostics.action_echo`); the remedy is ``g_inputs=["context"]`` on
+    :class:`~sb3_pgra.VecActionEmbedding`.
+
     :param model: Built by :func:`build_click_model` (or use :meth:`from_log`)
     :param acceptance_boost: α, the factor on P̂(r|c) of a recommended item (the boost only)
     :param acceptance_floor: ε, the chance a user follows any recommendation (the boost only)
@@ -96,6 +104,8 @@ class NGramRecommenderEnv(gym.Env):
         ``acceptance_boost`` and ``acceptance_floor``, or a
         :class:`~sb3_pgra.envs.responses.ResponseModel` built on this ``model`` (e.g.
         ``ChoiceResponse.calibrate(model, item_bias_std=1.0)``)
+    :param echo_recommendation: Observe the last recommended item's id beside the context (a Dict
+        observation; see above)
     """
 
     # gymnasium annotates Env.metadata as an instance variable, though it is a class attribute (ruff's RUF012 wants ClassVar).
@@ -112,6 +122,7 @@ class NGramRecommenderEnv(gym.Env):
         acceptance_floor: float = RANDOM_FOLLOW_RATE,
         max_steps: int = 50,
         response: ResponseModel | None = None,
+        echo_recommendation: bool = False,
     ):
         if max_steps < 1:
             raise ValueError(f"max_steps must be at least 1, got {max_steps}.")
@@ -134,10 +145,14 @@ class NGramRecommenderEnv(gym.Env):
         low = np.minimum(model.features.min(axis=0), 0.0)  # the start token's features are zeros
         high = np.maximum(model.features.max(axis=0), 0.0)
         self.action_space = spaces.Discrete(n_items)
-        self.observation_space = spaces.Box(np.tile(low, context), np.tile(high, context), dtype=np.float32)
+        self.echo_recommendation = bool(echo_recommendation)
+        state = spaces.Box(np.tile(low, context), np.tile(high, context), dtype=np.float32)
+        echoed = {"context": state, "recommended": spaces.Discrete(n_items + 1)}  # n_items: none yet
+        self.observation_space: spaces.Box | spaces.Dict = spaces.Dict(echoed) if self.echo_recommendation else state
         self._action_of = {raw: action for action, raw in enumerate(model.item_ids.tolist())}
         self._context = [n_items] * context
         self._row = model.ngram.row(self._context)
+        self._recommended = n_items
         self._steps = 0
 
     @classmethod
@@ -154,6 +169,7 @@ class NGramRecommenderEnv(gym.Env):
         max_steps: int = 50,
         response: str | ResponseModel = "boost",
         response_kwargs: dict[str, Any] | None = None,
+        echo_recommendation: bool = False,
         **model_kwargs: Any,
     ) -> NGramRecommenderEnv:
         """
@@ -169,6 +185,7 @@ class NGramRecommenderEnv(gym.Env):
         :param response_kwargs: For ``"choice"``: :meth:`ChoiceResponse.calibrate`'s
             ``item_bias_std`` (σ), ``random_rate``, ``likely_rate``, ``bias_scope``, ``n_contexts``
             and ``seed`` (default: the model's ``seed``)
+        :param echo_recommendation: Observe the last recommended item too (see the class)
         :return: The env; build more like it (for a VecEnv) from its :attr:`env_kwargs`
         """
         if response_kwargs and response != "choice":
@@ -179,7 +196,7 @@ class NGramRecommenderEnv(gym.Env):
         model = build_click_model(log, session_col, item_col, order_col, n, **model_kwargs)
         settings = {"seed": int(model_kwargs.get("seed", 0)), **(response_kwargs or {})}
         chosen = None if response == "boost" else make_response(model, response, **settings)
-        return cls(model, acceptance_boost, acceptance_floor, max_steps, chosen)
+        return cls(model, acceptance_boost, acceptance_floor, max_steps, chosen, echo_recommendation)
 
     @property
     def env_kwargs(self) -> dict[str, Any]:
@@ -194,6 +211,7 @@ class NGramRecommenderEnv(gym.Env):
             "acceptance_floor": self.acceptance_floor,
             "max_steps": self.max_steps,
             "response": self.response,
+            "echo_recommendation": self.echo_recommendation,
         }
 
     @property
@@ -207,8 +225,19 @@ class NGramRecommenderEnv(gym.Env):
         return self.model.features
 
     def logged_transitions(self, max_transitions: int | None = None, seed: int = 0):
-        """The click log as (s, a, s') transitions of this env: :meth:`ClickModel.logged_transitions`."""
-        return self.model.logged_transitions(max_transitions, seed)
+        """
+        The click log as (s, a, s') transitions of this env: :meth:`ClickModel.logged_transitions`.
+        With ``echo_recommendation``, every logged click counts as a followed recommendation: s
+        echoes the click before it (``K`` at a session's start), s' the click itself.
+        """
+        if not self.echo_recommendation:
+            return self.model.logged_transitions(max_transitions, seed)
+        from sb3_pgra.transitions import Transitions  # the envs do not depend on torch otherwise
+
+        windows = self.model.logged_windows(max_transitions, seed)
+        obs = {"context": self.model.observations(windows[:, :-1]), "recommended": windows[:, -2]}
+        next_obs = {"context": self.model.observations(windows[:, 1:]), "recommended": windows[:, -1]}
+        return Transitions(obs, windows[:, -1], next_obs)
 
     def action_of(self, raw_id: Any) -> int:
         """:return: The action id of a raw item id (``KeyError`` if it was dropped or never in the log)."""
@@ -230,6 +259,7 @@ class NGramRecommenderEnv(gym.Env):
         super().reset(seed=seed)
         self._context = [self.model.ngram.end] * (self.model.ngram.n - 1)
         self._row = self.model.ngram.row(self._context)
+        self._recommended = self.model.ngram.end
         self._steps = 0
         return self._observation(), {}
 
@@ -237,6 +267,7 @@ class NGramRecommenderEnv(gym.Env):
         if not self.action_space.contains(action):
             raise ValueError(f"Action {action!r} is not in {self.action_space}.")
         action = int(action)
+        self._recommended = action
         accepted = self.np_random.random() < self.acceptance_probability(action)
         clicked = action if accepted else self.model.ngram.sample_excluding(self._row, action, self.np_random.random())
         info = {"accepted": accepted, "clicked": clicked}
@@ -248,5 +279,6 @@ class NGramRecommenderEnv(gym.Env):
         self._steps += 1
         return self._observation(), float(self.model.rewards[clicked]), False, self._steps >= self.max_steps, info
 
-    def _observation(self) -> np.ndarray:
-        return self.model.observations(self._context)
+    def _observation(self) -> np.ndarray | dict[str, Any]:
+        state = self.model.observations(self._context)
+        return {"context": state, "recommended": self._recommended} if self.echo_recommendation else state
