@@ -32,9 +32,19 @@ DESCRIPTION = (
 )
 
 
+CONSOLE_SCRIPT = "sb3-pgra-benchmark"
+
+
+def program_name() -> str:
+    """:return: How the user started the benchmark: the console script, or ``python -m`` of this package."""
+    if Path(sys.argv[0]).name == CONSOLE_SCRIPT:
+        return CONSOLE_SCRIPT
+    return f"python -m {__package__}"  # benchmarks in the checkout, sb3_pgra_benchmarks installed
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog=f"python -m {__package__}",  # benchmarks in the checkout, sb3_pgra_benchmarks installed
+        prog=program_name(),
         description=DESCRIPTION,
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
@@ -48,7 +58,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--envs",
         nargs="+",
         default=["maze4", "maze8", "maze12"],
-        help="maze4/8/12/16/20, tutorials, software, tutorials-choice[-sigma<σ>], software-choice[-sigma<σ>] or gymnasium ids",
+        help="maze4/8/12/16/20, tutorials, software, tutorials-choice[-sigma<σ>], software-choice[-sigma<σ>] (any "
+        "recommender with -echo: its observation echoes the recommended id) or gymnasium ids",
     )
     parser.add_argument("--algos", nargs="+", default=list(ALGORITHMS), choices=ALGORITHMS, metavar="ALGO",
                         help=f"from: {', '.join(ALGORITHMS)}")  # fmt: skip
@@ -69,7 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--workers",
         type=int,
         default=os.cpu_count() or 1,
-        help="parallel runs, one core each (default here: this machine's cores)",
+        help="parallel runs, one core each (default: this machine's %(default)s cores)",
     )
     parser.add_argument(
         "--cluster",

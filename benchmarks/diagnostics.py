@@ -22,6 +22,10 @@ Measurements behind the defaults (``python -m benchmarks.diagnostics table|obstr
   logged transitions, and how well the rows recover the synthetic items' structure.
 - ``choice``: the choice-model user's calibration along its dial σ (b, β, how often random items
   and the most likely next item are followed) and the neighbour-transfer carry-over of each σ.
+- ``echo``: the recommender table after the initial phase on the click log, on the plain env, on
+  its ``echo_recommendation`` variant (the observation echoes the recommended id) and on that
+  variant with ĝ reading the context only (``g_inputs``), with :func:`sb3_pgra.diagnostics.action_echo`'s
+  verdict; and the tables that finished benchmark runs saved, against the items' latent structure.
 - ``recommender-probe``: does a recommendation's value generalise to its neighbours in the learned
   table, as PG-RA assumes? The acceptance probability of the most likely next item, of its 10
   nearest rows and of random items. And can the policies express a good recommender: A2C + PG-RA's
@@ -32,8 +36,11 @@ Measurements behind the defaults (``python -m benchmarks.diagnostics table|obstr
 from __future__ import annotations
 
 import argparse
+import json
 import time
+import warnings
 from collections.abc import Callable
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -47,13 +54,14 @@ from sb3_pgra import (
     ActionRepresentation,
     ActionRepresentationCallback,
     FourierFeaturesExtractor,
+    MultiInputPGRAPolicy,
     PGRAPolicy,
     VecActionEmbedding,
     neighbour_agreement,
     structure_r2,
 )
 from sb3_pgra.callbacks import auto_initial_phase_steps
-from sb3_pgra.diagnostics import nearest_rows
+from sb3_pgra.diagnostics import action_echo, nearest_rows
 from sb3_pgra.envs.click_logs import DOMAINS, synthetic_item_structure
 from sb3_pgra.envs.maze import SUB_STEP, SUB_STEPS
 from sb3_pgra.envs.responses import logged_context_rows, next_item_probabilities
@@ -61,6 +69,7 @@ from sb3_pgra.envs.transfer import neighbour_transfer
 from sb3_pgra.trainer import RepresentationTrainer
 from sb3_pgra.transitions import Transitions, collect_random_transitions, select_rows
 
+from .config import RECOMMENDERS, split_env_name
 from .references import evaluate_policy_returns, most_likely_next, planned_policies, reference_policies
 
 
@@ -274,25 +283,30 @@ def recommender_report(env_ids: list[str], episodes: int, seed: int) -> None:
 RECOMMENDER_DOMAINS = {"sb3_pgra/Tutorials-v0": "Tutorials", "sb3_pgra/SoftwareTools-v0": "SoftwareTools"}
 
 
-def table_structure(model: A2C, env_id: str, held_out) -> dict[str, float]:
-    """
-    :return: A recommender table's ``accuracy`` on held-out logged transitions, its rows' R² against
-        the items' latent (depth, position of the group on its ring) and their progression
-        neighbour agreement (10 nearest rows)
-    """
-    domain = DOMAINS[RECOMMENDER_DOMAINS[env_id]]
+def latent_structure(domain_name: str) -> tuple[np.ndarray, np.ndarray]:
+    """:return: A synthetic domain's items' latent (depth, position of the group on its ring) and their groups"""
+    domain = DOMAINS[domain_name]
     structure = synthetic_item_structure(domain.n_items, domain.n_groups, domain.seed)
     angle = 2 * np.pi * structure["group"].to_numpy() / domain.n_groups
     reference = np.column_stack([structure["depth"].to_numpy() / structure["depth"].max(), np.cos(angle), np.sin(angle)])
+    return reference, structure["group"].to_numpy()
+
+
+def latent_fit(table: np.ndarray, domain_name: str) -> dict[str, float]:
+    """:return: A table's R² against its domain's latent structure and its group agreement (10 nearest rows)"""
+    reference, groups = latent_structure(domain_name)
+    return {"r2": structure_r2(table, reference), "agreement": neighbour_agreement(table, groups)}
+
+
+def table_structure(model: A2C, domain_name: str, held_out) -> dict[str, float]:
+    """
+    :return: A recommender table's ``accuracy`` on held-out logged transitions and its :func:`latent_fit`
+    """
     representation = model.policy.action_representation
     table = representation.action_embeddings().detach().numpy()
     obs, actions, next_obs = held_out
     accuracy = representation.accuracy(obs_as_tensor(obs, "cpu"), th.as_tensor(actions), obs_as_tensor(next_obs, "cpu"))
-    return {
-        "accuracy": accuracy,
-        "r2": structure_r2(table, reference),
-        "agreement": neighbour_agreement(table, structure["group"].to_numpy()),
-    }
+    return {"accuracy": accuracy, **latent_fit(table, domain_name)}
 
 
 def recommender_table_report(env_ids: list[str], seeds: list[int], logged: int, online_steps: int) -> None:
@@ -323,7 +337,8 @@ def recommender_table_report(env_ids: list[str], seeds: list[int], logged: int, 
                                 policy_kwargs=dict(squash_mean=True))  # fmt: skip
                     callback = ActionRepresentationCallback(seed=seed, **kwargs)
                     model.learn(online_steps if online != "none" else 1, callback=callback)
-                    stats, quality = callback.initial_phase_stats, table_structure(model, env_id, held_out)
+                    stats = callback.initial_phase_stats
+                    quality = table_structure(model, RECOMMENDER_DOMAINS[env_id], held_out)
                     updates = online if online == "none" else f"{online_steps} steps, {online}"
                     cells = [env_id, seed, source, updates, int(stats["transitions"]), int(stats["epochs"]),
                              f"{stats['loss']:.3f} ({stats['uniform_loss']:.3f})", f"{quality['accuracy']:.3f}",
@@ -504,6 +519,50 @@ def choice_report(domains: list[str], sigmas: list[float], contexts: int, seed: 
                   flush=True)  # fmt: skip
 
 
+ECHO_VARIANTS = {
+    "plain": ({}, None),
+    "echo": ({"echo_recommendation": True}, None),
+    "echo, ĝ reads the context only": ({"echo_recommendation": True}, ["context"]),
+}
+
+
+def echo_report(domains: list[str], seeds: list[int], logged: int, runs: list[Path]) -> None:
+    """The initial phase's table with and without the echo, then the tables of finished runs."""
+    print("| domain | seed | observation | echo found | loss (uniform) | held-out accuracy | R² (depth, ring) "
+          "| group agreement | fit s |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|")
+    for domain in domains:
+        for seed in seeds:
+            for variant, (env_kwargs, g_inputs) in ECHO_VARIANTS.items():
+                set_random_seed(seed)
+                venv = make_vec_env(f"sb3_pgra/{domain}Choice-v0", n_envs=8, seed=seed, env_kwargs=env_kwargs)
+                log_of = venv.get_attr("logged_transitions", [0])[0]
+                env = VecActionEmbedding(venv, embedding_dim=16, g_inputs=g_inputs)
+                policy = MultiInputPGRAPolicy if env_kwargs else PGRAPolicy
+                model = A2C(policy, env, gamma=0.9, seed=seed, policy_kwargs=dict(squash_mean=True))
+                data = log_of(logged, seed=seed)
+                callback = ActionRepresentationCallback(seed=seed, initial_transitions=data)
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")  # the verdict is a column of its own
+                    model.learn(1, callback=callback)
+                echo = action_echo(venv.observation_space, data, g_inputs, seed=seed)
+                stats = callback.initial_phase_stats
+                quality = table_structure(model, domain, log_of(4096, seed=seed + 1000))
+                cells = [domain, seed, variant, "yes" if echo.decodes_actions else "no",
+                         f"{stats['loss']:.3f} ({stats['uniform_loss']:.3f})", f"{quality['accuracy']:.3f}",
+                         f"{quality['r2']:.3f}", f"{quality['agreement']:.3f}", f"{stats['fit_time_s']:.0f}"]  # fmt: skip
+                print("| " + " | ".join(map(str, cells)) + " |", flush=True)
+    if not runs:
+        return
+    print("\n| run | R² (depth, ring) | group agreement |")
+    print("|---|---|---|")
+    for run in runs:
+        config = json.loads((run / "result.json").read_text())["config"]
+        domain = RECOMMENDERS[split_env_name(config["env"])[0]].removesuffix("Choice")
+        quality = latent_fit(np.load(run / "table.npy"), domain)
+        print(f"| {run.name} | {quality['r2']:.3f} | {quality['agreement']:.3f} |", flush=True)
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog=f"python -m {__package__}.diagnostics", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
@@ -554,6 +613,11 @@ def main(argv: list[str] | None = None) -> None:
     choice.add_argument("--sigmas", nargs="+", type=float, default=[0.0, 1.0, 2.0, 4.0, 8.0])
     choice.add_argument("--contexts", type=int, default=2000)
     choice.add_argument("--seed", type=int, default=7)
+    echo = sub.add_parser("echo")
+    echo.add_argument("--domains", nargs="+", default=list(RECOMMENDER_DOMAINS.values()))
+    echo.add_argument("--seeds", nargs="+", type=int, default=[0])
+    echo.add_argument("--logged", type=int, default=100_000, help="logged transitions in the initial phase")
+    echo.add_argument("--runs", nargs="*", type=Path, default=[], help="finished PG-RA runs' folders (their table.npy)")
     args = parser.parse_args(argv)
     th.set_num_threads(1)
     if args.command == "table":
@@ -569,6 +633,8 @@ def main(argv: list[str] | None = None) -> None:
         recommender_probe(args.envs, args.seed, args.states, args.epochs, args.episodes)
     elif args.command == "held-out-items":
         held_out_items_report(args.envs, args.seeds, args.logged, args.held_fraction)
+    elif args.command == "echo":
+        echo_report(args.domains, args.seeds, args.logged, args.runs)
     elif args.command == "choice":
         choice_report(args.domains, args.sigmas, args.contexts, args.seed)
     elif args.command == "recommender-table":

@@ -7,6 +7,7 @@ import json
 import shutil
 import sys
 import time
+import warnings
 from collections.abc import MutableMapping
 from pathlib import Path
 from typing import Any
@@ -31,6 +32,7 @@ from sb3_pgra import (
     MultiInputPGRATD3Policy,
     PGRAPolicy,
     PGRATD3Policy,
+    UnfittedTableWarning,
     VecActionEmbedding,
     structure_r2,
 )
@@ -240,7 +242,10 @@ def run_one(
         name = f"{config.env} {config.algorithm} s{seed}"
         status[name] = "initial phase" if config.uses_pgra else "starting"
         watchers.append(RunProgress(status, name, total_steps, curve.last_score))
-    model.learn(total_steps, callback=[*callbacks, *watchers], tb_log_name=config.algorithm)
+    with warnings.catch_warnings():
+        if config.fixed_embeddings == "random":  # the random-table baseline: its arbitrary actions are the point
+            warnings.simplefilter("ignore", UnfittedTableWarning)
+        model.learn(total_steps, callback=[*callbacks, *watchers], tb_log_name=config.algorithm)
     final = curve.rows[-1] if curve.rows and curve.rows[-1]["timesteps"] >= model.num_timesteps else curve.evaluate()
     result: dict[str, Any] = {
         "env": config.env,

@@ -26,7 +26,7 @@ from sb3_pgra.td3_policies import (
     PGRATD3Policy,
 )
 from sb3_pgra.transitions import Transitions
-from sb3_pgra.vec_action_embedding import VecActionEmbedding
+from sb3_pgra.vec_action_embedding import UnfittedTableWarning, VecActionEmbedding
 
 if TYPE_CHECKING:
     from sb3_pgra.envs import NGramRecommenderEnv, synthetic_click_log, synthetic_item_structure
@@ -58,6 +58,7 @@ __all__ = [  # noqa: RUF022 (grouped, not sorted: each alias beside its class)
     "FourierFeaturesExtractor",
     "Transitions",
     "VecActionEmbedding",
+    "UnfittedTableWarning",
     # Built-in domains
     "MazeEnv",
     "NGramRecommenderEnv",

@@ -71,3 +71,11 @@ class EmbeddingSpace(spaces.Box):
 
     def __repr__(self) -> str:
         return f"EmbeddingSpace(embedding_dim={self.shape[0]}, n_actions={self.n_actions}, bound={float(self.high[0])})"
+
+    def __str__(self) -> str:
+        # What SB3's space checks print (set_env, load(env=...), algorithms that need Discrete actions): the fix with it.
+        return (
+            f"{self!r} (a PG-RA model's action space: it acts on envs wrapped in VecActionEmbedding, e.g. "
+            "VecActionEmbedding(venv, action_representation=model.policy.action_representation); MaskablePPO "
+            "needs Discrete actions: A2C, PPO and TRPO follow the env's action_masks() through the wrapper)"
+        )

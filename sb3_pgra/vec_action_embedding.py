@@ -27,6 +27,14 @@ from sb3_pgra.transitions import (
 DISCRETE_ACTION_KEY = "discrete_action"
 
 
+class UnfittedTableWarning(UserWarning):
+    """
+    A model acts through a random table that nothing fitted or is training: its actions are
+    arbitrary. Silence it where that is meant (a random-table baseline):
+    ``warnings.simplefilter("ignore", UnfittedTableWarning)``.
+    """
+
+
 class Recording(NamedTuple):
     """What :meth:`VecActionEmbedding.pop_recorded` returns."""
 
@@ -241,6 +249,7 @@ class VecActionEmbedding(VecEnvWrapper):
 
     def step_async(self, actions: np.ndarray) -> None:
         self._adopt_owned_table()
+        self._warn_if_unfitted()
         if self.action_representation.n_actions != self.action_space.n_actions:
             raise ValueError(
                 f"The table now has {self.action_representation.n_actions} actions and this wrapper's env "
@@ -293,6 +302,23 @@ class VecActionEmbedding(VecEnvWrapper):
             np.concatenate(informative),
         )
 
+    def _warn_if_unfitted(self) -> None:
+        # Recording on: ActionRepresentationCallback trains the table from these steps.
+        if self._warned_unfitted or self.recording:
+            return
+        representation = self.action_representation
+        if representation.owner is None or bool(representation.fitted) or not getattr(representation, "random_table", True):
+            return  # not a policy's table (warned about on adoption), fitted, or a table the user gave
+        self._warned_unfitted = True
+        warnings.warn(
+            "This PG-RA model acts through its random table, which was never fitted, and no ActionRepresentationCallback "
+            "is training it: its actions are arbitrary. Pass model.learn(..., callback=ActionRepresentationCallback()). "
+            "If a random table is what you mean (the random-table baseline), silence this with "
+            'warnings.simplefilter("ignore", sb3_pgra.UnfittedTableWarning).',
+            UnfittedTableWarning,
+            stacklevel=3,
+        )
+
     def _adopt_owned_table(self) -> None:
         # A wrapper built with its own random table and given to a model it did not build (an
         # evaluation env, A2C.load(path, env=this), rl-zoo3's eval env) would map through a table
@@ -313,6 +339,7 @@ class VecActionEmbedding(VecEnvWrapper):
                     "VecActionEmbedding maps through a random table that no policy owns and that was never fitted: "
                     "its actions are arbitrary. Build the model on this env, or share a model's table: "
                     "VecActionEmbedding(venv, action_representation=model.policy.action_representation).",
+                    UnfittedTableWarning,
                     stacklevel=3,
                 )
             return

@@ -1,4 +1,5 @@
 import json
+import os
 
 import numpy as np
 import pytest
@@ -59,6 +60,16 @@ def test_help_shows_the_defaults(capsys):
         cli.parse_args(["--help"])
     text = " ".join(capsys.readouterr().out.split())
     assert "(default: 1000000)" in text and "(default: [0, 1, 2, 3, 4])" in text and "``" not in text
+    workers = text[text.index("--workers WORKERS parallel") :].split("--cluster")[0]
+    assert workers.count("default") == 1 and f"{os.cpu_count()} cores" in workers
+    assert text.startswith("usage: python -m benchmarks")
+
+
+def test_help_names_the_console_script_it_was_started_as(monkeypatch, capsys):
+    monkeypatch.setattr("sys.argv", ["/usr/local/bin/sb3-pgra-benchmark", "--help"])
+    with pytest.raises(SystemExit):
+        cli.parse_args(["--help"])
+    assert capsys.readouterr().out.startswith("usage: sb3-pgra-benchmark [-h]")
 
 
 def test_a_grid_started_without_flags_says_its_size_and_asks(monkeypatch, capsys):

@@ -309,3 +309,48 @@ def test_the_echo_variant_observes_the_last_recommended_item_and_logs_like_it():
     assert rebuilt.echo_recommendation and rebuilt.observation_space == env.observation_space
     gym_check_env(env, skip_render_check=True)
     sb3_check_env(env, warn=True)
+
+
+@pytest.mark.parametrize(
+    "times",
+    [
+        ["9:00", "10:00", "11:00", "12:00"],  # as text, "10:00" < "9:00"
+        ["9", "10", "11", "12"],  # positions as text
+        list(pd.to_datetime(["2024-05-01 09:00", "2024-05-01 10:00", "2024-05-01 11:00", "2024-05-01 12:00"])),
+        list(pd.date_range("2024-05-01 09:00", periods=4, freq="h", tz="Europe/Paris")),
+    ],
+)
+def test_order_columns_of_text_and_datetimes_sort_by_time_not_as_text(times, tmp_path):
+    shuffled = pd.DataFrame({"session": ["s"] * 4, "time": times, "item": list("abcd")}).iloc[[2, 0, 3, 1]]
+    expected = model_of(clicks("abcd"), min_clicks=1)
+    for log in (shuffled, tmp_path / "log.csv"):
+        if not isinstance(log, pd.DataFrame):
+            shuffled.to_csv(log, index=False)  # read back as text
+        model = model_of(log, order_col="time", min_clicks=1)
+        np.testing.assert_array_equal(model.clicks, expected.clicks)
+    with pytest.raises(ValueError, match="order_col 'time' holds values that are neither numbers nor dates"):
+        model_of(shuffled.assign(time=["x", "y", "z", "w"]), order_col="time", min_clicks=1)
+
+
+def test_log_files_that_are_missing_empty_or_unreadable_say_so(tmp_path, monkeypatch):
+    with pytest.raises(FileNotFoundError, match=r"'.*clicks\.csv' does not exist"):
+        model_of(tmp_path / "clicks.csv")
+    (tmp_path / "empty.csv").write_bytes(b"")
+    with pytest.raises(ValueError, match="is an empty file"):
+        model_of(tmp_path / "empty.csv")
+    log = clicks("abc", "ab", "bca", "cab")
+    log.to_parquet(tmp_path / "log.parquet")  # the [parquet] extra's pyarrow, in the dev install
+    np.testing.assert_array_equal(model_of(tmp_path / "log.parquet").ngram.counts, model_of(log).ngram.counts)
+
+    def no_engine(*args, **kwargs):
+        raise ImportError("Unable to find a usable engine; tried using: 'pyarrow', 'fastparquet'.")
+
+    monkeypatch.setattr(pd, "read_parquet", no_engine)
+    with pytest.raises(ImportError, match=r"pip install 'sb3-pgra\[parquet\]'"):
+        model_of(tmp_path / "log.parquet")
+
+
+def test_the_default_feature_width_fits_small_catalogues():
+    model = build_click_model(clicks("abcd", "bcda", "cdab"), order_col="t", min_clicks=1)  # 4 items < 16
+    assert model.features.shape == (4, 4)
+    assert build_click_model(synthetic_click_log(60, 500, seed=0), order_col="position", min_clicks=1).features.shape[1] == 16

@@ -10,7 +10,7 @@ from stable_baselines3 import A2C
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize
 
-from sb3_pgra import ActionRepresentation, PGRAPolicy, VecActionEmbedding
+from sb3_pgra import ActionRepresentation, MazeEnv, PGRAPolicy, VecActionEmbedding
 from sb3_pgra.envs.maze import SUB_STEP, SUB_STEPS, action_displacements
 
 
@@ -214,6 +214,7 @@ def test_shared_table_settings_must_agree():
 
 def test_an_evaluation_env_with_its_own_fresh_table_maps_through_the_models():
     model = A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4), embedding_dim=5), n_steps=2)  # a layout of its own
+    model.policy.action_representation.fitted.fill_(True)  # as after training (an unfitted one warns: UnfittedTableWarning)
     eval_env = VecActionEmbedding(maze_venv(4), embedding_dim=5)  # its own fresh table, not the model's
     eval_env.reset()
     with warnings.catch_warnings():
@@ -400,3 +401,44 @@ def test_a_new_wrapper_records_nothing_until_asked():
     with pytest.warns(UserWarning, match="never fitted"):
         env.step(np.zeros((2, 2), dtype=np.float32))
     assert env.recording is False and env.pop_recorded() is None
+
+
+def test_an_unwrapped_env_given_to_a_pgra_model_names_the_wrapper_and_the_fix():
+    from sb3_contrib import MaskablePPO
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    model = A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4), embedding_dim=2), n_steps=4)
+    with pytest.raises(ValueError, match=r"acts on envs wrapped in VecActionEmbedding, e\.g\. VecActionEmbedding\(venv, "):
+        model.set_env(maze_venv(4))
+    with pytest.raises(ValueError, match=r"is a PG-RA model's embedding: step this env through VecActionEmbedding"):
+        evaluate_policy(model, maze_venv(4, n_envs=1), n_eval_episodes=1)
+    with pytest.raises(AssertionError, match="MaskablePPO needs Discrete actions: A2C, PPO and TRPO follow"):
+        MaskablePPO("MlpPolicy", VecActionEmbedding(maze_venv(4), embedding_dim=2))
+    mean, _ = evaluate_policy(model, model.get_env(), n_eval_episodes=2)  # the README's evaluation line
+    assert np.isfinite(mean)
+    with pytest.raises(ValueError, match=r"Action 3\.5 is not in Discrete\(16\)\.$"):  # no embedding: no hint
+        MazeEnv(n_actuators=4).step(3.5)
+
+
+def test_training_on_an_unfitted_random_table_without_the_callback_warns_once():
+    from sb3_pgra import ActionRepresentationCallback, UnfittedTableWarning
+
+    model = A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4), embedding_dim=2), n_steps=4)
+    with pytest.warns(
+        UnfittedTableWarning, match=r"callback=ActionRepresentationCallback\(\).*random-table baseline"
+    ) as caught:
+        model.learn(16)
+    assert sum(issubclass(w.category, UnfittedTableWarning) for w in caught) == 1
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UnfittedTableWarning)
+        model.learn(16)  # warned once per wrapper
+        for fitted in (
+            A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4), embedding_dim=2), n_steps=4),
+            A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4), initial_embeddings=action_displacements(4) / 2), n_steps=4),
+        ):
+            callback = (
+                [ActionRepresentationCallback(initial_phase_steps=64, max_initial_epochs=1)]
+                if fitted.policy.action_representation.random_table
+                else []
+            )
+            fitted.learn(16, callback=callback)  # fitted by the callback, or a table the user gave: silent

@@ -7,6 +7,7 @@ al. (2019, Sec. 6.1 and appendix). The env itself is :class:`~sb3_pgra.envs.reco
 from __future__ import annotations
 
 import os
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
 from functools import cached_property
@@ -23,6 +24,7 @@ PAPER_MIN_CLICKS = 100  # items with fewer clicks were discarded
 PAPER_REWARD_FRACTION = 0.05  # 5% of the items carry a reward ...
 PAPER_MAX_REWARD = 100.0  # ... of at most 100
 REWARD_RULES = ("random", "session_end", "session_depth")
+DEFAULT_FEATURE_DIM = 16  # the SVD features' width unless feature_dim says otherwise (capped at the items)
 
 
 @dataclass(frozen=True)
@@ -125,7 +127,7 @@ def build_click_model(
     min_clicks: int = PAPER_MIN_CLICKS,
     min_context_count: int = 1,
     features: pd.DataFrame | Mapping[Any, Any] | None = None,
-    feature_dim: int = 16,
+    feature_dim: int | None = None,
     rewards: pd.Series | Mapping[Any, float] | str | None = None,
     reward_fraction: float = PAPER_REWARD_FRACTION,
     max_reward: float = PAPER_MAX_REWARD,
@@ -136,10 +138,13 @@ def build_click_model(
     the env on it).
 
     :param log: A DataFrame, or the path of a CSV (any ``read_csv`` can open) or ``.parquet`` file
+        (the ``sb3-pgra[parquet]`` extra installs its reader, pyarrow)
     :param session_col: Column of the session (or user) id
     :param item_col: Column of the item id (any hashable, sortable type)
     :param order_col: Column that orders a session's clicks (timestamp or position); ``None``:
-        the rows are already in click order within each session
+        the rows are already in click order within each session. Numbers, datetimes, and text that
+        holds numbers or dates (``"10:00"``, ``"2024-05-01 09:30"``) are compared as such, never as
+        text (which would put "10:00" before "9:00")
     :param n: n-gram order: the state is the last n-1 items
     :param min_clicks: Items with fewer clicks are dropped (paper: 100); their clicks vanish from
         the sessions, which close up around them
@@ -147,7 +152,7 @@ def build_click_model(
         one, which sharpens the estimates of sparse logs (1: only unseen contexts back off)
     :param features: Item features: a DataFrame indexed by raw item id (one column per dimension)
         or a dict raw id → vector; ``None``: :func:`transition_svd_features` of dimension ``feature_dim``
-    :param feature_dim: Dimension of the derived features
+    :param feature_dim: Dimension of the derived features; ``None``: 16 (at most the number of items)
     :param rewards: Reward per raw item id (Series or dict; missing items get 0, ids of dropped
         items are ignored, ids the log lacks are an error), or a rule of the paper's sparse scheme
         (``reward_fraction`` of the items rewarded, the largest reward ``max_reward``; Chandak et
@@ -178,7 +183,8 @@ def build_click_model(
         )
     ngram = _count_ngrams(item_codes, starts, lengths, len(raw_ids), n, min_context_count)
     if features is None:
-        item_features = transition_svd_features(transition_matrix(item_codes, sessions, len(raw_ids)), feature_dim, seed)
+        dim = min(DEFAULT_FEATURE_DIM, len(raw_ids)) if feature_dim is None else feature_dim
+        item_features = transition_svd_features(transition_matrix(item_codes, sessions, len(raw_ids)), dim, seed)
     else:
         item_features = _table_features(features, raw_ids)
     if rewards is None or isinstance(rewards, str):
@@ -194,11 +200,7 @@ def build_click_model(
 
 
 def _read_log(log: pd.DataFrame | str | os.PathLike, columns: list[str]) -> pd.DataFrame:
-    frame = None
-    if isinstance(log, pd.DataFrame):
-        frame = log
-    elif os.fspath(log).endswith(".parquet"):
-        frame = pd.read_parquet(log)
+    frame = log if isinstance(log, pd.DataFrame) else _read_file(log)
     present = pd.read_csv(log, nrows=0).columns if frame is None else frame.columns
     missing = [c for c in columns if c not in present]
     if missing:
@@ -217,11 +219,60 @@ def _read_log(log: pd.DataFrame | str | os.PathLike, columns: list[str]) -> pd.D
     return frame
 
 
+def _read_file(path: str | os.PathLike) -> pd.DataFrame | None:
+    """:return: A parquet file's frame, ``None`` for a CSV (read by columns later); clear errors for the rest."""
+    if not os.path.isfile(path):
+        raise FileNotFoundError(
+            f"The click log {os.fspath(path)!r} does not exist (working directory: {os.getcwd()}): pass the path of a "
+            "CSV or .parquet file, or a DataFrame."
+        )
+    if os.path.getsize(path) == 0:
+        raise ValueError(f"The click log {os.fspath(path)!r} is an empty file (0 bytes): it has no header and no clicks.")
+    if not os.fspath(path).endswith(".parquet"):
+        return None
+    try:
+        return pd.read_parquet(path)
+    except ImportError as error:
+        raise ImportError(
+            f"Reading {os.fspath(path)!r} needs a parquet engine: pip install 'sb3-pgra[parquet]' (pyarrow), "
+            "or read it yourself and pass the DataFrame."
+        ) from error
+
+
+def order_values(column: pd.Series) -> np.ndarray:
+    """
+    :param column: A log's order column
+    :return: Values that sort like the clicks happened: numbers as they are, datetimes (time zones
+        included) as UTC nanoseconds, and text parsed as numbers or else as dates
+    """
+    if pd.api.types.is_numeric_dtype(column) and not pd.api.types.is_bool_dtype(column):
+        return column.to_numpy()
+    if pd.api.types.is_datetime64_any_dtype(column):
+        return pd.DatetimeIndex(column).asi8
+    if pd.api.types.is_timedelta64_dtype(column):
+        return pd.TimedeltaIndex(column).asi8
+    try:
+        return pd.to_numeric(column).to_numpy()
+    except (ValueError, TypeError):
+        pass
+    try:
+        with warnings.catch_warnings():  # "could not infer format": each value is parsed on its own then
+            warnings.simplefilter("ignore", UserWarning)
+            return pd.DatetimeIndex(pd.to_datetime(column, format="mixed", utc=True)).asi8
+    except (ValueError, TypeError):
+        example = column.iloc[0]
+        raise ValueError(
+            f"order_col {column.name!r} holds values that are neither numbers nor dates (e.g. {example!r}), so the "
+            "clicks' order is unknown: convert it to numbers or datetimes first, or leave order_col=None if the rows "
+            "are already in click order within each session."
+        ) from None
+
+
 def _sorted_clicks(frame: pd.DataFrame, session_col: str, item_col: str, order_col: str | None):
     """:return: (session code, raw item id) per click, sessions contiguous, clicks in order within each."""
     sessions = pd.factorize(frame[session_col])[0]
     items = frame[item_col].to_numpy()
-    order = None if order_col is None else frame[order_col].to_numpy()
+    order = None if order_col is None else order_values(frame[order_col])
     same = sessions[1:] == sessions[:-1]
     in_order = np.all(sessions[1:] >= sessions[:-1]) and (order is None or np.all(order[1:][same] >= order[:-1][same]))
     if not in_order:  # a stable sort keeps the file's order of ties (and of rows, without order_col)

@@ -8,6 +8,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from sb3_pgra.envs.actions import check_discrete_action
+
 # Geometry (fractions of the unit square), as in the authors' code: the agent starts below a
 # horizontal wall and must go round the end of a vertical one to reach the goal above it.
 START = (0.25, 0.1)
@@ -137,8 +139,7 @@ class MazeEnv(gym.Env):
         return self._position.astype(np.float32), {}
 
     def step(self, action: int):
-        if not self.action_space.contains(action):
-            raise ValueError(f"Action {action!r} is not in {self.action_space}.")
+        check_discrete_action(action, self.action_space)
         deltas = np.broadcast_to(self.action_displacements[int(action)] * SUB_STEP, (SUB_STEPS, 2)).copy()
         noisy = self.np_random.random(SUB_STEPS) < self.noise_probability
         if noisy.any():

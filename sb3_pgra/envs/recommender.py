@@ -18,6 +18,7 @@ import numpy as np
 import pandas as pd
 from gymnasium import spaces
 
+from sb3_pgra.envs.actions import check_discrete_action
 from sb3_pgra.envs.click_model import (
     PAPER_MAX_REWARD,
     PAPER_MIN_CLICKS,
@@ -264,8 +265,7 @@ class NGramRecommenderEnv(gym.Env):
         return self._observation(), {}
 
     def step(self, action: int):
-        if not self.action_space.contains(action):
-            raise ValueError(f"Action {action!r} is not in {self.action_space}.")
+        check_discrete_action(action, self.action_space)
         action = int(action)
         self._recommended = action
         accepted = self.np_random.random() < self.acceptance_probability(action)
