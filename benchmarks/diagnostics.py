@@ -93,7 +93,9 @@ def fitted_model(
     )
     model = A2C(PGRAPolicy, wrapper, seed=seed)
     steps = transitions if given is None else 0
-    callback = ActionRepresentationCallback(initial_phase_steps=steps, initial_transitions=given, freeze=True, seed=seed)
+    callback = ActionRepresentationCallback(
+        initial_phase_steps=steps, initial_transitions=given, freeze=True, seed=seed, verbose=0
+    )
     model.learn(1, callback=callback)
     return model, callback
 
@@ -266,7 +268,7 @@ def exploration_report(n_actuators: int, steps: int, seeds: list[int], episodes:
             policy_kwargs = dict(log_std_init=0.239, squash_mean=True, **extra)
             model = A2C(PGRAPolicy, VecActionEmbedding(venv, embedding_dim=2), seed=seed, policy_kwargs=policy_kwargs)
             probe = CoverageProbe()
-            model.learn(steps, callback=[ActionRepresentationCallback(freeze=True, seed=seed), probe])
+            model.learn(steps, callback=[ActionRepresentationCallback(freeze=True, seed=seed, verbose=0), probe])
             print(f"- {name}, seed {seed}: " + " ".join(f"{cells}/{goals}" for cells, goals in probe.windows), flush=True)
 
 
@@ -335,7 +337,7 @@ def recommender_table_report(env_ids: list[str], seeds: list[int], logged: int, 
                         kwargs["transition_filter"] = None if online == "all" else "accepted"
                     model = A2C(PGRAPolicy, VecActionEmbedding(venv, embedding_dim=16), gamma=0.9, seed=seed,
                                 policy_kwargs=dict(squash_mean=True))  # fmt: skip
-                    callback = ActionRepresentationCallback(seed=seed, **kwargs)
+                    callback = ActionRepresentationCallback(seed=seed, verbose=0, **kwargs)
                     model.learn(online_steps if online != "none" else 1, callback=callback)
                     stats = callback.initial_phase_stats
                     quality = table_structure(model, RECOMMENDER_DOMAINS[env_id], held_out)
@@ -407,7 +409,7 @@ def logged_pgra_model(env_id: str, seed: int, logged: int) -> A2C:
     transitions = venv.env_method("logged_transitions", logged, seed, indices=[0])[0]
     model = A2C(PGRAPolicy, VecActionEmbedding(venv, embedding_dim=16), gamma=0.9, seed=seed,
                 policy_kwargs=dict(squash_mean=True))  # fmt: skip
-    model.learn(1, callback=ActionRepresentationCallback(initial_transitions=transitions, seed=seed))
+    model.learn(1, callback=ActionRepresentationCallback(initial_transitions=transitions, seed=seed, verbose=0))
     return model
 
 
@@ -541,7 +543,7 @@ def echo_report(domains: list[str], seeds: list[int], logged: int, runs: list[Pa
                 policy = MultiInputPGRAPolicy if env_kwargs else PGRAPolicy
                 model = A2C(policy, env, gamma=0.9, seed=seed, policy_kwargs=dict(squash_mean=True))
                 data = log_of(logged, seed=seed)
-                callback = ActionRepresentationCallback(seed=seed, initial_transitions=data)
+                callback = ActionRepresentationCallback(seed=seed, initial_transitions=data, verbose=0)
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")  # the verdict is a column of its own
                     model.learn(1, callback=callback)

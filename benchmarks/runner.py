@@ -208,7 +208,7 @@ def build_model(
     logged = pgra.pop("logged_transitions", None)
     if logged:  # the initial phase fits on the env's logged behaviour (a recommender's click log)
         pgra["initial_transitions"] = venv.env_method("logged_transitions", logged, seed, indices=[0])[0]
-    return model, [ActionRepresentationCallback(seed=seed, **pgra)]
+    return model, [ActionRepresentationCallback(seed=seed, **{"verbose": 0, **pgra})]  # the grid shows its own progress
 
 
 def run_one(

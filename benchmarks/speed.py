@@ -56,7 +56,7 @@ def throughput(n_actuators: int, n_envs: int, steps: int, seed: int = 0) -> list
             env = VecActionEmbedding(venv, embedding_dim=2)
             mapping = TimedMapping(env)
             model = A2C(PGRAPolicy, env, seed=seed)
-            callback = ActionRepresentationCallback(initial_phase_steps=0, freeze=variant.endswith("(frozen)"))
+            callback = ActionRepresentationCallback(initial_phase_steps=0, freeze=variant.endswith("(frozen)"), verbose=0)
         start = time.perf_counter()
         model.learn(steps, callback=callback)
         total = time.perf_counter() - start

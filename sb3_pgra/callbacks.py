@@ -127,7 +127,12 @@ class ActionRepresentationCallback(BaseCallback):
         projector in the logger's folder, each row labelled by the env's ``item_ids`` if it has
         them (the recommenders' raw item ids), else by its action id
     :param seed: Seed for the random actions and minibatches (default: the model's seed)
-    :param verbose: 1 prints the initial phase's summary
+    :param verbose: 1 (the default, as SB3's ``EvalCallback``): a line when the initial phase
+        starts (its size) and its summary when it ends; 0: silent
+
+    The initial phase runs before any RL step, so SB3's ``time/fps`` and ``time/time_elapsed``
+    leave it out; its own ``pgra/initial_*`` keys (sizes, loss, ``collect_time_s``,
+    ``fit_time_s``) are written at the step it ran at (0 for a fresh model).
     """
 
     def __init__(
@@ -147,7 +152,7 @@ class ActionRepresentationCallback(BaseCallback):
         table_image_every: int = 1000,
         projector: bool = False,
         seed: int | None = None,
-        verbose: int = 0,
+        verbose: int = 1,
     ):
         super().__init__(verbose)
         if initial_phase_steps != "auto" and (not isinstance(initial_phase_steps, int) or initial_phase_steps < 0):
@@ -328,6 +333,7 @@ class ActionRepresentationCallback(BaseCallback):
         """
         assert self.wrapper is not None
         start = time.perf_counter()
+        self._announce_initial_phase(n_steps)
         parts = [] if self.initial_transitions is None else [self.initial_transitions]
         if n_steps > 0:
             with progress(progress_bar, total=n_steps, desc="PG-RA initial phase: random steps", unit="step") as bar:
@@ -364,7 +370,10 @@ class ActionRepresentationCallback(BaseCallback):
         for key, value in self.initial_phase_stats.items():
             self.logger.record(f"pgra/initial_{key}", value)
         self._log_table()
+        self.logger.dump(step=self.num_timesteps)  # at the step the phase ran at, before the first rollout's keys
         self._report_initial_phase()
+        # SB3's fps and time_elapsed count from learn()'s start: leave the phase out of them.
+        self.model.start_time += int((time.perf_counter() - start) * 1e9)
         return self.initial_phase_stats
 
     # --- a growing action set ---------------------------------------------------------------------
@@ -473,6 +482,19 @@ class ActionRepresentationCallback(BaseCallback):
         while isinstance(env, VecEnvWrapper) and env is not self.wrapper:
             env.action_space = space
             env = env.venv
+
+    def _announce_initial_phase(self, n_steps: int) -> None:
+        if self.verbose < 1:
+            return
+        given = 0 if self.initial_transitions is None else self.initial_transitions.size
+        n_actions = self.representation.n_actions
+        sources = [f"{n_steps:,} random env steps ({n_steps / n_actions:.0f} per action of {n_actions:,})"] if n_steps else []
+        sources += [f"{given:,} given transitions"] if given else []
+        print(
+            f"PG-RA initial phase: {' and '.join(sources)}, then up to {self.max_initial_epochs} fitting epochs of f̂/ĝ, "
+            "before the first RL step (progress_bar=True shows its bars; verbose=0 silences this)",
+            flush=True,
+        )
 
     def _check_action_echo(self, data: Transitions) -> None:
         representation = self.representation

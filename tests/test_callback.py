@@ -9,7 +9,7 @@ import torch as th
 from conftest import maze_venv
 from stable_baselines3 import A2C
 from stable_baselines3.common.env_util import make_vec_env
-from stable_baselines3.common.logger import configure
+from stable_baselines3.common.logger import KVWriter, Logger, configure
 from stable_baselines3.common.utils import set_random_seed
 
 from sb3_pgra import ActionRepresentationCallback, PGRAPolicy, VecActionEmbedding, structure_r2
@@ -242,7 +242,7 @@ def test_the_initial_phase_says_in_words_how_it_did(capsys):
     assert "over all 16 actions" in printed and "against the env's action_features: R² " in printed
     # An initial phase that cannot learn (one epoch at a negligible learning rate) is not silent.
     model = A2C(PGRAPolicy, VecActionEmbedding(venv, embedding_dim=2), n_steps=5, seed=0)
-    stalled = ActionRepresentationCallback(initial_phase_steps=2000, max_initial_epochs=1, learning_rate=1e-7)
+    stalled = ActionRepresentationCallback(initial_phase_steps=2000, max_initial_epochs=1, learning_rate=1e-7, verbose=0)
     with pytest.warns(UserWarning, match="no better than an untrained table's 2.773"):
         model.learn(1, callback=stalled)
     assert "PG-RA initial phase" not in capsys.readouterr().out  # verbose=0 prints nothing
@@ -299,9 +299,11 @@ def test_the_table_is_pictured_in_tensorboard(tmp_path):
     events = EventAccumulator(str(tmp_path), size_guidance={"images": 0})
     events.Reload()
     images = events.Images("pgra/table")
-    # After the initial phase, then every 2nd later update (one per 512 new transitions), written
-    # at SB3's log dump (every 100 rollouts of 20 steps for A2C here): the newest one per dump.
-    assert callback.n_updates >= 2 and len(images) == 1 and (images[0].width, images[0].height) == (256, 256)
+    # After the initial phase, written at step 0 with its other keys; then every 2nd later update (one per
+    # 512 new transitions), written at SB3's log dump (every 100 rollouts of 20 steps for A2C here): the
+    # newest one per dump.
+    assert callback.n_updates >= 2 and [image.step for image in images] == [0, 2000]
+    assert (images[0].width, images[0].height) == (256, 256)
 
 
 def test_updates_come_at_n_epochs_steps_per_batch_of_new_transitions_carried_over_rollouts():
@@ -563,7 +565,7 @@ def test_the_learned_nothing_warning_is_a_share_of_the_untrained_loss(loss, unif
     import warnings
 
     model = A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4, n_envs=1), embedding_dim=2), n_steps=5, seed=0)
-    callback = ActionRepresentationCallback(initial_phase_steps=0)
+    callback = ActionRepresentationCallback(initial_phase_steps=0, verbose=0)  # the warning alone, no summary
     model.learn(5, callback=callback)
     callback.initial_phase_stats = {"loss": loss, "uniform_loss": uniform}  # a gain of less than 1% of it warns
     with warnings.catch_warnings(record=True) as caught:
@@ -611,3 +613,33 @@ def test_the_initial_phase_warns_when_g_can_read_the_action_off_an_echo_and_g_in
     loaded = A2C.load(tmp_path / "model.zip", env=model.get_env())
     assert loaded.policy.action_representation.g_inputs == ("context",)
     assert loaded.policy.action_representation.transition_encoder[0].in_features == 16
+
+
+class RecordingWriter(KVWriter):
+    """Keeps every (values, step) the logger writes."""
+
+    def __init__(self):
+        self.rows: list[tuple[dict, int]] = []
+
+    def write(self, key_values, key_excluded, step=0):
+        self.rows.append((dict(key_values), step))
+
+
+def test_by_default_the_initial_phase_says_it_starts_and_stays_out_of_sb3s_fps(capsys):
+    venv = maze_venv(4, n_envs=4, seed=0)
+    model = A2C(PGRAPolicy, VecActionEmbedding(venv, embedding_dim=2), n_steps=5, seed=0)
+    writer = RecordingWriter()
+    model.set_logger(Logger(None, [writer]))
+    callback = ActionRepresentationCallback(initial_phase_steps=4000)  # SB3's defaults otherwise
+    start = time.perf_counter()
+    model.learn(100, callback=callback, log_interval=1)
+    wall_s = time.perf_counter() - start
+    printed = capsys.readouterr().out
+    assert printed.startswith("PG-RA initial phase: 4,000 random env steps (250 per action of 16), then up to 100 fitting")
+    first_values, first_step = writer.rows[0]
+    assert first_step == 0 and "pgra/initial_collect_time_s" in first_values and "time/fps" not in first_values
+    stats = callback.initial_phase_stats
+    rl_rows = [values for values, _ in writer.rows if "time/time_elapsed" in values]
+    # The time SB3's fps implies is the RL part of learn() only: the whole call's wall time minus the phase.
+    last = rl_rows[-1]
+    assert last["time/total_timesteps"] / last["time/fps"] < wall_s - 0.8 * (stats["collect_time_s"] + stats["fit_time_s"])

@@ -8,8 +8,6 @@ from pathlib import Path
 
 import pytest
 
-from sb3_pgra import synthetic_click_log
-
 README = Path(__file__).resolve().parents[1] / "README.md"
 
 # Run before each block, which itself stays unedited: every learn() is cut to BUDGET env steps and
@@ -70,11 +68,7 @@ def test_the_readme_has_its_snippets():
     ],
 )
 def test_readme_block_runs_as_written(block, tmp_path):
-    # The recommender snippet reads the user's own log: here, a synthetic one under that name.
-    log = synthetic_click_log(300, 20_000, seed=0)
-    log.rename(columns={"session": "user_id", "item": "item_id", "position": "timestamp"}).to_csv(
-        tmp_path / "clicks.csv", index=False
-    )
+    # The recommender blocks read the user's clicks.csv and write a synthetic one when there is none.
     done = subprocess.run(
         [sys.executable, "-c", SHORT_BUDGETS + "\n" + block], cwd=tmp_path, capture_output=True, text=True, timeout=600
     )
