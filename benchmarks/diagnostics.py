@@ -530,9 +530,9 @@ ECHO_VARIANTS = {
 
 def echo_report(domains: list[str], seeds: list[int], logged: int, runs: list[Path]) -> None:
     """The initial phase's table with and without the echo, then the tables of finished runs."""
-    print("| domain | seed | observation | echo found | loss (uniform) | held-out accuracy | R² (depth, ring) "
+    print("| domain | seed | observation | echo found | epochs | loss (uniform) | held-out accuracy | R² (depth, ring) "
           "| group agreement | fit s |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for domain in domains:
         for seed in seeds:
             for variant, (env_kwargs, g_inputs) in ECHO_VARIANTS.items():
@@ -550,7 +550,7 @@ def echo_report(domains: list[str], seeds: list[int], logged: int, runs: list[Pa
                 echo = action_echo(venv.observation_space, data, g_inputs, seed=seed)
                 stats = callback.initial_phase_stats
                 quality = table_structure(model, domain, log_of(4096, seed=seed + 1000))
-                cells = [domain, seed, variant, "yes" if echo.decodes_actions else "no",
+                cells = [domain, seed, variant, "yes" if echo.decodes_actions else "no", int(stats["epochs"]),
                          f"{stats['loss']:.3f} ({stats['uniform_loss']:.3f})", f"{quality['accuracy']:.3f}",
                          f"{quality['r2']:.3f}", f"{quality['agreement']:.3f}", f"{stats['fit_time_s']:.0f}"]  # fmt: skip
                 print("| " + " | ".join(map(str, cells)) + " |", flush=True)
