@@ -40,6 +40,8 @@ RECOMMENDERS = {
 }
 _SIGMA = re.compile(r"^(?P<base>(tutorials|software)-choice)-sigma(?P<sigma>.*)$")
 _ECHO = "-echo"
+# "moves<n>": a user's own env of n actions, each a fixed random 2-D move (benchmarks.domains).
+_MOVES = re.compile(r"^moves(?P<n>[0-9]+)$")
 
 
 @dataclass
@@ -85,6 +87,9 @@ def split_env_name(env: str) -> tuple[str, dict[str, Any]]:
     echo = {}
     if env.endswith(_ECHO) and (env[: -len(_ECHO)] in RECOMMENDERS or _SIGMA.match(env[: -len(_ECHO)])):
         env, echo = env[: -len(_ECHO)], {"echo_recommendation": True}
+    moves = _MOVES.match(env)
+    if moves:
+        return "moves", {"n_actions": int(moves["n"])}
     match = _SIGMA.match(env)
     if not match:
         return env, echo
@@ -105,6 +110,8 @@ def env_id_for(env: str) -> str:
         return f"sb3_pgra:sb3_pgra/Maze{MAZES[env]}-v0"
     if env in RECOMMENDERS:
         return f"sb3_pgra:sb3_pgra/{RECOMMENDERS[env]}-v0"
+    if env == "moves":
+        return f"{__package__}.domains:sb3_pgra_benchmarks/RandomMoves-v0"
     return env
 
 
@@ -118,6 +125,8 @@ def family_of(env: str) -> str:
     env = split_env_name(env)[0]
     if env in MAZES:
         return "maze"
+    if env == "moves":
+        return "moves"
     return "recommender" if env in RECOMMENDERS else "default"
 
 

@@ -110,6 +110,14 @@ recommender:               # tutorials, software and their -choice[-sigma<σ>] t
       <<: *ddpg_recommender
       pgra: *recommender_pgra
 
+moves:                     # moves<n>: a user's own env, n random 2-D moves (benchmarks/domains.py)
+  n_envs: 8
+  features: none
+  embedding_dim: 2         # VecActionEmbedding's default, and the moves' own dimension
+  algorithms:              # what a newcomer writes: SB3's and the callback's defaults
+    a2c: {hyperparams: {}}
+    a2c-pgra: {hyperparams: {}}
+
 default:                   # any other gymnasium id with a Discrete action space
   n_envs: 8
   features: none

@@ -261,3 +261,29 @@ def test_the_sweep_table_divides_pgra_by_vanilla_and_reads_the_carry_over(tmp_pa
     assert table["a2c-pgra / a2c"].tolist() == pytest.approx([2.0, 2.0])
     assert table["σ"].tolist()[1] == 4.0 and np.isnan(table["σ"].tolist()[0]) and table["carry-over"].tolist() == [0.01, 0.44]
     assert choice_sweep.plot_sweep(table, tmp_path).exists()
+
+
+def test_the_moves_domain_is_a_fixed_random_move_per_action_with_a_reward_at_the_target():
+    import gymnasium as gym
+    from gymnasium.utils.env_checker import check_env
+
+    from benchmarks import domains
+
+    config = resolve("moves2000", "a2c-pgra")
+    assert config.env_kwargs == {"n_actions": 2000} and config.embedding_dim == 2 and config.pgra == {}
+    env = gym.make(config.env_id, **config.env_kwargs)
+    check_env(env.unwrapped, skip_render_check=True)
+    moves = env.unwrapped.moves
+    assert moves.shape == (2000, 2) and np.linalg.norm(moves, axis=1).max() <= 0.1
+    np.testing.assert_array_equal(moves, domains.RandomMovesEnv(2000).moves)  # fixed by moves_seed, not by reset
+    obs, _ = env.reset(seed=3)
+    total, steps, terminated, truncated = 0.0, 0, False, False
+    while not (terminated or truncated):  # the best move towards the target, every step
+        direction = np.subtract(domains.TARGET, obs)
+        obs, reward, terminated, truncated, info = env.step(int(np.argmax(moves @ direction)))
+        total, steps = total + reward, steps + 1
+    assert terminated and info["is_success"] and steps == 11 and total == pytest.approx(9.9)
+    env.reset(seed=0)
+    for _ in range(domains.MAX_EPISODE_STEPS):
+        *_, terminated, truncated, _ = env.step(0)
+    assert truncated or terminated
