@@ -735,8 +735,12 @@ class ActionRepresentation(nn.Module):
 
     def action_logits(self, obs: th.Tensor | dict[str, th.Tensor], next_obs: th.Tensor | dict[str, th.Tensor]) -> th.Tensor:
         """:return: Logits of P̂(a | s, s') over all actions (similarities / τ), shape ``(batch, n_actions)``."""
-        similarities = self.query(self.encode_transitions(obs, next_obs)) @ self.score_matrix(self.action_embeddings())
-        return similarities * self.logit_scale()
+        # 1/τ scales the (batch, d + 1) query, not the (batch, |A|) result: one pass over the logits fewer each way.
+        return self.scaled_query(obs, next_obs) @ self.score_matrix(self.action_embeddings())
+
+    def scaled_query(self, obs: th.Tensor | dict[str, th.Tensor], next_obs: th.Tensor | dict[str, th.Tensor]) -> th.Tensor:
+        """:return: :meth:`query` of ĝ(s, s') times 1/τ: its product with :meth:`score_matrix` gives the logits."""
+        return self.query(self.encode_transitions(obs, next_obs)) * self.logit_scale()
 
     def loss(
         self,
@@ -760,11 +764,10 @@ class ActionRepresentation(nn.Module):
         actions = actions.long().reshape(-1)
         if negatives is None:
             return F.cross_entropy(self.action_logits(obs, next_obs), actions)
-        query = self.query(self.encode_transitions(obs, next_obs))
+        query = self.scaled_query(obs, next_obs)
         rows = self.rows(th.cat([actions, negatives]))
-        scale = self.logit_scale()
-        positive = (query * self.score_matrix(rows[: len(actions)]).T).sum(dim=1, keepdim=True) * scale
-        negative = (query @ self.score_matrix(rows[len(actions) :])) * scale
+        positive = (query * self.score_matrix(rows[: len(actions)]).T).sum(dim=1, keepdim=True)
+        negative = query @ self.score_matrix(rows[len(actions) :])
         # The taken action, drawn again, is masked after scaling (-inf times a learned τ has a NaN gradient).
         negative = negative.masked_fill(negatives[None, :] == actions[:, None], -th.inf)
         return F.cross_entropy(th.cat([positive, negative], dim=1), actions.new_zeros(len(actions)))
