@@ -287,3 +287,13 @@ def test_the_moves_domain_is_a_fixed_random_move_per_action_with_a_reward_at_the
     for _ in range(domains.MAX_EPISODE_STEPS):
         *_, terminated, truncated, _ = env.step(0)
     assert truncated or terminated
+
+
+def test_the_initial_phase_measurement_prints_its_tables(capsys):
+    from benchmarks import initial_phase
+
+    initial_phase.main(["--envs", "maze4", "--seeds", "0", "--curve", "500", "1000"])
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| maze4")]
+    assert [row.split(" | ")[2] for row in rows] == ["500", "1,000"]
+    row = initial_phase.phase_row("maze4", seed=0)  # the default phase: max(20k, 50 per action) random steps
+    assert row["random_steps"] == 20_000 and row["n_actions"] == 16 and row["loss"] < row["uniform_loss"]
