@@ -117,26 +117,26 @@ def observation_columns(observation_space: spaces.Space, inputs: Sequence[str] |
     :return: Sorted column indices, without repeats
     """
     width = flat_observation_dim(observation_space)
-    inputs = list(inputs)
-    if not inputs:
+    parts: list[Any] = list(inputs)
+    if not parts:
         raise ValueError("g_inputs names no part of the observation: leave it None for all of it.")
-    if all(isinstance(name, str) for name in inputs):
+    if all(isinstance(name, str) for name in parts):
         if not isinstance(observation_space, spaces.Dict):
             raise ValueError(
-                f"g_inputs {inputs} are Dict keys, but the observation space is {observation_space}: pass column "
+                f"g_inputs {parts} are Dict keys, but the observation space is {observation_space}: pass column "
                 "indices into the flattened observation instead."
             )
-        unknown = sorted(set(inputs) - set(observation_space.spaces))
+        unknown = sorted(set(parts) - set(observation_space.spaces))
         if unknown:
             keys = list(observation_space.spaces)
             raise ValueError(f"g_inputs {unknown} are not keys of the observation space (it has {keys}).")
         widths = [get_flattened_obs_dim(sub) for sub in observation_space.spaces.values()]
         starts = np.r_[0, np.cumsum(widths)[:-1]]
         spans = zip(observation_space.spaces, starts, widths)
-        return np.concatenate([np.arange(start, start + size) for key, start, size in spans if key in inputs])
-    if not all(isinstance(index, (int, np.integer)) and not isinstance(index, bool) for index in inputs):
-        raise TypeError(f"g_inputs takes Dict keys or integer column indices, not a mix: got {inputs}.")
-    columns = np.unique(np.asarray(inputs, dtype=np.int64))
+        return np.concatenate([np.arange(start, start + size) for key, start, size in spans if key in parts])
+    if not all(isinstance(index, (int, np.integer)) and not isinstance(index, bool) for index in parts):
+        raise TypeError(f"g_inputs takes Dict keys or integer column indices, not a mix: got {parts}.")
+    columns = np.unique(np.asarray(parts, dtype=np.int64))
     if columns[0] < 0 or columns[-1] >= width:
         raise ValueError(f"g_inputs indices must lie in 0..{width - 1} (the flattened observation's width), got {inputs}.")
     return columns
@@ -232,7 +232,8 @@ class ActionRepresentation(nn.Module):
             self.raw_embeddings = nn.Parameter(raw)
             self.row_encoder = None
 
-        self.g_inputs = None if g_inputs is None else tuple(g_inputs)
+        # A tuple of keys or of indices (checked by observation_columns below).
+        self.g_inputs = None if g_inputs is None else cast("tuple[str, ...] | tuple[int, ...]", tuple(g_inputs))
         columns = None if g_inputs is None else th.as_tensor(observation_columns(observation_space, g_inputs))
         self.register_buffer("g_columns", columns, persistent=False)  # derived from g_inputs, not saved
         width = 2 * (flat_observation_dim(observation_space) if columns is None else len(columns))

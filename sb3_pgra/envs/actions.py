@@ -8,10 +8,10 @@ import numpy as np
 from gymnasium import spaces
 
 
-def check_discrete_action(action: Any, space: spaces.Discrete) -> None:
+def check_discrete_action(action: Any, space: spaces.Space) -> None:
     """
     :param action: What ``step`` was given
-    :param space: The env's action space
+    :param space: The env's action space (a ``Discrete`` one)
     :raises ValueError: For an action outside ``space``; a float vector (a PG-RA embedding that
         reached the env without going through :class:`~sb3_pgra.VecActionEmbedding`) is named as such
     """
