@@ -530,6 +530,14 @@ ECHO_VARIANTS = {
 
 def echo_report(domains: list[str], seeds: list[int], logged: int, runs: list[Path]) -> None:
     """The initial phase's table with and without the echo, then the tables of finished runs."""
+    if domains:
+        initial_echo_tables(domains, seeds, logged)
+    if runs:
+        run_tables(runs)
+
+
+def initial_echo_tables(domains: list[str], seeds: list[int], logged: int) -> None:
+    """The initial phase's table on the plain env, on its echo variant, and there with ĝ reading the context only."""
     print("| domain | seed | observation | echo found | epochs | loss (uniform) | held-out accuracy | R² (depth, ring) "
           "| group agreement | fit s |")  # fmt: skip
     print("|---|---|---|---|---|---|---|---|---|---|")
@@ -554,8 +562,10 @@ def echo_report(domains: list[str], seeds: list[int], logged: int, runs: list[Pa
                          f"{stats['loss']:.3f} ({stats['uniform_loss']:.3f})", f"{quality['accuracy']:.3f}",
                          f"{quality['r2']:.3f}", f"{quality['agreement']:.3f}", f"{stats['fit_time_s']:.0f}"]  # fmt: skip
                 print("| " + " | ".join(map(str, cells)) + " |", flush=True)
-    if not runs:
-        return
+
+
+def run_tables(runs: list[Path]) -> None:
+    """The tables finished PG-RA runs saved (``table.npy``), against their domain's latent structure."""
     print("\n| run | R² (depth, ring) | group agreement |")
     print("|---|---|---|")
     for run in runs:
@@ -616,7 +626,7 @@ def main(argv: list[str] | None = None) -> None:
     choice.add_argument("--contexts", type=int, default=2000)
     choice.add_argument("--seed", type=int, default=7)
     echo = sub.add_parser("echo")
-    echo.add_argument("--domains", nargs="+", default=list(RECOMMENDER_DOMAINS.values()))
+    echo.add_argument("--domains", nargs="*", default=list(RECOMMENDER_DOMAINS.values()), help="none: the --runs only")
     echo.add_argument("--seeds", nargs="+", type=int, default=[0])
     echo.add_argument("--logged", type=int, default=100_000, help="logged transitions in the initial phase")
     echo.add_argument("--runs", nargs="*", type=Path, default=[], help="finished PG-RA runs' folders (their table.npy)")
