@@ -234,9 +234,18 @@ class ActionRepresentation(nn.Module):
 
         # A tuple of keys or of indices (checked by observation_columns below).
         self.g_inputs = None if g_inputs is None else cast("tuple[str, ...] | tuple[int, ...]", tuple(g_inputs))
-        columns = None if g_inputs is None else th.as_tensor(observation_columns(observation_space, g_inputs))
+        columns = None if g_inputs is None else th.as_tensor(observation_columns(observation_space, g_inputs))  # checks them
+        # Keys: only those are flattened (a wide key left out, such as an id's one-hot, costs nothing); indices: a column pick.
+        self.g_space: spaces.Dict | None = None
+        if self.g_inputs is not None and isinstance(self.g_inputs[0], str):
+            assert isinstance(observation_space, spaces.Dict)  # observation_columns refuses keys otherwise
+            self.g_space = spaces.Dict(
+                {key: observation_space[key] for key in observation_space.spaces if key in self.g_inputs}
+            )
+            columns = None
         self.register_buffer("g_columns", columns, persistent=False)  # derived from g_inputs, not saved
-        width = 2 * (flat_observation_dim(observation_space) if columns is None else len(columns))
+        read_space = observation_space if self.g_space is None else self.g_space
+        width = 2 * (flat_observation_dim(read_space) if columns is None else len(columns))
         self.register_buffer("input_mean", th.zeros(width))
         self.register_buffer("input_std", th.ones(width))
         # Saved with the weights: a loaded, already fitted module skips the random initial phase.
@@ -400,6 +409,7 @@ class ActionRepresentation(nn.Module):
             self.__dict__.setdefault("row_encoder", None)
         self.__dict__.setdefault("feature_net_arch", (64,))
         self.__dict__.setdefault("g_inputs", None)
+        self.__dict__.setdefault("g_space", None)
         self._buffers.setdefault("g_columns", None)
         self._buffers.setdefault("action_features", None)
         self._buffers.setdefault("retired", th.zeros(self.n_actions, dtype=th.bool))
@@ -696,11 +706,16 @@ class ActionRepresentation(nn.Module):
         class for ĝ's first layer), but well conditioned: what an action changes is small next to
         where the agent is, and would otherwise take ĝ many epochs to single out.
         """
-        flat_obs = flatten_observation(obs, self.observation_space).float()
-        flat_next = flatten_observation(next_obs, self.observation_space).float()
-        if self.g_columns is not None:
-            flat_obs, flat_next = flat_obs[:, self.g_columns], flat_next[:, self.g_columns]
+        flat_obs, flat_next = self.g_view(obs), self.g_view(next_obs)
         return (th.cat([flat_obs, flat_next - flat_obs], dim=1) - self.input_mean) / self.input_std
+
+    def g_view(self, obs: th.Tensor | dict[str, th.Tensor]) -> th.Tensor:
+        """:return: The parts of an observation batch that ĝ reads (``g_inputs``), flattened, as floats."""
+        if self.g_space is not None:
+            assert isinstance(obs, dict)  # g_space exists for Dict spaces only
+            return flatten_observation({key: obs[key] for key in self.g_space.spaces}, self.g_space).float()
+        flat = flatten_observation(obs, self.observation_space).float()
+        return flat if self.g_columns is None else flat[:, self.g_columns]
 
     @th.no_grad()
     def fit_input_normalization(

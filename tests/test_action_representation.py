@@ -347,6 +347,11 @@ def test_g_inputs_name_the_parts_g_reads_by_key_or_column():
     next_obs = {"pos": th.rand(5, 2), "echo": th.tensor([2, 2, 0, 1, 0])}
     other_echo = {"pos": next_obs["pos"], "echo": th.tensor([0, 0, 0, 0, 0])}
     th.testing.assert_close(rep.encode_transitions(obs, next_obs), rep.encode_transitions(obs, other_echo))
+    # Keys left out are never flattened (an id's one-hot costs nothing): ĝ runs without them.
+    only_pos = rep.encode_transitions({"pos": obs["pos"]}, {"pos": next_obs["pos"]})
+    th.testing.assert_close(only_pos, rep.encode_transitions(obs, next_obs))
+    by_column = ActionRepresentation(space, n_actions=3, embedding_dim=2, g_inputs=[3, 4])  # the same part, by index
+    assert by_column.transition_encoder[0].in_features == 4
     full = ActionRepresentation(space, n_actions=3, embedding_dim=2)
     assert full.transition_encoder[0].in_features == 10
     assert not th.allclose(full.encode_transitions(obs, next_obs), full.encode_transitions(obs, other_echo))
