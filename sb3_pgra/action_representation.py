@@ -142,6 +142,35 @@ def observation_columns(observation_space: spaces.Space, inputs: Sequence[str] |
     return columns
 
 
+class ObservationView:
+    """
+    The part of an observation batch that ĝ reads, flattened (:func:`flatten_observation`) to
+    floats: all of it, the Dict keys ``g_inputs`` names (only those are flattened, so a wide key
+    left out, such as an id's one-hot, costs nothing), or the flat columns it names.
+
+    :param observation_space: The observation space
+    :param g_inputs: ``None``, Dict keys, or column indices (:func:`observation_columns`)
+    """
+
+    def __init__(self, observation_space: spaces.Space, g_inputs: Sequence[str] | Sequence[int] | None = None):
+        # The columns read, in the whole observation's flattening (None: all); checks g_inputs.
+        self.columns = None if g_inputs is None else observation_columns(observation_space, g_inputs)
+        self.space = observation_space
+        self._pick: th.Tensor | None = None if self.columns is None else th.as_tensor(self.columns)
+        if g_inputs is not None and isinstance(next(iter(g_inputs)), str):
+            assert isinstance(observation_space, spaces.Dict)  # observation_columns refuses keys otherwise
+            kept = [key for key in observation_space.spaces if key in g_inputs]
+            self.space, self._pick = spaces.Dict({key: observation_space[key] for key in kept}), None
+        self.width = flat_observation_dim(self.space) if self._pick is None else len(self._pick)
+
+    def __call__(self, obs: th.Tensor | dict[str, th.Tensor]) -> th.Tensor:
+        if isinstance(self.space, spaces.Dict):
+            assert isinstance(obs, dict)  # a Dict space's batches are dicts
+            obs = {key: obs[key] for key in self.space.spaces}
+        flat = flatten_observation(obs, self.space).float()
+        return flat if self._pick is None else flat[:, self._pick]
+
+
 class ActionRepresentation(nn.Module):
     """
     PG-RA's action-representation module (Chandak et al., 2019, Sec. 4.2 and Appendix D).
@@ -187,7 +216,6 @@ class ActionRepresentation(nn.Module):
     input_std: th.Tensor
     fitted: th.Tensor
     retired: th.Tensor
-    g_columns: th.Tensor | None
     action_features: th.Tensor | None
 
     def __init__(
@@ -234,18 +262,8 @@ class ActionRepresentation(nn.Module):
 
         # A tuple of keys or of indices (checked by observation_columns below).
         self.g_inputs = None if g_inputs is None else cast("tuple[str, ...] | tuple[int, ...]", tuple(g_inputs))
-        columns = None if g_inputs is None else th.as_tensor(observation_columns(observation_space, g_inputs))  # checks them
-        # Keys: only those are flattened (a wide key left out, such as an id's one-hot, costs nothing); indices: a column pick.
-        self.g_space: spaces.Dict | None = None
-        if self.g_inputs is not None and isinstance(self.g_inputs[0], str):
-            assert isinstance(observation_space, spaces.Dict)  # observation_columns refuses keys otherwise
-            self.g_space = spaces.Dict(
-                {key: observation_space[key] for key in observation_space.spaces if key in self.g_inputs}
-            )
-            columns = None
-        self.register_buffer("g_columns", columns, persistent=False)  # derived from g_inputs, not saved
-        read_space = observation_space if self.g_space is None else self.g_space
-        width = 2 * (flat_observation_dim(read_space) if columns is None else len(columns))
+        self.observation_view = ObservationView(observation_space, self.g_inputs)
+        width = 2 * self.observation_view.width
         self.register_buffer("input_mean", th.zeros(width))
         self.register_buffer("input_std", th.ones(width))
         # Saved with the weights: a loaded, already fitted module skips the random initial phase.
@@ -409,8 +427,8 @@ class ActionRepresentation(nn.Module):
             self.__dict__.setdefault("row_encoder", None)
         self.__dict__.setdefault("feature_net_arch", (64,))
         self.__dict__.setdefault("g_inputs", None)
-        self.__dict__.setdefault("g_space", None)
-        self._buffers.setdefault("g_columns", None)
+        if "observation_view" not in self.__dict__:  # pickled before ĝ could read a part
+            self.observation_view = ObservationView(self.observation_space, self.g_inputs)
         self._buffers.setdefault("action_features", None)
         self._buffers.setdefault("retired", th.zeros(self.n_actions, dtype=th.bool))
         _LIVE_REPRESENTATIONS.add(self)
@@ -706,16 +724,8 @@ class ActionRepresentation(nn.Module):
         class for ĝ's first layer), but well conditioned: what an action changes is small next to
         where the agent is, and would otherwise take ĝ many epochs to single out.
         """
-        flat_obs, flat_next = self.g_view(obs), self.g_view(next_obs)
+        flat_obs, flat_next = self.observation_view(obs), self.observation_view(next_obs)
         return (th.cat([flat_obs, flat_next - flat_obs], dim=1) - self.input_mean) / self.input_std
-
-    def g_view(self, obs: th.Tensor | dict[str, th.Tensor]) -> th.Tensor:
-        """:return: The parts of an observation batch that ĝ reads (``g_inputs``), flattened, as floats."""
-        if self.g_space is not None:
-            assert isinstance(obs, dict)  # g_space exists for Dict spaces only
-            return flatten_observation({key: obs[key] for key in self.g_space.spaces}, self.g_space).float()
-        flat = flatten_observation(obs, self.observation_space).float()
-        return flat if self.g_columns is None else flat[:, self.g_columns]
 
     @th.no_grad()
     def fit_input_normalization(

@@ -9,7 +9,7 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 
-from sb3_pgra.action_representation import flat_observation_dim, flatten_observation, observation_columns
+from sb3_pgra.action_representation import ObservationView, observation_columns
 from sb3_pgra.transitions import Transitions, map_observation
 
 
@@ -251,15 +251,15 @@ def action_echo(
     :return: The columns, their keys, and the rank of their codes
     """
     rng = np.random.default_rng(seed)
-    max_transitions = min(max_transitions, max(1000, 25_000_000 // flat_observation_dim(observation_space)))
+    view = ObservationView(observation_space, g_inputs)  # what ĝ reads, flattened as ĝ flattens it
+    max_transitions = min(max_transitions, max(1000, 25_000_000 // view.width))
     index = np.arange(transitions.size)
     if transitions.size > max_transitions:
         index = np.sort(rng.choice(transitions.size, size=max_transitions, replace=False))
     actions = np.asarray(transitions.actions)[index]
     next_obs = map_observation(lambda value: th.as_tensor(np.asarray(value)[index]), transitions.next_observations)
-    flat = flatten_observation(next_obs, observation_space).numpy()
-    columns = np.arange(flat.shape[1]) if g_inputs is None else observation_columns(observation_space, g_inputs)
-    flat = flat[:, columns]
+    flat = view(next_obs).numpy()
+    columns = np.arange(flat.shape[1]) if view.columns is None else view.columns
     order = np.argsort(actions, kind="stable")
     actions, flat = actions[order], flat[order]
     repeated = actions[1:] == actions[:-1]

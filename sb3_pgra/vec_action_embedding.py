@@ -159,6 +159,7 @@ class VecActionEmbedding(VecEnvWrapper):
         self._last_obs: VecEnvObs | None = None
         self._pending: tuple[np.ndarray, np.ndarray] | None = None
         self._warned_unfitted = False
+        self._known_fitted: ActionRepresentation | None = None  # the table last seen fitted (or given)
         self.action_representation = action_representation  # set before the space refers to it
         self._check_representation(action_representation, venv, n_actions)
         super().__init__(venv, action_space=self._make_space())
@@ -304,11 +305,14 @@ class VecActionEmbedding(VecEnvWrapper):
 
     def _warn_if_unfitted(self) -> None:
         # Recording on: ActionRepresentationCallback trains the table from these steps.
-        if self._warned_unfitted or self.recording:
-            return
         representation = self.action_representation
-        if representation.owner is None or bool(representation.fitted) or not getattr(representation, "random_table", True):
-            return  # not a policy's table (warned about on adoption), fitted, or a table the user gave
+        if self._warned_unfitted or self.recording or representation is self._known_fitted:
+            return  # every step: the cheap checks first
+        if bool(representation.fitted) or not getattr(representation, "random_table", True):
+            self._known_fitted = representation  # fitted, or a table the user gave: it stays so
+            return
+        if representation.owner is None:
+            return  # not a policy's table: warned about on adoption
         self._warned_unfitted = True
         warnings.warn(
             "This PG-RA model acts through its random table, which was never fitted, and no ActionRepresentationCallback "
@@ -356,7 +360,7 @@ class VecActionEmbedding(VecEnvWrapper):
     # --- persistence, like VecNormalize ------------------------------------------------------------
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
-        for key in ("venv", "class_attributes", "_recorded", "_last_obs", "_pending"):
+        for key in ("venv", "class_attributes", "_recorded", "_last_obs", "_pending", "_known_fitted"):
             state.pop(key, None)
         return state
 
@@ -364,6 +368,7 @@ class VecActionEmbedding(VecEnvWrapper):
         self.__dict__.update(state)
         self._recorded, self._last_obs, self._pending = [], None, None
         self.__dict__.setdefault("_warned_unfitted", False)  # pickled before it existed (set_venv sets the env's own)
+        self._known_fitted = None
 
     def set_venv(self, venv: VecEnv) -> None:
         """

@@ -335,6 +335,9 @@ def test_order_columns_of_text_and_datetimes_sort_by_time_not_as_text(times, tmp
 def test_log_files_that_are_missing_empty_or_unreadable_say_so(tmp_path, monkeypatch):
     with pytest.raises(FileNotFoundError, match=r"'.*clicks\.csv' does not exist"):
         model_of(tmp_path / "clicks.csv")
+    from sb3_pgra.envs.click_model import _read_file
+
+    assert _read_file("https://example.org/clicks.csv") is None  # a URL is pandas' to open: no local checks
     (tmp_path / "empty.csv").write_bytes(b"")
     with pytest.raises(ValueError, match="is an empty file"):
         model_of(tmp_path / "empty.csv")

@@ -221,12 +221,13 @@ def _read_log(log: pd.DataFrame | str | os.PathLike, columns: list[str]) -> pd.D
 
 def _read_file(path: str | os.PathLike) -> pd.DataFrame | None:
     """:return: A parquet file's frame, ``None`` for a CSV (read by columns later); clear errors for the rest."""
-    if not os.path.isfile(path):
+    local = "://" not in os.fspath(path)  # pandas also reads URLs (http, s3, ...): those it checks itself
+    if local and not os.path.isfile(path):
         raise FileNotFoundError(
             f"The click log {os.fspath(path)!r} does not exist (working directory: {os.getcwd()}): pass the path of a "
             "CSV or .parquet file, or a DataFrame."
         )
-    if os.path.getsize(path) == 0:
+    if local and os.path.getsize(path) == 0:
         raise ValueError(f"The click log {os.fspath(path)!r} is an empty file (0 bytes): it has no header and no clicks.")
     if not os.fspath(path).endswith(".parquet"):
         return None
