@@ -31,13 +31,24 @@ DOMAINS = ("tutorials", "software")
 PAIRS = (("a2c-pgra", "a2c"), ("ppo-pgra", "ppo"))  # PG-RA learner, its vanilla counterpart
 
 
-def env_names(sigmas: list[float], boost: bool) -> list[str]:
-    """:return: The benchmark env names of the sweep: each domain with the boost (if asked) and at each σ"""
+def env_names(sigmas: list[float], boost: bool, repeats: str = "choice") -> list[str]:
+    """
+    :param repeats: The choice model's ``repeats`` (``"log"``: the ``-choice-norepeat`` domains)
+    :return: The benchmark env names of the sweep: each domain with the boost (if asked) and at each σ
+    """
+    choice = "choice-norepeat" if repeats == "log" else "choice"
     names = []
     for domain in DOMAINS:
         names += [domain] if boost else []
-        names += [f"{domain}-choice-sigma{sigma:g}" for sigma in sigmas]
+        names += [f"{domain}-{choice}-sigma{sigma:g}" for sigma in sigmas]
     return names
+
+
+def user_of(env: str) -> str:
+    """:return: ``"boost"``, ``"choice"`` or ``"choice-norepeat"``: the user model of a sweep env name"""
+    if "-choice" not in env:
+        return "boost"
+    return "choice-norepeat" if env_kwargs_for(env).get("repeats") == "log" else "choice"
 
 
 def transfer_of(env: str, out_dir: Path) -> float:
@@ -59,7 +70,7 @@ def sweep_table(results: list[dict], out_dir: Path) -> pd.DataFrame:
     for env, group in scores.groupby("env", sort=False):
         iqm = dict(zip(group["algorithm"], group["IQM"]))
         sigma = env_kwargs_for(env).get("item_bias_std", 0.0) if "-choice" in env else float("nan")
-        row: dict = {"env": env, "user": "choice" if "-choice" in env else "boost", "σ": sigma}
+        row: dict = {"env": env, "user": user_of(env), "σ": sigma}
         row["carry-over"] = transfer_of(env, out_dir)
         row.update(iqm)
         for learner, vanilla in PAIRS:
@@ -70,20 +81,28 @@ def sweep_table(results: list[dict], out_dir: Path) -> pd.DataFrame:
 
 
 def plot_sweep(table: pd.DataFrame, out_dir: Path) -> Path:
-    """PG-RA's IQM over vanilla's against σ (choice users; the boost as a line) and against the carry-over."""
+    """
+    PG-RA's IQM over vanilla's against σ (a line per domain and choice user; the boost as a dotted
+    level) and against the carry-over.
+    """
     fig, (by_sigma, by_transfer) = plt.subplots(1, 2, figsize=(11, 4))
     for domain, marker in zip(DOMAINS, ("o", "s")):
         rows = table[table["env"].str.startswith(domain)]
-        choice, boost = rows[rows["user"] == "choice"].sort_values("σ"), rows[rows["user"] == "boost"]
+        boost = rows[rows["user"] == "boost"]
         for learner, vanilla in PAIRS:
             column = f"{learner} / {vanilla}"
             if column not in rows or rows[column].isna().all():
                 continue
-            label = f"{domain}: {column}"
-            line = by_sigma.plot(choice["σ"], choice[column], marker=marker, label=label)[0]
+            line = None
+            for user in ("choice", "choice-norepeat"):
+                choice = rows[rows["user"] == user].sort_values("σ")
+                if len(choice):
+                    label = f"{domain}, {user}: {column}"
+                    line = by_sigma.plot(choice["σ"], choice[column], marker=marker, label=label)[0]
+                    by_transfer.scatter(choice["carry-over"], choice[column], marker=marker, color=line.get_color())
             if len(boost) and np.isfinite(boost[column]).all():
-                by_sigma.axhline(float(boost[column].iloc[0]), color=line.get_color(), linestyle=":", linewidth=1)
-            by_transfer.scatter(rows["carry-over"], rows[column], marker=marker, color=line.get_color(), label=label)
+                color = None if line is None else line.get_color()
+                by_sigma.axhline(float(boost[column].iloc[0]), color=color, linestyle=":", linewidth=1)
     for ax in (by_sigma, by_transfer):
         ax.axhline(1.0, color="k", linewidth=0.8)
         ax.set_ylabel("IQM return, PG-RA / vanilla")
@@ -101,6 +120,12 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.choice_sweep", description=__doc__)
     parser.add_argument("--sigmas", nargs="+", type=float, default=[0.0, 2.0, 4.0, 8.0], help="the choice model's σ values")
     parser.add_argument("--no-boost", action="store_true", help="leave out the domains with Shani's boost")
+    parser.add_argument(
+        "--repeats",
+        choices=["choice", "log"],
+        default="choice",
+        help="the choice model's response to recommending what the user just clicked: like any item, or the log's (-norepeat)",
+    )
     parser.add_argument("--algos", nargs="+", default=["a2c", "a2c-pgra", "ppo", "ppo-pgra", "ddpg-pgra"])
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
     parser.add_argument("--steps", type=int, default=200_000)
@@ -113,7 +138,8 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if any(not sigma >= 0 for sigma in args.sigmas):
         parser.error(f"--sigmas must be numbers >= 0, got {args.sigmas}")
-    grid = ["--envs", *env_names(args.sigmas, not args.no_boost), "--algos", *args.algos, "--seeds", *map(str, args.seeds)]
+    envs = env_names(args.sigmas, not args.no_boost, args.repeats)
+    grid = ["--envs", *envs, "--algos", *args.algos, "--seeds", *map(str, args.seeds)]
     grid += ["--steps", str(args.steps), "--eval-freq", str(args.steps // 10), "--eval-episodes", str(args.eval_episodes)]
     grid += ["--workers", str(args.workers), "--output", str(args.output), "--yes"]
     grid += [f"--set={override}" for override in args.overrides] + (["--report-only"] if args.report_only else [])

@@ -32,13 +32,18 @@ MAZES = {"maze4": 4, "maze8": 8, "maze12": 12, "maze16": 16, "maze20": 20}
 # may end in "-sigma<σ>", its per-item bias (e.g. tutorials-choice-sigma4), 0 without it. Any
 # recommender's name may end in "-echo": its observation echoes the recommended item's id
 # (NGramRecommenderEnv's echo_recommendation, a Dict observation; e.g. tutorials-choice-sigma0-echo).
+# "-choice-norepeat": a choice-model user whom recommending what they just clicked does not sway
+# (ChoiceResponse's repeats="log"; e.g. tutorials-choice-norepeat-sigma0).
 RECOMMENDERS = {
     "tutorials": "Tutorials",
     "software": "SoftwareTools",
     "tutorials-choice": "TutorialsChoice",
     "software-choice": "SoftwareToolsChoice",
+    "tutorials-choice-norepeat": "TutorialsChoice",
+    "software-choice-norepeat": "SoftwareToolsChoice",
 }
-_SIGMA = re.compile(r"^(?P<base>(tutorials|software)-choice)-sigma(?P<sigma>.*)$")
+_SIGMA = re.compile(r"^(?P<base>(tutorials|software)-choice(-norepeat)?)-sigma(?P<sigma>.*)$")
+_NOREPEAT = "-norepeat"
 _ECHO = "-echo"
 # "moves<n>": a user's own env of n actions, each a fixed random 2-D move (benchmarks.domains).
 _MOVES = re.compile(r"^moves(?P<n>[0-9]+)$")
@@ -91,15 +96,15 @@ def split_env_name(env: str) -> tuple[str, dict[str, Any]]:
     if moves:
         return "moves", {"n_actions": int(moves["n"])}
     match = _SIGMA.match(env)
-    if not match:
-        return env, echo
-    try:
-        sigma = float(match["sigma"])
-    except ValueError:
-        sigma = float("nan")
-    if not sigma >= 0:  # NaN too
-        raise ValueError(f"{env!r}: the choice domains take -sigma<σ> with a number σ >= 0, e.g. {match['base']}-sigma2.")
-    return match["base"], {"item_bias_std": sigma, **echo}
+    if match:
+        try:
+            sigma = float(match["sigma"])
+        except ValueError:
+            sigma = float("nan")
+        if not sigma >= 0:  # NaN too
+            raise ValueError(f"{env!r}: the choice domains take -sigma<σ> with a number σ >= 0, e.g. {match['base']}-sigma2.")
+        env, echo = match["base"], {"item_bias_std": sigma, **echo}
+    return env, ({"repeats": "log"} if env.endswith(_NOREPEAT) else {}) | echo
 
 
 def env_id_for(env: str) -> str:

@@ -15,7 +15,8 @@ Measurements behind the defaults (``python -m benchmarks.diagnostics table|obstr
   such a random walk reaches the goal and how many Maze cells it visits.
 - ``recommender``: returns of reference policies that read the user model (random, most likely
   next item, one-step greedy, planning optimum) on the recommender domains, to place the
-  learners' returns (``benchmarks.references``).
+  learners' returns (``benchmarks.references``), and how much of each return comes from
+  recommending the item just clicked again.
 - ``recommender-table``: the recommender table after the initial phase, from random actions (all
   transitions, or only the followed recommendations) or from the click log's transitions, and
   after online updates on all transitions vs the followed ones: loss, accuracy on held-out
@@ -69,7 +70,7 @@ from sb3_pgra.envs.transfer import neighbour_transfer
 from sb3_pgra.trainer import RepresentationTrainer
 from sb3_pgra.transitions import Transitions, collect_random_transitions, select_rows
 
-from .config import RECOMMENDERS, split_env_name
+from .config import RECOMMENDERS, env_id_for, env_kwargs_for, split_env_name
 from .references import evaluate_policy_returns, most_likely_next, planned_policies, reference_policies
 
 
@@ -272,14 +273,18 @@ def exploration_report(n_actuators: int, steps: int, seeds: list[int], episodes:
             print(f"- {name}, seed {seed}: " + " ".join(f"{cells}/{goals}" for cells, goals in probe.windows), flush=True)
 
 
-def recommender_report(env_ids: list[str], episodes: int, seed: int) -> None:
-    print(f"| env | policy | mean return ({episodes} episodes) | recommendations followed | mean episode length |")
-    print("|---|---|---|---|---|")
-    for env_id in env_ids:
-        env = gym.make(env_id).unwrapped
+def recommender_report(envs: list[str], episodes: int, seed: int) -> None:
+    """The reference policies on benchmark env names (``tutorials-choice-sigma0``) or gymnasium ids."""
+    print(f"| env | policy | mean return ({episodes} episodes) | recommendations followed | mean episode length "
+          "| recommends the item just clicked | return from followed repeats |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|")
+    for name_of_env in envs:
+        env = gym.make(env_id_for(name_of_env), **env_kwargs_for(name_of_env)).unwrapped
         for name, policy in {**reference_policies(env, seed), **planned_policies(env)[0]}.items():
             row = evaluate_policy_returns(env, policy, seed, episodes)
-            print(f"| {env_id} | {name} | {row['return']:.1f} | {row['followed']:.3f} | {row['length']:.1f} |", flush=True)
+            cells = [name_of_env, name, f"{row['return']:.1f}", f"{row['followed']:.3f}", f"{row['length']:.1f}",
+                     f"{row['repeated']:.3f}", f"{row['repeat_return']:.3f}"]  # fmt: skip
+            print("| " + " | ".join(cells) + " |", flush=True)
 
 
 RECOMMENDER_DOMAINS = {"sb3_pgra/Tutorials-v0": "Tutorials", "sb3_pgra/SoftwareTools-v0": "SoftwareTools"}
@@ -601,7 +606,7 @@ def main(argv: list[str] | None = None) -> None:
     box.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
     box.add_argument("--episodes", type=int, default=300)
     recommender = sub.add_parser("recommender")
-    recommender.add_argument("--envs", nargs="+", default=["sb3_pgra/Tutorials-v0", "sb3_pgra/SoftwareTools-v0"])
+    recommender.add_argument("--envs", nargs="+", default=["tutorials", "software"], help="benchmark env names or ids")
     recommender.add_argument("--episodes", type=int, default=1000)
     recommender.add_argument("--seed", type=int, default=0)
     recommender_table = sub.add_parser("recommender-table")

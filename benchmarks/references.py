@@ -78,19 +78,30 @@ def reference_policies(env: NGramRecommenderEnv, seed: int) -> dict[str, Policy]
 def evaluate_policy_returns(env: NGramRecommenderEnv, policy: Policy, seed: int, episodes: int) -> dict[str, float]:
     """
     :return: Mean undiscounted ``return`` over the episodes the learners' evaluation of ``seed``
-        plays (same reset seeds), the fraction of recommendations ``followed`` and the mean ``length``
+        plays (same reset seeds), the fraction of recommendations ``followed``, the mean
+        ``length``, the fraction of recommendations that are the item just clicked (``repeated``)
+        and the share of the return those earned when followed (``repeat_return``)
     """
-    totals, followed = [], []
+    totals, followed, repeated, repeat_reward = [], [], [], 0.0
     for episode in range(episodes):
         env.reset(seed=evaluation_seed(seed, episode))
-        total, done = 0.0, False
+        total, done, last = 0.0, False, None
         while not done:
-            _, reward, terminated, truncated, info = env.step(policy(env))
+            action = policy(env)
+            _, reward, terminated, truncated, info = env.step(action)
             total += reward
             followed.append(info["accepted"])
-            done = terminated or truncated
+            repeated.append(action == last)
+            repeat_reward += reward if info["accepted"] and action == last else 0.0
+            last, done = info["clicked"], terminated or truncated
         totals.append(total)
-    return {"return": float(np.mean(totals)), "followed": float(np.mean(followed)), "length": len(followed) / episodes}
+    return {
+        "return": float(np.mean(totals)),
+        "followed": float(np.mean(followed)),
+        "length": len(followed) / episodes,
+        "repeated": float(np.mean(repeated)),
+        "repeat_return": repeat_reward / max(float(np.sum(totals)), 1e-12),
+    }
 
 
 def reference_results(

@@ -231,6 +231,10 @@ def test_choice_domains_carry_their_sigma_and_share_the_recommender_defaults(tmp
     assert echo.env_kwargs == {"item_bias_std": 2.0, "echo_recommendation": True} and echo.normalize_reward
     assert resolve("software-echo", "a2c").env_kwargs == {"echo_recommendation": True}
     assert resolve("maze4-echo", "a2c").env_id == "maze4-echo"  # not a recommender: no suffix to read
+    fresh = resolve("software-choice-norepeat-sigma2-echo", "a2c-pgra")
+    assert fresh.env_id == "sb3_pgra:sb3_pgra/SoftwareToolsChoice-v0" and fresh.normalize_reward
+    assert fresh.env_kwargs == {"repeats": "log", "item_bias_std": 2.0, "echo_recommendation": True}
+    assert resolve("tutorials-choice-norepeat", "a2c").env_kwargs == {"repeats": "log"}
     model, _ = build_model(resolve("tutorials-choice-sigma4", "a2c"), seed=0, tensorboard_dir=tmp_path)
     venv = model.get_env()
     assert isinstance(venv, VecNormalize) and not venv.norm_obs and venv.gamma == 0.9  # rewards scaled, obs as they are
@@ -245,6 +249,11 @@ def test_choice_domains_carry_their_sigma_and_share_the_recommender_defaults(tmp
         "tutorials", "tutorials-choice-sigma0", "tutorials-choice-sigma2",
         "software", "software-choice-sigma0", "software-choice-sigma2",
     ]  # fmt: skip
+    assert choice_sweep.env_names([0.0], boost=False, repeats="log") == [
+        "tutorials-choice-norepeat-sigma0", "software-choice-norepeat-sigma0",
+    ]  # fmt: skip
+    users = ("software", "software-choice-sigma2", "tutorials-choice-norepeat-sigma0")
+    assert [choice_sweep.user_of(env) for env in users] == ["boost", "choice", "choice-norepeat"]
 
 
 def test_the_sweep_table_divides_pgra_by_vanilla_and_reads_the_carry_over(tmp_path):

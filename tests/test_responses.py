@@ -143,8 +143,9 @@ def test_bad_response_arguments_name_the_fix():
         NGramRecommenderEnv(model, response=choice)
     with pytest.raises(ValueError, match="acceptance_boost must be >= 1"):
         BoostResponse(0.5)
-    with pytest.raises(ValueError, match="item_bias_std is the choice model's"):
-        gym.make("sb3_pgra/Tutorials-v0", item_bias_std=1.0)
+    for kwargs in ({"item_bias_std": 1.0}, {"repeats": "log"}):
+        with pytest.raises(ValueError, match="item_bias_std and repeats are the choice model's"):
+            gym.make("sb3_pgra/Tutorials-v0", **kwargs)
 
 
 def test_from_log_builds_a_choice_user_and_its_env_kwargs_rebuild_it():
@@ -162,3 +163,43 @@ def test_from_log_builds_a_choice_user_and_its_env_kwargs_rebuild_it():
         log, min_clicks=0, feature_dim=2, response="choice", response_kwargs={**settings, "bias_scope": "context"}
     )
     assert context.response.bias_scope == "context"
+
+
+def test_context_tokens_name_each_rows_context_newest_first():
+    model = model_of("abc", "abd", "ab", n=3)
+    ngram, end = model.ngram, model.ngram.end
+    tokens = ngram.context_tokens()
+    assert tokens.shape == (len(ngram.indptr) - 1, 2)
+    assert tokens[ngram.row([A, B])].tolist() == [B, A]
+    assert tokens[ngram.row([end, A])].tolist() == [A, end]
+    assert tokens[ngram.row([end, end])].tolist() == [end, end]
+    assert tokens[ngram.row([C, B])].tolist() == [B, end]  # unseen: backs off to the row of b alone
+    assert tokens[ngram.row([D, D])].tolist() == [D, end]
+
+
+def test_with_repeats_from_the_log_a_just_clicked_item_gains_nothing():
+    # n = 2. After a: b twice, c once, the end once; after b: d once, the end twice.
+    model = model_of("abd", "ab", "ac", "a", features={"a": [0.0], "b": [1.0], "c": [3.0], "d": [1.0]})
+    ngram = model.ngram
+    settings = {"item_bias_std": 0.5, "random_rate": 0.5, "likely_rate": 0.9}
+    choice = ChoiceResponse.calibrate(model, **settings)
+    fresh = ChoiceResponse.calibrate(model, **settings, repeats="log")
+    assert (fresh.intercept, fresh.slope, fresh.repeats, choice.repeats) == (choice.intercept, choice.slope, "log", "choice")
+    after_a, after_b = ngram.row([A]), ngram.row([B])
+    assert fresh.acceptance(ngram, after_a, A) == 0.0  # the log never shows a again after a
+    assert fresh.acceptance(ngram, after_b, B) == 0.0
+    assert choice.acceptance(ngram, after_a, A) > 0.0
+    for row, item in ((after_a, B), (after_a, C), (after_a, D), (after_b, A), (after_b, D)):
+        assert fresh.acceptance(ngram, row, item) == choice.acceptance(ngram, row, item)
+    repeat = model_of("aab", "ab", features={"a": [0.0], "b": [1.0]})
+    again = ChoiceResponse.calibrate(repeat, random_rate=0.6, likely_rate=0.9, repeats="log")
+    assert again.acceptance(repeat.ngram, repeat.ngram.row([A]), A) == pytest.approx(1 / 3)  # P̂(a|a): a, b, b
+    rows = np.arange(len(ngram.indptr) - 1)
+    table = fresh.acceptance_table(ngram, rows)
+    np.testing.assert_allclose(table, [[fresh.acceptance(ngram, row, item) for item in range(4)] for row in rows])
+    no_item = {ngram.row_starts[0], ngram.row([ngram.end])}  # the unigram row, the start context
+    assert fresh.recent_mask(rows).sum(axis=1).tolist() == [0 if row in no_item else 1 for row in rows]
+    with pytest.raises(ValueError, match="repeats must be one of"):
+        ChoiceResponse.calibrate(model, **settings, repeats="never")
+    with pytest.raises(ValueError, match="one row per n-gram row"):
+        ChoiceResponse(choice.interests, choice.features, 0.0, 1.0, recent_items=np.zeros((1, 1), dtype=np.int64))

@@ -46,7 +46,8 @@ def register_envs() -> None:
     synthetic recommender domains ``sb3_pgra/Tutorials-v0`` (1498 items) and
     ``sb3_pgra/SoftwareTools-v0`` (1843 items), and the same with a choice-model user,
     ``sb3_pgra/TutorialsChoice-v0`` and ``sb3_pgra/SoftwareToolsChoice-v0`` (kwarg
-    ``item_bias_std``, the per-item bias σ; 0 by default). Idempotent.
+    ``item_bias_std``, the per-item bias σ, 0 by default; kwarg ``repeats``, ``"choice"`` by default
+    or ``"log"`` for a user whom recommending what they just clicked does not sway). Idempotent.
     """
     entry_point = "sb3_pgra.envs.maze:MazeEnv"
     if "sb3_pgra/Maze-v0" in gym.registry:

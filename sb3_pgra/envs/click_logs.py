@@ -180,10 +180,12 @@ def synthetic_click_model(domain: SyntheticDomain, n: int = 3, feature_dim: int 
 
 
 @lru_cache(maxsize=16)
-def synthetic_choice_response(domain: SyntheticDomain, n: int, feature_dim: int, item_bias_std: float) -> ChoiceResponse:
+def synthetic_choice_response(
+    domain: SyntheticDomain, n: int, feature_dim: int, item_bias_std: float, repeats: str = "choice"
+) -> ChoiceResponse:
     """One calibrated :class:`~sb3_pgra.envs.responses.ChoiceResponse` per process and argument set (a few seconds each)."""
     model = synthetic_click_model(domain, n, feature_dim)
-    return ChoiceResponse.calibrate(model, item_bias_std=item_bias_std, seed=domain.seed)
+    return ChoiceResponse.calibrate(model, item_bias_std=item_bias_std, seed=domain.seed, repeats=repeats)
 
 
 def make_synthetic_recommender(
@@ -192,6 +194,7 @@ def make_synthetic_recommender(
     feature_dim: int = 16,
     response: str = "boost",
     item_bias_std: float = 0.0,
+    repeats: str = "choice",
     **env_kwargs: Any,
 ) -> NGramRecommenderEnv:
     """
@@ -205,16 +208,21 @@ def make_synthetic_recommender(
     :param feature_dim: Dimension of the SVD item features
     :param response: ``"boost"`` or ``"choice"``
     :param item_bias_std: σ of the choice model's per-item bias
+    :param repeats: The choice model's response to recommending an item of the context: ``"choice"``
+        (like any other item, the v0 domains as first committed) or ``"log"`` (only the log's own
+        re-click chance; :class:`~sb3_pgra.envs.responses.ChoiceResponse`)
     :param env_kwargs: Passed to :class:`NGramRecommenderEnv`
     """
     if domain not in DOMAINS:
         raise KeyError(f"Unknown domain {domain!r}; choose one of {sorted(DOMAINS)}.")
     model = synthetic_click_model(DOMAINS[domain], n, feature_dim)
     if response == "boost":
-        if item_bias_std:
-            raise ValueError("item_bias_std is the choice model's: use response='choice' (the *Choice-v0 ids) with it.")
+        if item_bias_std or repeats != "choice":
+            raise ValueError(
+                "item_bias_std and repeats are the choice model's: use response='choice' (the *Choice-v0 ids) with them."
+            )
         return NGramRecommenderEnv(model, **env_kwargs)
     if response != "choice":
         raise ValueError(f"Unknown response {response!r}: use 'boost' or 'choice'.")
-    choice = synthetic_choice_response(DOMAINS[domain], n, feature_dim, float(item_bias_std))
+    choice = synthetic_choice_response(DOMAINS[domain], n, feature_dim, float(item_bias_std), repeats)
     return NGramRecommenderEnv(model, response=choice, **env_kwargs)

@@ -62,6 +62,20 @@ class NGramModel:
                 return self.row_starts[order] + index
         return self.row_starts[0]
 
+    def context_tokens(self) -> np.ndarray:
+        """
+        :return: ``(n_rows, n - 1)`` int64, the tokens of every row's context, newest first; a
+            backed-off row of order k < n-1 knows only its last k tokens, the rest is ``end``
+        """
+        base = self.n_items + 1
+        tokens = np.full((len(self.indptr) - 1, self.n - 1), self.end, dtype=np.int64)
+        for order in range(1, self.n):
+            keys = self.context_keys[order]
+            rows = self.row_starts[order] + np.arange(len(keys))
+            for j in range(order):  # the key's digit j is the token j+1 places back
+                tokens[rows, j] = keys // base**j % base
+        return tokens
+
     def count(self, row: int, token: int) -> tuple[int, int]:
         """:return: (count of ``token`` in ``row``, position of its interval's start in the cumulative counts)"""
         lo, hi = self.indptr[row], self.indptr[row + 1]

@@ -184,8 +184,8 @@ class NGramRecommenderEnv(gym.Env):
             :class:`~sb3_pgra.envs.responses.ChoiceResponse` calibrated on the log, over the
             model's item features) or a response model
         :param response_kwargs: For ``"choice"``: :meth:`ChoiceResponse.calibrate`'s
-            ``item_bias_std`` (σ), ``random_rate``, ``likely_rate``, ``bias_scope``, ``n_contexts``
-            and ``seed`` (default: the model's ``seed``)
+            ``item_bias_std`` (σ), ``random_rate``, ``likely_rate``, ``bias_scope``, ``n_contexts``,
+            ``repeats`` and ``seed`` (default: the model's ``seed``)
         :param echo_recommendation: Observe the last recommended item too (see the class)
         :return: The env; build more like it (for a VecEnv) from its :attr:`env_kwargs`
         """

@@ -11,7 +11,8 @@ whatever the response model.
   and RecSim NG's multinomial logit over user-document distance; RecoGym's per-item bias, Rohde et
   al. 2018): the user takes the recommendation with a logistic chance of the affinity between the
   context's interest and r's features, plus a per-item bias ``μ_r ~ N(0, σ²)``. ``σ = 0`` makes
-  acceptance smooth in the features; a large σ makes it item-specific.
+  acceptance smooth in the features; a large σ makes it item-specific. With ``repeats="log"`` an
+  item the user has just clicked gains nothing from being recommended again.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ if TYPE_CHECKING:
 
 RESPONSES = ("boost", "choice")
 BIAS_SCOPES = ("item", "context")
+REPEATS = ("choice", "log")
 RANDOM_FOLLOW_RATE = 0.02  # the boost's floor ε; random recommendations were followed 2.1-2.4% of the time there
 LIKELY_FOLLOW_RATE = 0.85  # "the most likely next item at a high rate" (the boost: 0.98); measured: on the
 # synthetic domains the rate saturates near 0.9-0.92 as β grows, so 0.9 would leave β ill-determined
@@ -116,6 +118,16 @@ class ChoiceResponse:
     contexts either, as with the boost. The draws are deterministic in ``bias_seed`` (a hash of the
     item, or of the pair: no table is stored).
 
+    Repeats: the items of the context itself (the n-1 clicks just made) lie close to its interest
+    on most logs, so with ``repeats="choice"`` (the default, the v0 domains) the user takes a
+    recommendation to click again what they just clicked as readily as any other close item.
+    Measured on the synthetic domains at σ = 0 (``benchmarks/RESULTS.md``, "the repeat loop"), 65-70%
+    of the planning optimum's return then came from recommending the item just clicked, again
+    and again. With ``repeats="log"`` (:attr:`recent_items` set) the user clicks an item of the
+    context only as the log says, ``p = P̂(r|c)``: recommending it again changes nothing, as
+    recommenders that filter what was just consumed assume. A backed-off n-gram row knows only
+    its last tokens, so only those count as the context there.
+
     Build it with :meth:`calibrate`, which solves for b and β.
 
     :param interests: ``(n_rows, d)`` u of every n-gram row (zeros for a row that only ends sessions)
@@ -125,6 +137,9 @@ class ChoiceResponse:
     :param item_bias_std: σ ≥ 0
     :param bias_seed: Seeds μ
     :param bias_scope: ``"item"`` (μ_r) or ``"context"`` (μ_{c,r})
+    :param recent_items: ``(n_rows, n - 1)`` the tokens of every row's context
+        (:meth:`~sb3_pgra.envs.ngrams.NGramModel.context_tokens`; ``K`` for none), whose
+        recommendation adds nothing (``repeats="log"``); ``None``: no such items
     """
 
     interests: np.ndarray
@@ -134,10 +149,36 @@ class ChoiceResponse:
     item_bias_std: float = 0.0
     bias_seed: int = 0
     bias_scope: str = "item"
+    recent_items: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if self.bias_scope not in BIAS_SCOPES:
             raise ValueError(f"bias_scope must be one of {list(BIAS_SCOPES)}, got {self.bias_scope!r}.")
+        if self.recent_items is not None and self.recent_items.shape[0] != self.interests.shape[0]:
+            raise ValueError(
+                f"recent_items has {self.recent_items.shape[0]} rows but interests {self.interests.shape[0]}: one row per "
+                "n-gram row (NGramModel.context_tokens())."
+            )
+
+    @property
+    def repeats(self) -> str:
+        """``"log"`` if an item of the context is clicked only as the log says, else ``"choice"``"""
+        return "choice" if self.recent_items is None else "log"
+
+    def _is_recent(self, row: int, item: int) -> bool:
+        return self.recent_items is not None and item in self.recent_items[row]
+
+    def recent_mask(self, rows: np.ndarray) -> np.ndarray:
+        """:return: ``(len(rows), K)`` bool, True for the items of each row's context when ``repeats="log"``"""
+        rows = np.asarray(rows, dtype=np.int64)
+        mask = np.zeros((len(rows), len(self.features)), dtype=bool)
+        if self.recent_items is not None:
+            tokens = self.recent_items[rows]
+            owner = np.repeat(np.arange(len(rows)), tokens.shape[1])
+            items = tokens.ravel()
+            kept = items < len(self.features)  # K: no token there
+            mask[owner[kept], items[kept]] = True
+        return mask
 
     @cached_property
     def _shared_biases(self) -> np.ndarray:
@@ -166,10 +207,14 @@ class ChoiceResponse:
         return self.intercept - self.slope * distances + self.item_biases(rows)
 
     def follow_probabilities(self, rows: np.ndarray) -> np.ndarray:
-        """:return: ``(len(rows), K)`` q, the chance to take each recommendation, whatever the log says"""
-        return expit(self.follow_logits(rows))
+        """:return: ``(len(rows), K)`` q, the chance to take each recommendation, whatever the log says (0 for a repeat)"""
+        q = expit(self.follow_logits(rows))
+        q[self.recent_mask(rows)] = 0.0
+        return q
 
     def acceptance(self, ngram: NGramModel, row: int, item: int) -> float:
+        if self._is_recent(row, item):
+            return _probability(ngram, row, item)
         difference = self.interests[row] - self.features[item]
         logit = self.intercept - self.slope * float(difference @ difference) + self._item_bias(row, item)
         q = 1.0 / (1.0 + math.exp(-logit)) if logit > -700 else 0.0  # exp overflows below -709
@@ -194,6 +239,7 @@ class ChoiceResponse:
         seed: int = 0,
         n_contexts: int = CALIBRATION_CONTEXTS,
         bias_scope: str = "item",
+        repeats: str = "choice",
     ) -> ChoiceResponse:
         """
         Solve for b and β with σ = 0 so that, over contexts drawn as the log's clicks see them, a
@@ -212,7 +258,12 @@ class ChoiceResponse:
         :param seed: Seeds μ (``bias_seed``) and the calibration contexts
         :param n_contexts: Contexts drawn from the log for the two averages
         :param bias_scope: ``"item"`` (μ_r) or ``"context"`` (μ_{c,r})
+        :param repeats: ``"choice"``, or ``"log"``: an item of the context is clicked only as the
+            log says (see the class). b and β are solved as for ``"choice"``, so the two models
+            differ only there
         """
+        if repeats not in REPEATS:
+            raise ValueError(f"repeats must be one of {list(REPEATS)}, got {repeats!r}.")
         if item_bias_std < 0 or not np.isfinite(item_bias_std):
             raise ValueError(f"item_bias_std (σ) must be a finite number >= 0, got {item_bias_std}.")
         if not 0.0 < random_rate < likely_rate < 1.0:
@@ -257,7 +308,8 @@ class ChoiceResponse:
                 )
         slope = optimize.brentq(likely_gap, low, high, xtol=1e-8) if likely_gap(low) < 0 else low
         biases = cls(interests, features, 0.0, slope, float(item_bias_std), seed, bias_scope).item_biases(rows)
-        return cls(interests, features, intercept_for(slope), float(slope), float(item_bias_std), seed, bias_scope)
+        recent = ngram.context_tokens() if repeats == "log" else None
+        return cls(interests, features, intercept_for(slope), float(slope), float(item_bias_std), seed, bias_scope, recent)
 
 
 def pair_normals(rows: np.ndarray, n_items: int, seed: int, item: int | None = None) -> np.ndarray:
@@ -320,19 +372,18 @@ def make_response(
     likely_rate: float = LIKELY_FOLLOW_RATE,
     bias_scope: str = "item",
     n_contexts: int = CALIBRATION_CONTEXTS,
+    repeats: str = "choice",
 ) -> ResponseModel:
     """
     :param response: ``"boost"`` (:class:`BoostResponse` of ``acceptance_boost`` and
         ``acceptance_floor``), ``"choice"`` (:meth:`ChoiceResponse.calibrate` with
-        ``item_bias_std``, ``seed``, ``random_rate``, ``likely_rate``, ``bias_scope`` and
-        ``n_contexts``), or a response model, returned as it is
+        ``item_bias_std``, ``seed``, ``random_rate``, ``likely_rate``, ``bias_scope``,
+        ``n_contexts`` and ``repeats``), or a response model, returned as it is
     """
     if not isinstance(response, str):
         return response
     if response == "boost":
         return BoostResponse(acceptance_boost, acceptance_floor)
     if response == "choice":
-        return ChoiceResponse.calibrate(
-            model, item_bias_std, random_rate, likely_rate, seed, n_contexts=n_contexts, bias_scope=bias_scope
-        )
+        return ChoiceResponse.calibrate(model, item_bias_std, random_rate, likely_rate, seed, n_contexts, bias_scope, repeats)
     raise ValueError(f"Unknown response model {response!r}: use one of {list(RESPONSES)} or a ResponseModel instance.")
