@@ -1,8 +1,10 @@
 """
 Where the initial phase's time goes (``python -m benchmarks.initial_phase``): for each env and
-seed, the default phase of :class:`~sb3_pgra.ActionRepresentationCallback` run alone (``learn(1)``),
+seed, the initial phase of :class:`~sb3_pgra.ActionRepresentationCallback` run alone (``learn(1)``)
+at each ``--sizes`` (``initial_phase_steps``: the default ``"auto"``, and ``"adaptive"``'s rounds),
 its random env steps timed against the same env stepped bare, its fitting epochs and their cost,
-and the table it leaves (R² against the true moves, loss against an untrained table's). The
+and the table it leaves (R² against the true moves, loss against an untrained table's, and the
+mean move a uniform point of the box picks, against the a-priori table's). The
 envs: the Maze at 2^8, 2^12 and 2^16 actions and ``moves2000``, a user's own env of 2,000 random
 2-D moves (``benchmarks.domains``).
 
@@ -48,12 +50,12 @@ def bare_steps_per_second(env_name: str, steps: int, seed: int) -> float:
     return steps / (time.perf_counter() - start)
 
 
-def phase_row(env_name: str, seed: int) -> dict[str, float]:
-    """:return: The default initial phase's figures on one env and seed."""
+def phase_row(env_name: str, seed: int, size: str = "auto") -> dict[str, float]:
+    """:return: The initial phase's figures on one env and seed at ``initial_phase_steps=size`` ("auto" or "adaptive")."""
     set_random_seed(seed)
     venv = make_vec_env(env_id_for(env_name), n_envs=8, seed=seed, env_kwargs=env_kwargs_for(env_name))
     model = A2C(PGRAPolicy, VecActionEmbedding(venv, embedding_dim=2), seed=seed)
-    callback = ActionRepresentationCallback(seed=seed, verbose=0)
+    callback = ActionRepresentationCallback(initial_phase_steps=size, seed=seed, verbose=0)
     start = time.perf_counter()
     model.learn(1, callback=callback)
     stats = dict(callback.initial_phase_stats)
@@ -105,6 +107,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--envs", nargs="+", default=["maze8", "maze12", "moves2000", "maze16"])
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
     parser.add_argument("--curve", nargs="+", type=int, default=None, metavar="N", help="training-set sizes (see above)")
+    parser.add_argument("--sizes", nargs="+", choices=["auto", "adaptive"], default=["auto"], help="initial_phase_steps")
     args = parser.parse_args(argv)
     th.set_num_threads(1)
     if args.curve:
@@ -119,20 +122,24 @@ def main(argv: list[str] | None = None) -> None:
                           f"| {row['held_out']:.3f} | {row['train']:.3f} | {row['gain']:.3f} | {row['gap_share']:.3f} "
                           f"| {row['r2']:.3f} | {row['fit_s']:.1f} |", flush=True)  # fmt: skip
         return
-    print("| env | actions | seed | random steps | collect s | bare env steps/s | collecting steps/s | epochs "
-          "| fit s | s per epoch | softmax classes | loss (uniform) | R² | wall s |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| env | actions | seed | initial_phase_steps | random steps | rounds | collect s | bare env steps/s "
+          "| collecting steps/s | epochs | fit s | s per epoch | softmax classes | loss (uniform) | R² "
+          "| box effect (a-priori table) | wall s |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for env_name in args.envs:
         for seed in args.seeds:
-            row = phase_row(env_name, seed)
             bare = bare_steps_per_second(env_name, 20_000, seed)
-            classes = int(row["negative_samples"]) + 1 if row["negative_samples"] else int(row["n_actions"])
-            cells = [env_name, f"{row['n_actions']:,.0f}", seed, f"{row['random_steps']:,.0f}", f"{row['collect_time_s']:.1f}",
-                     f"{bare:,.0f}", f"{row['random_steps'] / row['collect_time_s']:,.0f}", f"{row['epochs']:.0f}",
-                     f"{row['fit_time_s']:.1f}", f"{row['fit_time_s'] / row['epochs']:.2f}", f"{classes:,}",
-                     f"{row['loss']:.3f} ({row['uniform_loss']:.3f})", f"{row.get('structure_r2', float('nan')):.3f}",
-                     f"{row['wall_s']:.1f}"]  # fmt: skip
-            print("| " + " | ".join(map(str, cells)) + " |", flush=True)
+            for size in args.sizes:
+                row = phase_row(env_name, seed, size)
+                classes = int(row["negative_samples"]) + 1 if row["negative_samples"] else int(row["n_actions"])
+                cells = [env_name, f"{row['n_actions']:,.0f}", seed, size, f"{row['random_steps']:,.0f}",
+                         f"{row.get('rounds', 1):.0f}", f"{row['collect_time_s']:.1f}", f"{bare:,.0f}",
+                         f"{row['random_steps'] / row['collect_time_s']:,.0f}", f"{row['epochs']:.0f}",
+                         f"{row['fit_time_s']:.1f}", f"{row['fit_time_s'] / row['epochs']:.2f}", f"{classes:,}",
+                         f"{row['loss']:.3f} ({row['uniform_loss']:.3f})", f"{row.get('structure_r2', float('nan')):.3f}",
+                         f"{row.get('box_effect', float('nan')):.2f} ({row.get('box_effect_prior', float('nan')):.2f})",
+                         f"{row['wall_s']:.1f}"]  # fmt: skip
+                print("| " + " | ".join(map(str, cells)) + " |", flush=True)
 
 
 if __name__ == "__main__":

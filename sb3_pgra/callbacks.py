@@ -5,7 +5,7 @@ from __future__ import annotations
 import time
 import warnings
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager
 from typing import Any, Literal, cast
 
 import numpy as np
@@ -17,12 +17,12 @@ from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, unwrap_vec_w
 
 from sb3_pgra.action_representation import ActionRepresentation
 from sb3_pgra.diagnostics import action_echo, table_geometry, table_image
-from sb3_pgra.trainer import RepresentationTrainer
+from sb3_pgra.initial_phase import AdaptiveSize, RoundRecord, concatenate, fit_in_rounds
+from sb3_pgra.trainer import RepresentationTrainer, negative_count
 from sb3_pgra.transitions import (
     TransitionBuffer,
     Transitions,
     collect_random_transitions,
-    concatenate_observations,
     select_rows,
 )
 from sb3_pgra.vec_action_embedding import VecActionEmbedding
@@ -99,8 +99,10 @@ class ActionRepresentationCallback(BaseCallback):
 
     :param initial_phase_steps: Random-action env steps for the initial phase; ``"auto"``
         scales with |A| for a free table and is 20k for rows from ``action_features``
-        (:func:`auto_initial_phase_steps`), or is 0 when ``initial_transitions`` are given; 0 and
-        no ``initial_transitions`` skips the phase
+        (:func:`auto_initial_phase_steps`), or is 0 when ``initial_transitions`` are given;
+        ``"adaptive"``, for a free table, takes them in rounds until the table generalises to
+        held-out steps, at most the ``"auto"`` size (:class:`~sb3_pgra.initial_phase.AdaptiveSize`,
+        with what it was measured to cost and give); 0 and no ``initial_transitions`` skips the phase
     :param initial_transitions: (s, a, s') transitions to fit the initial phase on, in the
         env's own observation encoding, besides (or instead of) random ones
     :param transition_filter: Name of a boolean ``info`` entry: only transitions where it is true
@@ -155,8 +157,10 @@ class ActionRepresentationCallback(BaseCallback):
         verbose: int = 1,
     ):
         super().__init__(verbose)
-        if initial_phase_steps != "auto" and (not isinstance(initial_phase_steps, int) or initial_phase_steps < 0):
-            raise ValueError(f"initial_phase_steps must be 'auto' or an int >= 0, got {initial_phase_steps!r}.")
+        if initial_phase_steps not in ("auto", "adaptive") and (
+            not isinstance(initial_phase_steps, int) or initial_phase_steps < 0
+        ):
+            raise ValueError(f"initial_phase_steps must be 'auto', 'adaptive' or an int >= 0, got {initial_phase_steps!r}.")
         if negative_samples not in ("auto", None) and (not isinstance(negative_samples, int) or negative_samples < 1):
             raise ValueError(f"negative_samples must be 'auto', None or an int >= 1, got {negative_samples!r}.")
         if not n_epochs > 0:
@@ -257,9 +261,10 @@ class ActionRepresentationCallback(BaseCallback):
         # A module loaded from a trained model is already fitted (the flag is saved with it).
         if not bool(self.representation.fitted):
             n_steps = self._initial_phase_size()
-            if n_steps > 0 or self.initial_transitions is not None:
+            random_steps = isinstance(n_steps, AdaptiveSize) or n_steps > 0
+            if random_steps or self.initial_transitions is not None:
                 self.run_initial_phase(n_steps, progress_bar=bool(self.locals.get("progress_bar", False)))
-            if n_steps > 0:
+            if random_steps:
                 self._restart_episodes()
         self._set_recording()
 
@@ -313,58 +318,80 @@ class ActionRepresentationCallback(BaseCallback):
             self.wrapper.pop_recorded()  # a rollout cut short must not leak into the next learn()
 
     # --- the initial phase ------------------------------------------------------------------------
-    def _initial_phase_size(self) -> int:
-        if self.initial_phase_steps == "auto":
+    def _initial_phase_size(self) -> int | AdaptiveSize:
+        if self.initial_phase_steps in ("auto", "adaptive"):
             if self.initial_transitions is not None:
                 return 0
             representation = self.representation
-            return auto_initial_phase_steps(representation.n_actions, representation.action_features is not None)
+            feature_rows = representation.action_features is not None
+            cap = auto_initial_phase_steps(representation.n_actions, feature_rows)
+            if feature_rows or self.initial_phase_steps == "auto":
+                return cap
+            full_softmax = negative_count(self.negative_samples, representation.n_actions) is None
+            return AdaptiveSize.for_actions(representation.n_actions, cap, full_softmax)
         return int(self.initial_phase_steps)
 
-    def run_initial_phase(self, n_steps: int, progress_bar: bool = False) -> dict[str, float]:
+    def run_initial_phase(self, n_steps: int | AdaptiveSize, progress_bar: bool = False) -> dict[str, float]:
         """
-        Collect ``n_steps`` random-action transitions (those ``transition_filter`` keeps), add the
+        Collect random-action transitions (those ``transition_filter`` keeps), add the
         ``initial_transitions``, and fit the module on them until the loss plateaus. Fills and
         returns ``initial_phase_stats``.
 
-        :param n_steps: Number of random-action env steps
+        :param n_steps: Number of random-action env steps, or the rule that takes them in rounds
+            until the table generalises (:class:`~sb3_pgra.initial_phase.AdaptiveSize`, the
+            ``"auto"`` size of a free table)
         :param progress_bar: Show a bar for the random steps and one for the fitting epochs (with
             the loss), as SB3's ``learn(progress_bar=True)`` does for training, which turns them on
         """
         assert self.wrapper is not None
-        start = time.perf_counter()
+        start, collect_time = time.perf_counter(), 0.0
         self._announce_initial_phase(n_steps)
-        parts = [] if self.initial_transitions is None else [self.initial_transitions]
-        if n_steps > 0:
-            with progress(progress_bar, total=n_steps, desc="PG-RA initial phase: random steps", unit="step") as bar:
+
+        def collect(steps: int) -> Transitions:
+            nonlocal collect_time
+            began = time.perf_counter()
+            with progress(progress_bar, total=steps, desc="PG-RA initial phase: random steps", unit="step") as bar:
                 venv, key = self.wrapper.venv, self.wrapper.informative_key
-                parts.append(collect_random_transitions(venv, n_steps, self._rng, key, None if bar is None else bar.update))
-        data = Transitions._make(concatenate_observations(list(part)) for part in zip(*parts)) if parts else None
-        if data is None or data.size == 0:
-            raise ValueError(
-                f"The initial phase has no transition to fit: {n_steps} random steps kept none under "
-                f"transition_filter={self.wrapper.informative_key!r}. Take more steps, or pass initial_transitions."
-            )
-        collect_time = time.perf_counter() - start
-        self._check_action_echo(data)
+                data = collect_random_transitions(venv, steps, self._rng, key, None if bar is None else bar.update)
+            collect_time += time.perf_counter() - began
+            return data
+
+        def epoch_bar() -> AbstractContextManager[Any]:
+            return progress(progress_bar, total=self.max_initial_epochs, desc="PG-RA initial phase: fitting", unit="epoch")
+
+        rounds: list[RoundRecord] = []
+        if isinstance(n_steps, AdaptiveSize):
+            data, rounds = fit_in_rounds(n_steps, self.trainer, collect, self._prepare_fit, self.max_initial_epochs, epoch_bar)
+            epochs, random_steps = sum(record.epochs for record in rounds), rounds[-1].random_steps
+            loss, accuracy = rounds[-1].training_loss, rounds[-1].accuracy
+        else:
+            parts = [] if self.initial_transitions is None else [self.initial_transitions]
+            parts += [collect(n_steps)] if n_steps > 0 else []
+            data, random_steps = concatenate(parts) if parts else None, n_steps
+            self._prepare_fit(data)
+            with epoch_bar() as bar:
+                epochs, loss, accuracy = self.trainer.fit_until_plateau(
+                    data, self.max_initial_epochs, self.plateau_tolerance, self.plateau_patience, bar
+                )
         self.buffer.add(data)
-        self.representation.fit_input_normalization(*self.trainer.to_tensors(data)[::2])
-        with progress(progress_bar, total=self.max_initial_epochs, desc="PG-RA initial phase: fitting", unit="epoch") as bar:
-            epochs, loss, accuracy = self.trainer.fit_until_plateau(
-                data, self.max_initial_epochs, self.plateau_tolerance, self.plateau_patience, bar
-            )
         self.representation.fitted.fill_(True)
         self.initial_phase_stats = {
             "transitions": float(data.size),
-            "random_steps": float(n_steps),
+            "random_steps": float(random_steps),
             "given_transitions": float(0 if self.initial_transitions is None else self.initial_transitions.size),
             "epochs": float(epochs),
             "loss": loss,
-            "uniform_loss": float(np.log(self.trainer.loss_classes)),  # an unlearned table's loss, to compare with
+            # an unlearned table's loss, to compare with (the rounds measure theirs over all actions)
+            "uniform_loss": float(np.log(self.representation.n_actions if rounds else self.trainer.loss_classes)),
             "accuracy": accuracy,
             "collect_time_s": collect_time,
             "fit_time_s": time.perf_counter() - start - collect_time,
         }
+        if rounds:
+            last = rounds[-1]
+            self.initial_phase_stats.update(
+                rounds=float(len(rounds)), held_out_loss=last.held_out_loss, gap_share=last.gap_share
+            )
         self.initial_phase_stats.update(self._table_geometry())
         self._log_table_image()
         for key, value in self.initial_phase_stats.items():
@@ -483,12 +510,31 @@ class ActionRepresentationCallback(BaseCallback):
             env.action_space = space
             env = env.venv
 
-    def _announce_initial_phase(self, n_steps: int) -> None:
+    def _prepare_fit(self, data: Transitions | None) -> None:
+        """Before the first fit: refuse an empty phase, check for an echo, standardise ĝ's inputs."""
+        assert self.wrapper is not None
+        if data is None or data.size == 0:
+            raise ValueError(
+                "The initial phase has no transition to fit: its random steps kept none under "
+                f"transition_filter={self.wrapper.informative_key!r}. Take more steps, or pass initial_transitions."
+            )
+        self._check_action_echo(data)
+        self.representation.fit_input_normalization(*self.trainer.to_tensors(data)[::2])
+
+    def _announce_initial_phase(self, n_steps: int | AdaptiveSize) -> None:
         if self.verbose < 1:
             return
         given = 0 if self.initial_transitions is None else self.initial_transitions.size
         n_actions = self.representation.n_actions
-        sources = [f"{n_steps:,} random env steps ({n_steps / n_actions:.0f} per action of {n_actions:,})"] if n_steps else []
+        if isinstance(n_steps, AdaptiveSize):
+            sources = [
+                f"random env steps in rounds, {n_steps.first_round:,} ({n_steps.first_round / n_actions:.0f} per action "
+                f"of {n_actions:,}) doubling up to {n_steps.max_steps:,} until the table predicts held-out steps about "
+                "as well as the ones it fits,"
+            ]
+        else:
+            per_action = n_steps / n_actions
+            sources = [f"{n_steps:,} random env steps ({per_action:.0f} per action of {n_actions:,})"] if n_steps else []
         sources += [f"{given:,} given transitions"] if given else []
         print(
             f"PG-RA initial phase: {' and '.join(sources)}, then up to {self.max_initial_epochs} fitting epochs of f̂/ĝ, "
@@ -517,8 +563,9 @@ class ActionRepresentationCallback(BaseCallback):
         if self.verbose < 1:
             return
         n_actions = self.representation.n_actions
+        rounds = f" in {stats['rounds']:.0f} rounds" if "rounds" in stats else ""
         lines = [
-            f"PG-RA initial phase: {stats['transitions']:.0f} transitions ({stats['random_steps']:.0f} random steps), "
+            f"PG-RA initial phase: {stats['transitions']:.0f} transitions ({stats['random_steps']:.0f} random steps{rounds}), "
             f"{stats['epochs']:.0f} epochs, {stats['collect_time_s']:.1f}s collecting, {stats['fit_time_s']:.1f}s fitting",
             f"  loss {stats['loss']:.3f}: {gain:.3f} nats below an untrained table's {stats['uniform_loss']:.3f}",
             f"  accuracy {stats['accuracy']:.3f} over all {n_actions} actions ({stats['accuracy'] * n_actions:.0f}x chance; "

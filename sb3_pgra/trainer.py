@@ -27,6 +27,7 @@ SAMPLED_SOFTMAX_ABOVE = 8192
 # sampled step's time at 2^16 x 16, not the 512 of a whole minibatch).
 _ACCURACY_SAMPLE = 4096
 _ACCURACY_ROWS = 64
+_LOSS_ENTRIES = 2**21  # (transitions x actions) scores per forward pass when a loss is only measured
 
 
 def auto_negative_samples(n_actions: int) -> int | None:
@@ -264,6 +265,51 @@ class RepresentationTrainer:
             bar.total = epochs
         # The last pass's shuffle doubles as the accuracy's random sample.
         return epochs, loss, self.representation.accuracy(*select_rows(tensors, order[:_ACCURACY_SAMPLE]))
+
+    def measured_loss(self, data: Transitions | tuple) -> float:
+        """
+        :param data: Transitions, or the tuple of tensors :meth:`to_tensors` makes of them
+        :return: The loss over all actions on ``data``, without a gradient, in chunks
+        """
+        tensors = self.to_tensors(data) if isinstance(data, Transitions) else data
+        size, total = len(tensors[1]), 0.0
+        with th.no_grad():
+            for chunk in th.split(th.arange(size), max(1, _LOSS_ENTRIES // self.representation.n_actions)):
+                total += float(self.representation.loss(*select_rows(tensors, chunk))) * len(chunk)
+        return total / max(size, 1)
+
+    def fit_until_held_out_plateau(
+        self, data: Transitions, held_out: Transitions, max_epochs: int, min_gain_share: float, patience: int, bar: Any = None
+    ) -> tuple[int, float, float]:
+        """
+        Shuffled full passes over ``data`` until ``patience`` passes in a row improve the loss on
+        ``held_out`` (over all actions) by less than ``min_gain_share`` of its gain so far over an
+        untrained table, at most ``max_epochs``. Measured early on, when the loss barely moves
+        from its untrained value, the gain is small too, so a slow start does not end the fit.
+
+        :param held_out: Transitions the fit does not train on; the first 4,096 are measured
+        :param bar: A progress bar to advance per pass, with the held-out loss
+        :return: The passes taken, the last held-out loss, and the accuracy on the measured held-out transitions
+        """
+        tensors = self.to_tensors(data)
+        held = select_rows(self.to_tensors(held_out), slice(_ACCURACY_SAMPLE))
+        uniform = float(np.log(self.representation.n_actions))
+        best = loss = self.measured_loss(held)
+        flat_epochs, epochs = 0, 0
+        while epochs < max_epochs and flat_epochs < patience:
+            order = th.as_tensor(self.rng.permutation(data.size))
+            for rows in th.split(order, self.batch_size):
+                self.step(*select_rows(tensors, rows))
+            epochs += 1
+            loss = self.measured_loss(held)
+            if bar is not None:
+                bar.set_postfix(held_out_loss=f"{loss:.3f}", uniform=f"{uniform:.3f}", refresh=False)
+                bar.update()
+            flat_epochs = flat_epochs + 1 if best - loss < min_gain_share * max(uniform - loss, 0.0) else 0
+            best = min(best, loss)
+        if bar is not None:
+            bar.total = epochs
+        return epochs, loss, self.representation.accuracy(*held)
 
     def _negatives(self) -> th.Tensor | None:
         k = self.negative_count

@@ -34,6 +34,19 @@ def test_fitting_learns_which_action_moved_the_point_and_stops_on_a_plateau():
     assert loss < np.log(8) - 1.0 and accuracy > 0.6  # uniform: ln 8 and 1/8; measured (seeds 0-2) 0.29-0.69, 0.68-0.86
 
 
+def test_a_fit_on_held_out_steps_stops_when_they_stop_improving_and_measures_over_all_actions():
+    both = shift_transitions(size=2560)  # the same moves: 2048 to fit, 512 held out
+    data, held = (Transitions(*(part[rows] for part in both)) for rows in (slice(0, 2048), slice(2048, None)))
+    trainer = trainer_for()
+    assert trainer.measured_loss(held) == pytest.approx(np.log(8), abs=0.2)  # untrained: near uniform over all 8
+    epochs, loss, accuracy = trainer.fit_until_held_out_plateau(data, held, 200, min_gain_share=0.01, patience=2)
+    assert 2 < epochs < 200 and loss == pytest.approx(trainer.measured_loss(held))
+    assert loss < np.log(8) - 1.0 and accuracy > 0.6
+    with th.no_grad():  # the chunked measurement is the loss of the whole batch
+        assert loss == pytest.approx(float(trainer.representation.loss(*trainer.to_tensors(held))), rel=1e-5)
+    assert trainer.fit_until_held_out_plateau(data, held, 3, min_gain_share=0.0, patience=100)[0] == 3
+
+
 def test_fitting_stops_at_the_cap():
     epochs, _, _ = trainer_for().fit_until_plateau(shift_transitions(), max_epochs=2, tolerance=0.0, patience=100)
     assert epochs == 2

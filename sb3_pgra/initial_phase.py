@@ -1,0 +1,168 @@
+"""
+How many random transitions the initial phase takes when its size is ``"adaptive"``, and how long it
+fits them: rounds of random steps, doubling, each fitted until the loss on held-out steps stops
+improving, until the table predicts held-out steps about as well as those it was fitted on.
+
+Measured (``benchmarks/RESULTS.md``, "A user's first hour"): a fixed 50 transitions per action
+spent most of the phase fitting data the table did not need. At 16 per action, Maze-2^8 and 2^12
+reached the R² of 50 per action against the true displacements (0.868 against 0.870, 0.884
+against 0.886), and a 2,000-action env of random 2-D moves peaked at 8 per action (0.956 against
+0.871 at 50). The held-out loss alone does not say when to stop collecting (on the 2,000 moves it
+kept improving while R² fell), but the generalisation gap does: (held-out loss − training loss) /
+(untrained loss − held-out loss) fell below 0.15 at 16, 16 and 8 per action on those three envs,
+where their R² was already within 0.02 of the best.
+
+Between 1,024 and 8,192 actions, where the later updates use the full softmax, the rounds fit a
+sampled one (255 negatives): on Maze-2^12 at 32,768 transitions it reached the full softmax's R²
+(0.866 against 0.868 after 20 epochs) at a fifth of its time per epoch. The losses the rounds
+compare are always measured over all actions.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from contextlib import AbstractContextManager, nullcontext
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from sb3_pgra.trainer import RepresentationTrainer
+from sb3_pgra.transitions import Transitions, concatenate_observations, select_rows
+
+FIRST_ROUND_PER_ACTION = 8  # random steps per action in the first round
+MIN_FIRST_ROUND = 2048  # ... and at least this many
+HELD_OUT_SHARE = 0.25  # held-out steps per round, as a share of the first round's (at least MIN_HELD_OUT)
+MIN_HELD_OUT = 2048
+GAP_SHARE = 0.15  # the table generalises once its held-out gap is below this share of its gain
+MIN_GAIN_SHARE = 0.01  # an epoch that improves the held-out loss by less than this share of the gain is flat
+MEASURED_ROWS = 4096  # training transitions the gap's training loss is measured on, at most
+PHASE_NEGATIVES = 255  # the rounds' sampled softmax ...
+PHASE_SAMPLED_ABOVE = 1024  # ... above this many actions (up to the full softmax's limit, SAMPLED_SOFTMAX_ABOVE)
+
+
+@dataclass(frozen=True)
+class AdaptiveSize:
+    """
+    The rule of an ``"adaptive"`` initial phase: a first round of ``first_round`` random steps and
+    ``held_out`` more that it is not fitted on; epochs until the held-out loss improves by less
+    than ``min_gain_share`` of its gain over an untrained table (``patience`` epochs in a row);
+    then, unless the gap between the held-out and the training loss is below ``gap_share`` of that
+    gain, another round that doubles the steps so far (the held-out ones join the training data)
+    with new held-out steps, until ``max_steps`` are taken. Every transition ends in the replay
+    buffer.
+
+    :param max_steps: Cap on the random steps, held-out ones included
+        (:func:`~sb3_pgra.callbacks.auto_initial_phase_steps`)
+    :param first_round: Random steps of the first round
+    :param held_out: Random steps held out in each round
+    :param gap_share: The stopping threshold on (held-out − training loss) / (untrained − held-out loss)
+    :param min_gain_share: An epoch's held-out improvement below this share of the gain is flat
+    :param patience: Flat epochs in a row that end a round's fit
+    :param negative_samples: The rounds' loss: ``None`` for the later updates' own, or K of a
+        sampled softmax (a trainer of its own)
+    """
+
+    max_steps: int
+    first_round: int
+    held_out: int
+    gap_share: float = GAP_SHARE
+    min_gain_share: float = MIN_GAIN_SHARE
+    patience: int = 2
+    negative_samples: int | None = None
+
+    @classmethod
+    def for_actions(cls, n_actions: int, max_steps: int, full_softmax: bool = True) -> AdaptiveSize:
+        """
+        :param full_softmax: The later updates use the full softmax (a sampled one is then used
+            above 1,024 actions)
+        :return: The default rule for ``n_actions`` actions, capped at ``max_steps``
+        """
+        first = max(MIN_FIRST_ROUND, FIRST_ROUND_PER_ACTION * int(n_actions))
+        held_out = max(MIN_HELD_OUT, int(HELD_OUT_SHARE * first))
+        if first + held_out > max_steps:  # a small cap: the same shares of it
+            held_out = max(1, int(max_steps * HELD_OUT_SHARE / (1 + HELD_OUT_SHARE)))
+            first = max(1, int(max_steps) - held_out)
+        sampled = PHASE_NEGATIVES if full_softmax and n_actions > PHASE_SAMPLED_ABOVE else None
+        return cls(int(max_steps), first, held_out, negative_samples=sampled)
+
+
+def concatenate(parts: list[Transitions]) -> Transitions:
+    """:return: The transitions of ``parts``, in order"""
+    return Transitions._make(concatenate_observations(list(part)) for part in zip(*parts))
+
+
+@dataclass(frozen=True)
+class RoundRecord:
+    """
+    One round of an adaptive phase.
+
+    :param random_steps: Random steps taken so far, this round's held-out ones included
+    :param transitions: Transitions the round fitted on
+    :param epochs: Its fitting epochs
+    :param training_loss: Loss on up to 4,096 of them after the fit
+    :param held_out_loss: Loss on (up to 4,096 of) its held-out transitions
+    :param gap_share: (held-out − training loss) / (untrained − held-out loss)
+    :param accuracy: Accuracy on the held-out transitions
+    """
+
+    random_steps: int
+    transitions: int
+    epochs: int
+    training_loss: float
+    held_out_loss: float
+    gap_share: float
+    accuracy: float
+
+
+def fit_in_rounds(
+    rule: AdaptiveSize,
+    trainer: RepresentationTrainer,
+    collect: Callable[[int], Transitions],
+    prepare: Callable[[Transitions], None],
+    max_epochs: int,
+    epoch_bar: Callable[[], AbstractContextManager[Any]] = nullcontext,
+) -> tuple[Transitions, list[RoundRecord]]:
+    """
+    Run the rounds of ``rule``.
+
+    :param trainer: The later updates' trainer (the rounds use its settings, and its loss unless
+        the rule names another)
+    :param collect: Takes that many random env steps and returns the transitions kept
+    :param prepare: Called once with the first round's transitions before any fit (ĝ's input
+        normalisation, the echo check)
+    :param max_epochs: Cap on each round's epochs
+    :param epoch_bar: Makes a context manager of a progress bar for a round's epochs (or of ``None``)
+    :return: Every transition collected, and one record per round
+    """
+    uniform = float(np.log(trainer.representation.n_actions))
+    rng = np.random.default_rng(trainer.rng.integers(2**63))
+    if rule.negative_samples is not None and rule.negative_samples != trainer.negative_count:
+        trainer = RepresentationTrainer(
+            trainer.representation, trainer.learning_rate, trainer.batch_size, rule.negative_samples, trainer.rng
+        )
+    steps = rule.first_round
+    train = collect(steps)
+    prepare(train)
+    records: list[RoundRecord] = []
+    while True:
+        held = collect(rule.held_out)
+        steps += rule.held_out
+        if held.size == 0:  # a filter kept none: nothing to stop on, so the cap's size with a plain fit
+            raise ValueError(
+                "The initial phase's held-out random steps kept no transition to measure the table on: pass "
+                "initial_phase_steps=<a number> (or initial_transitions) so that it fits without measuring."
+            )
+        with epoch_bar() as bar:
+            epochs, held_loss, accuracy = trainer.fit_until_held_out_plateau(
+                train, held, max_epochs, rule.min_gain_share, rule.patience, bar
+            )
+        sample = rng.permutation(train.size)[:MEASURED_ROWS]
+        train_loss = trainer.measured_loss(Transitions(*select_rows(train, sample)))
+        share = (held_loss - train_loss) / max(uniform - held_loss, 1e-12)
+        records.append(RoundRecord(steps, train.size, epochs, train_loss, held_loss, share, accuracy))
+        more = min(steps, rule.max_steps - steps - rule.held_out)  # double the steps so far, within the cap
+        if share < rule.gap_share or more <= 0:
+            return concatenate([train, held]), records
+        train = concatenate([train, held, collect(more)])
+        steps += more
