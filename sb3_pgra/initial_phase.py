@@ -16,6 +16,11 @@ Between 1,024 and 8,192 actions, where the later updates use the full softmax, t
 sampled one (255 negatives): on Maze-2^12 at 32,768 transitions it reached the full softmax's R²
 (0.866 against 0.868 after 20 epochs) at a fifth of its time per epoch. The losses the rounds
 compare are always measured over all actions.
+
+Its effect against the ``"auto"`` phase (``python -m benchmarks.initial_phase --sizes auto
+adaptive``, 2 seeds): R² as high or higher on Maze-2^8, 2^12 and the 2,000 moves, in 0.50-0.65,
+0.25-0.39 and 0.15-0.17 of the wall time; but rows less spread over the box on Maze-2^8 (a
+uniform box point picks a move of mean length 0.44 against 0.55-0.57), so it is not the default.
 """
 
 from __future__ import annotations
