@@ -338,8 +338,8 @@ class ActionRepresentationCallback(BaseCallback):
         returns ``initial_phase_stats``.
 
         :param n_steps: Number of random-action env steps, or the rule that takes them in rounds
-            until the table generalises (:class:`~sb3_pgra.initial_phase.AdaptiveSize`, the
-            ``"auto"`` size of a free table)
+            until the table generalises (:class:`~sb3_pgra.initial_phase.AdaptiveSize`,
+            ``initial_phase_steps="adaptive"`` on a free table)
         :param progress_bar: Show a bar for the random steps and one for the fitting epochs (with
             the loss), as SB3's ``learn(progress_bar=True)`` does for training, which turns them on
         """
