@@ -357,3 +357,22 @@ def test_the_default_feature_width_fits_small_catalogues():
     model = build_click_model(clicks("abcd", "bcda", "cdab"), order_col="t", min_clicks=1)  # 4 items < 16
     assert model.features.shape == (4, 4)
     assert build_click_model(synthetic_click_log(60, 500, seed=0), order_col="position", min_clicks=1).features.shape[1] == 16
+
+
+def test_without_the_recsys_extra_the_recommender_side_names_it(monkeypatch):
+    import sys
+
+    import gymnasium as gym
+
+    import sb3_pgra.envs
+
+    for name in [module for module in sys.modules if module.startswith("sb3_pgra.envs.")]:
+        if name.removeprefix("sb3_pgra.envs.") in {"click_logs", "click_model", "recommender", "responses", "planning"}:
+            monkeypatch.delitem(sys.modules, name)  # imported afresh, without pandas
+    monkeypatch.setitem(sys.modules, "pandas", None)
+    hint = r'need pandas, which the recsys extra installs: pip install "sb3-pgra\[recsys\]"'
+    with pytest.raises(ModuleNotFoundError, match=hint):
+        sb3_pgra.envs.NGramRecommenderEnv  # noqa: B018 (the attribute access is the import)
+    with pytest.raises(ModuleNotFoundError, match=hint):
+        gym.make("sb3_pgra/Tutorials-v0")
+    gym.make("sb3_pgra/Maze4-v0").close()  # the Maze needs neither

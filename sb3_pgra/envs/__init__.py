@@ -18,8 +18,8 @@ if TYPE_CHECKING:
     from sb3_pgra.envs.responses import BoostResponse, ChoiceResponse, ResponseModel
     from sb3_pgra.envs.transfer import NeighbourTransfer, neighbour_transfer
 
-# The recommender side needs pandas and scipy (about 1 s to import): loaded on first use, so
-# that Maze users never pay for it.
+# The recommender side needs pandas and scipy (the recsys extra; about 1 s to import): loaded on
+# first use, so that Maze users neither install nor pay for them.
 _LAZY = {
     **dict.fromkeys(["make_synthetic_recommender", "synthetic_click_log", "synthetic_item_structure"], "click_logs"),
     **dict.fromkeys(["PlannedPolicy", "PlanningResult", "plan_recommender"], "planning"),
@@ -31,10 +31,23 @@ _LAZY = {
 }
 
 
+RECSYS_MODULES = ("pandas", "scipy")
+
+
 def __getattr__(name: str) -> Any:
     if name not in _LAZY:
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    return getattr(importlib.import_module(f"{__name__}.{_LAZY[name]}"), name)
+    try:
+        module = importlib.import_module(f"{__name__}.{_LAZY[name]}")
+    except ModuleNotFoundError as error:
+        if error.name not in RECSYS_MODULES:
+            raise
+        raise ModuleNotFoundError(
+            f"sb3_pgra's recommender domains ({name}) need {error.name}, which the recsys extra installs: "
+            'pip install "sb3-pgra[recsys]" (the benchmarks and dev extras include it).',
+            name=error.name,
+        ) from error
+    return getattr(module, name)
 
 
 MAZE_MAX_EPISODE_STEPS = 150
@@ -64,7 +77,7 @@ def register_envs() -> None:
         for suffix, response in (("", "boost"), ("Choice", "choice")):
             gym.register(
                 f"sb3_pgra/{domain}{suffix}-v0",
-                entry_point="sb3_pgra.envs.click_logs:make_synthetic_recommender",
+                entry_point="sb3_pgra.envs:make_synthetic_recommender",  # through __getattr__: the recsys hint
                 kwargs={"domain": domain, "response": response},
             )
 
