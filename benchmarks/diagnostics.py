@@ -30,8 +30,9 @@ Measurements behind the defaults (``python -m benchmarks.diagnostics table|obstr
 - ``recommender-probe``: does a recommendation's value generalise to its neighbours in the learned
   table, as PG-RA assumes? The acceptance probability of the most likely next item, of its 10
   nearest rows and of random items. And can the policies express a good recommender: A2C + PG-RA's
-  Gaussian mean regressed to the most likely next item's row, vanilla A2C's softmax fitted by
-  cross-entropy (behaviour cloning, no RL), then played deterministically and sampled.
+  Gaussian mean regressed to the row of a reference policy's item (``--teacher``: the most likely
+  next item, or one-step greedy), vanilla A2C's softmax fitted by cross-entropy (behaviour
+  cloning, no RL), then played deterministically and sampled.
 """
 
 from __future__ import annotations
@@ -71,7 +72,7 @@ from sb3_pgra.trainer import RepresentationTrainer
 from sb3_pgra.transitions import Transitions, collect_random_transitions, select_rows
 
 from .config import RECOMMENDERS, env_id_for, env_kwargs_for, split_env_name
-from .references import evaluate_policy_returns, most_likely_next, planned_policies, reference_policies
+from .references import evaluate_policy_returns, most_likely_next, one_step_greedy, planned_policies, reference_policies
 
 
 def fitted_model(
@@ -407,10 +408,15 @@ def held_out_items_report(env_ids: list[str], seeds: list[int], logged: int, hel
                     print("| " + " | ".join(map(str, cells)) + " |", flush=True)
 
 
+def make_recommender(env: str) -> gym.Env:
+    """:return: The unwrapped env of a benchmark env name (``tutorials-choice-norepeat-sigma0``) or gymnasium id"""
+    return gym.make(env_id_for(env), **env_kwargs_for(env)).unwrapped
+
+
 def logged_pgra_model(env_id: str, seed: int, logged: int) -> A2C:
     """:return: A2C + PG-RA (the benchmark's recommender setting) right after an initial phase on the click log."""
     set_random_seed(seed)
-    venv = make_vec_env(env_id, n_envs=8, seed=seed)
+    venv = make_vec_env(env_id_for(env_id), n_envs=8, seed=seed, env_kwargs=env_kwargs_for(env_id))
     transitions = venv.env_method("logged_transitions", logged, seed, indices=[0])[0]
     model = A2C(PGRAPolicy, VecActionEmbedding(venv, embedding_dim=16), gamma=0.9, seed=seed,
                 policy_kwargs=dict(squash_mean=True))  # fmt: skip
@@ -418,13 +424,16 @@ def logged_pgra_model(env_id: str, seed: int, logged: int) -> A2C:
     return model
 
 
-def demonstrations(env_id: str, states: int, seed: int) -> tuple[th.Tensor, th.Tensor]:
-    """:return: The observations the most-likely-next-item policy visits and its choices there."""
-    env = gym.make(env_id).unwrapped
+TEACHERS = {"most-likely": most_likely_next, "greedy": one_step_greedy}
+
+
+def demonstrations(env_id: str, states: int, seed: int, teacher: str = "most-likely") -> tuple[th.Tensor, th.Tensor]:
+    """:return: The observations a reference policy (``TEACHERS``) visits and its choices there."""
+    env = make_recommender(env_id)
     observations, targets = [], []
     env.reset(seed=seed)
     for _ in range(states):
-        target = most_likely_next(env)
+        target = TEACHERS[teacher](env)
         observations.append(env._observation())
         targets.append(target)
         _, _, terminated, truncated, _ = env.step(target)
@@ -449,7 +458,7 @@ def neighbour_acceptance(env_id: str, table: np.ndarray, seed: int, contexts: in
     :return: A line: in the contexts the most-likely-next-item policy visits, the mean acceptance
         probability of that item, of its ``k`` nearest rows of ``table``, and of ``k`` random items
     """
-    env = gym.make(env_id).unwrapped
+    env = make_recommender(env_id)
     nearest = nearest_rows(table, k)
     rng = np.random.default_rng(seed)
     rates = {"target": [], "nearest": [], "random": []}
@@ -467,15 +476,16 @@ def neighbour_acceptance(env_id: str, table: np.ndarray, seed: int, contexts: in
             f"{mean['nearest']:.3f}, of {k} random items {mean['random']:.3f} ({contexts} contexts)")  # fmt: skip
 
 
-def recommender_probe(env_ids: list[str], seed: int, states: int, epochs: int, episodes: int) -> None:
-    print("| env | policy | fitted by | epochs | target item chosen (demo states) | deterministic return (followed) "
-          "| sampled (followed) |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|")
+def recommender_probe(env_ids: list[str], seed: int, states: int, epochs: int, episodes: int, teacher: str) -> None:
+    print("| env | teacher | policy | fitted by | epochs | target item chosen (demo states) "
+          "| deterministic return (followed) | sampled (followed) |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|")
     for env_id in env_ids:
-        obs, targets = demonstrations(env_id, states, seed)
+        obs, targets = demonstrations(env_id, states, seed, teacher)
         pgra = logged_pgra_model(env_id, seed, logged=100_000).policy
         table = pgra.action_representation.action_embeddings().detach()
-        vanilla = A2C("MlpPolicy", make_vec_env(env_id, n_envs=1, seed=seed), gamma=0.9, seed=seed).policy
+        vanilla_env = make_vec_env(env_id_for(env_id), n_envs=1, seed=seed, env_kwargs=env_kwargs_for(env_id))
+        vanilla = A2C("MlpPolicy", vanilla_env, gamma=0.9, seed=seed).policy
 
         def row_error(o: th.Tensor, t: th.Tensor, p=pgra, rows=table) -> th.Tensor:
             return ((p.get_distribution(o).distribution.mean - rows[t]) ** 2).sum(dim=1).mean()
@@ -490,7 +500,7 @@ def recommender_probe(env_ids: list[str], seed: int, states: int, epochs: int, e
             ("A2C + PG-RA (Gaussian mean, std 1)", "regression to the target's row"): pgra.predict_discrete,
             ("vanilla A2C (softmax)", "cross-entropy"): lambda o, d, p=vanilla: p.predict(o, deterministic=d)[0],
         }
-        env = gym.make(env_id).unwrapped
+        env = make_recommender(env_id)
         for (name, fitted_by), act in probes.items():
             with th.no_grad():
                 hit = float((th.as_tensor(act(obs.numpy(), True)) == targets).float().mean())
@@ -499,7 +509,8 @@ def recommender_probe(env_ids: list[str], seed: int, states: int, epochs: int, e
                 for deterministic in (True, False)
             ]
             cells = [f"{row['return']:.1f} ({row['followed']:.2f})" for row in played]
-            print(f"| {env_id} | {name} | {fitted_by} | {epochs} | {hit:.3f} | {cells[0]} | {cells[1]} |", flush=True)
+            row = [env_id, teacher, name, fitted_by, str(epochs), f"{hit:.3f}", *cells]
+            print("| " + " | ".join(row) + " |", flush=True)
 
 
 def choice_report(domains: list[str], sigmas: list[float], contexts: int, seed: int) -> None:
@@ -625,6 +636,7 @@ def main(argv: list[str] | None = None) -> None:
     probe.add_argument("--states", type=int, default=20_000)
     probe.add_argument("--epochs", type=int, default=30)
     probe.add_argument("--episodes", type=int, default=100)
+    probe.add_argument("--teacher", choices=list(TEACHERS), default="most-likely", help="the reference policy cloned")
     choice = sub.add_parser("choice")
     choice.add_argument("--domains", nargs="+", default=list(RECOMMENDER_DOMAINS.values()))
     choice.add_argument("--sigmas", nargs="+", type=float, default=[0.0, 1.0, 2.0, 4.0, 8.0])
@@ -647,7 +659,7 @@ def main(argv: list[str] | None = None) -> None:
     elif args.command == "recommender":
         recommender_report(args.envs, args.episodes, args.seed)
     elif args.command == "recommender-probe":
-        recommender_probe(args.envs, args.seed, args.states, args.epochs, args.episodes)
+        recommender_probe(args.envs, args.seed, args.states, args.epochs, args.episodes, args.teacher)
     elif args.command == "held-out-items":
         held_out_items_report(args.envs, args.seeds, args.logged, args.held_fraction)
     elif args.command == "echo":
