@@ -1,7 +1,7 @@
 # Defaults of the learning benchmark, per env family and algorithm. Each choice names its source.
 # Keys under `hyperparams` go to the SB3 algorithm, `policy_kwargs` to its policy, `pgra` to
 # ActionRepresentationCallback, `wrapper` to VecActionEmbedding. Override any of them from the command line
-# with --set. The table's softmax temperature is the library's default, learned (RESULTS.md 11-12);
+# with --set. The table's softmax temperature is the library's default, learned (RESULTS.md 11-12, the Maze sections);
 # --set wrapper.temperature=1.0 gives the paper's fixed one (the results before 2026-12-14 used it).
 # A string for wrapper.action_features names an attribute of the env that holds them, e.g.
 # --set wrapper.action_features=actuator_bits (the Maze's actuator bits: rows = h(bits)).
@@ -16,12 +16,12 @@ maze:                      # maze4, maze8, maze12, maze16, maze20 (sb3_pgra/Maze
     ppo:
       hyperparams:         # SB3 defaults but for the rollout size, as for ppo-pgra
         n_steps: 256       # measured: with SB3's 2048 (16k steps per update), PPO + PG-RA made too
-        batch_size: 256    # few updates to ever reach the goal on 2^12 (RESULTS.md); 8x more here
+        batch_size: 256    # few updates to ever reach the goal on 2^12 (RESULTS.md, "Maze: what the shipped defaults rest on"); 8x more here
     a2c-pgra:
       hyperparams: {}      # SB3 defaults, as the vanilla baseline
       policy_kwargs:
         log_std_init: 0.239   # std 1.27 (variance 1.6, the paper's range): samples reach the table's edge
-        # squash_mean stays off: measured, it makes A2C's std collapse and the policy fail late (RESULTS.md)
+        # squash_mean stays off: measured, it makes A2C's std collapse and the policy fail late (RESULTS.md, "Maze: what the shipped defaults rest on")
       pgra:
         freeze: true          # paper, Appendix D: on the Maze the representation is trained once
     ppo-pgra:

@@ -21,21 +21,21 @@ METRICS = ("euclidean", "dot")
 # Actions are scored in chunks, so no (batch, |A|) score matrix exists for 10^6 actions: each chunk
 # holds about _SCRATCH_SCORES scores (16 MiB of float32), at least _MAPPING_CHUNK actions: each chunk
 # costs a fixed overhead, so a small batch gets large chunks and a large batch small ones (the
-# measured chunk sizes: benchmarks/RESULTS.md, section 5b).
+# measured chunk sizes: benchmarks/RESULTS.md, "Throughput on Maze-2^12, and the mapping's chunk size", section 5b).
 _MAPPING_CHUNK = 4096
 _SCRATCH_SCORES = 2**22
 # The first pass keeps each block's best score; only the best blocks are searched for an index.
 # Blocks of 256 to 4096 cost the first pass the same at 10^6 x 16 (64: more); 256 keeps the
-# second pass's gather small (RESULTS.md, section 24).
+# second pass's gather small (RESULTS-archive.md, section 24).
 _MAPPING_BLOCK = 256
 # With masks, the rounds of blocks searched exactly (by their unmasked best score) before a row takes
 # the masked pass: its best block settles most rows when few actions are masked, and the rest search 8
-# (RESULTS.md, section 27). About this many flags per row judge whether masks leave most actions valid.
+# (RESULTS.md, "Large action sets", section 27). About this many flags per row judge whether masks leave most actions valid.
 _SEARCHED_BLOCKS = (1, 8)
 _MASK_SAMPLE = 1024
 # A masked action's score is lowered by this much, inside the matmul: the chunk's output starts as
 # the masked flags and the matmul adds onto -_MASK_PENALTY times them (beta), one pass where a
-# select or a separate addition took two or three (benchmarks/RESULTS.md, section 14). Real scores
+# select or a separate addition took two or three (benchmarks/RESULTS-archive.md, section 14). Real scores
 # are bounded by the embedding space's box, far above -_MASK_PENALTY / 2.
 _MASK_PENALTY = 3e38
 
@@ -75,7 +75,7 @@ def row_max(scores: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
     """
     :return: Each row's largest score and the first column that holds it, as ``scores.max(dim=1)``.
         On the CPU through numpy's argmax, measured 4x faster there than torch's max with indices
-        (benchmarks/RESULTS.md, section 21)
+        (benchmarks/RESULTS-archive.md, section 21)
     """
     if scores.device.type != "cpu":
         values, indices = scores.max(dim=1)
@@ -207,7 +207,7 @@ class ActionRepresentation(nn.Module):
         trained with ĝ, starting at τ = 1; or a fixed positive number (the paper's 1.0). Inside the
         ``[-1, 1]^d`` box distances are bounded, so a fixed τ = 1 can only sharpen the softmax by
         pushing rows onto the box's edge (tanh saturation); a learned τ sharpens it instead.
-        Measured on the Maze (``benchmarks/RESULTS.md`` §11-12): no saturated rows, table R²
+        Measured on the Maze (``benchmarks/RESULTS.md`` §11-12, the Maze sections): no saturated rows, table R²
         0.77-0.89 → 0.86-0.94, and more seeds solved by DDPG (2^8, 2^12), A2C (2^8, 2^16) and PPO (2^12)
     """
 
@@ -278,7 +278,7 @@ class ActionRepresentation(nn.Module):
         self._cache_version: tuple[tuple[int, th.device, int], ...] | None = None
         self._cached_matrix: th.Tensor | None = None
         # One chunk's scores (and masked flags) by dtype, kept between calls: a fresh 16 MiB tensor
-        # per chunk cost more than the matmul that fills it (page faults; RESULTS.md, section 14).
+        # per chunk cost more than the matmul that fills it (page faults; RESULTS-archive.md, section 14).
         self._scratch: dict[th.dtype, th.Tensor] = {}
         self._retired_key: tuple[int, int] | None = None  # what _any_retired last looked at
         self._retired_any = False
@@ -591,7 +591,7 @@ class ActionRepresentation(nn.Module):
         where masks leave most actions valid, the best valid action of a row's best blocks is the
         answer once it beats the next block's bound: its best block first, then its 8 best. Other
         rows, and batches whose masks leave fewer than half valid, take the masked first pass over
-        every block (benchmarks/RESULTS.md, sections 24 and 27).
+        every block (benchmarks/RESULTS-archive.md, section 24; RESULTS.md, "Large action sets", section 27).
 
         :return: As :meth:`_best_in_blocks`
         """

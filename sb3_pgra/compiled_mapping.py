@@ -3,7 +3,7 @@ The exact mapping's first pass as one compiled loop (``kernels/block_maxima.cpp`
 actions' best score (of the valid ones, given masks), computed without the ``(batch, chunk)`` score
 matrices that a matmul writes and its max reads again. Compiled with the system's C++ compiler at
 first use in a process (0.2-0.3 s); where there is none, or ``SB3_PGRA_COMPILED_MAPPING=0``, the
-mapping runs on torch alone (measured in benchmarks/RESULTS.md, sections 27 and 27b).
+mapping runs on torch alone (measured in benchmarks/RESULTS.md, "Large action sets", sections 27 and 27b).
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ _MASKED_ARGTYPES = (*_ARGTYPES, _POINTER, _LONG, _LONG)
 # The masked kernel keeps a block's flags on the stack (kernels/block_maxima.cpp).
 MAX_BLOCK = 4096
 # -march=native first (the library is built for this machine only), then without it for compilers that
-# lack it, then without OpenMP (Apple's clang): one thread, still faster than torch on one (RESULTS.md, section 27).
+# lack it, then without OpenMP (Apple's clang): one thread, still faster than torch on one (RESULTS.md, "Large action sets").
 _FLAG_SETS: tuple[list[str], ...] = (["-march=native", "-fopenmp"], ["-fopenmp"], [])
 
 

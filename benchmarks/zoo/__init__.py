@@ -15,7 +15,7 @@ from ..config import resolve
 
 # RL steps per Maze: the budgets of benchmarks/RESULTS.md (300k on 2^4, 2^8 and 2^16; 1M on 2^12 and 2^20).
 BUDGETS = {"maze4": 300_000, "maze8": 300_000, "maze12": 1_000_000, "maze16": 300_000, "maze20": 1_000_000}
-# Maze-2^20 as RESULTS.md section 21 ran it: rows from the env's actuator bits, a 200k-step initial phase.
+# Maze-2^20 as RESULTS.md, "A million actions", ran it: rows from the env's actuator bits, a 200k-step initial phase.
 SETTINGS = {"maze20": {"wrapper.action_features": "actuator_bits", "pgra.initial_phase_steps": 200_000}}
 
 
