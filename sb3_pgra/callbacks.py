@@ -343,7 +343,8 @@ class ActionRepresentationCallback(BaseCallback):
         :param progress_bar: Show a bar for the random steps and one for the fitting epochs (with
             the loss), as SB3's ``learn(progress_bar=True)`` does for training, which turns them on
         """
-        assert self.wrapper is not None
+        wrapper = self.wrapper
+        assert wrapper is not None
         start, collect_time = time.perf_counter(), 0.0
         self._announce_initial_phase(n_steps)
 
@@ -351,7 +352,7 @@ class ActionRepresentationCallback(BaseCallback):
             nonlocal collect_time
             began = time.perf_counter()
             with progress(progress_bar, total=steps, desc="PG-RA initial phase: random steps", unit="step") as bar:
-                venv, key = self.wrapper.venv, self.wrapper.informative_key
+                venv, key = wrapper.venv, wrapper.informative_key
                 data = collect_random_transitions(venv, steps, self._rng, key, None if bar is None else bar.update)
             collect_time += time.perf_counter() - began
             return data
@@ -367,8 +368,7 @@ class ActionRepresentationCallback(BaseCallback):
         else:
             parts = [] if self.initial_transitions is None else [self.initial_transitions]
             parts += [collect(n_steps)] if n_steps > 0 else []
-            data, random_steps = concatenate(parts) if parts else None, n_steps
-            self._prepare_fit(data)
+            data, random_steps = self._prepare_fit(concatenate(parts) if parts else None), n_steps
             with epoch_bar() as bar:
                 epochs, loss, accuracy = self.trainer.fit_until_plateau(
                     data, self.max_initial_epochs, self.plateau_tolerance, self.plateau_patience, bar
@@ -510,8 +510,8 @@ class ActionRepresentationCallback(BaseCallback):
             env.action_space = space
             env = env.venv
 
-    def _prepare_fit(self, data: Transitions | None) -> None:
-        """Before the first fit: refuse an empty phase, check for an echo, standardise ĝ's inputs."""
+    def _prepare_fit(self, data: Transitions | None) -> Transitions:
+        """Before the first fit: refuse an empty phase, check for an echo, standardise ĝ's inputs. :return: ``data``"""
         assert self.wrapper is not None
         if data is None or data.size == 0:
             raise ValueError(
@@ -520,6 +520,7 @@ class ActionRepresentationCallback(BaseCallback):
             )
         self._check_action_echo(data)
         self.representation.fit_input_normalization(*self.trainer.to_tensors(data)[::2])
+        return data
 
     def _announce_initial_phase(self, n_steps: int | AdaptiveSize) -> None:
         if self.verbose < 1:

@@ -124,7 +124,7 @@ def fit_in_rounds(
     rule: AdaptiveSize,
     trainer: RepresentationTrainer,
     collect: Callable[[int], Transitions],
-    prepare: Callable[[Transitions], None],
+    prepare: Callable[[Transitions], object],
     max_epochs: int,
     epoch_bar: Callable[[], AbstractContextManager[Any]] = nullcontext,
 ) -> tuple[Transitions, list[RoundRecord]]:
