@@ -23,7 +23,7 @@ from stable_baselines3 import A2C
 from stable_baselines3.common.env_util import make_vec_env
 
 from sb3_pgra import ActionRepresentation, ActionRepresentationCallback, PGRAPolicy, VecActionEmbedding, compiled_mapping
-from sb3_pgra.action_representation import mapping_block, mapping_chunk
+from sb3_pgra.row_search import mapping_block, mapping_chunk
 from sb3_pgra.trainer import RepresentationTrainer
 
 SECTIONS = ("throughput", "mapping", "update")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import itertools
 import weakref
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from typing import Any, Literal, cast
 
 import numpy as np
@@ -15,29 +15,9 @@ from torch import nn
 from torch.nn import functional as F
 from torch.optim.optimizer import register_optimizer_step_post_hook
 
-from sb3_pgra import compiled_mapping
+from sb3_pgra import compiled_mapping, row_search
 
 METRICS = ("euclidean", "dot")
-# Actions are scored in chunks, so no (batch, |A|) score matrix exists for 10^6 actions: each chunk
-# holds about _SCRATCH_SCORES scores (16 MiB of float32), at least _MAPPING_CHUNK actions: each chunk
-# costs a fixed overhead, so a small batch gets large chunks and a large batch small ones (the
-# measured chunk sizes: benchmarks/RESULTS.md, "Throughput on Maze-2^12, and the mapping's chunk size", section 5b).
-_MAPPING_CHUNK = 4096
-_SCRATCH_SCORES = 2**22
-# The first pass keeps each block's best score; only the best blocks are searched for an index.
-# Blocks of 256 to 4096 cost the first pass the same at 10^6 x 16 (64: more); 256 keeps the
-# second pass's gather small (RESULTS-archive.md, section 24).
-_MAPPING_BLOCK = 256
-# With masks, the rounds of blocks searched exactly (by their unmasked best score) before a row takes
-# the masked pass: its best block settles most rows when few actions are masked, and the rest search 8
-# (RESULTS.md, "Large action sets", section 27). About this many flags per row judge whether masks leave most actions valid.
-_SEARCHED_BLOCKS = (1, 8)
-_MASK_SAMPLE = 1024
-# A masked action's score is lowered by this much, inside the matmul: the chunk's output starts as
-# the masked flags and the matmul adds onto -_MASK_PENALTY times them (beta), one pass where a
-# select or a separate addition took two or three (benchmarks/RESULTS-archive.md, section 14). Real scores
-# are bounded by the embedding space's box, far above -_MASK_PENALTY / 2.
-_MASK_PENALTY = 3e38
 
 
 # Every module a live policy owns, and the order they were taken: a wrapper that maps through a
@@ -59,30 +39,6 @@ def _invalidate_stepped_tables(optimizer: th.optim.Optimizer, args: Any, kwargs:
 
 
 register_optimizer_step_post_hook(_invalidate_stepped_tables)
-
-
-def mapping_chunk(batch: int) -> int:
-    """:return: Actions scored at once when mapping ``batch`` embeddings, a multiple of ``_MAPPING_BLOCK``."""
-    return max(_MAPPING_CHUNK, _SCRATCH_SCORES // max(batch, 1) // _MAPPING_BLOCK * _MAPPING_BLOCK)
-
-
-def mapping_block(chunk: int) -> int:
-    """:return: Actions per block of the mapping's first pass, for chunks of ``chunk`` actions (a multiple of it)."""
-    return _MAPPING_BLOCK if chunk % _MAPPING_BLOCK == 0 else chunk
-
-
-def row_max(scores: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-    """
-    :return: Each row's largest score and the first column that holds it, as ``scores.max(dim=1)``.
-        On the CPU through numpy's argmax, measured 4x faster there than torch's max with indices
-        (benchmarks/RESULTS-archive.md, section 21)
-    """
-    if scores.device.type != "cpu":
-        values, indices = scores.max(dim=1)
-        return values, indices
-    array = scores.numpy()
-    indices = array.argmax(axis=1)
-    return th.from_numpy(array[np.arange(len(array)), indices]), th.from_numpy(indices.astype(np.int64, copy=False))
 
 
 def flatten_observation(obs: th.Tensor | dict[str, th.Tensor], observation_space: spaces.Space) -> th.Tensor:
@@ -503,34 +459,6 @@ class ActionRepresentation(nn.Module):
         assert self._cached_matrix is not None
         return self._cached_matrix
 
-    def _chunk_scores(self, emb: th.Tensor, valid: th.Tensor | None = None) -> Iterator[tuple[int, th.Tensor]]:
-        """
-        :param valid: ``(batch, n_actions)`` booleans, false for the actions to leave out (:meth:`_checked_valid`)
-        :return: ``(first action id, scores of the chunk's actions)`` per chunk, in order, lowered by
-            ``_MASK_PENALTY`` where not ``valid``. Each chunk's scores live in a scratch buffer that the
-            next chunk overwrites: use them before asking for the next.
-        """
-        matrix = self._mapping_matrix()
-        query = self.query(emb)
-        batch, size = len(emb), mapping_chunk(len(emb))
-        for start in range(0, self.n_actions, size):
-            width = min(size, self.n_actions - start)
-            scores = self._scratch_view(batch, width, th.float32)
-            if valid is None:
-                th.mm(query, matrix[:, start : start + width], out=scores)
-            else:  # scores = -_MASK_PENALTY * masked + query @ matrix, in one pass of the matmul
-                # Flags as uint8 (kept: a fresh buffer page-faults): converted to float 3x faster than bools
-                masked = self._scratch_view(batch, width, th.uint8)
-                scores.copy_(th.bitwise_xor(valid[:, start : start + width].view(th.uint8), 1, out=masked))
-                scores.addmm_(query, matrix[:, start : start + width], beta=-_MASK_PENALTY)
-            yield start, scores
-
-    def _scratch_view(self, batch: int, width: int, dtype: th.dtype) -> th.Tensor:
-        buffer, device = self._scratch.get(dtype), self.device
-        if buffer is None or buffer.numel() < batch * width or buffer.device != device:
-            buffer = self._scratch[dtype] = th.empty(batch * mapping_chunk(batch), dtype=dtype, device=device)
-        return buffer[: batch * width].view(batch, width)
-
     def _checked_valid(self, action_masks: th.Tensor | np.ndarray | None, batch: int) -> th.Tensor | None:
         """:return: ``(batch, n_actions)`` booleans, false where an action is masked or retired, or ``None`` if none is."""
         retired = self.retired if self._any_retired() else None
@@ -543,17 +471,6 @@ class ActionRepresentation(nn.Module):
                 f"action_masks need one flag per action ({self.n_actions}) for each of the {batch} rows, got {valid.shape[1]}."
             )
         return valid if retired is None else valid & retired.logical_not()
-
-    @staticmethod
-    def _check_some_valid(best_score: th.Tensor) -> None:
-        # Finite rows and embeddings score far above -_MASK_PENALTY / 2: a best below it was masked.
-        empty = best_score < -_MASK_PENALTY / 2
-        if bool(empty.any()):
-            raise ValueError(
-                f"Every action is masked in row(s) {th.nonzero(empty).flatten().tolist()} of the batch (one row per sub-env "
-                "or observation): the env's action_masks() left no valid action (or only retired ones). An env must allow "
-                "at least one action in every state."
-            )
 
     @th.no_grad()
     def map_to_actions(
@@ -571,50 +488,10 @@ class ActionRepresentation(nn.Module):
         """
         emb = self._checked_embeddings(embeddings)
         valid = self._checked_valid(action_masks, len(emb))
-        if self.n_actions <= mapping_chunk(len(emb)):  # one chunk: its argmax, where two passes cost more
-            best_score, best_index = row_max(next(self._chunk_scores(emb, valid))[1])
-            if valid is not None:
-                self._check_some_valid(best_score)
-            return best_index
-        # Two passes, so that few scores are searched for an index: the best score of every block of
-        # actions (a max is a cheaper pass than an argmax), then the index within the best blocks.
-        block = mapping_block(mapping_chunk(len(emb)))
-        if valid is None:
-            return self._best_of_all_blocks(emb, None, block)[1]
-        best_score, best_index = self._masked_search(emb, valid, block)
-        self._check_some_valid(best_score)
-        return best_index
-
-    def _masked_search(self, emb: th.Tensor, valid: th.Tensor, block: int) -> tuple[th.Tensor, th.Tensor]:
-        """
-        The best valid action of each row. The unmasked maxima bound each block's valid ones, so
-        where masks leave most actions valid, the best valid action of a row's best blocks is the
-        answer once it beats the next block's bound: its best block first, then its 8 best. Other
-        rows, and batches whose masks leave fewer than half valid, take the masked first pass over
-        every block (benchmarks/RESULTS-archive.md, section 24; RESULTS.md, "Large action sets", section 27).
-
-        :return: As :meth:`_best_in_blocks`
-        """
-        sample = valid[:, :: max(1, self.n_actions // _MASK_SAMPLE)]
-        if 2 * int(th.count_nonzero(sample)) < sample.numel():  # mostly masked: the bounds would rarely settle a row
-            return self._best_of_all_blocks(emb, valid, block)
-        maxima = self._block_maxima(emb, None, block)
-        # A row settles only where its best beats the bound by more than rounding: the bound and the score
-        # come from different passes, so exact copies of a row in two blocks could otherwise settle on the later.
-        slack = self._rounding_slack(self.query(emb))
-        best_score = th.full((len(emb),), -th.inf, device=emb.device)
-        best_index = th.full((len(emb),), self.n_actions, dtype=th.long, device=emb.device)
-        rows = th.arange(len(emb), device=emb.device)
-        for round_blocks in _SEARCHED_BLOCKS:
-            searched = min(round_blocks, maxima.shape[1])
-            bounds, blocks = maxima[rows].topk(min(searched + 1, maxima.shape[1]), dim=1)  # in any order among ties
-            score, index = self._best_in_blocks(emb[rows], valid, blocks[:, :searched], block, rows)
-            best_score[rows], best_index[rows] = score, index
-            rows = rows[score <= bounds[:, searched] + slack[rows] if searched < maxima.shape[1] else score == -th.inf]
-            if len(rows) == 0:
-                return best_score, best_index
-        best_score[rows], best_index[rows] = self._best_of_all_blocks(emb[rows], valid[rows], block)
-        return best_score, best_index
+        query = self.query(emb)
+        return row_search.nearest_rows(
+            self._mapping_matrix(), query, valid, lambda: self._rounding_slack(query), self._scratch
+        )
 
     def _rounding_slack(self, query: th.Tensor) -> th.Tensor:
         """
@@ -626,51 +503,6 @@ class ActionRepresentation(nn.Module):
         magnitudes = query.new_ones(query.shape[1])
         magnitudes[-1] = self.embedding_dim if self.metric == "euclidean" else 0.0
         return 2 * query.shape[1] * th.finfo(th.float32).eps * (query.abs() @ magnitudes)
-
-    def _best_of_all_blocks(self, emb: th.Tensor, valid: th.Tensor | None, block: int) -> tuple[th.Tensor, th.Tensor]:
-        """:return: As :meth:`_best_in_blocks`, in each row's first block with the best (valid) score"""
-        best_block = row_max(self._block_maxima(emb, valid, block))[1][:, None]
-        return self._best_in_blocks(emb, valid, best_block, block)
-
-    def _block_maxima(self, emb: th.Tensor, valid: th.Tensor | None, block: int) -> th.Tensor:
-        """:return: ``(batch, blocks)``: each block of ``block`` actions' best score, of the ``valid`` ones if given"""
-        matrix, query, full = self._mapping_matrix(), self.query(emb), self.n_actions // block
-        compiled = compiled_mapping.block_maxima(matrix, query, block, full, valid)
-        if compiled is not None:
-            if full * block < self.n_actions:  # the table's last, shorter block
-                last = query @ matrix[:, full * block :]
-                if valid is not None:
-                    last.masked_fill_(valid[:, full * block :].logical_not(), -th.inf)
-                compiled = th.cat([compiled, last.amax(dim=1, keepdim=True)], dim=1)
-            return compiled
-        maxima = []
-        for _, scores in self._chunk_scores(emb, valid):
-            full = scores.shape[1] // block * block
-            maxima.append(scores[:, :full].view(len(emb), -1, block).amax(dim=2))
-            if full < scores.shape[1]:  # the table's last, shorter block
-                maxima.append(scores[:, full:].amax(dim=1, keepdim=True))
-        return th.cat(maxima, dim=1)
-
-    def _best_in_blocks(
-        self, emb: th.Tensor, valid: th.Tensor | None, blocks: th.Tensor, block: int, rows: th.Tensor | None = None
-    ) -> tuple[th.Tensor, th.Tensor]:
-        """
-        :param blocks: ``(batch, k)`` block numbers to search in each row
-        :param rows: The rows of ``valid`` that ``emb``'s rows are, if not all (not copied out: masks are large)
-        :return: Per row, the best score among those blocks' actions (of the ``valid`` ones; -inf if
-            none is) and the lowest action id that holds it
-        """
-        width = min(block, self.n_actions)
-        # The table's last block may be short: its window starts earlier, on actions of a block before it.
-        starts = (blocks * block).clamp_(max=self.n_actions - width).to(emb.device)
-        windows = self._mapping_matrix().unfold(1, width, 1)[:, starts].flatten(2)  # (d + 1, batch, k * width), a gather
-        scores = th.bmm(self.query(emb)[:, None, :], windows.transpose(0, 1)).squeeze(1)
-        ids = (starts[:, :, None] + th.arange(width, device=emb.device)).flatten(1)
-        if valid is not None:
-            flags = valid.gather(1, ids) if rows is None else valid[rows[:, None], ids]
-            scores.masked_fill_(flags.logical_not(), -th.inf)
-        best = scores.amax(dim=1)
-        return best, th.where(scores == best[:, None], ids, self.n_actions).amin(dim=1)
 
     @th.no_grad()
     def nearest_actions(
@@ -689,19 +521,8 @@ class ActionRepresentation(nn.Module):
         if not 1 <= k <= self.n_actions:
             raise ValueError(f"k must be between 1 and the number of actions ({self.n_actions}), got {k}.")
         emb = self._checked_embeddings(embeddings)
-        best_score = th.empty(emb.shape[0], 0, device=emb.device)
-        best_index = th.empty(emb.shape[0], 0, dtype=th.long, device=emb.device)
         valid = self._checked_valid(action_masks, len(emb))
-        for start, chunk in self._chunk_scores(emb, valid):
-            chunk_score, chunk_index = chunk.topk(min(k, chunk.shape[1]), dim=1)
-            # Keep the k best of (the best so far, this chunk's best): memory O(batch * k).
-            scores = th.cat([best_score, chunk_score], dim=1)
-            indices = th.cat([best_index, chunk_index + start], dim=1)
-            best_score, order = scores.topk(min(k, scores.shape[1]), dim=1)
-            best_index = indices.gather(1, order)
-        if valid is not None:
-            self._check_some_valid(best_score[:, 0])
-        return best_index
+        return row_search.k_nearest_rows(self._mapping_matrix(), self.query(emb), k, valid, self._scratch)
 
     def _checked_embeddings(self, embeddings: th.Tensor | np.ndarray) -> th.Tensor:
         emb = th.as_tensor(embeddings, dtype=th.float32, device=self.device)

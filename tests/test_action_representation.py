@@ -6,7 +6,7 @@ import torch as th
 from conftest import random_obs_space
 from gymnasium import spaces
 
-from sb3_pgra import ActionRepresentation
+from sb3_pgra import ActionRepresentation, row_search
 from sb3_pgra import action_representation as ar_module
 from sb3_pgra.trainer import minimize, representation_optimizers
 
@@ -21,13 +21,13 @@ def brute_force_nearest(embeddings: np.ndarray, table: np.ndarray, metric: str) 
 
 def use_chunks(monkeypatch, chunk: int) -> None:
     """Score ``chunk`` actions at a time whatever the batch, to exercise the chunked path."""
-    monkeypatch.setattr(ar_module, "_MAPPING_CHUNK", chunk)
-    monkeypatch.setattr(ar_module, "_SCRATCH_SCORES", 0)
+    monkeypatch.setattr(row_search, "_MAPPING_CHUNK", chunk)
+    monkeypatch.setattr(row_search, "_SCRATCH_SCORES", 0)
 
 
 def test_chunks_shrink_as_the_batch_grows():
-    assert ar_module.mapping_chunk(16) == 2**18 and ar_module.mapping_chunk(1) == 2**22
-    assert ar_module.mapping_chunk(10_000) == ar_module._MAPPING_CHUNK  # bounded scratch, never below the floor
+    assert row_search.mapping_chunk(16) == 2**18 and row_search.mapping_chunk(1) == 2**22
+    assert row_search.mapping_chunk(10_000) == row_search._MAPPING_CHUNK  # bounded scratch, never below the floor
 
 
 @pytest.mark.parametrize("metric", ["euclidean", "dot"])

@@ -152,11 +152,11 @@ def test_interleaved_timings_run_round_by_round():
 
 
 def test_speed_mapping_cost_names_the_first_pass_and_the_floor(monkeypatch):
-    from sb3_pgra import action_representation as ar_module
+    from sb3_pgra import row_search
 
     small = speed.mapping_cost([300], dims=[2], batch=8, calls=2)[0]
-    monkeypatch.setattr(ar_module, "_MAPPING_CHUNK", 256)  # 300 actions past one chunk: two passes
-    monkeypatch.setattr(ar_module, "_SCRATCH_SCORES", 0)
+    monkeypatch.setattr(row_search, "_MAPPING_CHUNK", 256)  # 300 actions past one chunk: two passes
+    monkeypatch.setattr(row_search, "_SCRATCH_SCORES", 0)
     large = speed.mapping_cost([300], dims=[2], batch=8, calls=2)[0]
     expected = "compiled" if compiled_mapping.compiler() else "torch"
     assert (small["first pass"], large["first pass"]) == ("torch, one pass", expected)

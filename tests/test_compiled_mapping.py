@@ -7,8 +7,7 @@ import pytest
 import torch as th
 from conftest import random_obs_space
 
-from sb3_pgra import ActionRepresentation, compiled_mapping
-from sb3_pgra import action_representation as ar_module
+from sb3_pgra import ActionRepresentation, compiled_mapping, row_search
 
 needs_compiler = pytest.mark.skipif(compiled_mapping.compiler() is None, reason="no C++ compiler to build the kernel")
 
@@ -153,8 +152,8 @@ def brute_force_nearest(embeddings: np.ndarray, table: np.ndarray) -> np.ndarray
 @pytest.mark.parametrize("batch", [8, 16, 37])
 def test_the_mapping_takes_the_kernel_for_large_tables_and_finds_the_nearest_rows(batch, monkeypatch):
     # 2,000 actions in chunks of 512: two passes with blocks of 256, and a short last block of 208.
-    monkeypatch.setattr(ar_module, "_MAPPING_CHUNK", 512)
-    monkeypatch.setattr(ar_module, "_SCRATCH_SCORES", 0)
+    monkeypatch.setattr(row_search, "_MAPPING_CHUNK", 512)
+    monkeypatch.setattr(row_search, "_SCRATCH_SCORES", 0)
     calls = []
     real = compiled_mapping.block_maxima
     monkeypatch.setattr(compiled_mapping, "block_maxima", lambda *args: calls.append(real(*args)) or calls[-1])
@@ -185,8 +184,8 @@ def test_the_mapping_takes_the_kernel_for_large_tables_and_finds_the_nearest_row
 
 @needs_compiler
 def test_through_the_kernel_equal_rows_in_two_blocks_go_to_the_lowest_id(monkeypatch):
-    monkeypatch.setattr(ar_module, "_MAPPING_CHUNK", 512)
-    monkeypatch.setattr(ar_module, "_SCRATCH_SCORES", 0)
+    monkeypatch.setattr(row_search, "_MAPPING_CHUNK", 512)
+    monkeypatch.setattr(row_search, "_SCRATCH_SCORES", 0)
     rows = np.random.default_rng(3).uniform(-0.9, 0.9, size=(1024, 2))
     rows[900] = rows[100] = [0.5, 0.5]  # blocks 0 and 3, the later one first in no order
     rep = ActionRepresentation(random_obs_space(), n_actions=1024, embedding_dim=2, initial_embeddings=rows)
@@ -216,8 +215,8 @@ def test_under_masks_an_exact_copy_of_the_nearest_row_in_a_later_block_never_win
         monkeypatch.setenv(compiled_mapping.SWITCH, "0")
     elif compiled_mapping.compiler() is None:
         pytest.skip("no C++ compiler to build the kernel")
-    monkeypatch.setattr(ar_module, "_MAPPING_CHUNK", 512)
-    monkeypatch.setattr(ar_module, "_SCRATCH_SCORES", 0)
+    monkeypatch.setattr(row_search, "_MAPPING_CHUNK", 512)
+    monkeypatch.setattr(row_search, "_SCRATCH_SCORES", 0)
     rows = np.random.default_rng(0).uniform(-0.9, 0.9, size=(2048, 16))
     rows[1900] = rows[100]
     rep = ActionRepresentation(random_obs_space(), n_actions=2048, embedding_dim=16, initial_embeddings=rows)

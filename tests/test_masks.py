@@ -98,10 +98,10 @@ def test_sb3_contribs_action_masker_and_training_and_deployment_with_masks():
 
 def blocks_of_seven(monkeypatch, table: np.ndarray) -> ActionRepresentation:
     """A 1-d table mapped in two passes with blocks of 7 actions."""
-    from sb3_pgra import action_representation as ar_module
+    from sb3_pgra import row_search
 
-    monkeypatch.setattr(ar_module, "_MAPPING_CHUNK", 7)
-    monkeypatch.setattr(ar_module, "_SCRATCH_SCORES", 0)
+    monkeypatch.setattr(row_search, "_MAPPING_CHUNK", 7)
+    monkeypatch.setattr(row_search, "_SCRATCH_SCORES", 0)
     return ActionRepresentation(spaces.Box(0, 1, (2,)), len(table), 1, initial_embeddings=table)
 
 

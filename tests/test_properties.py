@@ -37,7 +37,7 @@ def test_mapping_and_neighbours_equal_brute_force_for_any_table_batch_and_chunk(
         scores = -((queries[:, None, :].astype(np.float64) - table[None]) ** 2).sum(axis=2)
     else:
         scores = queries.astype(np.float64) @ table.T
-    with mock.patch("sb3_pgra.action_representation.mapping_chunk", lambda _: chunk):
+    with mock.patch("sb3_pgra.row_search.mapping_chunk", lambda _: chunk):
         mapped = rep.map_to_actions(queries).numpy()
         k = min(3, n_actions)
         nearest = rep.nearest_actions(queries, k).numpy()
@@ -73,7 +73,7 @@ def test_masked_mapping_is_a_nearest_valid_action_for_any_mask_density(n_actions
     masks[np.arange(batch + 1), rng.integers(n_actions, size=batch + 1)] = True
     distances = ((queries[:, None, :].astype(np.float64) - table[None]) ** 2).sum(axis=2)
     distances[~masks] = np.inf
-    with mock.patch("sb3_pgra.action_representation.mapping_chunk", lambda _: chunk):
+    with mock.patch("sb3_pgra.row_search.mapping_chunk", lambda _: chunk):
         mapped = rep.map_to_actions(queries, masks).numpy()
     assert masks[np.arange(batch + 1), mapped].all()
     best = distances.min(axis=1)
