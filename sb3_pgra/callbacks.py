@@ -17,12 +17,13 @@ from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, unwrap_vec_w
 
 from sb3_pgra.action_representation import ActionRepresentation
 from sb3_pgra.diagnostics import action_echo, table_geometry, table_image
-from sb3_pgra.initial_phase import AdaptiveSize, RoundRecord, concatenate, fit_in_rounds
+from sb3_pgra.initial_phase import AdaptiveSize, RoundRecord, fit_in_rounds
 from sb3_pgra.trainer import RepresentationTrainer, negative_count
 from sb3_pgra.transitions import (
     TransitionBuffer,
     Transitions,
     collect_random_transitions,
+    concatenate_transitions,
     select_rows,
 )
 from sb3_pgra.vec_action_embedding import VecActionEmbedding
@@ -368,7 +369,7 @@ class ActionRepresentationCallback(BaseCallback):
         else:
             parts = [] if self.initial_transitions is None else [self.initial_transitions]
             parts += [collect(n_steps)] if n_steps > 0 else []
-            data, random_steps = self._prepare_fit(concatenate(parts) if parts else None), n_steps
+            data, random_steps = self._prepare_fit(concatenate_transitions(parts) if parts else None), n_steps
             with epoch_bar() as bar:
                 epochs, loss, accuracy = self.trainer.fit_until_plateau(
                     data, self.max_initial_epochs, self.plateau_tolerance, self.plateau_patience, bar

@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from sb3_pgra.trainer import RepresentationTrainer
-from sb3_pgra.transitions import Transitions, concatenate_observations, select_rows
+from sb3_pgra.transitions import Transitions, concatenate_transitions, select_rows
 
 FIRST_ROUND_PER_ACTION = 8  # random steps per action in the first round
 MIN_FIRST_ROUND = 2048  # ... and at least this many
@@ -90,11 +90,6 @@ class AdaptiveSize:
             first = max(1, int(max_steps) - held_out)
         sampled = PHASE_NEGATIVES if full_softmax and n_actions > PHASE_SAMPLED_ABOVE else None
         return cls(int(max_steps), first, held_out, negative_samples=sampled)
-
-
-def concatenate(parts: list[Transitions]) -> Transitions:
-    """:return: The transitions of ``parts``, in order"""
-    return Transitions._make(concatenate_observations(list(part)) for part in zip(*parts))
 
 
 @dataclass(frozen=True)
@@ -168,6 +163,6 @@ def fit_in_rounds(
         records.append(RoundRecord(steps, train.size, epochs, train_loss, held_loss, share, accuracy))
         more = min(steps, rule.max_steps - steps - rule.held_out)  # double the steps so far, within the cap
         if share < rule.gap_share or more <= 0:
-            return concatenate([train, held]), records
-        train = concatenate([train, held, collect(more)])
+            return concatenate_transitions([train, held]), records
+        train = concatenate_transitions([train, held, collect(more)])
         steps += more

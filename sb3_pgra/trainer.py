@@ -251,10 +251,7 @@ class RepresentationTrainer:
         best, flat_epochs = np.inf, 0
         epochs, loss = 0, float("nan")
         while epochs < max_epochs and flat_epochs < patience:
-            order = th.as_tensor(self.rng.permutation(data.size))
-            batches = (select_rows(tensors, rows) for rows in th.split(order, self.batch_size))
-            losses = [self.step(obs, actions, next_obs, optimizers) for obs, actions, next_obs in batches]
-            loss = float(np.mean(losses))
+            order, loss = self._shuffled_pass(tensors, data.size, optimizers)
             epochs += 1
             if bar is not None:
                 bar.set_postfix(loss=f"{loss:.3f}", uniform=f"{np.log(self.loss_classes):.3f}", refresh=False)
@@ -265,6 +262,15 @@ class RepresentationTrainer:
             bar.total = epochs
         # The last pass's shuffle doubles as the accuracy's random sample.
         return epochs, loss, self.representation.accuracy(*select_rows(tensors, order[:_ACCURACY_SAMPLE]))
+
+    def _shuffled_pass(
+        self, tensors: tuple, size: int, optimizers: Sequence[th.optim.Optimizer] | None = None
+    ) -> tuple[th.Tensor, float]:
+        """One pass over ``size`` transitions in a fresh random order. :return: The order and the pass's mean loss"""
+        order = th.as_tensor(self.rng.permutation(size))
+        batches = (select_rows(tensors, rows) for rows in th.split(order, self.batch_size))
+        losses = [self.step(obs, actions, next_obs, optimizers) for obs, actions, next_obs in batches]
+        return order, float(np.mean(losses))
 
     def measured_loss(self, data: Transitions | tuple) -> float:
         """
@@ -297,9 +303,7 @@ class RepresentationTrainer:
         best = loss = self.measured_loss(held)
         flat_epochs, epochs = 0, 0
         while epochs < max_epochs and flat_epochs < patience:
-            order = th.as_tensor(self.rng.permutation(data.size))
-            for rows in th.split(order, self.batch_size):
-                self.step(*select_rows(tensors, rows))
+            self._shuffled_pass(tensors, data.size)
             epochs += 1
             loss = self.measured_loss(held)
             if bar is not None:

@@ -44,6 +44,11 @@ def concatenate_observations(parts: list[Observation]) -> Observation:
     return np.concatenate(cast("list[np.ndarray]", parts))  # arrays: the first part is not a dict
 
 
+def concatenate_transitions(parts: list[Transitions]) -> Transitions:
+    """:return: The transitions of ``parts``, in order."""
+    return Transitions._make(concatenate_observations(list(part)) for part in zip(*parts))
+
+
 def select_rows(parts: tuple, index: slice | np.ndarray | th.Tensor) -> tuple:
     """:return: The rows ``index`` of every part of an (observations, actions, next observations) tuple."""
     return tuple(map_observation(lambda value: value[index], part) for part in parts)
