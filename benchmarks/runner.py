@@ -148,6 +148,13 @@ class EvaluationCurve(BaseCallback):
         return True
 
 
+def class_name(value: Any) -> str:
+    """:return: ``module.Name`` of a class in a run's settings, for its ``result.json``"""
+    if not isinstance(value, type):
+        raise TypeError(f"{value!r} in a run's result is not JSON-serialisable")
+    return f"{value.__module__}.{value.__qualname__}"
+
+
 def peak_memory_mib() -> float:
     """:return: This process's peak resident memory so far, in MiB (NaN where the OS does not say: Windows)."""
     try:
@@ -267,5 +274,5 @@ def run_one(
         if truth is not None:
             np.save(run_dir / "true_displacements.npy", truth)
             result["table_r2"] = structure_r2(table, truth)
-    result_path.write_text(json.dumps(result, indent=2))
+    result_path.write_text(json.dumps(result, indent=2, default=class_name))  # e.g. a tuned activation_fn
     return result
