@@ -28,7 +28,11 @@ def most_likely_next(env: NGramRecommenderEnv) -> int:
 
 
 def one_step_greedy(env: NGramRecommenderEnv) -> int:
-    """Recommend the item with the largest immediate expected reward if followed: acceptance probability × reward."""
+    """
+    Recommend the item of the largest reward if followed: acceptance probability × reward. Not the
+    exact one-step rule: the reward of the item clicked when the recommendation is ignored is left
+    out (``"one-step optimum"`` in :func:`planned_policies` is the exact rule).
+    """
     return int(np.argmax(env.acceptance_probabilities() * env.model.rewards))
 
 
@@ -53,13 +57,16 @@ def planned_policies(env: NGramRecommenderEnv) -> tuple[dict[str, Policy], float
         ``"planning optimum"`` is the time-dependent policy that maximises the expected
         undiscounted return over ``max_steps`` clicks (the score reported), by backward induction;
         ``"planning optimum (γ-discounted)"`` maximises the γ = 0.9 discounted return the learners
-        optimise (value iteration)
+        optimise (value iteration); ``"one-step optimum"`` maximises the expected reward of the next
+        click, followed or not (a horizon-1 plan, applied at every step)
     """
     horizon_plan = plan_recommender(env, gamma=1.0, horizon=env.max_steps)
     discounted_plan = plan_recommender(env, gamma=NGramRecommenderEnv.gamma)
+    one_step_plan = plan_recommender(env, gamma=1.0, horizon=1)
     policies = {
         "planning optimum": PlannedPolicy(horizon_plan),
         "planning optimum (γ-discounted)": PlannedPolicy(discounted_plan),
+        "one-step optimum": lambda e: one_step_plan.action(e._context, 0),
     }
     return policies, horizon_plan.start_value
 

@@ -10,7 +10,7 @@ from sb3_pgra import envs
 from sb3_pgra.action_representation import ActionRepresentation
 from sb3_pgra.callbacks import ActionRepresentationCallback
 from sb3_pgra.diagnostics import box_shares, neighbour_agreement, structure_r2, table_geometry
-from sb3_pgra.embedding_space import EmbeddingSpace
+from sb3_pgra.embedding_space import EmbeddingSpace, PolicyEmbeddings
 from sb3_pgra.envs import MazeEnv, register_envs
 from sb3_pgra.features import FourierFeaturesExtractor
 from sb3_pgra.policies import (
@@ -26,7 +26,7 @@ from sb3_pgra.td3_policies import (
     PGRATD3Policy,
 )
 from sb3_pgra.transitions import Transitions
-from sb3_pgra.vec_action_embedding import UnfittedTableWarning, VecActionEmbedding
+from sb3_pgra.vec_action_embedding import UnfittedTableWarning, VecActionEmbedding, sync_action_representation
 
 if TYPE_CHECKING:
     from sb3_pgra.envs import NGramRecommenderEnv, synthetic_click_log, synthetic_item_structure
@@ -55,9 +55,11 @@ __all__ = [  # noqa: RUF022 (grouped, not sorted: each alias beside its class)
     "MultiInputEmbeddingTD3Policy",
     "MultiInputPGRATD3Policy",
     "EmbeddingSpace",
+    "PolicyEmbeddings",
     "FourierFeaturesExtractor",
     "Transitions",
     "VecActionEmbedding",
+    "sync_action_representation",
     "UnfittedTableWarning",
     # Built-in domains
     "MazeEnv",

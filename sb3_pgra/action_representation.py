@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import itertools
-import weakref
 from collections.abc import Sequence
 from typing import Any, Literal, cast
 
@@ -13,32 +11,10 @@ from gymnasium import spaces
 from stable_baselines3.common.preprocessing import get_flattened_obs_dim, preprocess_obs
 from torch import nn
 from torch.nn import functional as F
-from torch.optim.optimizer import register_optimizer_step_post_hook
 
 from sb3_pgra import compiled_mapping, row_search
 
 METRICS = ("euclidean", "dot")
-
-
-# Every module a live policy owns, and the order they were taken: a wrapper that maps through a
-# random table nobody owns (an evaluation env, an env given to A2C.load) adopts the newest one.
-OWNED_REPRESENTATIONS: weakref.WeakSet[ActionRepresentation] = weakref.WeakSet()
-_OWNERSHIP_CLOCK = itertools.count()
-# Every live module, for the optimiser hook below.
-_LIVE_REPRESENTATIONS: weakref.WeakSet[ActionRepresentation] = weakref.WeakSet()
-
-
-def _invalidate_stepped_tables(optimizer: th.optim.Optimizer, args: Any, kwargs: Any) -> None:
-    # The mapping cache keys on the table's version counter, which fused optimisers
-    # (Adam(fused=True)) write past: after a step that held a table with a gradient, rebuild it.
-    # Only the supervised optimisers hold it (the policies attach the module after building theirs).
-    stepped = {id(param) for group in optimizer.param_groups for param in group["params"] if param.grad is not None}
-    for representation in list(_LIVE_REPRESENTATIONS):
-        if any(id(param) in stepped for param in representation.table_parameters()):
-            representation.invalidate_cache()
-
-
-register_optimizer_step_post_hook(_invalidate_stepped_tables)
 
 
 def flatten_observation(obs: th.Tensor | dict[str, th.Tensor], observation_space: spaces.Space) -> th.Tensor:
@@ -238,8 +214,8 @@ class ActionRepresentation(nn.Module):
         self._scratch: dict[th.dtype, th.Tensor] = {}
         self._retired_key: tuple[int, int] | None = None  # what _any_retired last looked at
         self._retired_any = False
-        _LIVE_REPRESENTATIONS.add(self)
-        self._owner_ref: weakref.ReferenceType | None = None
+        # Set by the policy that takes this module (sb3_pgra.policies.attach_action_representation).
+        self.held_by_policy = False
 
     @th.no_grad()
     def redraw(self) -> None:
@@ -363,18 +339,7 @@ class ActionRepresentation(nn.Module):
         state_dict.setdefault(prefix + "retired", th.zeros(self.n_actions, dtype=th.bool))
         super()._load_from_state_dict(state_dict, prefix, *args)
 
-    # --- ownership and pickling ----------------------------------------------------------------
-    @property
-    def owner(self) -> nn.Module | None:
-        """The policy that owns (saves and loads) this module, if it is alive."""
-        return None if self._owner_ref is None else self._owner_ref()
-
-    def set_owner(self, policy: nn.Module) -> None:
-        """:param policy: The policy that holds this module as ``policy.action_representation``."""
-        self._owner_ref = weakref.ref(policy)
-        self.owned_since = next(_OWNERSHIP_CLOCK)
-        OWNED_REPRESENTATIONS.add(self)
-
+    # --- pickling ----------------------------------------------------------------------------
     def __setstate__(self, state: dict[str, Any]) -> None:
         super().__setstate__(state)
         if self.__dict__.get("_scratch") is None:  # pickled before it existed, or as one tensor
@@ -387,12 +352,14 @@ class ActionRepresentation(nn.Module):
             self.observation_view = ObservationView(self.observation_space, self.g_inputs)
         self._buffers.setdefault("action_features", None)
         self._buffers.setdefault("retired", th.zeros(self.n_actions, dtype=th.bool))
-        _LIVE_REPRESENTATIONS.add(self)
+        self.__dict__.pop("_owner_ref", None)  # pickled when a weak reference named the owning policy
+        self.__dict__.pop("owned_since", None)
+        self.__dict__.setdefault("held_by_policy", False)
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
-        # A weak reference cannot be pickled, and a copy is owned by nobody until adopted.
-        state.update(_owner_ref=None, _cache_version=None, _cached_matrix=None, _scratch={}, _retired_key=None)
+        # A copy is no policy's until one takes it; the cache is rebuilt on first use.
+        state.update(held_by_policy=False, _cache_version=None, _cached_matrix=None, _scratch={}, _retired_key=None)
         return state
 
     # --- f̂ -----------------------------------------------------------------------------------
@@ -430,13 +397,18 @@ class ActionRepresentation(nn.Module):
         return self.table_parameters() + ([] if self.action_features is None else [self.action_features])
 
     def invalidate_cache(self) -> None:
-        """Rebuild the mapping's cached table on next use (needed only after writes through ``.data``)."""
+        """
+        Rebuild the mapping's cached table on next use. The cache follows the rows' version
+        counters, which in-place edits and most optimisers bump; call this after writes through
+        ``.data`` and after stepping an optimiser of your own over the table that may write past
+        the counter (a fused one, ``Adam(fused=True)``). The callback's trainer does so itself.
+        """
         self._cache_version = None
 
     def _mapping_matrix(self) -> th.Tensor:
         # The mapping runs every env step: keep score_matrix(tanh(W)) until W changes. An
-        # optimiser step (a fused one through the hook above) or load_state_dict bumps the version
-        # counter; .to() moves the storage.
+        # optimiser step or load_state_dict bumps the version counter (a fused step does not: the
+        # trainer invalidates after its steps); .to() moves the storage.
         version = tuple((part.data_ptr(), part.device, part._version) for part in self._row_sources())
         if version != self._cache_version:
             with th.no_grad():

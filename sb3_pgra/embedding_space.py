@@ -1,17 +1,17 @@
-"""The action space a PG-RA policy acts in: a box of embeddings that carries its action table's layout."""
+"""
+The action space a PG-RA policy acts in (a box of embeddings that carries its action table's
+layout), and the embeddings a policy predicts, which name the table they were predicted for.
+"""
 
 from __future__ import annotations
 
-import weakref
-from typing import TYPE_CHECKING, Any
+from collections.abc import Iterable, Mapping
+from typing import Any
 
 import numpy as np
 from gymnasium import spaces
 
 from sb3_pgra.action_representation import ActionRepresentation
-
-if TYPE_CHECKING:
-    from sb3_pgra.vec_action_embedding import VecActionEmbedding
 
 
 class EmbeddingSpace(spaces.Box):
@@ -23,14 +23,16 @@ class EmbeddingSpace(spaces.Box):
     pile the exploration mass onto its boundary, while an unclipped far-out sample maps to a row on
     the table's edge (in the Maze, a large displacement), which is what exploration here needs.
 
-    It also carries what a policy needs to build (or share) the action-representation module.
+    It also carries what a policy needs to build (or share) the action-representation module: the
+    layout, and the wrapper's own module, which a policy built on this space takes (one table for
+    the env and the model).
 
     :param n_actions: Number of discrete actions of the wrapped env
     :param embedding_dim: Dimension d
     :param representation_kwargs: Keyword arguments of :class:`ActionRepresentation` other than
         ``n_actions``, ``embedding_dim`` and ``initial_embeddings``
     :param bound: Half-width of the box
-    :param wrapper: The live wrapper (not pickled), whose table a new policy adopts
+    :param representation: The wrapper's module (not pickled: a saved policy saves its own)
     """
 
     def __init__(
@@ -39,17 +41,12 @@ class EmbeddingSpace(spaces.Box):
         embedding_dim: int,
         representation_kwargs: dict[str, Any],
         bound: float = 10.0,
-        wrapper: VecActionEmbedding | None = None,
+        representation: ActionRepresentation | None = None,
     ):
         super().__init__(low=-bound, high=bound, shape=(embedding_dim,), dtype=np.float32)
         self.n_actions = int(n_actions)
         self.representation_kwargs = dict(representation_kwargs)
-        self._wrapper_ref = None if wrapper is None else weakref.ref(wrapper)
-
-    def live_representation(self) -> ActionRepresentation | None:
-        """:return: The table of the wrapper this space belongs to, if that wrapper is alive."""
-        wrapper = None if self._wrapper_ref is None else self._wrapper_ref()
-        return None if wrapper is None else wrapper.action_representation
+        self.representation = representation
 
     def build_representation(self) -> ActionRepresentation:
         """:return: A new (untrained) module of the right shape, e.g. to load saved weights into."""
@@ -60,8 +57,14 @@ class EmbeddingSpace(spaces.Box):
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
-        state["_wrapper_ref"] = None
+        state["representation"] = None
         return state
+
+    def __setstate__(self, state: Iterable[tuple[str, Any]] | Mapping[str, Any]) -> None:
+        state = dict(state)
+        state.pop("_wrapper_ref", None)  # pickled when the space named its wrapper
+        state.setdefault("representation", None)
+        super().__setstate__(state)
 
     def __eq__(self, other: object) -> bool:
         # Two spaces of the same d but different |A| must not pass SB3's env/model space check.
@@ -79,3 +82,25 @@ class EmbeddingSpace(spaces.Box):
             "VecActionEmbedding(venv, action_representation=model.policy.action_representation); MaskablePPO "
             "needs Discrete actions: A2C, PPO and TRPO follow the env's action_masks() through the wrapper)"
         )
+
+
+class PolicyEmbeddings(np.ndarray):
+    """
+    Embeddings predicted by a PG-RA policy (``model.predict``), which name the module of that
+    policy as ``action_representation``. A :class:`~sb3_pgra.VecActionEmbedding` that holds no table
+    of its own maps them through it: an evaluation env or an env given to ``A2C.load(path, env=...)``
+    maps through the model's table, with no setup. Otherwise a plain ``np.ndarray``; arithmetic
+    and views keep the name, copies through ``np.array`` drop it.
+    """
+
+    action_representation: ActionRepresentation | None
+
+    def __array_finalize__(self, obj: Any) -> None:
+        self.action_representation = getattr(obj, "action_representation", None)
+
+
+def name_table(embeddings: np.ndarray, representation: ActionRepresentation) -> PolicyEmbeddings:
+    """:return: A view of ``embeddings`` that names ``representation`` (:class:`PolicyEmbeddings`)"""
+    named = embeddings.view(PolicyEmbeddings)
+    named.action_representation = representation
+    return named

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 import torch as th
@@ -12,7 +12,7 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.torch_layers import CombinedExtractor
 
 from sb3_pgra.action_representation import ActionRepresentation
-from sb3_pgra.embedding_space import EmbeddingSpace
+from sb3_pgra.embedding_space import EmbeddingSpace, name_table
 
 
 def check_embedding_space(action_space: spaces.Space, policy_name: str) -> None:
@@ -26,10 +26,11 @@ def check_embedding_space(action_space: spaces.Space, policy_name: str) -> None:
 
 def attach_action_representation(policy: th.nn.Module, action_space: spaces.Space) -> ActionRepresentation:
     """
-    Give a policy its ``action_representation``: the live wrapper's module when the policy is
-    built for a fresh model (one table for env and policy), a new one of the same shape when it
-    is built to load saved weights into. A module no policy owned yet and not fitted is drawn
-    again (:meth:`ActionRepresentation.redraw`), so the model's ``seed`` fixes it.
+    Give a policy its ``action_representation``: the wrapper's module, which the wrapper's space
+    carries, when the policy is built for a fresh model (one table for env and policy); a new one
+    of the same shape when it is built from a saved space, to load saved weights into. A module
+    no policy held yet and not fitted is drawn again (:meth:`ActionRepresentation.redraw`), so the
+    model's ``seed`` fixes it.
 
     Called after the policy built its optimiser, so the table is not trained by the RL loss.
 
@@ -39,17 +40,20 @@ def attach_action_representation(policy: th.nn.Module, action_space: spaces.Spac
     """
     check_embedding_space(action_space, type(policy).__name__)
     assert isinstance(action_space, EmbeddingSpace)  # checked just above
-    representation = action_space.live_representation() or action_space.build_representation()
-    if representation.owner is None and not bool(representation.fitted):
+    representation = action_space.representation or action_space.build_representation()
+    if not representation.held_by_policy and not bool(representation.fitted):
         # The wrapper drew its table before the algorithm seeded torch: draw it under the model's seed.
         representation.redraw()
     policy.action_representation = representation
-    representation.set_owner(policy)
+    representation.held_by_policy = True
     return representation
 
 
-class _DeployablePolicy(Protocol):
-    """What :class:`DiscreteDeploymentMixin` needs of the SB3 policy it is mixed into."""
+class DiscreteDeploymentMixin:
+    """
+    For any SB3 policy holding ``action_representation``: ``predict_discrete`` (π_o = f̂ ∘ π_i), and
+    ``predict`` returning :class:`~sb3_pgra.PolicyEmbeddings` that name the policy's table.
+    """
 
     action_representation: ActionRepresentation
 
@@ -59,16 +63,16 @@ class _DeployablePolicy(Protocol):
         state: tuple[np.ndarray, ...] | None = None,
         episode_start: np.ndarray | None = None,
         deterministic: bool = False,
-    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]: ...
-
-
-class DiscreteDeploymentMixin:
-    """``predict_discrete`` for any SB3 policy holding ``action_representation``: π_o = f̂ ∘ π_i."""
-
-    action_representation: ActionRepresentation
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """
+        SB3's ``predict``; the embeddings name this policy's table, so that a wrapper with none of
+        its own (an evaluation env) maps them through it.
+        """
+        embeddings, state = super().predict(observation, state, episode_start, deterministic)  # type: ignore[misc]
+        return name_table(embeddings, self.action_representation), state
 
     def predict_discrete(
-        self: _DeployablePolicy,
+        self,
         observation: np.ndarray | dict[str, np.ndarray],
         deterministic: bool = True,
         action_masks: np.ndarray | None = None,

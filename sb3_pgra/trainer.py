@@ -182,7 +182,10 @@ class RepresentationTrainer:
         :return: The minibatch's loss
         """
         loss = self.representation.loss(obs, actions, next_obs, self._negatives())
-        return minimize(self.optimizers if optimizers is None else optimizers, loss)
+        value = minimize(self.optimizers if optimizers is None else optimizers, loss)
+        # A fused optimiser (Adam(fused=True)) writes past the version counter the mapping's cache keys on.
+        self.representation.invalidate_cache()
+        return value
 
     def grow(self, n_before: int) -> None:
         """Extend the optimisers' state to rows appended to the table, which had ``n_before`` rows."""

@@ -10,11 +10,12 @@ from typing import Any, NamedTuple
 import numpy as np
 from gymnasium import spaces
 from sb3_contrib.common.maskable.utils import get_action_masks
+from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecNormalize, unwrap_vec_wrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
-from sb3_pgra.action_representation import OWNED_REPRESENTATIONS, ActionRepresentation, validate_table_spec
-from sb3_pgra.embedding_space import EmbeddingSpace  # re-exported: where earlier saved models pickled it
+from sb3_pgra.action_representation import ActionRepresentation, validate_table_spec
+from sb3_pgra.embedding_space import EmbeddingSpace, PolicyEmbeddings  # EmbeddingSpace: where earlier saved models pickled it
 from sb3_pgra.transitions import (
     Transitions,
     check_finite_observations,
@@ -56,10 +57,17 @@ class VecActionEmbedding(VecEnvWrapper):
     ``informative_key`` when one is set (the callback's ``transition_filter``).
 
     Put observation/reward normalisation (``VecNormalize``) on top of this wrapper, so that the
-    table learns from raw observations: beneath it, ``norm_obs`` is refused. A wrapper whose own
-    random table no policy owns or fitted (an evaluation env, an env given to
-    ``A2C.load(path, env=...)``) maps through the newest live policy's table of the same layout
-    from its first step, with a warning if several policies could be meant.
+    table learns from raw observations: beneath it, ``norm_obs`` is refused.
+
+    Whose table it maps through, explicitly: a model built on this wrapper takes the wrapper's
+    table (one table for env and policy); the callback gives the wrapper the model's table (after
+    ``A2C.load(path, env=...)``); :func:`sync_action_representation` gives an evaluation env the
+    training env's or a model's; ``action_representation=`` shares one from the start. A wrapper
+    left with a random table that nothing fitted, gave or holds (an evaluation env) maps the
+    embeddings a PG-RA policy predicts through that policy's table (they name it:
+    :class:`~sb3_pgra.PolicyEmbeddings`), so ``evaluate_policy(model, env)``, ``EvalCallback`` and
+    rl-zoo3's evaluation env map through the model's; any other embeddings through its random
+    table, with an :class:`UnfittedTableWarning` that names the fix.
 
     :param venv: The VecEnv to wrap (Dummy or Subproc), with a ``Discrete`` action space
     :param embedding_dim: Dimension d of the embedding space (default: that of ``initial_embeddings``,
@@ -118,6 +126,7 @@ class VecActionEmbedding(VecEnvWrapper):
         self.action_start = int(venv.action_space.start)
         # sb3-contrib's convention: an env (or its ActionMasker) with action_masks() has its masks read every step.
         self.masked = bool(venv.has_attr("action_masks"))
+        shared_given = action_representation is not None
         if action_representation is None:
             if embedding_dim is None:  # the a-priori table's width, else 2
                 embedding_dim = 2 if initial_embeddings is None else int(np.shape(initial_embeddings)[-1])
@@ -160,6 +169,8 @@ class VecActionEmbedding(VecEnvWrapper):
         self._pending: tuple[np.ndarray, np.ndarray] | None = None
         self._warned_unfitted = False
         self._known_fitted: ActionRepresentation | None = None  # the table last seen fitted (or given)
+        # A shared module is meant as it is; a table drawn here is meant only once a policy holds it.
+        self.table_given = shared_given
         self.action_representation = action_representation  # set before the space refers to it
         self._check_representation(action_representation, venv, n_actions)
         super().__init__(venv, action_space=self._make_space())
@@ -211,7 +222,7 @@ class VecActionEmbedding(VecEnvWrapper):
             kwargs["g_inputs"] = rep.g_inputs
         if rep.action_features is not None:  # the width only: the features are saved with the weights
             kwargs.update(action_features=rep.action_features.shape[1], feature_net_arch=rep.feature_net_arch)
-        return EmbeddingSpace(rep.n_actions, rep.embedding_dim, kwargs, bound=self.action_bound, wrapper=self)
+        return EmbeddingSpace(rep.n_actions, rep.embedding_dim, kwargs, bound=self.action_bound, representation=rep)
 
     @property
     def embedding_dim(self) -> int:
@@ -220,7 +231,8 @@ class VecActionEmbedding(VecEnvWrapper):
     def set_action_representation(self, action_representation: ActionRepresentation) -> None:
         """
         Map through another module from now on, e.g. ``model.policy.action_representation`` after
-        ``A2C.load(path, env=...)`` (the :class:`~sb3_pgra.ActionRepresentationCallback` does this itself).
+        ``A2C.load(path, env=...)`` (the :class:`~sb3_pgra.ActionRepresentationCallback` does this
+        itself; :func:`sync_action_representation` finds the wrapper in a stack of VecEnv wrappers).
 
         :param action_representation: The module to use; its table must have one row per action
         """
@@ -231,16 +243,49 @@ class VecActionEmbedding(VecEnvWrapper):
                 f"{self.embedding_dim}: wrap the env with embedding_dim={action_representation.embedding_dim}."
             )
         self.action_representation = action_representation
+        self.table_given = True
         self.action_space = self._make_space()  # carries the new module's metric and ĝ layout
+
+    @property
+    def has_table(self) -> bool:
+        """
+        Whether the wrapper's table is meant as it is: given (``action_representation=``,
+        :meth:`set_action_representation`), held by a policy, fitted, or an a-priori table. A
+        wrapper without one maps a policy's predicted embeddings through that policy's table.
+        """
+        own = self.action_representation
+        return self.table_given or own.held_by_policy or bool(own.fitted) or not getattr(own, "random_table", True)
 
     def embeddings_to_actions(self, embeddings: np.ndarray, action_masks: np.ndarray | None = None) -> np.ndarray:
         """
         :param embeddings: Shape ``(num_envs, d)``
         :param action_masks: Optional ``(num_envs, n)`` booleans, true for the valid actions
         :return: Discrete action ids (table rows), shape ``(num_envs,)``: the nearest valid row
-            that is not retired (:meth:`~sb3_pgra.ActionRepresentation.retire_actions`)
+            that is not retired (:meth:`~sb3_pgra.ActionRepresentation.retire_actions`), in the
+            table of :meth:`table_for` these embeddings
         """
-        return self.action_representation.map_to_actions(embeddings, action_masks).cpu().numpy()
+        return self.table_for(embeddings).map_to_actions(np.asarray(embeddings), action_masks).cpu().numpy()
+
+    def table_for(self, embeddings: np.ndarray) -> ActionRepresentation:
+        """
+        :return: The table these embeddings map through: the wrapper's own if it :attr:`has_table`,
+            else the table the predicting policy named (:class:`~sb3_pgra.PolicyEmbeddings`), else
+            the wrapper's random one (with a warning)
+        """
+        if self.has_table:
+            return self.action_representation
+        named = embeddings.action_representation if isinstance(embeddings, PolicyEmbeddings) else None
+        if named is None or named is self.action_representation:
+            self._warn_no_table()
+            return self.action_representation
+        if named.n_actions != self.action_space.n_actions or named.embedding_dim != self.embedding_dim:
+            raise ValueError(
+                f"These embeddings come from a policy whose table has {named.n_actions} rows of width "
+                f"{named.embedding_dim}, and this wrapper's env has {self.action_space.n_actions} actions and "
+                f"embedding_dim={self.embedding_dim}: step the env the model was built for."
+            )
+        self._check_observations(named, self.venv)
+        return named
 
     # --- VecEnv API ------------------------------------------------------------------------------
     def reset(self) -> VecEnvObs:
@@ -249,7 +294,6 @@ class VecActionEmbedding(VecEnvWrapper):
         return obs
 
     def step_async(self, actions: np.ndarray) -> None:
-        self._adopt_owned_table()
         self._warn_if_unfitted()
         if self.action_representation.n_actions != self.action_space.n_actions:
             raise ValueError(
@@ -258,7 +302,8 @@ class VecActionEmbedding(VecEnvWrapper):
                 "(ActionRepresentationCallback.add_actions). Re-point this wrapper at an env with all of them: "
                 "env.set_venv(venv)."
             )
-        embeddings = np.asarray(actions, dtype=np.float32)
+        # asanyarray: a policy's prediction keeps the table it names (PolicyEmbeddings) through the conversion.
+        embeddings = np.asanyarray(actions, dtype=np.float32)
         if embeddings.shape not in ((self.num_envs, self.embedding_dim), (self.num_envs * self.embedding_dim,)):
             transposed = embeddings.shape == (self.embedding_dim, self.num_envs)
             raise ValueError(
@@ -267,7 +312,7 @@ class VecActionEmbedding(VecEnvWrapper):
             )
         embeddings = embeddings.reshape(self.num_envs, self.embedding_dim)
         discrete = self.embeddings_to_actions(embeddings, get_action_masks(self.venv) if self.masked else None)
-        self._pending = (discrete, embeddings)
+        self._pending = (discrete, np.asarray(embeddings))
         self.venv.step_async(discrete + self.action_start)
 
     def step_wait(self) -> VecEnvStepReturn:
@@ -311,8 +356,8 @@ class VecActionEmbedding(VecEnvWrapper):
         if bool(representation.fitted) or not getattr(representation, "random_table", True):
             self._known_fitted = representation  # fitted, or a table the user gave: it stays so
             return
-        if representation.owner is None:
-            return  # not a policy's table: warned about on adoption
+        if not representation.held_by_policy:
+            return  # not a policy's table: table_for warns
         self._warned_unfitted = True
         warnings.warn(
             "This PG-RA model acts through its random table, which was never fitted, and no ActionRepresentationCallback "
@@ -323,51 +368,31 @@ class VecActionEmbedding(VecEnvWrapper):
             stacklevel=3,
         )
 
-    def _adopt_owned_table(self) -> None:
-        # A wrapper built with its own random table and given to a model it did not build (an
-        # evaluation env, A2C.load(path, env=this), rl-zoo3's eval env) would map through a table
-        # no policy owns or fitted: map through the newest policy's table of the same layout instead.
-        own = self.action_representation
-        if own.owner is not None or bool(own.fitted) or not getattr(own, "random_table", True):
-            return  # a model's own, a fitted (e.g. loaded wrapper) or an a-priori table is meant as it is
-        layout = (own.n_actions, own.embedding_dim, own.observation_space.shape)
-        owned = [
-            rep
-            for rep in OWNED_REPRESENTATIONS
-            if rep.owner is not None and (rep.n_actions, rep.embedding_dim, rep.observation_space.shape) == layout
-        ]
-        if not owned:
-            if not self._warned_unfitted:
-                self._warned_unfitted = True
-                warnings.warn(
-                    "VecActionEmbedding maps through a random table that no policy owns and that was never fitted: "
-                    "its actions are arbitrary. Build the model on this env, or share a model's table: "
-                    "VecActionEmbedding(venv, action_representation=model.policy.action_representation).",
-                    UnfittedTableWarning,
-                    stacklevel=3,
-                )
+    def _warn_no_table(self) -> None:
+        if self._warned_unfitted:
             return
-        newest = max(owned, key=lambda rep: rep.owned_since)
-        if len(owned) > 1:
-            warnings.warn(
-                f"VecActionEmbedding maps through a random table no policy owns; of the {len(owned)} policies holding "
-                "tables of its layout it now maps through the newest one's. If that is not the model you step this env "
-                "for, call env.set_action_representation(model.policy.action_representation).",
-                stacklevel=3,
-            )
-        self.set_action_representation(newest)
+        self._warned_unfitted = True
+        warnings.warn(
+            "VecActionEmbedding maps through a random table that was never fitted and that no model holds or gave it: "
+            "its actions are arbitrary. Build the model on this env, or give it the model's table: "
+            "sync_action_representation(model, env) (model.predict's embeddings need neither: they name their table).",
+            UnfittedTableWarning,
+            stacklevel=5,
+        )
 
     # --- persistence, like VecNormalize ------------------------------------------------------------
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
         for key in ("venv", "class_attributes", "_recorded", "_last_obs", "_pending", "_known_fitted"):
             state.pop(key, None)
+        state["table_given"] = False  # a copy is meant as it is only if fitted or a-priori (has_table)
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
         self._recorded, self._last_obs, self._pending = [], None, None
         self.__dict__.setdefault("_warned_unfitted", False)  # pickled before it existed (set_venv sets the env's own)
+        self.__dict__.setdefault("table_given", False)
         self._known_fitted = None
 
     def set_venv(self, venv: VecEnv) -> None:
@@ -405,3 +430,34 @@ class VecActionEmbedding(VecEnvWrapper):
             raise TypeError(f"{load_path} does not hold a VecActionEmbedding (got {type(wrapper).__name__}).")
         wrapper.set_venv(venv)
         return wrapper
+
+
+def sync_action_representation(source: VecEnv | BaseAlgorithm, eval_env: VecEnv) -> None:
+    """
+    Give ``eval_env``'s :class:`VecActionEmbedding` the table of ``source``, as SB3's
+    ``sync_envs_normalization`` gives an evaluation env the training env's ``VecNormalize``
+    statistics. The module is shared, not copied: the evaluation env follows it as it learns.
+
+    :param source: A PG-RA model (its policy's table) or a VecEnv with a :class:`VecActionEmbedding`
+        in its wrapper stack (that wrapper's table)
+    :param eval_env: A VecEnv with a :class:`VecActionEmbedding` in its wrapper stack
+    """
+    if isinstance(source, BaseAlgorithm):
+        table = getattr(source.policy, "action_representation", None)
+        if not isinstance(table, ActionRepresentation):
+            raise TypeError(f"{type(source.policy).__name__} holds no action table: pass a PG-RA model (PGRAPolicy).")
+    else:
+        wrapper = unwrap_vec_wrapper(source, VecActionEmbedding)
+        if not isinstance(wrapper, VecActionEmbedding):
+            raise TypeError(f"{type(source).__name__} has no VecActionEmbedding in its wrapper stack: pass the training env.")
+        table = wrapper.action_representation
+    target = unwrap_vec_wrapper(eval_env, VecActionEmbedding)
+    if not isinstance(target, VecActionEmbedding):
+        raise TypeError(
+            f"The evaluation env ({type(eval_env).__name__}) has no VecActionEmbedding in its wrapper stack: wrap it, "
+            "VecActionEmbedding(venv, embedding_dim=d), before syncing."
+        )
+    if target.action_representation is not table:
+        target.set_action_representation(table)
+    else:
+        target.table_given = True

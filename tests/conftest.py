@@ -1,5 +1,3 @@
-import gc
-
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -13,13 +11,6 @@ from sb3_pgra import VecActionEmbedding
 @pytest.fixture(autouse=True)
 def _single_thread():
     th.set_num_threads(1)
-
-
-@pytest.fixture(autouse=True)
-def _no_leftover_policies():
-    # A wrapper whose random table no policy owns adopts the newest live policy's table of its
-    # layout: collect the models earlier tests left in reference cycles, so that none is adopted.
-    gc.collect()
 
 
 def maze_venv(n_actuators: int = 4, n_envs: int = 2, seed: int = 0, **kwargs):

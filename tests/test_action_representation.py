@@ -219,15 +219,29 @@ def test_the_mappings_scratch_is_neither_pickled_nor_needed_in_an_old_pickle():
     np.testing.assert_array_equal(pickle.loads(pickle.dumps(representation)).map_to_actions(np.ones((3, 4))), expected)
 
 
-def test_a_fused_optimisers_step_reaches_the_mapping():
-    # Adam(fused=True) writes the table without bumping its version counter, the mapping cache's key.
+def test_a_fused_optimisers_step_reaches_the_mapping_once_the_cache_is_invalidated():
+    # Adam(fused=True) writes the table without bumping its version counter, the mapping cache's key:
+    # whoever steps such an optimiser calls invalidate_cache(), as the trainer does after each of its steps.
     representation = ActionRepresentation(spaces.Box(0, 1, (2,)), 8, 2)
     embeddings = th.as_tensor(representation.action_embeddings().detach()[:1] * 0.99)
     assert representation.map_to_actions(embeddings).item() == 0
     optimizer = th.optim.Adam([representation.raw_embeddings], lr=5.0, fused=True)
     (representation.raw_embeddings[0] - 3.0).pow(2).sum().backward()  # row 0 moves far away
     optimizer.step()
+    assert representation.map_to_actions(embeddings).item() == 0  # the stale cache, as documented
+    representation.invalidate_cache()
     assert representation.map_to_actions(embeddings).item() != 0
+
+
+def test_the_trainer_invalidates_the_mapping_cache_after_its_steps():
+    from sb3_pgra.trainer import RepresentationTrainer
+
+    representation = ActionRepresentation(spaces.Box(0, 1, (2,)), 8, 2)
+    trainer = RepresentationTrainer(representation, 1e-3, 4, None, np.random.default_rng(0))
+    representation.map_to_actions(np.zeros((1, 2)))
+    assert representation._cache_version is not None
+    trainer.step(th.rand(4, 2), th.arange(4), th.rand(4, 2))
+    assert representation._cache_version is None
 
 
 def test_an_rl_step_that_leaves_the_table_alone_keeps_the_mapping_cache():
@@ -287,20 +301,21 @@ def test_masked_chunked_mapping_grows_its_scratch_for_larger_batches(monkeypatch
         np.testing.assert_array_equal(rep.map_to_actions(queries).numpy(), distances.argmin(axis=1))
 
 
-def test_pickling_drops_the_owner_and_the_cache_and_old_pickles_map():
+def test_pickling_drops_the_holder_and_the_cache_and_old_pickles_map():
     import pickle
 
     rep = ActionRepresentation(random_obs_space(2), 10, 2)
-    owner = th.nn.Linear(1, 1)
-    rep.set_owner(owner)
+    rep.held_by_policy = True
     rep.map_to_actions(np.zeros((1, 2)))  # fills the cache
     copy = pickle.loads(pickle.dumps(rep))
-    assert copy.owner is None and copy._cache_version is None and copy._cached_matrix is None
+    assert not copy.held_by_policy and copy._cache_version is None and copy._cached_matrix is None
     state = rep.__getstate__()
-    del state["_scratch"]  # as pickled before the scratch buffer existed
+    del state["_scratch"], state["held_by_policy"]  # as pickled before they existed,
+    state.update(_owner_ref=None, owned_since=3)  # when a weak reference named the owner
     old = ActionRepresentation.__new__(ActionRepresentation)
     old.__setstate__(state)
     assert old.map_to_actions(rep.action_embeddings()[[3]].detach()).tolist() == [3]
+    assert not old.held_by_policy and not hasattr(old, "_owner_ref") and not hasattr(old, "owned_since")
 
 
 def test_a_pickle_from_before_feature_rows_and_retired_actions_loads_with_their_defaults():

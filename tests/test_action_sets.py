@@ -343,3 +343,23 @@ def test_an_unfrozen_model_gains_actions_fits_their_rows_and_trains_on():
     model.learn(400, callback=callback, reset_num_timesteps=False)  # online updates over the grown table
     assert callback.n_updates > 0 and rep.n_actions == 8
     assert callback.add_actions(growing_maze(4), n_steps=1)["transitions"] == 2  # one step of each sub-env
+
+
+# --- guards for bugs that once passed the whole fast suite (issue 28, item 8) ----------------------
+def test_retiring_the_nearest_action_right_after_a_mapping_takes_effect():
+    # The "any action retired?" flag is cached between mappings: retiring writes the flags in place
+    # (same storage, same length), so only their version tells that they changed.
+    rep = ActionRepresentation(spaces.Box(0, 1, (2,)), 10, 2)
+    query = rep.action_embeddings()[[3]].detach()
+    assert rep.map_to_actions(query).tolist() == [3]
+    rep.retire_actions([3])
+    assert rep.map_to_actions(query).tolist() != [3]
+
+
+def test_the_nearest_neighbours_leave_out_retired_actions_without_masks():
+    rep = ActionRepresentation(spaces.Box(0, 1, (2,)), 10, 2)
+    query = rep.action_embeddings()[[3, 7]].detach()
+    rep.retire_actions([3, 5, 7])
+    neighbours = rep.nearest_actions(query, 7)  # 7 of the 7 actions still in the catalogue
+    assert set(neighbours.flatten().tolist()).isdisjoint({3, 5, 7})
+    assert all(sorted(row) == [0, 1, 2, 4, 6, 8, 9] for row in neighbours.tolist())

@@ -1,5 +1,6 @@
 import json
 import time
+import warnings
 from typing import ClassVar
 
 import gymnasium as gym
@@ -12,7 +13,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import KVWriter, Logger, configure
 from stable_baselines3.common.utils import set_random_seed
 
-from sb3_pgra import ActionRepresentationCallback, PGRAPolicy, VecActionEmbedding, structure_r2
+from sb3_pgra import ActionRepresentationCallback, PGRAPolicy, UnfittedTableWarning, VecActionEmbedding, structure_r2
 from sb3_pgra.callbacks import auto_initial_phase_steps
 from sb3_pgra.envs.maze import START
 from sb3_pgra.trainer import auto_negative_samples
@@ -643,3 +644,16 @@ def test_by_default_the_initial_phase_says_it_starts_and_stays_out_of_sb3s_fps(c
     # The time SB3's fps implies is the RL part of learn() only: the whole call's wall time minus the phase.
     last = rl_rows[-1]
     assert last["time/total_timesteps"] / last["time/fps"] < wall_s - 0.8 * (stats["collect_time_s"] + stats["fit_time_s"])
+
+
+def test_eval_callback_on_a_fresh_wrapper_maps_through_the_models_table():
+    from stable_baselines3.common.callbacks import EvalCallback
+
+    model = A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4), embedding_dim=2), n_steps=8, seed=0)
+    eval_env = VecActionEmbedding(maze_venv(4, n_envs=1, seed=3), embedding_dim=2)  # its own random table
+    evaluation = EvalCallback(eval_env, eval_freq=40, n_eval_episodes=1, warn=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UnfittedTableWarning)
+        model.learn(160, callback=[ActionRepresentationCallback(initial_phase_steps=400), evaluation])
+    assert evaluation.n_calls >= 40 and np.isfinite(evaluation.last_mean_reward)  # it evaluated
+    assert eval_env.action_representation is not model.policy.action_representation  # named per call, not adopted

@@ -157,3 +157,11 @@ def test_action_echo_finds_an_echo_inside_a_box_by_its_columns():
     assert not action_echo(space, data, g_inputs=[0, 1, 2]).decodes_actions
     few = Transitions(data.observations[:12], actions[:12], data.next_observations[:12])  # too few actions to judge
     assert not action_echo(space, few).decodes_actions
+
+
+def test_structure_r2_measures_about_the_mean_of_features_that_are_not_centred():
+    # The Maze's displacements have mean 0, which hides a total sum of squares taken about 0.
+    rng = np.random.default_rng(0)
+    truth = rng.normal(size=(500, 2)) + 5.0
+    assert structure_r2(rng.uniform(-1, 1, (500, 2)), truth) < 0.05
+    assert structure_r2((truth - 5.0) @ np.array([[0.3, -0.1], [0.2, 0.4]]), truth) > 0.999

@@ -192,3 +192,15 @@ def test_rejects_unsupported_orders_and_arguments():
         plan_recommender(env, gamma=1.0)
     with pytest.raises(ValueError, match=r"covers steps 0 \.\. 2"):
         plan_recommender(env, gamma=1.0, horizon=3).action([3, 3], step=3)
+
+
+def test_one_step_greedy_leaves_out_an_ignored_recommendations_click_and_the_one_step_optimum_counts_it():
+    from benchmarks.references import one_step_greedy, planned_policies
+
+    # The hand-computed env above, at the start: recommending a is followed for sure (reward 1);
+    # recommending b is followed at 0.05 (reward 3), and otherwise the user clicks a anyway (reward 1):
+    # an expected 1.1 against 1. Acceptance × reward ranks them 1 against 0.15.
+    env = recommender("ab", "a", n=2, rewards={"a": 1.0, "b": 3.0}, acceptance_boost=1.5, acceptance_floor=0.05)
+    env.reset(seed=0)
+    assert one_step_greedy(env) == A
+    assert planned_policies(env)[0]["one-step optimum"](env) == B

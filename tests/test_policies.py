@@ -1,3 +1,5 @@
+import warnings
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -15,6 +17,7 @@ from sb3_pgra import (
     MultiInputPGRAPolicy,
     PGRAPolicy,
     PGRATD3Policy,
+    UnfittedTableWarning,
     VecActionEmbedding,
 )
 
@@ -165,3 +168,19 @@ def test_a_new_policy_keeps_a_fitted_table_it_finds_on_the_wrapper(tmp_path):
     table = env.action_representation.action_embeddings().detach().clone()
     model = A2C(PGRAPolicy, env, n_steps=2, seed=123)  # not redrawn under the model's seed: it is fitted
     assert th.equal(model.policy.action_representation.action_embeddings(), table)
+
+
+def test_the_std_learns_from_the_rl_loss():
+    # requires_grad alone would not catch a log_std detached on its way into the distribution.
+    model = A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4), embedding_dim=2), n_steps=8, learning_rate=0.05, seed=0)
+    before = model.policy.log_std.detach().clone()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UnfittedTableWarning)  # the random table is beside the point here
+        model.learn(64)
+    assert not th.equal(model.policy.log_std.detach(), before)
+    fixed = A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4), embedding_dim=2), n_steps=8, seed=0,
+                policy_kwargs=dict(learn_std=False))  # fmt: skip
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UnfittedTableWarning)
+        fixed.learn(64)
+    assert th.equal(fixed.policy.log_std.detach(), th.zeros(2))

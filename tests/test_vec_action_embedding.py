@@ -10,7 +10,15 @@ from stable_baselines3 import A2C
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize
 
-from sb3_pgra import ActionRepresentation, MazeEnv, PGRAPolicy, VecActionEmbedding
+from sb3_pgra import (
+    ActionRepresentation,
+    ActionRepresentationCallback,
+    MazeEnv,
+    PGRAPolicy,
+    UnfittedTableWarning,
+    VecActionEmbedding,
+    sync_action_representation,
+)
 from sb3_pgra.envs.maze import SUB_STEP, SUB_STEPS, action_displacements
 
 
@@ -165,28 +173,69 @@ def test_a_new_table_set_on_the_wrapper_is_the_one_new_policies_adopt():
     assert A2C(PGRAPolicy, env, n_steps=2).policy.action_representation is table
 
 
-def test_an_env_given_to_a_loaded_model_maps_through_its_table(tmp_path):
+def test_an_env_given_to_a_loaded_model_maps_its_predictions_through_its_table(tmp_path):
     env = VecActionEmbedding(maze_venv(4), embedding_dim=2)
     model = A2C(PGRAPolicy, env, n_steps=2)
     model.save(tmp_path / "m.zip")
     fresh_env = VecActionEmbedding(maze_venv(4), embedding_dim=2)
     loaded = A2C.load(tmp_path / "m.zip", env=fresh_env)
-    fresh_env.reset()
-    embeddings = np.random.default_rng(0).uniform(-1, 1, (2, 2)).astype(np.float32)
-    _, _, _, infos = fresh_env.step(embeddings)
-    assert fresh_env.action_representation is loaded.policy.action_representation
-    expected = loaded.policy.action_representation.map_to_actions(embeddings).tolist()
+    other = A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4), embedding_dim=2), n_steps=2)  # alive, same layout
+    obs = fresh_env.reset()
+    embeddings, _ = loaded.predict(obs, deterministic=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UnfittedTableWarning)  # the model's table is named: no warning
+        _, _, _, infos = fresh_env.step(embeddings)
+    expected = loaded.policy.action_representation.map_to_actions(np.asarray(embeddings)).tolist()
     assert [info["discrete_action"] for info in infos] == expected
+    # The same wrapper maps another model's predictions through that model's table, not the last one's.
+    other_embeddings, _ = other.predict(obs, deterministic=True)
+    other_embeddings[:] = embeddings  # the same points, named by the other table
+    _, _, _, infos = fresh_env.step(other_embeddings)
+    assert [info["discrete_action"] for info in infos] == other.policy.action_representation.map_to_actions(
+        np.asarray(embeddings)
+    ).tolist()
+    assert fresh_env.action_representation is not loaded.policy.action_representation  # nothing was adopted
     env.reset()
     env.step(embeddings)  # the first model's own env keeps its table
     assert env.action_representation is model.policy.action_representation
-    # Several live policies of the same layout: the newest one's table, and a warning that says so.
-    newest = A2C.load(tmp_path / "m.zip")
-    ambiguous = VecActionEmbedding(maze_venv(4), embedding_dim=2)
-    ambiguous.reset()
-    with pytest.warns(UserWarning, match="it now maps through the newest one's"):
-        ambiguous.step(embeddings)
-    assert ambiguous.action_representation is newest.policy.action_representation
+
+
+def test_evaluate_policy_on_a_fresh_wrapper_matches_the_models_own_env_with_another_model_alive():
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    model_a = A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4, n_envs=1), embedding_dim=2), n_steps=8, seed=0)
+    model_a.learn(64, callback=ActionRepresentationCallback(initial_phase_steps=500))
+    model_b = A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4, n_envs=1), embedding_dim=2), n_steps=8, seed=1)
+    own, _ = evaluate_policy(
+        model_a,
+        VecActionEmbedding(maze_venv(4, n_envs=1, seed=5), action_representation=model_a.policy.action_representation),
+        n_eval_episodes=2,
+    )
+    fresh = VecActionEmbedding(maze_venv(4, n_envs=1, seed=5), embedding_dim=2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UnfittedTableWarning)
+        mean, _ = evaluate_policy(model_a, fresh, n_eval_episodes=2)
+    assert mean == own and model_b.policy.action_representation is not model_a.policy.action_representation
+
+
+def test_sync_action_representation_gives_the_eval_env_the_models_or_the_training_envs_table():
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    train_env = VecActionEmbedding(maze_venv(4), embedding_dim=2)
+    model = A2C(PGRAPolicy, train_env, n_steps=2)
+    eval_env = VecNormalize(VecMonitor(VecActionEmbedding(maze_venv(4), embedding_dim=2)), norm_obs=False)
+    sync_action_representation(model, eval_env)
+    wrapper = eval_env.venv.venv
+    assert wrapper.action_representation is model.policy.action_representation and wrapper.has_table
+    other_eval = VecActionEmbedding(maze_venv(4), embedding_dim=2)
+    sync_action_representation(train_env, other_eval)
+    assert other_eval.action_representation is train_env.action_representation
+    with pytest.raises(TypeError, match="no VecActionEmbedding in its wrapper stack: wrap it"):
+        sync_action_representation(model, maze_venv(4))
+    with pytest.raises(TypeError, match="pass the training env"):
+        sync_action_representation(maze_venv(4), other_eval)
+    with pytest.raises(ValueError, match="has 256 rows but the wrapped env has 16 actions"):
+        sync_action_representation(A2C(PGRAPolicy, VecActionEmbedding(maze_venv(8), embedding_dim=2)), other_eval)
 
 
 def test_vec_normalize_beneath_the_wrapper_is_refused():
@@ -212,26 +261,31 @@ def test_shared_table_settings_must_agree():
         VecActionEmbedding(maze_venv(4), initial_embeddings=np.zeros((16, 3)), action_representation=shared)
 
 
-def test_an_evaluation_env_with_its_own_fresh_table_maps_through_the_models():
-    model = A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4), embedding_dim=5), n_steps=2)  # a layout of its own
+def test_an_evaluation_env_with_its_own_fresh_table_maps_a_models_predictions_through_its_table():
+    model = A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4), embedding_dim=5), n_steps=2)
     model.policy.action_representation.fitted.fill_(True)  # as after training (an unfitted one warns: UnfittedTableWarning)
     eval_env = VecActionEmbedding(maze_venv(4), embedding_dim=5)  # its own fresh table, not the model's
-    eval_env.reset()
+    obs = eval_env.reset()
+    embeddings, _ = model.predict(obs)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        eval_env.step(np.zeros((2, 5), dtype=np.float32))
+        infos = eval_env.step(embeddings)[3]
         prior = VecActionEmbedding(maze_venv(4), initial_embeddings=np.zeros((16, 5), dtype=np.float32))
         prior.reset()
-        prior.step(np.zeros((2, 5), dtype=np.float32))  # an a-priori table is meant to be used as it is
-    assert eval_env.action_representation is model.policy.action_representation
+        prior.step(embeddings)  # an a-priori table is meant to be used as it is
+    expected = model.policy.action_representation.map_to_actions(np.asarray(embeddings)).tolist()
+    assert [info["discrete_action"] for info in infos] == expected
     assert prior.action_representation is not model.policy.action_representation
+    assert all(info["discrete_action"] == 0 for info in prior.step(embeddings)[3])  # all rows equal: the first
 
 
 def test_warns_when_stepping_through_a_random_table_nobody_fitted_or_owns():
     lonely = VecActionEmbedding(maze_venv(4), embedding_dim=7)  # no policy of this layout exists
     lonely.reset()
-    with pytest.warns(UserWarning, match="no policy owns and that was never fitted"):
-        lonely.step(np.zeros((2, 7), dtype=np.float32))
+    with pytest.warns(
+        UnfittedTableWarning, match="never fitted and that no model holds or gave it.*sync_action_representation"
+    ):
+        lonely.step(np.zeros((2, 7), dtype=np.float32))  # plain embeddings: no policy named its table
 
 
 class StartAtOneEnv(CounterEnv):
@@ -376,23 +430,12 @@ def test_an_unowned_table_warns_once_and_a_fitted_one_is_kept():
     assert fitted.action_representation is own and model.policy.action_representation is not own
 
 
-def test_an_unowned_table_adopts_only_a_policy_of_its_own_layout():
-    model = A2C(PGRAPolicy, VecActionEmbedding(maze_venv(8), embedding_dim=2), n_steps=2)  # 256 actions: not its layout
+def test_a_policy_of_another_layout_is_refused_by_name():
+    model = A2C(PGRAPolicy, VecActionEmbedding(maze_venv(8), embedding_dim=2), n_steps=2)  # 256 actions
     env = VecActionEmbedding(maze_venv(4), embedding_dim=2)
-    own = env.action_representation
-    env.reset()
-    with pytest.warns(UserWarning, match="never fitted"):
-        env.step(np.zeros((2, 2), dtype=np.float32))
-    assert env.action_representation is own and model.policy.action_representation is not own
-
-
-def test_two_policies_of_its_layout_are_named_in_the_warning():
-    models = [A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4), embedding_dim=2), n_steps=2) for _ in range(2)]
-    env = VecActionEmbedding(maze_venv(4), embedding_dim=2)
-    env.reset()
-    with pytest.warns(UserWarning, match="of the 2 policies holding tables of its layout"):
-        env.step(np.zeros((2, 2), dtype=np.float32))
-    assert env.action_representation is models[1].policy.action_representation  # the newest
+    embeddings, _ = model.predict(env.reset())
+    with pytest.raises(ValueError, match="whose table has 256 rows of width 2, and this wrapper's env has 16 actions"):
+        env.step(embeddings)
 
 
 def test_a_new_wrapper_records_nothing_until_asked():

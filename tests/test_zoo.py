@@ -30,7 +30,8 @@ def test_rl_zoo3_trains_and_saves_a2c_with_pgra(tmp_path):
                "-f", str(tmp_path), "--seed", "0"]  # fmt: skip
     done = subprocess.run(command, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
-    assert "Eval num_timesteps=2000" in done.stdout  # evaluated through the model's table (the eval env adopts it)
+    assert "Eval num_timesteps=2000" in done.stdout
+    assert "UnfittedTableWarning" not in done.stderr  # the eval env mapped the model's predictions through its table
     model = A2C.load(tmp_path / "a2c" / "sb3_pgra-Maze4-v0_1" / "sb3_pgra-Maze4-v0.zip")
     representation = model.policy.action_representation
     assert bool(representation.fitted) and representation.temperature == "learned"

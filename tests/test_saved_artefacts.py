@@ -1,0 +1,38 @@
+"""Models and wrappers saved by an earlier release load, and map as they did (tests/data/make_saved_artefacts.py)."""
+
+import warnings
+from pathlib import Path
+
+import numpy as np
+from conftest import maze_venv
+from stable_baselines3 import A2C
+
+from sb3_pgra import UnfittedTableWarning, VecActionEmbedding
+
+DATA = Path(__file__).parent / "data"
+
+
+def test_a_saved_model_and_wrapper_load_and_map_as_they_did():
+    saved = np.load(DATA / "saved_mappings.npz")
+    model = A2C.load(DATA / "a2c_pgra_maze4.zip")
+    np.testing.assert_array_equal(model.policy.predict_discrete(saved["observations"]), saved["predicted"])
+    assert model.action_space.representation is None  # the saved space names no table; the policy holds its own
+    wrapper = VecActionEmbedding.load(str(DATA / "vec_action_embedding_maze4.pkl"), maze_venv(4))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UnfittedTableWarning)  # its table was fitted before it was saved
+        np.testing.assert_array_equal(wrapper.embeddings_to_actions(saved["embeddings"]), saved["mapped"])
+        wrapper.reset()
+        infos = wrapper.step(saved["embeddings"][:2])[3]
+    assert [info["discrete_action"] for info in infos] == saved["mapped"][:2].tolist()
+    assert not hasattr(wrapper.action_representation, "_owner_ref")
+
+
+def test_a_saved_model_given_a_fresh_env_maps_its_predictions_through_its_table():
+    env = VecActionEmbedding(maze_venv(4), embedding_dim=2)
+    model = A2C.load(DATA / "a2c_pgra_maze4.zip", env=env)
+    embeddings, _ = model.predict(env.reset(), deterministic=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UnfittedTableWarning)
+        infos = env.step(embeddings)[3]
+    expected = model.policy.action_representation.map_to_actions(np.asarray(embeddings)).tolist()
+    assert [info["discrete_action"] for info in infos] == expected
