@@ -62,12 +62,12 @@ from sb3_pgra import (
     neighbour_agreement,
     structure_r2,
 )
-from sb3_pgra.callbacks import auto_initial_phase_steps
 from sb3_pgra.diagnostics import action_echo, nearest_rows
 from sb3_pgra.envs.click_logs import DOMAINS, synthetic_item_structure
 from sb3_pgra.envs.maze import SUB_STEP, SUB_STEPS
 from sb3_pgra.envs.responses import logged_context_rows, next_item_probabilities
 from sb3_pgra.envs.transfer import neighbour_transfer
+from sb3_pgra.initial_phase import auto_initial_phase_steps
 from sb3_pgra.trainer import RepresentationTrainer
 from sb3_pgra.transitions import Transitions, collect_random_transitions, select_rows
 

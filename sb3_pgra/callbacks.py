@@ -4,20 +4,27 @@ from __future__ import annotations
 
 import time
 import warnings
-from collections.abc import Iterator
-from contextlib import AbstractContextManager, contextmanager
+from contextlib import AbstractContextManager
 from typing import Any, Literal, cast
 
 import numpy as np
-import torch as th
-from stable_baselines3.common import callbacks as sb3_callbacks
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.logger import Image
-from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, unwrap_vec_wrapper
+from stable_baselines3.common.vec_env import VecEnv, unwrap_vec_wrapper
 
 from sb3_pgra.action_representation import ActionRepresentation
-from sb3_pgra.diagnostics import action_echo, table_geometry, table_image
-from sb3_pgra.initial_phase import AdaptiveSize, RoundRecord, fit_in_rounds
+from sb3_pgra.action_set_growth import collect_on_new_actions, grow_action_set, new_action_count
+from sb3_pgra.diagnostics import action_echo
+from sb3_pgra.initial_phase import (
+    AdaptiveSize,
+    RoundRecord,
+    announcement,
+    auto_initial_phase_steps,
+    fit_in_rounds,
+    progress,
+    summary,
+    warn_if_nothing_learned,
+)
+from sb3_pgra.table_logging import geometry_of, log_exploration, log_table_picture, log_table_statistics
 from sb3_pgra.trainer import RepresentationTrainer, negative_count
 from sb3_pgra.transitions import (
     TransitionBuffer,
@@ -28,45 +35,8 @@ from sb3_pgra.transitions import (
 )
 from sb3_pgra.vec_action_embedding import VecActionEmbedding
 
-# Uniform box points of the table's geometry after the initial phase (about 1 s at 2^16 actions),
-# fewer beyond 2^16 so that the scores stay within 2^31 (at 2^20: 2,048 points; 20,000 took 70 s there).
-_GEOMETRY_POINTS = 20_000
-_GEOMETRY_SCORES = 2**31
-# An initial phase whose loss is less than 1% below the untrained table's has learned nothing.
-_NO_GAIN = 0.01
-
-
 # An env attribute naming the info entry that marks its informative transitions (transition_filter="auto").
 INFORMATIVE_TRANSITION_ATTR = "informative_transition_key"
-
-
-def auto_initial_phase_steps(n_actions: int, feature_rows: bool = False) -> int:
-    """
-    Default size of the random-action phase. A free table: enough transitions to see every action
-    ~50 times (measured on the Maze: its structure needs tens of samples per action), at least 20k.
-    Rows computed from ``action_features``: 20k whatever |A|, as their parameters do not grow with
-    it (measured on the Maze, rows from actuator bits: R² 0.94-0.97 from 20k at 2^12 to 2^20
-    actions, benchmarks/RESULTS.md, "A million actions", section 21).
-
-    :param n_actions: |A|
-    :param feature_rows: The rows come from ``action_features``
-    """
-    return 20_000 if feature_rows else max(20_000, 50 * int(n_actions))
-
-
-@contextmanager
-def progress(enabled: bool, **bar_kwargs: Any) -> Iterator[Any]:
-    """:return: A progress bar like SB3's ``learn(progress_bar=True)`` (tqdm.rich), closed on exit; ``None`` if disabled."""
-    if not enabled:
-        yield None
-        return
-    if sb3_callbacks.tqdm is None:
-        raise ImportError("The initial phase's progress bar needs tqdm and rich, as SB3's: pip install tqdm rich.")
-    bar = sb3_callbacks.tqdm(**bar_kwargs)
-    try:
-        yield bar
-    finally:
-        bar.close()
 
 
 class ActionRepresentationCallback(BaseCallback):
@@ -100,7 +70,7 @@ class ActionRepresentationCallback(BaseCallback):
 
     :param initial_phase_steps: Random-action env steps for the initial phase; ``"auto"``
         scales with |A| for a free table and is 20k for rows from ``action_features``
-        (:func:`auto_initial_phase_steps`), or is 0 when ``initial_transitions`` are given;
+        (:func:`~sb3_pgra.initial_phase.auto_initial_phase_steps`), or is 0 when ``initial_transitions`` are given;
         ``"adaptive"``, for a free table, takes them in rounds until the table generalises to
         held-out steps, at most the ``"auto"`` size (:class:`~sb3_pgra.initial_phase.AdaptiveSize`,
         with what it was measured to cost and give); 0 and no ``initial_transitions`` skips the phase
@@ -281,7 +251,7 @@ class ActionRepresentationCallback(BaseCallback):
         if recorded is None:
             return
         transitions, embeddings, informative = recorded
-        self._log_exploration(transitions, embeddings)
+        log_exploration(self.logger, transitions, embeddings)
         if self.wrapper.informative_key is not None:
             self.logger.record_mean("pgra/informative_fraction", float(informative.mean()))
             transitions = Transitions(*select_rows(transitions, informative))
@@ -305,10 +275,10 @@ class ActionRepresentationCallback(BaseCallback):
             loss, accuracy = self.trainer.train_steps(self.buffer, n_steps)
             self.logger.record_mean("pgra/loss", loss)
             self.logger.record_mean("pgra/accuracy", accuracy)
-            self._log_table()
+            log_table_statistics(self.logger, self.representation)
             self.n_updates += 1
             if self.table_image_every and self.n_updates % self.table_image_every == 0:
-                self._log_table_image()
+                self._log_table_picture()
         elapsed = time.perf_counter() - start
         self.update_seconds += elapsed
         self.logger.record_mean("pgra/update_time_s", elapsed)
@@ -347,7 +317,9 @@ class ActionRepresentationCallback(BaseCallback):
         wrapper = self.wrapper
         assert wrapper is not None
         start, collect_time = time.perf_counter(), 0.0
-        self._announce_initial_phase(n_steps)
+        if self.verbose >= 1:
+            given = 0 if self.initial_transitions is None else self.initial_transitions.size
+            print(announcement(n_steps, self.representation.n_actions, given, self.max_initial_epochs), flush=True)
 
         def collect(steps: int) -> Transitions:
             nonlocal collect_time
@@ -393,13 +365,15 @@ class ActionRepresentationCallback(BaseCallback):
             self.initial_phase_stats.update(
                 rounds=float(len(rounds)), held_out_loss=last.held_out_loss, gap_share=last.gap_share
             )
-        self.initial_phase_stats.update(self._table_geometry())
-        self._log_table_image()
+        self.initial_phase_stats.update(geometry_of(self.representation, wrapper.venv))
+        self._log_table_picture()
         for key, value in self.initial_phase_stats.items():
             self.logger.record(f"pgra/initial_{key}", value)
-        self._log_table()
+        log_table_statistics(self.logger, self.representation)
         self.logger.dump(step=self.num_timesteps)  # at the step the phase ran at, before the first rollout's keys
-        self._report_initial_phase()
+        warn_if_nothing_learned(self.initial_phase_stats)
+        if self.verbose >= 1:
+            print(summary(self.initial_phase_stats, self.representation.n_actions))
         # SB3's fps and time_elapsed count from learn()'s start: leave the phase out of them.
         self.model.start_time += int((time.perf_counter() - start) * 1e9)
         return self.initial_phase_stats
@@ -426,7 +400,7 @@ class ActionRepresentationCallback(BaseCallback):
             wraps it (what the wrapper's ``venv`` was): the same observations and its first
             ``n_actions`` actions the same; the actions past them are the new ones
         :param n_steps: Random-action env steps on the new actions (free table); ``"auto"``: 50
-            per new action (as :func:`auto_initial_phase_steps`, whose 20k floor is for a whole table)
+            per new action (as :func:`~sb3_pgra.initial_phase.auto_initial_phase_steps`, whose 20k floor is for a whole table)
         :param rows: Optional a-priori rows for the new actions (``(n_new, d)``, in ``[-1, 1]``)
             to start their fitting from; random otherwise
         :param features: The new actions' features, ``(n_new, k)``: required for rows from
@@ -438,57 +412,26 @@ class ActionRepresentationCallback(BaseCallback):
             raise RuntimeError("add_actions() needs a callback bound to its model: call it after a first learn().")
         representation = self.representation
         n_before = representation.n_actions
-        n_after = VecActionEmbedding._discrete_actions(venv)
-        if n_after <= n_before:
-            raise ValueError(
-                f"The new env has {n_after} actions and the table {n_before}: add_actions() grows the action set. "
-                "To take actions away, retire them (model.policy.action_representation.retire_actions(ids)) or mask them "
-                "(the env's action_masks())."
-            )
-        if n_steps != "auto" and representation.row_encoder is not None:
-            raise ValueError(f"Rows from action_features need no fitting phase: leave n_steps at 'auto', got {n_steps!r}.")
-        if n_steps != "auto" and (not isinstance(n_steps, int) or n_steps < 1):
-            raise ValueError(f"n_steps must be 'auto' or an int >= 1, got {n_steps!r}.")
-        if venv.num_envs != self.wrapper.num_envs:
-            raise ValueError(
-                f"The new env has {venv.num_envs} sub-envs and the model's {self.wrapper.num_envs}: the model's rollout "
-                "buffer is sized for its own, so give the new env as many."
-            )
-        VecActionEmbedding._check_observations(representation, venv)  # before anything changes
-        stats = {"actions": float(n_after - n_before), "transitions": 0.0}
+        n_new = new_action_count(representation, self.wrapper, venv, n_steps)
+        stats = {"actions": float(n_new), "transitions": 0.0}
         data = None
         if representation.row_encoder is None:  # collected first: a failure leaves the model as it was
-            steps = 50 * (n_after - n_before) if n_steps == "auto" else int(n_steps)
-            data, collect_stats = self._collect_new_transitions(venv, np.arange(n_before, n_after), steps, progress_bar)
+            steps = 50 * n_new if n_steps == "auto" else int(n_steps)
+            new_ids = np.arange(n_before, n_before + n_new)
+            data, collect_stats = collect_on_new_actions(
+                venv, new_ids, steps, self._rng, self.wrapper.informative_key, progress_bar
+            )
             stats.update(collect_stats)
-        representation.add_actions(n_after - n_before, rows, features)
-        self.trainer.grow(n_before)
-        self.wrapper.set_venv(venv)
-        self._refresh_action_spaces()
+        grow_action_set(self.model, self.wrapper, self.trainer, venv, rows, features)
         self._init_callback()  # a loss that is now sampled (more actions) gets its optimisers
         if data is not None:
             stats.update(self._fit_new_rows(data, n_before, progress_bar))
         self._restart_episodes()
         for key, value in stats.items():
             self.logger.record(f"pgra/added_{key}", value)
-        self._log_table()
+        log_table_statistics(self.logger, self.representation)
         self.added_actions_stats.append(stats)
         return stats
-
-    def _collect_new_transitions(
-        self, venv: VecEnv, new_ids: np.ndarray, steps: int, progress_bar: bool
-    ) -> tuple[Transitions, dict[str, float]]:
-        assert self.wrapper is not None
-        start = time.perf_counter()
-        key = self.wrapper.informative_key
-        with progress(progress_bar, total=steps, desc="PG-RA new actions: random steps", unit="step") as bar:
-            data = collect_random_transitions(venv, steps, self._rng, key, None if bar is None else bar.update, new_ids)
-        if data.size == 0:
-            raise ValueError(
-                f"{steps} random steps on the new actions kept no transition under transition_filter={key!r}: "
-                "take more steps (n_steps)."
-            )
-        return data, {"transitions": float(data.size), "collect_time_s": time.perf_counter() - start}
 
     def _fit_new_rows(self, data: Transitions, first: int, progress_bar: bool) -> dict[str, float]:
         start = time.perf_counter()
@@ -499,17 +442,6 @@ class ActionRepresentationCallback(BaseCallback):
         self.buffer.add(data)
         # The accuracy is of the new actions' transitions, over all actions.
         return {"epochs": float(epochs), "loss": loss, "accuracy": accuracy, "fit_time_s": time.perf_counter() - start}
-
-    def _refresh_action_spaces(self) -> None:
-        # The wrapper's space now counts the new actions: so must the model's (saved, and checked on
-        # load) and every VecEnv wrapper above it, which copied it when they were built.
-        assert self.wrapper is not None
-        space = self.wrapper.action_space
-        self.model.action_space = self.model.policy.action_space = space
-        env = self.model.get_env()
-        while isinstance(env, VecEnvWrapper) and env is not self.wrapper:
-            env.action_space = space
-            env = env.venv
 
     def _prepare_fit(self, data: Transitions | None) -> Transitions:
         """Before the first fit: refuse an empty phase, check for an echo, standardise ĝ's inputs. :return: ``data``"""
@@ -523,62 +455,11 @@ class ActionRepresentationCallback(BaseCallback):
         self.representation.fit_input_normalization(*self.trainer.to_tensors(data)[::2])
         return data
 
-    def _announce_initial_phase(self, n_steps: int | AdaptiveSize) -> None:
-        if self.verbose < 1:
-            return
-        given = 0 if self.initial_transitions is None else self.initial_transitions.size
-        n_actions = self.representation.n_actions
-        if isinstance(n_steps, AdaptiveSize):
-            sources = [
-                f"random env steps in rounds, {n_steps.first_round:,} ({n_steps.first_round / n_actions:.0f} per action "
-                f"of {n_actions:,}) doubling up to {n_steps.max_steps:,} until the table predicts held-out steps about "
-                "as well as the ones it fits,"
-            ]
-        else:
-            per_action = n_steps / n_actions
-            sources = [f"{n_steps:,} random env steps ({per_action:.0f} per action of {n_actions:,})"] if n_steps else []
-        sources += [f"{given:,} given transitions"] if given else []
-        print(
-            f"PG-RA initial phase: {' and '.join(sources)}, then up to {self.max_initial_epochs} fitting epochs of f̂/ĝ, "
-            "before the first RL step (progress_bar=True shows its bars; verbose=0 silences this)",
-            flush=True,
-        )
-
     def _check_action_echo(self, data: Transitions) -> None:
         representation = self.representation
         echo = action_echo(representation.observation_space, data, representation.g_inputs, seed=self.seed or 0)
         if echo.decodes_actions:
             warnings.warn(f"PG-RA's initial phase: {echo.describe()}", stacklevel=4)
-
-    def _report_initial_phase(self) -> None:
-        stats = self.initial_phase_stats
-        gain = stats["uniform_loss"] - stats["loss"]
-        if gain < _NO_GAIN * stats["uniform_loss"]:
-            warnings.warn(
-                f"PG-RA's initial phase ended with loss {stats['loss']:.3f}, no better than an untrained table's "
-                f"{stats['uniform_loss']:.3f}: the table has learned nothing about the actions. Check that actions change "
-                "the next observation (ĝ sees only s and s'); give it more transitions (initial_phase_steps, or "
-                "initial_transitions from logged behaviour); if most transitions say nothing about the action, set "
-                "transition_filter; or change learning_rate (default 1e-2) or max_initial_epochs.",
-                stacklevel=3,
-            )
-        if self.verbose < 1:
-            return
-        n_actions = self.representation.n_actions
-        rounds = f" in {stats['rounds']:.0f} rounds" if "rounds" in stats else ""
-        lines = [
-            f"PG-RA initial phase: {stats['transitions']:.0f} transitions ({stats['random_steps']:.0f} random steps{rounds}), "
-            f"{stats['epochs']:.0f} epochs, {stats['collect_time_s']:.1f}s collecting, {stats['fit_time_s']:.1f}s fitting",
-            f"  loss {stats['loss']:.3f}: {gain:.3f} nats below an untrained table's {stats['uniform_loss']:.3f}",
-            f"  accuracy {stats['accuracy']:.3f} over all {n_actions} actions ({stats['accuracy'] * n_actions:.0f}x chance; "
-            "actions with near-identical effects cannot be told apart)",
-        ]
-        if "structure_r2" in stats:
-            lines.append(
-                f"  against the env's action_features: R² {stats['structure_r2']:.2f}; a uniform point of the box picks an "
-                f"action of mean effect {stats['box_effect']:.2f} (a-priori table: {stats['box_effect_prior']:.2f})"
-            )
-        print("\n".join(lines))
 
     def _restart_episodes(self) -> None:
         # The random phase stepped the envs: start RL from a fresh reset, through every wrapper.
@@ -597,41 +478,6 @@ class ActionRepresentationCallback(BaseCallback):
         self.wrapper.recording = True  # also when frozen: the exploration statistics need the tuples
 
     # --- logging ---------------------------------------------------------------------------------
-    def _log_exploration(self, transitions: Transitions, embeddings: np.ndarray) -> None:
-        self.logger.record_mean("pgra/distinct_actions", len(np.unique(transitions.actions)) / transitions.size)
-        self.logger.record_mean("pgra/embedding_norm", float(np.linalg.norm(embeddings, axis=1).mean()))
-        self.logger.record_mean("pgra/embedding_outside_table", float((np.abs(embeddings) > 1.0).any(axis=1).mean()))
-
-    def _action_features(self) -> np.ndarray | None:
-        """:return: The env's a-priori ``action_features`` (e.g. the Maze's displacements), if it has them."""
+    def _log_table_picture(self) -> None:
         assert self.wrapper is not None
-        venv = self.wrapper.venv
-        return venv.get_attr("action_features", [0])[0] if venv.has_attr("action_features") else None
-
-    def _table_geometry(self) -> dict[str, float]:
-        n_points = min(_GEOMETRY_POINTS, max(_GEOMETRY_SCORES // self.representation.n_actions, 1))
-        return table_geometry(self.representation, self._action_features(), n_points=n_points, seed=0)
-
-    def _log_table_image(self) -> None:
-        picture = table_image(self.representation.action_embeddings(), self._action_features())
-        self.logger.record("pgra/table", Image(picture, "HWC"), exclude=("stdout", "log", "json", "csv"))
-        if self.projector and self.logger.dir is not None:
-            self._write_projector()
-
-    def _write_projector(self) -> None:
-        # TensorBoard's embedding projector: the rows labelled by the env's own action names.
-        from torch.utils.tensorboard import SummaryWriter  # only when asked: it imports TensorBoard's writer
-
-        assert self.wrapper is not None
-        venv = self.wrapper.venv
-        names = venv.get_attr("item_ids", [0])[0] if venv.has_attr("item_ids") else range(self.representation.n_actions)
-        with SummaryWriter(self.logger.dir) as writer:
-            table = self.representation.action_embeddings().detach().cpu()
-            writer.add_embedding(table, metadata=[str(name) for name in names], tag="pgra_table", global_step=self.n_updates)
-
-    def _log_table(self) -> None:
-        with th.no_grad():
-            table = self.representation.action_embeddings()
-            self.logger.record("pgra/table_abs_mean", float(table.abs().mean()))
-            self.logger.record("pgra/table_saturation", float((table.abs() > 0.99).float().mean()))
-            self.logger.record("pgra/temperature", self.representation.current_temperature())
+        log_table_picture(self.logger, self.representation, self.wrapper.venv, self.projector, self.n_updates)

@@ -25,12 +25,14 @@ uniform box point picks a move of mean length 0.44 against 0.55-0.57), so it is 
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from contextlib import AbstractContextManager, nullcontext
+import warnings
+from collections.abc import Callable, Iterator
+from contextlib import AbstractContextManager, contextmanager, nullcontext
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from stable_baselines3.common import callbacks as sb3_callbacks
 
 from sb3_pgra.trainer import RepresentationTrainer
 from sb3_pgra.transitions import Transitions, concatenate_transitions, select_rows
@@ -44,6 +46,35 @@ MIN_GAIN_SHARE = 0.01  # an epoch that improves the held-out loss by less than t
 MEASURED_ROWS = 4096  # training transitions the gap's training loss is measured on, at most
 PHASE_NEGATIVES = 255  # the rounds' sampled softmax ...
 PHASE_SAMPLED_ABOVE = 1024  # ... above this many actions (up to the full softmax's limit, SAMPLED_SOFTMAX_ABOVE)
+
+
+def auto_initial_phase_steps(n_actions: int, feature_rows: bool = False) -> int:
+    """
+    Default size of the random-action phase. A free table: enough transitions to see every action
+    ~50 times (measured on the Maze: its structure needs tens of samples per action), at least 20k.
+    Rows computed from ``action_features``: 20k whatever |A|, as their parameters do not grow with
+    it (measured on the Maze, rows from actuator bits: R² 0.94-0.97 from 20k at 2^12 to 2^20
+    actions, benchmarks/RESULTS.md, "A million actions", section 21).
+
+    :param n_actions: |A|
+    :param feature_rows: The rows come from ``action_features``
+    """
+    return 20_000 if feature_rows else max(20_000, 50 * int(n_actions))
+
+
+@contextmanager
+def progress(enabled: bool, **bar_kwargs: Any) -> Iterator[Any]:
+    """:return: A progress bar like SB3's ``learn(progress_bar=True)`` (tqdm.rich), closed on exit; ``None`` if disabled."""
+    if not enabled:
+        yield None
+        return
+    if sb3_callbacks.tqdm is None:
+        raise ImportError("The initial phase's progress bar needs tqdm and rich, as SB3's: pip install tqdm rich.")
+    bar = sb3_callbacks.tqdm(**bar_kwargs)
+    try:
+        yield bar
+    finally:
+        bar.close()
 
 
 @dataclass(frozen=True)
@@ -166,3 +197,57 @@ def fit_in_rounds(
             return concatenate_transitions([train, held]), records
         train = concatenate_transitions([train, held, collect(more)])
         steps += more
+
+
+# A phase whose loss is less than 1% below the untrained table's has learned nothing.
+NO_GAIN_SHARE = 0.01
+
+
+def announcement(n_steps: int | AdaptiveSize, n_actions: int, given: int, max_epochs: int) -> str:
+    """:return: The line printed when the phase starts: its size, and how to see or silence it"""
+    if isinstance(n_steps, AdaptiveSize):
+        sources = [
+            f"random env steps in rounds, {n_steps.first_round:,} ({n_steps.first_round / n_actions:.0f} per action "
+            f"of {n_actions:,}) doubling up to {n_steps.max_steps:,} until the table predicts held-out steps about "
+            "as well as the ones it fits,"
+        ]
+    else:
+        per_action = n_steps / n_actions
+        sources = [f"{n_steps:,} random env steps ({per_action:.0f} per action of {n_actions:,})"] if n_steps else []
+    sources += [f"{given:,} given transitions"] if given else []
+    return (
+        f"PG-RA initial phase: {' and '.join(sources)}, then up to {max_epochs} fitting epochs of f̂/ĝ, "
+        "before the first RL step (progress_bar=True shows its bars; verbose=0 silences this)"
+    )
+
+
+def warn_if_nothing_learned(stats: dict[str, float]) -> None:
+    """Warn, with the remedies, if the phase's loss ended less than ``NO_GAIN_SHARE`` below an untrained table's."""
+    if stats["uniform_loss"] - stats["loss"] < NO_GAIN_SHARE * stats["uniform_loss"]:
+        warnings.warn(
+            f"PG-RA's initial phase ended with loss {stats['loss']:.3f}, no better than an untrained table's "
+            f"{stats['uniform_loss']:.3f}: the table has learned nothing about the actions. Check that actions change "
+            "the next observation (ĝ sees only s and s'); give it more transitions (initial_phase_steps, or "
+            "initial_transitions from logged behaviour); if most transitions say nothing about the action, set "
+            "transition_filter; or change learning_rate (default 1e-2) or max_initial_epochs.",
+            stacklevel=4,
+        )
+
+
+def summary(stats: dict[str, float], n_actions: int) -> str:
+    """:return: The lines printed when the phase ends: its sizes and times, loss, accuracy and, if known, R²"""
+    gain = stats["uniform_loss"] - stats["loss"]
+    rounds = f" in {stats['rounds']:.0f} rounds" if "rounds" in stats else ""
+    lines = [
+        f"PG-RA initial phase: {stats['transitions']:.0f} transitions ({stats['random_steps']:.0f} random steps{rounds}), "
+        f"{stats['epochs']:.0f} epochs, {stats['collect_time_s']:.1f}s collecting, {stats['fit_time_s']:.1f}s fitting",
+        f"  loss {stats['loss']:.3f}: {gain:.3f} nats below an untrained table's {stats['uniform_loss']:.3f}",
+        f"  accuracy {stats['accuracy']:.3f} over all {n_actions} actions ({stats['accuracy'] * n_actions:.0f}x chance; "
+        "actions with near-identical effects cannot be told apart)",
+    ]
+    if "structure_r2" in stats:
+        lines.append(
+            f"  against the env's action_features: R² {stats['structure_r2']:.2f}; a uniform point of the box picks an "
+            f"action of mean effect {stats['box_effect']:.2f} (a-priori table: {stats['box_effect_prior']:.2f})"
+        )
+    return "\n".join(lines)

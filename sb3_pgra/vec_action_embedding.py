@@ -118,7 +118,7 @@ class VecActionEmbedding(VecEnvWrapper):
                 "VecActionEmbedding wraps a VecNormalize with norm_obs=True: the table would learn from observations whose "
                 "normalisation keeps changing. Put VecNormalize on top instead: VecNormalize(VecActionEmbedding(venv, ...))."
             )
-        n_actions = self._discrete_actions(venv)
+        n_actions = self.discrete_actions(venv)
         if isinstance(action_features, str):
             action_features = self._env_features(venv, action_features)
         assert isinstance(venv.action_space, spaces.Discrete)  # checked by _discrete_actions
@@ -177,7 +177,8 @@ class VecActionEmbedding(VecEnvWrapper):
 
     # --- the table -------------------------------------------------------------------------------
     @staticmethod
-    def _discrete_actions(venv: VecEnv) -> int:
+    def discrete_actions(venv: VecEnv) -> int:
+        """:return: The number of actions of ``venv``'s ``Discrete`` action space (a ``TypeError`` naming the fix otherwise)"""
         if not isinstance(venv.action_space, spaces.Discrete):
             raise TypeError(
                 f"VecActionEmbedding wraps envs with a Discrete action space, got {venv.action_space}. "
@@ -203,10 +204,11 @@ class VecActionEmbedding(VecEnvWrapper):
                 f"The action-representation table has {representation.n_actions} rows but the wrapped env has "
                 f"{n_actions} actions: the model or table was trained on a different env (one row per action)."
             )
-        VecActionEmbedding._check_observations(representation, venv)
+        VecActionEmbedding.check_observations(representation, venv)
 
     @staticmethod
-    def _check_observations(representation: ActionRepresentation, venv: VecEnv) -> None:
+    def check_observations(representation: ActionRepresentation, venv: VecEnv) -> None:
+        """Raise a ``ValueError`` unless ``venv``'s observations have the shape the module was built for."""
         if representation.observation_space.shape != venv.observation_space.shape:
             raise ValueError(
                 f"The action-representation module was built for observations of shape "
@@ -223,6 +225,21 @@ class VecActionEmbedding(VecEnvWrapper):
         if rep.action_features is not None:  # the width only: the features are saved with the weights
             kwargs.update(action_features=rep.action_features.shape[1], feature_net_arch=rep.feature_net_arch)
         return EmbeddingSpace(rep.n_actions, rep.embedding_dim, kwargs, bound=self.action_bound, representation=rep)
+
+    def publish_action_space(self, model: BaseAlgorithm) -> None:
+        """
+        Give the model (whose saved space ``load`` checks envs against), its policy, and every
+        VecEnv wrapper above this one (each copied the space when it was built) this wrapper's
+        action space: the one place that rewrites them, after the action set grew.
+
+        :param model: The model trained on an env with this wrapper in its stack
+        """
+        space = self.action_space
+        model.action_space = model.policy.action_space = space
+        env = model.get_env()
+        while isinstance(env, VecEnvWrapper) and env is not self:
+            env.action_space = space
+            env = env.venv
 
     @property
     def embedding_dim(self) -> int:
@@ -284,7 +301,7 @@ class VecActionEmbedding(VecEnvWrapper):
                 f"{named.embedding_dim}, and this wrapper's env has {self.action_space.n_actions} actions and "
                 f"embedding_dim={self.embedding_dim}: step the env the model was built for."
             )
-        self._check_observations(named, self.venv)
+        self.check_observations(named, self.venv)
         return named
 
     # --- VecEnv API ------------------------------------------------------------------------------
@@ -401,7 +418,7 @@ class VecActionEmbedding(VecEnvWrapper):
 
         :param venv: VecEnv with a ``Discrete`` action space of the saved size
         """
-        self._check_representation(self.action_representation, venv, self._discrete_actions(venv))
+        self._check_representation(self.action_representation, venv, self.discrete_actions(venv))
         assert isinstance(venv.action_space, spaces.Discrete)  # checked by _discrete_actions
         self.action_start = int(venv.action_space.start)
         self.masked = bool(venv.has_attr("action_masks"))

@@ -14,8 +14,9 @@ from stable_baselines3.common.logger import KVWriter, Logger, configure
 from stable_baselines3.common.utils import set_random_seed
 
 from sb3_pgra import ActionRepresentationCallback, PGRAPolicy, UnfittedTableWarning, VecActionEmbedding, structure_r2
-from sb3_pgra.callbacks import auto_initial_phase_steps
 from sb3_pgra.envs.maze import START
+from sb3_pgra.initial_phase import auto_initial_phase_steps, warn_if_nothing_learned
+from sb3_pgra.table_logging import log_exploration, log_table_picture, log_table_statistics
 from sb3_pgra.trainer import auto_negative_samples
 from sb3_pgra.transitions import collect_random_transitions
 
@@ -395,7 +396,7 @@ def test_saturation_is_the_share_of_table_entries_on_the_box_edge():
     model = A2C(PGRAPolicy, env, n_steps=5, seed=0)
     callback = ActionRepresentationCallback(initial_phase_steps=0, freeze=True)
     model.learn(5, callback=callback)  # no phase, frozen: the table is as given
-    callback._log_table()
+    log_table_statistics(model.logger, model.policy.action_representation)
     logged = model.logger.name_to_value
     assert logged["pgra/table_saturation"] == pytest.approx(0.5)
     assert logged["pgra/table_abs_mean"] == pytest.approx((0.995 * 2 * 8 + 0.5 * 8) / 32, abs=1e-5)
@@ -417,14 +418,14 @@ def test_table_images_come_every_k_updates_and_the_input_standardisation_stays()
     model = A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4, n_envs=4), embedding_dim=2), n_steps=5, seed=0)
     callback = ActionRepresentationCallback(initial_phase_steps=1000, table_image_every=3, batch_size=64)
     representation, pictured, standardisation = model.policy.action_representation, [], []
-    original = callback._log_table_image
+    original = callback._log_table_picture
 
     def spy() -> None:
         pictured.append(callback.n_updates)
         standardisation.append(representation.input_mean.clone())
         original()
 
-    callback._log_table_image = spy
+    callback._log_table_picture = spy
     model.learn(2000, callback=callback)
     assert callback.n_updates >= 6
     assert pictured == [0] + [update for update in range(1, callback.n_updates + 1) if update % 3 == 0]
@@ -496,7 +497,7 @@ def test_the_exploration_statistics_are_per_embedding():
     model.logger.name_to_value.clear(), model.logger.name_to_count.clear()
     transitions = collect_random_transitions(maze_venv(4, n_envs=1), 4, np.random.default_rng(0))
     transitions = transitions._replace(actions=np.array([3, 3, 5, 3]))
-    callback._log_exploration(transitions, np.array([[3.0, 4.0], [0.0, 0.5], [0.6, 0.8], [0.0, -2.0]]))
+    log_exploration(model.logger, transitions, np.array([[3.0, 4.0], [0.0, 0.5], [0.6, 0.8], [0.0, -2.0]]))
     logged = model.logger.name_to_value
     assert logged["pgra/distinct_actions"] == pytest.approx(2 / 4)
     assert logged["pgra/embedding_norm"] == pytest.approx((5.0 + 0.5 + 1.0 + 2.0) / 4)  # the norm of each embedding
@@ -539,7 +540,7 @@ def test_an_off_policy_learner_under_vec_normalize_restarts_from_the_original_re
 
 
 def test_the_logged_geometry_and_picture_are_the_tables_own():
-    import sb3_pgra.callbacks as callbacks_module
+    import sb3_pgra.table_logging as table_logging
     from sb3_pgra import table_geometry
     from sb3_pgra.diagnostics import table_image
 
@@ -550,28 +551,23 @@ def test_the_logged_geometry_and_picture_are_the_tables_own():
     rep, features = model.policy.action_representation, venv.get_attr("action_features", [0])[0]
     expected = table_geometry(rep, features, n_points=20_000, seed=0)
     assert {key: callback.initial_phase_stats[key] for key in expected} == expected
-    callback._log_table_image()
+    log_table_picture(model.logger, rep, venv, projector=False, step=0)
     picture = model.logger.name_to_value["pgra/table"].image
     np.testing.assert_array_equal(picture, table_image(rep.action_embeddings(), features))  # coloured by the features
     assert not np.array_equal(picture, table_image(rep.action_embeddings()))
-    callbacks_module._GEOMETRY_SCORES, saved = 24, callbacks_module._GEOMETRY_SCORES
+    table_logging.GEOMETRY_SCORES, saved = 24, table_logging.GEOMETRY_SCORES
     try:  # a huge table gets fewer points: here 24 // 16 = 1
-        assert callback._table_geometry()["box_rows_reached"] == 1 / 16
+        assert table_logging.geometry_of(rep, venv)["box_rows_reached"] == 1 / 16
     finally:
-        callbacks_module._GEOMETRY_SCORES = saved
+        table_logging.GEOMETRY_SCORES = saved
 
 
 @pytest.mark.parametrize("loss, uniform, warns", [(2.0, 2.02, True), (1.99, 2.02, False), (4.0, 4.039, True)])
 def test_the_learned_nothing_warning_is_a_share_of_the_untrained_loss(loss, uniform, warns):
-    import warnings
-
-    model = A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4, n_envs=1), embedding_dim=2), n_steps=5, seed=0)
-    callback = ActionRepresentationCallback(initial_phase_steps=0, verbose=0)  # the warning alone, no summary
-    model.learn(5, callback=callback)
-    callback.initial_phase_stats = {"loss": loss, "uniform_loss": uniform}  # a gain of less than 1% of it warns
+    stats = {"loss": loss, "uniform_loss": uniform}  # a gain of less than 1% of it warns
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        callback._report_initial_phase()
+        warn_if_nothing_learned(stats)
     assert any("learned nothing" in str(warning.message) for warning in caught) == warns
 
 
