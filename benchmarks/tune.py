@@ -14,8 +14,11 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-import optuna
-from rl_zoo3.hyperparams_opt import HYPERPARAMS_SAMPLER
+try:
+    import optuna
+    from rl_zoo3.hyperparams_opt import HYPERPARAMS_SAMPLER
+except ImportError as error:  # the zoo extra
+    raise ImportError('python -m benchmarks.tune needs rl-zoo3 and Optuna: pip install "sb3-pgra[benchmarks,zoo]"') from error
 
 from .config import ALGORITHMS, RunConfig, resolve
 from .report import aggregate_table

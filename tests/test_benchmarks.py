@@ -306,3 +306,23 @@ def test_the_initial_phase_measurement_prints_its_tables(capsys):
     assert [row.split(" | ")[2] for row in rows] == ["500", "1,000"]
     row = initial_phase.phase_row("maze4", seed=0)  # the default phase: max(20k, 50 per action) random steps
     assert row["random_steps"] == 20_000 and row["n_actions"] == 16 and row["loss"] < row["uniform_loss"]
+
+
+def test_tuning_samples_over_the_benchmarks_settings_and_resumes(tmp_path):
+    from benchmarks import tune
+
+    params = {"n_steps": 64, "one_minus_gamma": 0.01, "one_minus_gae_lambda": 0.05, "learning_rate": 1e-3,
+              "max_grad_norm": 0.5, "ent_coef": 0.01, "net_arch": "small", "activation_fn": "tanh"}  # fmt: skip
+    config = tune.sampled_config("tutorials-choice-norepeat-sigma0", "a2c-pgra", params)
+    assert config.hyperparams["n_steps"] == 64 and config.hyperparams["gamma"] == pytest.approx(0.99)
+    assert config.policy_kwargs["log_std_init"] == -0.693 and config.policy_kwargs["squash_mean"]  # PG-RA's own kept
+    assert config.policy_kwargs["net_arch"] == {"pi": [64, 64], "vf": [64, 64]} and config.normalize_reward
+    tune.main(["--envs", "maze4", "--algos", "a2c", "--trials", "2", "--steps", "256", "--eval-episodes", "1",
+               "--seeds", "0", "--output", str(tmp_path)])  # fmt: skip
+    trial = json.loads(next((tmp_path / "trials").glob("*__000/runs/*/result.json")).read_text())
+    assert trial["seed"] == tune.TUNING_SEED and trial["config"]["policy_kwargs"]["activation_fn"].startswith("torch.nn")
+    row = [cell.strip() for cell in (tmp_path / "tuned.md").read_text().splitlines()[2].split("|")]
+    assert row[1:4] == ["maze4", "a2c", "1"]  # env, algorithm, seeds: the best trial trained again
+    assert len(tune.study_of("maze4", "a2c", tmp_path).trials) == 2
+    tune.tune("maze4", "a2c", 2, 256, 1, tmp_path)  # finished: no new trial
+    assert len(tune.study_of("maze4", "a2c", tmp_path).trials) == 2
