@@ -66,6 +66,7 @@ class RunConfig:
     action_noise_std: float | None = None
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     normalize_reward: bool = False
+    behaviour_cloning: int = 0  # logged transitions the policy is warm-started on (BehaviourCloningCallback); 0: none
 
     @property
     def uses_pgra(self) -> bool:
@@ -159,12 +160,14 @@ def resolve(env: str, algorithm: str, overrides: dict[str, Any] | None = None, p
         "action_noise_std": algo.get("action_noise_std"),
         "env_kwargs": env_kwargs_for(env),
         "normalize_reward": family.get("normalize_reward", False),
+        "behaviour_cloning": family.get("behaviour_cloning", 0),
     }
     for dotted, value in (overrides or {}).items():
         head, _, tail = dotted.partition(".")
         if head not in merged or (tail and not isinstance(merged[head], dict)) or "." in tail:
             raise ValueError(
-                f"Unknown setting {dotted!r}: use n_envs, features, embedding_dim, action_noise_std, normalize_reward "
+                f"Unknown setting {dotted!r}: use n_envs, features, embedding_dim, action_noise_std, normalize_reward, "
+                "behaviour_cloning "
                 "or hyperparams./policy_kwargs./pgra./wrapper./env_kwargs."
             )
         if tail:

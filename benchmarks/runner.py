@@ -27,6 +27,7 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_pgra import (
     ActionRepresentationCallback,
+    BehaviourCloningCallback,
     FourierFeaturesExtractor,
     MultiInputPGRAPolicy,
     MultiInputPGRATD3Policy,
@@ -181,7 +182,8 @@ def build_model(
     """
     :param env_kwargs: Keyword arguments of the env's constructor (e.g. the Maze's ``active_actuators``),
         over the config's own
-    :return: The model for ``config`` and the PG-RA callback list (empty unless the table is learned)
+    :return: The model for ``config`` and its callbacks: the PG-RA callback (if the table is learned)
+        first, then the behaviour-cloning warm start (if ``config.behaviour_cloning``)
     """
     set_random_seed(seed)  # the wrapper draws its initial table before the model seeds torch
     env_kwargs = {**config.env_kwargs, **(env_kwargs or {})}
@@ -194,8 +196,12 @@ def build_model(
     algorithm = ALGORITHM_CLASSES[config.base_algorithm]
     common = dict(seed=seed, tensorboard_log=str(tensorboard_dir), policy_kwargs=policy_kwargs, **config.hyperparams)
     dict_observations = isinstance(venv.observation_space, spaces.Dict)  # e.g. a recommender's -echo variant
+    cloning: list[BaseCallback] = []
+    if config.behaviour_cloning:  # after the PG-RA callback: a PG-RA policy is cloned onto the fitted table
+        logged = venv.env_method("logged_transitions", config.behaviour_cloning, seed, indices=[0])[0]
+        cloning.append(BehaviourCloningCallback(logged, seed=seed))
     if not config.uses_embeddings:
-        return algorithm("MultiInputPolicy" if dict_observations else "MlpPolicy", venv, **common), []
+        return algorithm("MultiInputPolicy" if dict_observations else "MlpPolicy", venv, **common), cloning
     if config.fixed_embeddings == "prior":
         table = prior_embeddings(config.env_id, env_kwargs)
         env = VecActionEmbedding(venv, embedding_dim=table.shape[1], initial_embeddings=table, **config.wrapper)
@@ -210,12 +216,12 @@ def build_model(
         policy = MultiInputPGRAPolicy if dict_observations else PGRAPolicy
     model = algorithm(policy, env, **common)
     if not config.uses_pgra:
-        return model, []
+        return model, cloning
     pgra = dict(config.pgra)
     logged = pgra.pop("logged_transitions", None)
     if logged:  # the initial phase fits on the env's logged behaviour (a recommender's click log)
         pgra["initial_transitions"] = venv.env_method("logged_transitions", logged, seed, indices=[0])[0]
-    return model, [ActionRepresentationCallback(seed=seed, **{"verbose": 0, **pgra})]  # the grid shows its own progress
+    return model, [ActionRepresentationCallback(seed=seed, **{"verbose": 0, **pgra}), *cloning]  # the grid shows progress
 
 
 def run_one(
@@ -265,7 +271,10 @@ def run_one(
         "peak_rss_mib": peak_memory_mib(),  # one process per run (cluster.local_processes)
         "config": vars(config),
     }
-    if callbacks:
+    for callback in callbacks:
+        if isinstance(callback, BehaviourCloningCallback):
+            result["behaviour_cloning"] = callback.stats
+    if config.uses_pgra:
         stats = callbacks[0].initial_phase_stats
         result["initial_phase"] = stats
         table = model.policy.action_representation.action_embeddings().detach().cpu().numpy()

@@ -8,6 +8,7 @@ __version__ = "0.1.0"  # the one version source (pyproject.toml reads it)
 
 from sb3_pgra import envs
 from sb3_pgra.action_representation import ActionRepresentation
+from sb3_pgra.behaviour_cloning import BehaviourCloningCallback
 from sb3_pgra.callbacks import ActionRepresentationCallback
 from sb3_pgra.diagnostics import box_shares, neighbour_agreement, structure_r2, table_geometry
 from sb3_pgra.embedding_space import EmbeddingSpace, PolicyEmbeddings
@@ -46,6 +47,7 @@ __all__ = [  # noqa: RUF022 (grouped, not sorted: each alias beside its class)
     # Each class under its canonical name, its SB3-style alias (the name user code writes) beside it.
     "ActionRepresentation",
     "ActionRepresentationCallback",
+    "BehaviourCloningCallback",
     "EmbeddingActorCriticPolicy",
     "PGRAPolicy",
     "MultiInputEmbeddingActorCriticPolicy",

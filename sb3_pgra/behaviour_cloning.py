@@ -1,0 +1,114 @@
+"""A warm start for the policy from logged behaviour (a recommender's click log), before any RL step."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.policies import ActorCriticPolicy
+from stable_baselines3.common.utils import obs_as_tensor
+
+from sb3_pgra.action_representation import ActionRepresentation
+from sb3_pgra.transitions import Transitions
+
+
+class BehaviourCloningCallback(BaseCallback):
+    """
+    Fit an actor-critic policy (A2C, PPO, TRPO) to logged behaviour when training starts, once:
+    the logged action becomes the policy's most likely one in the logged state. A PG-RA policy's
+    Gaussian mean is regressed onto the logged action's row of the table (so put this callback
+    after :class:`~sb3_pgra.ActionRepresentationCallback`, whose initial phase fits the table
+    first); a discrete policy's softmax is fitted by cross-entropy. The same log warm-starts
+    vanilla and PG-RA alike. The table, the std and the value head are left as they are, and the
+    policy's own optimiser is not stepped.
+
+    Logs ``pgra/cloning_loss`` (the last epoch's mean) and ``pgra/cloning_agreement`` (the share of
+    logged states whose logged action the policy's deterministic choice now is) at the step it ran at.
+
+    :param transitions: Logged (s, a, s') transitions in the env's own observation encoding and
+        action ids (e.g. ``NGramRecommenderEnv.logged_transitions``); ``s'`` is not used
+    :param epochs: Passes over the transitions
+    :param batch_size: Minibatch size
+    :param learning_rate: Adam's learning rate
+    :param seed: Seed of the minibatch order
+    :param verbose: 1: a line when it is done
+    """
+
+    def __init__(
+        self,
+        transitions: Transitions,
+        epochs: int = 10,
+        batch_size: int = 256,
+        learning_rate: float = 1e-3,
+        seed: int = 0,
+        verbose: int = 0,
+    ):
+        super().__init__(verbose)
+        if not isinstance(transitions, Transitions) or transitions.size == 0:
+            raise ValueError("BehaviourCloningCallback needs logged sb3_pgra.Transitions, at least one.")
+        if epochs < 1 or batch_size < 1:
+            raise ValueError(f"epochs and batch_size must be at least 1, got {epochs} and {batch_size}.")
+        self.transitions = transitions
+        self.epochs = epochs
+        self.batch_size = batch_size
+        self.learning_rate = learning_rate
+        self.seed = seed
+        self.done = False
+        self.stats: dict[str, float] = {}
+
+    def _on_training_start(self) -> None:
+        if self.done:  # a later learn() goes on from the policy as RL left it
+            return
+        policy = self.model.policy
+        if not isinstance(policy, ActorCriticPolicy):
+            name = type(policy).__name__
+            raise TypeError(f"BehaviourCloningCallback fits actor-critic policies (A2C, PPO, TRPO), got {name}.")
+        table = getattr(policy, "action_representation", None)
+        observations = obs_as_tensor(self.transitions.observations, policy.device)
+        actions = th.as_tensor(self.transitions.actions, dtype=th.long, device=policy.device)
+        loss_of = self._loss(policy, table)
+        frozen = set() if table is None else {id(param) for param in table.parameters()}
+        parameters = [param for param in policy.parameters() if param.requires_grad and id(param) not in frozen]
+        optimizer = th.optim.Adam(parameters, lr=self.learning_rate)
+        generator = th.Generator().manual_seed(self.seed)
+        for _ in range(self.epochs):
+            losses = []
+            for rows in th.split(th.randperm(len(actions), generator=generator), self.batch_size):
+                loss = loss_of(_rows(observations, rows), actions[rows])
+                optimizer.zero_grad()
+                loss.backward()
+                optimizer.step()
+                losses.append(loss.item())
+        policy.optimizer.zero_grad()  # leave no gradient for the first RL update
+        self.stats = {"loss": float(np.mean(losses)), "agreement": self._agreement(policy, table, observations, actions)}
+        for key, value in self.stats.items():
+            self.logger.record(f"pgra/cloning_{key}", value)
+        if self.verbose >= 1:
+            print(f"Behaviour cloning: {len(actions):,} logged transitions, {self.epochs} epochs, "
+                  f"the logged action chosen in {self.stats['agreement']:.1%} of the logged states")  # fmt: skip
+        self.done = True
+
+    @staticmethod
+    def _loss(policy: ActorCriticPolicy, table: ActionRepresentation | None):
+        if table is None:
+            return lambda obs, actions: -policy.get_distribution(obs).log_prob(actions).mean()
+        rows = table.action_embeddings().detach()
+        return lambda obs, actions: ((policy.get_distribution(obs).mode() - rows[actions]) ** 2).sum(dim=1).mean()
+
+    @staticmethod
+    def _agreement(policy: ActorCriticPolicy, table: ActionRepresentation | None, observations, actions: th.Tensor) -> float:
+        with th.no_grad():
+            chosen = []
+            for rows in th.split(th.arange(len(actions)), 4096):
+                mode = policy.get_distribution(_rows(observations, rows)).mode()
+                chosen.append(mode if table is None else table.map_to_actions(mode))
+        return float((th.cat(chosen).flatten() == actions).float().mean())
+
+    def _on_step(self) -> bool:
+        return True
+
+
+def _rows(observations: th.Tensor | dict[str, th.Tensor], rows: th.Tensor) -> th.Tensor | dict[str, th.Tensor]:
+    if isinstance(observations, dict):
+        return {key: value[rows] for key, value in observations.items()}
+    return observations[rows]
