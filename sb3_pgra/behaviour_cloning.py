@@ -18,15 +18,19 @@ class BehaviourCloningCallback(BaseCallback):
     the logged action becomes the policy's most likely one in the logged state. A PG-RA policy's
     Gaussian mean is regressed onto the logged action's row of the table (so put this callback
     after :class:`~sb3_pgra.ActionRepresentationCallback`, whose initial phase fits the table
-    first); a discrete policy's softmax is fitted by cross-entropy. The same log warm-starts
+    first); a discrete policy's softmax is fitted by cross-entropy. Where a state's logged actions
+    vary, the regressed mean lands between their rows: measured on the recommenders' click logs
+    (RESULTS §32), the deterministic PG-RA policy then took the logged action in 4-6% of the
+    logged states, a softmax in 13-25%; a cross-entropy through the table's own softmax did no better. The same log warm-starts
     vanilla and PG-RA alike. The table, the std and the value head are left as they are, and the
     policy's own optimiser is not stepped.
 
     Logs ``pgra/cloning_loss`` (the last epoch's mean) and ``pgra/cloning_agreement`` (the share of
     logged states whose logged action the policy's deterministic choice now is) at the step it ran at.
 
-    :param transitions: Logged (s, a, s') transitions in the env's own observation encoding and
-        action ids (e.g. ``NGramRecommenderEnv.logged_transitions``); ``s'`` is not used
+    :param transitions: Logged (s, a, s') transitions in the policy's observation encoding (the
+        env's own; under ``VecNormalize(norm_obs=True)``, normalise them first) and action ids (e.g.
+        ``NGramRecommenderEnv.logged_transitions``); ``s'`` is not used
     :param epochs: Passes over the transitions
     :param batch_size: Minibatch size
     :param learning_rate: Adam's learning rate
