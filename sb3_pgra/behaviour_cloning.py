@@ -31,7 +31,10 @@ class BehaviourCloningCallback(BaseCallback):
     :param transitions: Logged (s, a, s') transitions in the policy's observation encoding (the
         env's own; under ``VecNormalize(norm_obs=True)``, normalise them first) and action ids (e.g.
         ``NGramRecommenderEnv.logged_transitions``); ``s'`` is not used
-    :param epochs: Passes over the transitions
+    :param targets: ``"logged"``: every logged action is a target; ``"mode"``: each distinct
+        logged state (compared exactly; a recommender's n-gram contexts repeat) has one target, its
+        most frequent logged action, so a PG-RA mean is regressed onto one row per state
+    :param epochs: Passes over the transitions (over the distinct states with ``"mode"``)
     :param batch_size: Minibatch size
     :param learning_rate: Adam's learning rate
     :param seed: Seed of the minibatch order
@@ -41,6 +44,7 @@ class BehaviourCloningCallback(BaseCallback):
     def __init__(
         self,
         transitions: Transitions,
+        targets: str = "logged",
         epochs: int = 10,
         batch_size: int = 256,
         learning_rate: float = 1e-3,
@@ -50,9 +54,14 @@ class BehaviourCloningCallback(BaseCallback):
         super().__init__(verbose)
         if not isinstance(transitions, Transitions) or transitions.size == 0:
             raise ValueError("BehaviourCloningCallback needs logged sb3_pgra.Transitions, at least one.")
+        if targets not in ("logged", "mode"):
+            raise ValueError(f"targets must be 'logged' or 'mode', got {targets!r}.")
+        if targets == "mode" and isinstance(transitions.observations, dict):
+            raise ValueError("targets='mode' compares flat observations: Dict observations need targets='logged'.")
         if epochs < 1 or batch_size < 1:
             raise ValueError(f"epochs and batch_size must be at least 1, got {epochs} and {batch_size}.")
         self.transitions = transitions
+        self.targets = targets
         self.epochs = epochs
         self.batch_size = batch_size
         self.learning_rate = learning_rate
@@ -68,8 +77,13 @@ class BehaviourCloningCallback(BaseCallback):
             name = type(policy).__name__
             raise TypeError(f"BehaviourCloningCallback fits actor-critic policies (A2C, PPO, TRPO), got {name}.")
         table = getattr(policy, "action_representation", None)
-        observations = obs_as_tensor(self.transitions.observations, policy.device)
-        actions = th.as_tensor(self.transitions.actions, dtype=th.long, device=policy.device)
+        logged_obs = obs_as_tensor(self.transitions.observations, policy.device)
+        logged_actions = th.as_tensor(self.transitions.actions, dtype=th.long, device=policy.device)
+        observations, actions = logged_obs, logged_actions
+        if self.targets == "mode":
+            states, modes = modal_actions(np.asarray(self.transitions.observations), np.asarray(self.transitions.actions))
+            observations = obs_as_tensor(states, policy.device)
+            actions = th.as_tensor(modes, dtype=th.long, device=policy.device)
         loss_of = self._loss(policy, table)
         frozen = set() if table is None else {id(param) for param in table.parameters()}
         parameters = [param for param in policy.parameters() if param.requires_grad and id(param) not in frozen]
@@ -84,11 +98,12 @@ class BehaviourCloningCallback(BaseCallback):
                 optimizer.step()
                 losses.append(loss.item())
         policy.optimizer.zero_grad()  # leave no gradient for the first RL update
-        self.stats = {"loss": float(np.mean(losses)), "agreement": self._agreement(policy, table, observations, actions)}
+        agreement = self._agreement(policy, table, logged_obs, logged_actions)  # on the log itself, whatever the targets
+        self.stats = {"loss": float(np.mean(losses)), "agreement": agreement}
         for key, value in self.stats.items():
             self.logger.record(f"pgra/cloning_{key}", value)
         if self.verbose >= 1:
-            print(f"Behaviour cloning: {len(actions):,} logged transitions, {self.epochs} epochs, "
+            print(f"Behaviour cloning: {len(actions):,} targets ({self.targets}), {self.epochs} epochs, "
                   f"the logged action chosen in {self.stats['agreement']:.1%} of the logged states")  # fmt: skip
         self.done = True
 
@@ -116,3 +131,14 @@ def _rows(observations: th.Tensor | dict[str, th.Tensor], rows: th.Tensor) -> th
     if isinstance(observations, dict):
         return {key: value[rows] for key, value in observations.items()}
     return observations[rows]
+
+
+def modal_actions(observations: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:return: The distinct observations (rows compared exactly) and each one's most frequent action (smallest id on ties)"""
+    states, state_of = np.unique(observations.reshape(len(observations), -1), axis=0, return_inverse=True)
+    state_of = state_of.reshape(-1)
+    pairs, counts = np.unique(np.stack([state_of, actions]), axis=1, return_counts=True)
+    # Per state, the pair of the largest count: sort by (state, -count, action) and keep each state's first.
+    order = np.lexsort((pairs[1], -counts, pairs[0]))
+    first = order[np.r_[True, pairs[0][order][1:] != pairs[0][order][:-1]]]
+    return states.reshape(len(states), *observations.shape[1:]), pairs[1][first]

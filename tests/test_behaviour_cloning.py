@@ -45,5 +45,31 @@ def test_a_pgra_policy_moves_its_mean_onto_the_logged_actions_row_and_the_table_
 def test_bad_input_is_refused():
     with pytest.raises(ValueError, match=r"needs logged sb3_pgra\.Transitions"):
         BehaviourCloningCallback(None)
+    with pytest.raises(ValueError, match="targets must be"):
+        BehaviourCloningCallback(logged_rule(10), targets="best")
     with pytest.raises(ValueError, match="epochs and batch_size must be at least 1"):
         BehaviourCloningCallback(logged_rule(10), epochs=0)
+
+
+def test_modal_targets_are_each_states_most_frequent_logged_action():
+    from sb3_pgra.behaviour_cloning import modal_actions
+
+    observations = np.array([[0, 1], [0, 1], [0, 1], [2, 3], [2, 3], [5, 5]], dtype=np.float32)
+    states, modes = modal_actions(observations, np.array([4, 7, 7, 2, 1, 9]))
+    np.testing.assert_array_equal(states, [[0, 1], [2, 3], [5, 5]])
+    np.testing.assert_array_equal(modes, [7, 1, 9])  # [2, 3]: a tie, the smaller id
+
+
+def test_modal_targets_put_a_pgra_mean_on_the_states_mode_where_logged_actions_vary():
+    # Each state logs action 2 twice and action 9 once: regressed onto every logged row, the mean
+    # lands at their average, which is row 5's place; onto the mode's row, on row 2.
+    rows = np.tile(np.array([[0.0, 0.9]], dtype=np.float32), (16, 1))  # the other rows, out of the way
+    rows[2], rows[9], rows[5] = [-0.9, 0.0], [0.9, 0.0], [-0.3, 0.0]
+    data = collect_random_transitions(maze_venv(4), 600, np.random.default_rng(0))
+    data = data._replace(observations=np.repeat(data.observations[:200], 3, axis=0), actions=np.tile([2, 2, 9], 200))
+    chosen = {}
+    for targets in ("logged", "mode"):
+        model = A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4), initial_embeddings=rows), n_steps=4, seed=0)
+        model.learn(0, callback=BehaviourCloningCallback(data, targets=targets, epochs=200, learning_rate=3e-3))
+        chosen[targets] = model.policy.predict_discrete(data.observations[::3])
+    assert np.mean(chosen["mode"] == 2) > 0.9 and np.mean(chosen["logged"] == 5) > 0.9
