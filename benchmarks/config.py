@@ -68,6 +68,7 @@ class RunConfig:
     normalize_reward: bool = False
     behaviour_cloning: int = 0  # logged transitions the policy is warm-started on (BehaviourCloningCallback); 0: none
     behaviour_cloning_targets: str = "logged"  # BehaviourCloningCallback's targets: "logged" or "mode"
+    behaviour_cloning_epochs: int = 10
 
     @property
     def uses_pgra(self) -> bool:
@@ -163,13 +164,14 @@ def resolve(env: str, algorithm: str, overrides: dict[str, Any] | None = None, p
         "normalize_reward": family.get("normalize_reward", False),
         "behaviour_cloning": family.get("behaviour_cloning", 0),
         "behaviour_cloning_targets": family.get("behaviour_cloning_targets", "logged"),
+        "behaviour_cloning_epochs": family.get("behaviour_cloning_epochs", 10),
     }
     for dotted, value in (overrides or {}).items():
         head, _, tail = dotted.partition(".")
         if head not in merged or (tail and not isinstance(merged[head], dict)) or "." in tail:
             raise ValueError(
                 f"Unknown setting {dotted!r}: use n_envs, features, embedding_dim, action_noise_std, normalize_reward, "
-                "behaviour_cloning, behaviour_cloning_targets "
+                "behaviour_cloning, behaviour_cloning_targets, behaviour_cloning_epochs "
                 "or hyperparams./policy_kwargs./pgra./wrapper./env_kwargs."
             )
         if tail:

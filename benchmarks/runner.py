@@ -199,7 +199,8 @@ def build_model(
     cloning: list[BaseCallback] = []
     if config.behaviour_cloning:  # after the PG-RA callback: a PG-RA policy is cloned onto the fitted table
         logged = venv.env_method("logged_transitions", config.behaviour_cloning, seed, indices=[0])[0]
-        cloning.append(BehaviourCloningCallback(logged, targets=config.behaviour_cloning_targets, seed=seed))
+        targets, epochs = config.behaviour_cloning_targets, config.behaviour_cloning_epochs
+        cloning.append(BehaviourCloningCallback(logged, targets=targets, epochs=epochs, seed=seed))
     if not config.uses_embeddings:
         return algorithm("MultiInputPolicy" if dict_observations else "MlpPolicy", venv, **common), cloning
     if config.fixed_embeddings == "prior":
