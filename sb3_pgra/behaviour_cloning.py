@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
@@ -23,8 +25,9 @@ class BehaviourCloningCallback(BaseCallback):
     deterministic PG-RA policy then took the logged action in 4-6% of the logged states, a softmax
     in 13-31%, with logged or modal targets alike; a cross-entropy through the table's own softmax
     did no better. The same log warm-starts
-    vanilla and PG-RA alike. The table, the std and the value head are left as they are, and the
-    policy's own optimiser is not stepped.
+    vanilla and PG-RA alike. The table, the std and the value head's own layers are left as they
+    are (a features extractor the two heads share moves with the policy), and the policy's own
+    optimiser is not stepped.
 
     Logs ``pgra/cloning_loss`` (the last epoch's mean) and ``pgra/cloning_agreement`` (the share of
     logged states whose logged action the policy's deterministic choice now is) at the step it ran at.
@@ -78,6 +81,12 @@ class BehaviourCloningCallback(BaseCallback):
             name = type(policy).__name__
             raise TypeError(f"BehaviourCloningCallback fits actor-critic policies (A2C, PPO, TRPO), got {name}.")
         table = getattr(policy, "action_representation", None)
+        if table is not None and not bool(table.fitted) and getattr(table, "random_table", True):
+            warnings.warn(
+                "BehaviourCloningCallback fits a PG-RA policy onto a table that was never fitted: put it after "
+                "ActionRepresentationCallback in the callback list, whose initial phase fits the table first.",
+                stacklevel=3,
+            )
         logged_obs = obs_as_tensor(self.transitions.observations, policy.device)
         logged_actions = th.as_tensor(self.transitions.actions, dtype=th.long, device=policy.device)
         observations, actions = logged_obs, logged_actions

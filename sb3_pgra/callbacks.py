@@ -207,6 +207,7 @@ class ActionRepresentationCallback(BaseCallback):
         # After A2C.load(path, env=...), the env's wrapper still holds its own table: use the model's.
         if wrapper.action_representation is not self.representation:
             wrapper.set_action_representation(self.representation)
+            wrapper.publish_action_space(self.model)  # the model and the wrappers above carry the new table's space
         self.wrapper = wrapper
         wrapper.informative_key = self._informative_key()
         if self.seed is None and self.model.seed is not None and not self._rng_from_model:

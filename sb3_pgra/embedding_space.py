@@ -87,9 +87,11 @@ class EmbeddingSpace(spaces.Box):
 class PolicyEmbeddings(np.ndarray):
     """
     Embeddings predicted by a PG-RA policy (``model.predict``), which name the module of that
-    policy as ``action_representation``. A :class:`~sb3_pgra.VecActionEmbedding` that holds no table
-    of its own maps them through it: an evaluation env or an env given to ``A2C.load(path, env=...)``
-    maps through the model's table, with no setup. Otherwise a plain ``np.ndarray``; arithmetic
+    policy as ``action_representation``. A :class:`~sb3_pgra.VecActionEmbedding` not bound to a
+    model maps them through it: ``model.predict``'s actions on an evaluation env, or on an env given
+    to ``A2C.load(path, env=...)``, map through the model's table with no setup (rollouts that SB3
+    takes from the policy's forward pass are not named: ``learn`` binds through the callback or
+    :func:`~sb3_pgra.sync_action_representation`). Otherwise a plain ``np.ndarray``; arithmetic
     and views keep the name, copies through ``np.array`` drop it.
     """
 

@@ -89,7 +89,7 @@ class AdaptiveSize:
     buffer.
 
     :param max_steps: Cap on the random steps, held-out ones included
-        (:func:`~sb3_pgra.callbacks.auto_initial_phase_steps`)
+        (:func:`auto_initial_phase_steps`)
     :param first_round: Random steps of the first round
     :param held_out: Random steps held out in each round
     :param gap_share: The stopping threshold on (held-out − training loss) / (untrained − held-out loss)
@@ -230,7 +230,7 @@ def warn_if_nothing_learned(stats: dict[str, float]) -> None:
             "the next observation (ĝ sees only s and s'); give it more transitions (initial_phase_steps, or "
             "initial_transitions from logged behaviour); if most transitions say nothing about the action, set "
             "transition_filter; or change learning_rate (default 1e-2) or max_initial_epochs.",
-            stacklevel=4,
+            stacklevel=3,
         )
 
 

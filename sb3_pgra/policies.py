@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from typing import Any
 
 import numpy as np
@@ -41,7 +42,14 @@ def attach_action_representation(policy: th.nn.Module, action_space: spaces.Spac
     check_embedding_space(action_space, type(policy).__name__)
     assert isinstance(action_space, EmbeddingSpace)  # checked just above
     representation = action_space.representation or action_space.build_representation()
-    if not representation.held_by_policy and not bool(representation.fitted):
+    if representation.held_by_policy:
+        warnings.warn(
+            f"{type(policy).__name__} takes a table another policy already holds (a second model built on the same "
+            "VecActionEmbedding): the two share it, and this model's seed does not draw it. For an independent model, "
+            "wrap a fresh env.",
+            stacklevel=4,
+        )
+    elif not bool(representation.fitted):
         # The wrapper drew its table before the algorithm seeded torch: draw it under the model's seed.
         representation.redraw()
     policy.action_representation = representation

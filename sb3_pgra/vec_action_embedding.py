@@ -66,8 +66,9 @@ class VecActionEmbedding(VecEnvWrapper):
     left with a random table that nothing fitted, gave or holds (an evaluation env) maps the
     embeddings a PG-RA policy predicts through that policy's table (they name it:
     :class:`~sb3_pgra.PolicyEmbeddings`), so ``evaluate_policy(model, env)``, ``EvalCallback`` and
-    rl-zoo3's evaluation env map through the model's; any other embeddings through its random
-    table, with an :class:`UnfittedTableWarning` that names the fix.
+    rl-zoo3's evaluation env map through the model's; any other embeddings (an off-policy
+    algorithm's random warm-up, a loaded model's rollouts trained without the callback) through its
+    own table, with an :class:`UnfittedTableWarning` that names the fix if that table is random.
 
     :param venv: The VecEnv to wrap (Dummy or Subproc), with a ``Discrete`` action space
     :param embedding_dim: Dimension d of the embedding space (default: that of ``initial_embeddings``,
@@ -121,7 +122,7 @@ class VecActionEmbedding(VecEnvWrapper):
         n_actions = self.discrete_actions(venv)
         if isinstance(action_features, str):
             action_features = self._env_features(venv, action_features)
-        assert isinstance(venv.action_space, spaces.Discrete)  # checked by _discrete_actions
+        assert isinstance(venv.action_space, spaces.Discrete)  # checked by discrete_actions
         # Table row i is the env's action start + i (Discrete(n, start=1) envs act with 1..n).
         self.action_start = int(venv.action_space.start)
         # sb3-contrib's convention: an env (or its ActionMasker) with action_masks() has its masks read every step.
@@ -226,17 +227,20 @@ class VecActionEmbedding(VecEnvWrapper):
             kwargs.update(action_features=rep.action_features.shape[1], feature_net_arch=rep.feature_net_arch)
         return EmbeddingSpace(rep.n_actions, rep.embedding_dim, kwargs, bound=self.action_bound, representation=rep)
 
-    def publish_action_space(self, model: BaseAlgorithm) -> None:
+    def publish_action_space(self, model: BaseAlgorithm | None = None, env: VecEnv | None = None) -> None:
         """
-        Give the model (whose saved space ``load`` checks envs against), its policy, and every
-        VecEnv wrapper above this one (each copied the space when it was built) this wrapper's
-        action space: the one place that rewrites them, after the action set grew.
+        Give every VecEnv wrapper above this one in ``env``'s stack (default: the model's env; each
+        copied the space when it was built) and the model (whose saved space ``load`` checks envs
+        against) and its policy this wrapper's action space: the one place that rewrites them,
+        after the action set grew or the wrapper was given another table.
 
         :param model: The model trained on an env with this wrapper in its stack
+        :param env: The stack this wrapper is in, if not the model's env
         """
         space = self.action_space
-        model.action_space = model.policy.action_space = space
-        env = model.get_env()
+        if model is not None:
+            model.action_space = model.policy.action_space = space
+            env = model.get_env() if env is None else env
         while isinstance(env, VecEnvWrapper) and env is not self:
             env.action_space = space
             env = env.venv
@@ -267,8 +271,10 @@ class VecActionEmbedding(VecEnvWrapper):
     def has_table(self) -> bool:
         """
         Whether the wrapper's table is meant as it is: given (``action_representation=``,
-        :meth:`set_action_representation`), held by a policy, fitted, or an a-priori table. A
-        wrapper without one maps a policy's predicted embeddings through that policy's table.
+        :meth:`set_action_representation`), held by a policy, fitted, or an a-priori table; a
+        random table that is none of these is warned about when it maps. Embeddings a policy
+        predicted map through that policy's table unless the wrapper is bound to a model (given a
+        table, or held by a policy): :meth:`table_for`.
         """
         own = self.action_representation
         return self.table_given or own.held_by_policy or bool(own.fitted) or not getattr(own, "random_table", True)
@@ -285,16 +291,17 @@ class VecActionEmbedding(VecEnvWrapper):
 
     def table_for(self, embeddings: np.ndarray) -> ActionRepresentation:
         """
-        :return: The table these embeddings map through: the wrapper's own if it :attr:`has_table`,
-            else the table the predicting policy named (:class:`~sb3_pgra.PolicyEmbeddings`), else
-            the wrapper's random one (with a warning)
+        :return: The table these embeddings map through: the wrapper's own if it was given one or a
+            policy holds it (it is bound to a model); else the table the predicting policy named
+            (:class:`~sb3_pgra.PolicyEmbeddings`); else its own, which it warns about unless it
+            :attr:`has_table` (fitted, or a-priori)
         """
-        if self.has_table:
-            return self.action_representation
+        own = self.action_representation
         named = embeddings.action_representation if isinstance(embeddings, PolicyEmbeddings) else None
-        if named is None or named is self.action_representation:
-            self._warn_no_table()
-            return self.action_representation
+        if named is None or named is own or self.table_given or own.held_by_policy:
+            if not self.has_table:
+                self._warn_no_table()
+            return own
         if named.n_actions != self.action_space.n_actions or named.embedding_dim != self.embedding_dim:
             raise ValueError(
                 f"These embeddings come from a policy whose table has {named.n_actions} rows of width "
@@ -419,7 +426,7 @@ class VecActionEmbedding(VecEnvWrapper):
         :param venv: VecEnv with a ``Discrete`` action space of the saved size
         """
         self._check_representation(self.action_representation, venv, self.discrete_actions(venv))
-        assert isinstance(venv.action_space, spaces.Discrete)  # checked by _discrete_actions
+        assert isinstance(venv.action_space, spaces.Discrete)  # checked by discrete_actions
         self.action_start = int(venv.action_space.start)
         self.masked = bool(venv.has_attr("action_masks"))
         VecEnvWrapper.__init__(self, venv, action_space=self._make_space())
@@ -476,5 +483,6 @@ def sync_action_representation(source: VecEnv | BaseAlgorithm, eval_env: VecEnv)
         )
     if target.action_representation is not table:
         target.set_action_representation(table)
+        target.publish_action_space(env=eval_env)  # wrappers above it carry the new table's space
     else:
         target.table_given = True

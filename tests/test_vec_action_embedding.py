@@ -227,6 +227,8 @@ def test_sync_action_representation_gives_the_eval_env_the_models_or_the_trainin
     sync_action_representation(model, eval_env)
     wrapper = eval_env.venv.venv
     assert wrapper.action_representation is model.policy.action_representation and wrapper.has_table
+    # the wrappers above carry the new table's space: a model built on the stack shares the table
+    assert eval_env.action_space.representation is eval_env.venv.action_space.representation is wrapper.action_representation
     other_eval = VecActionEmbedding(maze_venv(4), embedding_dim=2)
     sync_action_representation(train_env, other_eval)
     assert other_eval.action_representation is train_env.action_representation
@@ -272,11 +274,12 @@ def test_an_evaluation_env_with_its_own_fresh_table_maps_a_models_predictions_th
         infos = eval_env.step(embeddings)[3]
         prior = VecActionEmbedding(maze_venv(4), initial_embeddings=np.zeros((16, 5), dtype=np.float32))
         prior.reset()
-        prior.step(embeddings)  # an a-priori table is meant to be used as it is
+        prior_infos = prior.step(embeddings)[3]  # not bound to a model: the predicting model's table
+        plain_infos = prior.step(np.asarray(embeddings))[3]  # plain embeddings: its own a-priori table, no warning
     expected = model.policy.action_representation.map_to_actions(np.asarray(embeddings)).tolist()
     assert [info["discrete_action"] for info in infos] == expected
-    assert prior.action_representation is not model.policy.action_representation
-    assert all(info["discrete_action"] == 0 for info in prior.step(embeddings)[3])  # all rows equal: the first
+    assert [info["discrete_action"] for info in prior_infos] == expected
+    assert all(info["discrete_action"] == 0 for info in plain_infos)  # all its rows equal: the first
 
 
 def test_warns_when_stepping_through_a_random_table_nobody_fitted_or_owns():
@@ -485,3 +488,19 @@ def test_training_on_an_unfitted_random_table_without_the_callback_warns_once():
                 else []
             )
             fitted.learn(16, callback=callback)  # fitted by the callback, or a table the user gave: silent
+
+
+def test_a_second_model_on_the_same_wrapper_shares_its_table_and_says_so():
+    env = VecActionEmbedding(maze_venv(4), embedding_dim=2)
+    first = A2C(PGRAPolicy, env, n_steps=2, seed=0)
+    with pytest.warns(UserWarning, match="takes a table another policy already holds"):
+        second = A2C(PGRAPolicy, env, n_steps=2, seed=1)
+    assert second.policy.action_representation is first.policy.action_representation
+
+
+def test_a_model_bound_wrapper_keeps_its_table_for_another_models_predictions():
+    model = A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4), embedding_dim=2), n_steps=2, seed=0)
+    other = A2C(PGRAPolicy, VecActionEmbedding(maze_venv(4), embedding_dim=2), n_steps=2, seed=1)
+    obs = model.get_env().reset()
+    embeddings, _ = other.predict(obs)
+    assert model.get_env().table_for(embeddings) is model.policy.action_representation  # bound: its own
