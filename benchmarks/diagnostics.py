@@ -62,6 +62,7 @@ from sb3_pgra import (
     neighbour_agreement,
     structure_r2,
 )
+from sb3_pgra.behaviour_cloning import clone_policy
 from sb3_pgra.diagnostics import action_echo, nearest_rows
 from sb3_pgra.envs.click_logs import DOMAINS, synthetic_item_structure
 from sb3_pgra.envs.maze import SUB_STEP, SUB_STEPS
@@ -442,17 +443,6 @@ def demonstrations(env_id: str, states: int, seed: int, teacher: str = "most-lik
     return th.as_tensor(np.array(observations)), th.as_tensor(targets)
 
 
-def clone(loss_of: Callable[[th.Tensor, th.Tensor], th.Tensor], parameters, obs: th.Tensor, targets: th.Tensor, epochs: int):
-    """Behaviour cloning: minimise ``loss_of(obs, targets)`` over minibatches of 256 with Adam (1e-3)."""
-    optimizer = th.optim.Adam(parameters, lr=1e-3)
-    for _ in range(epochs):
-        for rows in th.split(th.randperm(len(obs)), 256):
-            loss = loss_of(obs[rows], targets[rows])
-            optimizer.zero_grad()
-            loss.backward()
-            optimizer.step()
-
-
 def neighbour_acceptance(env_id: str, table: np.ndarray, seed: int, contexts: int = 1000, k: int = 10) -> str:
     """
     :return: A line: in the contexts the most-likely-next-item policy visits, the mean acceptance
@@ -487,14 +477,8 @@ def recommender_probe(env_ids: list[str], seed: int, states: int, epochs: int, e
         vanilla_env = make_vec_env(env_id_for(env_id), n_envs=1, seed=seed, env_kwargs=env_kwargs_for(env_id))
         vanilla = A2C("MlpPolicy", vanilla_env, gamma=0.9, seed=seed).policy
 
-        def row_error(o: th.Tensor, t: th.Tensor, p=pgra, rows=table) -> th.Tensor:
-            return ((p.get_distribution(o).distribution.mean - rows[t]) ** 2).sum(dim=1).mean()
-
-        def cross_entropy(o: th.Tensor, t: th.Tensor, p=vanilla) -> th.Tensor:
-            return -p.get_distribution(o).log_prob(t).mean()
-
-        clone(row_error, pgra.parameters(), obs, targets, epochs)
-        clone(cross_entropy, vanilla.parameters(), obs, targets, epochs)
+        clone_policy(pgra, obs, targets, epochs, seed=seed)  # the mean regressed onto the target's row
+        clone_policy(vanilla, obs, targets, epochs, seed=seed)  # cross-entropy
         print(neighbour_acceptance(env_id, table.numpy(), seed), flush=True)
         probes = {
             ("A2C + PG-RA (Gaussian mean, std 1)", "regression to the target's row"): pgra.predict_discrete,

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import Any
 
 try:
     import optuna
@@ -28,15 +27,16 @@ ON_POLICY = ["a2c", "a2c-pgra", "ppo", "ppo-pgra", "trpo", "trpo-pgra"]  # rl-zo
 TUNING_SEED = 1000  # trials train and evaluate on seed 1000's episodes, not on the evaluation seeds
 
 
-def sampled_config(env: str, algorithm: str, params: dict[str, Any]) -> RunConfig:
+def sampled_config(env: str, algorithm: str, trial: optuna.Trial | optuna.trial.FixedTrial) -> RunConfig:
     """
-    :param params: An Optuna trial's ``params`` for rl-zoo3's sampler of the base algorithm
-    :return: The benchmark's config with the sampled settings over it (the sampled
-        ``policy_kwargs`` over the benchmark's, so PG-RA keeps its std and squashed mean)
+    :param trial: A trial of the study, or ``FixedTrial(params)`` to rebuild a finished one's settings
+    :return: The benchmark's config with the settings rl-zoo3's sampler of the base algorithm
+        draws from ``trial`` over it (the sampled ``policy_kwargs`` over the benchmark's, so PG-RA
+        keeps its std and squashed mean)
     """
     config = resolve(env, algorithm)
     sampler = HYPERPARAMS_SAMPLER[ALGORITHMS[algorithm]]
-    sampled = sampler(optuna.trial.FixedTrial(params), n_actions=0, n_envs=config.n_envs, additional_args={})
+    sampled = sampler(trial, n_actions=0, n_envs=config.n_envs, additional_args={})
     config.policy_kwargs.update(sampled.pop("policy_kwargs", {}))
     config.hyperparams.update(sampled)
     return config
@@ -59,9 +59,7 @@ def tune(env: str, algorithm: str, trials: int, steps: int, eval_episodes: int, 
     study = study_of(env, algorithm, out_dir)
 
     def objective(trial: optuna.Trial) -> float:
-        sampler = HYPERPARAMS_SAMPLER[ALGORITHMS[algorithm]]
-        sampler(trial, n_actions=0, n_envs=resolve(env, algorithm).n_envs, additional_args={})  # records trial.params
-        config = sampled_config(env, algorithm, trial.params)
+        config = sampled_config(env, algorithm, trial)
         trial_dir = out_dir / "trials" / f"{env}__{algorithm}__{trial.number:03d}"
         result = run_one(config, TUNING_SEED, steps, steps, eval_episodes, trial_dir)
         return float(result["final_mean_return"])
@@ -88,7 +86,7 @@ def main(argv: list[str] | None = None) -> None:
             study = tune(env, algorithm, args.trials, args.steps, args.eval_episodes, args.output)
             best = study.best_trial
             print(f"{env} {algorithm}: best trial {best.number}, tuning return {best.value:.1f}, {best.params}")
-            config = sampled_config(env, algorithm, best.params)
+            config = sampled_config(env, algorithm, optuna.trial.FixedTrial(best.params))
             for seed in args.seeds:
                 results.append(run_one(config, seed, args.steps, args.steps // 10, args.eval_episodes, args.output / "best"))
     table = aggregate_table(results)

@@ -8,9 +8,9 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import ActorCriticPolicy
+from stable_baselines3.common.type_aliases import PyTorchObs
 from stable_baselines3.common.utils import obs_as_tensor
 
-from sb3_pgra.action_representation import ActionRepresentation
 from sb3_pgra.transitions import Transitions
 
 
@@ -94,22 +94,9 @@ class BehaviourCloningCallback(BaseCallback):
             states, modes = modal_actions(np.asarray(self.transitions.observations), np.asarray(self.transitions.actions))
             observations = obs_as_tensor(states, policy.device)
             actions = th.as_tensor(modes, dtype=th.long, device=policy.device)
-        loss_of = self._loss(policy, table)
-        frozen = set() if table is None else {id(param) for param in table.parameters()}
-        parameters = [param for param in policy.parameters() if param.requires_grad and id(param) not in frozen]
-        optimizer = th.optim.Adam(parameters, lr=self.learning_rate)
-        generator = th.Generator().manual_seed(self.seed)
-        for _ in range(self.epochs):
-            losses = []
-            for rows in th.split(th.randperm(len(actions), generator=generator), self.batch_size):
-                loss = loss_of(_rows(observations, rows), actions[rows])
-                optimizer.zero_grad()
-                loss.backward()
-                optimizer.step()
-                losses.append(loss.item())
-        policy.optimizer.zero_grad()  # leave no gradient for the first RL update
-        agreement = self._agreement(policy, table, logged_obs, logged_actions)  # on the log itself, whatever the targets
-        self.stats = {"loss": float(np.mean(losses)), "agreement": agreement}
+        loss = clone_policy(policy, observations, actions, self.epochs, self.batch_size, self.learning_rate, self.seed)
+        # on the log itself, whatever the targets
+        self.stats = {"loss": loss, "agreement": agreement_with(policy, logged_obs, logged_actions)}
         for key, value in self.stats.items():
             self.logger.record(f"pgra/cloning_{key}", value)
         if self.verbose >= 1:
@@ -117,30 +104,69 @@ class BehaviourCloningCallback(BaseCallback):
                   f"the logged action chosen in {self.stats['agreement']:.1%} of the logged states")  # fmt: skip
         self.done = True
 
-    @staticmethod
-    def _loss(policy: ActorCriticPolicy, table: ActionRepresentation | None):
-        if table is None:
-            return lambda obs, actions: -policy.get_distribution(obs).log_prob(actions).mean()
-        rows = table.action_embeddings().detach()
-        return lambda obs, actions: ((policy.get_distribution(obs).mode() - rows[actions]) ** 2).sum(dim=1).mean()
-
-    @staticmethod
-    def _agreement(policy: ActorCriticPolicy, table: ActionRepresentation | None, observations, actions: th.Tensor) -> float:
-        with th.no_grad():
-            chosen = []
-            for rows in th.split(th.arange(len(actions)), 4096):
-                mode = policy.get_distribution(_rows(observations, rows)).mode()
-                chosen.append(mode if table is None else table.map_to_actions(mode))
-        return float((th.cat(chosen).flatten() == actions).float().mean())
-
     def _on_step(self) -> bool:
         return True
 
 
-def _rows(observations: th.Tensor | dict[str, th.Tensor], rows: th.Tensor) -> th.Tensor | dict[str, th.Tensor]:
+def _rows(observations: PyTorchObs, rows: th.Tensor) -> PyTorchObs:
     if isinstance(observations, dict):
         return {key: value[rows] for key, value in observations.items()}
     return observations[rows]
+
+
+def clone_policy(
+    policy: ActorCriticPolicy,
+    observations: PyTorchObs,
+    actions: th.Tensor,
+    epochs: int,
+    batch_size: int = 256,
+    learning_rate: float = 1e-3,
+    seed: int = 0,
+) -> float:
+    """
+    Behaviour cloning of ``actions`` in ``observations`` (tensors on the policy's device), with a
+    fresh Adam over the policy's parameters but a PG-RA table's: cross-entropy for a softmax, the
+    Gaussian mean's squared distance to the action's row for a PG-RA policy. No gradient is left behind.
+
+    :return: The last epoch's mean loss
+    """
+    table = getattr(policy, "action_representation", None)
+    if table is None:
+
+        def loss_of(obs: PyTorchObs, targets: th.Tensor) -> th.Tensor:
+            return -policy.get_distribution(obs).log_prob(targets).mean()
+    else:
+        rows = table.action_embeddings().detach()
+
+        def loss_of(obs: PyTorchObs, targets: th.Tensor) -> th.Tensor:
+            return ((policy.get_distribution(obs).mode() - rows[targets]) ** 2).sum(dim=1).mean()
+
+    frozen = set() if table is None else {id(param) for param in table.parameters()}
+    parameters = [param for param in policy.parameters() if param.requires_grad and id(param) not in frozen]
+    optimizer = th.optim.Adam(parameters, lr=learning_rate)
+    generator = th.Generator().manual_seed(seed)
+    losses: list[float] = []
+    for _ in range(epochs):
+        losses = []
+        for rows_ in th.split(th.randperm(len(actions), generator=generator), batch_size):
+            loss = loss_of(_rows(observations, rows_), actions[rows_])
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            losses.append(loss.item())
+    policy.zero_grad()  # leave no gradient for the first RL update
+    return float(np.mean(losses))
+
+
+def agreement_with(policy: ActorCriticPolicy, observations: PyTorchObs, actions: th.Tensor) -> float:
+    """:return: The share of ``observations`` where the policy's deterministic choice (through a PG-RA table) is ``actions``"""
+    table = getattr(policy, "action_representation", None)
+    with th.no_grad():
+        chosen = []
+        for rows in th.split(th.arange(len(actions)), 4096):
+            mode = policy.get_distribution(_rows(observations, rows)).mode()
+            chosen.append(mode if table is None else table.map_to_actions(mode))
+    return float((th.cat(chosen).flatten() == actions).float().mean())
 
 
 def modal_actions(observations: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

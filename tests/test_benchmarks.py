@@ -313,7 +313,7 @@ def test_tuning_samples_over_the_benchmarks_settings_and_resumes(tmp_path):
 
     params = {"n_steps": 64, "one_minus_gamma": 0.01, "one_minus_gae_lambda": 0.05, "learning_rate": 1e-3,
               "max_grad_norm": 0.5, "ent_coef": 0.01, "net_arch": "small", "activation_fn": "tanh"}  # fmt: skip
-    config = tune.sampled_config("tutorials-choice-norepeat-sigma0", "a2c-pgra", params)
+    config = tune.sampled_config("tutorials-choice-norepeat-sigma0", "a2c-pgra", tune.optuna.trial.FixedTrial(params))
     assert config.hyperparams["n_steps"] == 64 and config.hyperparams["gamma"] == pytest.approx(0.99)
     assert config.policy_kwargs["log_std_init"] == -0.693 and config.policy_kwargs["squash_mean"]  # PG-RA's own kept
     assert config.policy_kwargs["net_arch"] == {"pi": [64, 64], "vf": [64, 64]} and config.normalize_reward
