@@ -9,7 +9,7 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 
-from sb3_pgra.action_representation import ObservationView, observation_columns
+from sb3_pgra.observation_view import ObservationView, observation_columns
 from sb3_pgra.transitions import Transitions, map_observation
 
 

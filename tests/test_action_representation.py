@@ -6,8 +6,7 @@ import torch as th
 from conftest import random_obs_space
 from gymnasium import spaces
 
-from sb3_pgra import ActionRepresentation, row_search
-from sb3_pgra import action_representation as ar_module
+from sb3_pgra import ActionRepresentation, observation_view, row_search
 from sb3_pgra.trainer import minimize, representation_optimizers
 
 
@@ -336,15 +335,15 @@ def test_a_pickle_from_before_feature_rows_and_retired_actions_loads_with_their_
 
 def test_images_are_scaled_to_the_unit_interval_when_flattened():
     space = spaces.Box(0, 255, (1, 4, 4), dtype=np.uint8)
-    flat = ar_module.flatten_observation(th.full((2, 1, 4, 4), 255, dtype=th.uint8), space)
+    flat = observation_view.flatten_observation(th.full((2, 1, 4, 4), 255, dtype=th.uint8), space)
     assert flat.shape == (2, 16) and bool((flat == 1.0).all())
 
 
 def test_g_inputs_name_the_parts_g_reads_by_key_or_column():
     space = spaces.Dict({"pos": spaces.Box(-1, 1, (2,)), "echo": spaces.Discrete(3)})  # sorted: echo, pos
-    np.testing.assert_array_equal(ar_module.observation_columns(space, ["pos"]), [3, 4])
-    np.testing.assert_array_equal(ar_module.observation_columns(space, ["pos", "echo"]), [0, 1, 2, 3, 4])
-    np.testing.assert_array_equal(ar_module.observation_columns(spaces.Box(-1, 1, (4,)), [3, 1, 1]), [1, 3])
+    np.testing.assert_array_equal(observation_view.observation_columns(space, ["pos"]), [3, 4])
+    np.testing.assert_array_equal(observation_view.observation_columns(space, ["pos", "echo"]), [0, 1, 2, 3, 4])
+    np.testing.assert_array_equal(observation_view.observation_columns(spaces.Box(-1, 1, (4,)), [3, 1, 1]), [1, 3])
     for bad, error, message in [
         (["speed"], ValueError, "not keys of the observation space"),
         ([5], ValueError, r"must lie in 0..4"),
@@ -352,9 +351,9 @@ def test_g_inputs_name_the_parts_g_reads_by_key_or_column():
         ([], ValueError, "names no part"),
     ]:
         with pytest.raises(error, match=message):
-            ar_module.observation_columns(space, bad)
+            observation_view.observation_columns(space, bad)
     with pytest.raises(ValueError, match="are Dict keys"):
-        ar_module.observation_columns(spaces.Box(-1, 1, (4,)), ["pos"])
+        observation_view.observation_columns(spaces.Box(-1, 1, (4,)), ["pos"])
 
     rep = ActionRepresentation(space, n_actions=3, embedding_dim=2, g_inputs=["pos"])
     assert rep.transition_encoder[0].in_features == 4  # [s, s' - s] of the two "pos" columns
