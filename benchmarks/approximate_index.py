@@ -2,7 +2,7 @@
 Exact nearest-row search (the library's mapping) against faiss's indexes on one large table:
 does an approximate index beat exact search without losing accuracy?
 
-``pip install faiss-cpu`` first (not a dependency of sb3-pgra: RESULTS.md, "Large action sets", section 21, says why).
+``pip install faiss-cpu`` first (not a dependency of sb3-pgra: RESULTS.md, "An approximate index at 10^7 rows", says why).
 ``python -m benchmarks.approximate_index --actions 10000000``
 """
 

@@ -53,8 +53,9 @@ class ActionRepresentation(nn.Module):
         trained with ĝ, starting at τ = 1; or a fixed positive number (the paper's 1.0). Inside the
         ``[-1, 1]^d`` box distances are bounded, so a fixed τ = 1 can only sharpen the softmax by
         pushing rows onto the box's edge (tanh saturation); a learned τ sharpens it instead.
-        Measured on the Maze (``benchmarks/RESULTS.md`` §11-12, the Maze sections): no saturated rows, table R²
-        0.77-0.89 → 0.86-0.94, and more seeds solved by DDPG (2^8, 2^12), A2C (2^8, 2^16) and PPO (2^12)
+        Measured on the Maze (``benchmarks/RESULTS.md``, the Maze sections' runs "with the learned temperature"):
+        no saturated rows, table R² 0.77-0.89 → 0.86-0.94,
+        and more seeds solved by DDPG (2^8, 2^12), A2C (2^8, 2^16) and PPO (2^12)
     """
 
     # Buffers registered in __init__ (nn.Module's __getattr__ would type them as Tensor | Module).
@@ -124,7 +125,7 @@ class ActionRepresentation(nn.Module):
         self._cache_version: tuple[tuple[int, th.device, int], ...] | None = None
         self._cached_matrix: th.Tensor | None = None
         # One chunk's scores (and masked flags) by dtype, kept between calls: a fresh 16 MiB tensor
-        # per chunk cost more than the matmul that fills it (page faults; RESULTS-archive.md, section 14).
+        # per chunk cost more than the matmul that fills it (page faults; RESULTS-archive.md, "The mapping's scratch buffer").
         self._scratch: dict[th.dtype, th.Tensor] = {}
         self._retired_key: tuple[int, int] | None = None  # what _any_retired last looked at
         self._retired_any = False

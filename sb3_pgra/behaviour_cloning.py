@@ -21,7 +21,7 @@ class BehaviourCloningCallback(BaseCallback):
     Gaussian mean is regressed onto the logged action's row of the table (so put this callback
     after :class:`~sb3_pgra.ActionRepresentationCallback`, whose initial phase fits the table
     first); a discrete policy's softmax is fitted by cross-entropy. Measured on the recommenders'
-    click logs (RESULTS §32: 1,498 and 1,844 rows in 16-D, about 26k distinct states), the
+    click logs (RESULTS, "A warm start from the click log": 1,498 and 1,844 rows in 16-D, about 26k distinct states), the
     deterministic PG-RA policy then took the logged action in 4-6% of the logged states, a softmax
     in 13-31%, with logged or modal targets alike; a cross-entropy through the table's own softmax
     did no better. The same log warm-starts

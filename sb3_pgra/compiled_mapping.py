@@ -3,7 +3,8 @@ The exact mapping's first pass as one compiled loop (``kernels/block_maxima.cpp`
 actions' best score (of the valid ones, given masks), computed without the ``(batch, chunk)`` score
 matrices that a matmul writes and its max reads again. Compiled with the system's C++ compiler at
 first use in a process (0.2-0.3 s); where there is none, or ``SB3_PGRA_COMPILED_MAPPING=0``, the
-mapping runs on torch alone (measured in benchmarks/RESULTS.md, "Large action sets", sections 27 and 27b).
+mapping runs on torch alone (measured in benchmarks/RESULTS.md, "The mapping's first pass compiled" and
+"Masks in the compiled first pass").
 """
 
 from __future__ import annotations
@@ -63,7 +64,7 @@ def kernel(score_rows: int) -> ctypes.CDLL | None:
             problem = f"{cxx} could not build or load the mapping's kernel ({error})"
     warnings.warn(
         f"{problem}: the exact mapping runs on torch alone, about 2x slower at 10^6 actions "
-        f"(benchmarks/RESULTS.md, section 27). Set {SWITCH}=0 to silence this.",
+        f'(benchmarks/RESULTS.md, "The mapping\'s first pass compiled"). Set {SWITCH}=0 to silence this.',
         stacklevel=3,
     )
     return None

@@ -54,7 +54,7 @@ def auto_initial_phase_steps(n_actions: int, feature_rows: bool = False) -> int:
     ~50 times (measured on the Maze: its structure needs tens of samples per action), at least 20k.
     Rows computed from ``action_features``: 20k whatever |A|, as their parameters do not grow with
     it (measured on the Maze, rows from actuator bits: R² 0.94-0.97 from 20k at 2^12 to 2^20
-    actions, benchmarks/RESULTS.md, "A million actions", section 21).
+    actions, benchmarks/RESULTS.md, "A million actions").
 
     :param n_actions: |A|
     :param feature_rows: The rows come from ``action_features``

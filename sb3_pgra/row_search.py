@@ -22,21 +22,22 @@ Scratch = dict[th.dtype, th.Tensor]
 # Actions are scored in chunks, so no (batch, |A|) score matrix exists for 10^6 actions: each chunk
 # holds about _SCRATCH_SCORES scores (16 MiB of float32), at least _MAPPING_CHUNK actions: each chunk
 # costs a fixed overhead, so a small batch gets large chunks and a large batch small ones (the
-# measured chunk sizes: benchmarks/RESULTS.md, "Throughput on Maze-2^12, and the mapping's chunk size", section 5b).
+# measured chunk sizes: benchmarks/RESULTS.md, "Throughput on Maze-2^12, and the mapping's chunk size").
 _MAPPING_CHUNK = 4096
 _SCRATCH_SCORES = 2**22
 # The first pass keeps each block's best score; only the best blocks are searched for an index.
 # Blocks of 256 to 4096 cost the first pass the same at 10^6 x 16 (64: more); 256 keeps the
-# second pass's gather small (RESULTS-archive.md, section 24).
+# second pass's gather small (RESULTS-archive.md, "The mapping in two passes").
 _MAPPING_BLOCK = 256
 # With masks, the rounds of blocks searched exactly (by their unmasked best score) before a row takes
 # the masked pass: its best block settles most rows when few actions are masked, and the rest search 8
-# (RESULTS.md, "Large action sets", section 27). About this many flags per row judge whether masks leave most actions valid.
+# (RESULTS.md, "The mapping's first pass compiled"). About this many flags per row judge whether masks leave
+# most actions valid.
 _SEARCHED_BLOCKS = (1, 8)
 _MASK_SAMPLE = 1024
 # A masked action's score is lowered by this much, inside the matmul: the chunk's output starts as
 # the masked flags and the matmul adds onto -_MASK_PENALTY times them (beta), one pass where a
-# select or a separate addition took two or three (benchmarks/RESULTS-archive.md, section 14). Real scores
+# select or a separate addition took two or three (benchmarks/RESULTS-archive.md, "The mapping's scratch buffer"). Real scores
 # are bounded by the embedding space's box, far above -_MASK_PENALTY / 2.
 _MASK_PENALTY = 3e38
 
@@ -55,7 +56,7 @@ def row_max(scores: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
     """
     :return: Each row's largest score and the first column that holds it, as ``scores.max(dim=1)``.
         On the CPU through numpy's argmax, measured 4x faster there than torch's max with indices
-        (benchmarks/RESULTS-archive.md, section 21)
+        (benchmarks/RESULTS-archive.md, "each chunk's argmax through numpy")
     """
     if scores.device.type != "cpu":
         values, indices = scores.max(dim=1)
@@ -145,7 +146,7 @@ def masked_search(
     where masks leave most actions valid, the best valid action of a row's best blocks is the
     answer once it beats the next block's bound: its best block first, then its 8 best. Other
     rows, and batches whose masks leave fewer than half valid, take the masked first pass over
-    every block (benchmarks/RESULTS-archive.md, section 24; RESULTS.md, "Large action sets", section 27).
+    every block (benchmarks/RESULTS-archive.md, "The mapping in two passes"; RESULTS.md, "The mapping's first pass compiled").
 
     :param slack: Per query, the rounding bound a row's best must beat the next bound by
     :return: As :func:`best_in_blocks`

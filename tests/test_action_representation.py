@@ -255,7 +255,7 @@ def test_an_rl_step_that_leaves_the_table_alone_keeps_the_mapping_cache():
     assert representation._cached_matrix is cached  # not rebuilt: the table had no gradient
 
 
-# --- behaviours the mutation run found untested (benchmarks/RESULTS-archive.md, section 19) ---------------
+# --- behaviours the mutation run found untested (benchmarks/RESULTS-archive.md, "Mutation testing, continued") ---------------
 def test_a_fixed_temperature_divides_dot_product_logits():
     rep = ActionRepresentation(random_obs_space(3), 8, 2, metric="dot", temperature=2.0)
     obs, next_obs = th.rand(5, 3), th.rand(5, 3)

@@ -353,7 +353,7 @@ def test_the_table_goes_to_the_embedding_projector_labelled_by_item_id(tmp_path)
     assert len(rows) == len(labels) and len(rows[0].split("\t")) == 3
 
 
-# --- behaviours the mutation run found untested (benchmarks/RESULTS-archive.md, section 19) ---------------
+# --- behaviours the mutation run found untested (benchmarks/RESULTS-archive.md, "Mutation testing, continued") ---------------
 class NamedActions(gym.Wrapper):
     """The Maze-2^4 with item-style names for its actions."""
 

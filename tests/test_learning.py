@@ -42,6 +42,7 @@ def test_a2c_pgra_reaches_the_goal_on_maze4():
 @pytest.mark.slow
 @pytest.mark.parametrize("algorithm, steps, kwargs", [(A2C, 200_000, {}), (PPO, 300_000, {"n_steps": 256, "batch_size": 256})])
 def test_pgra_reaches_the_goal_on_maze8(algorithm, steps, kwargs):
-    # Seed 0 reached 100% by 60k (A2C) and 120k (PPO) steps in the 2^8 grid of benchmarks/RESULTS.md ("Maze-2^4 and 2^8", §4).
+    # Seed 0 reached 100% by 60k (A2C) and 120k (PPO) steps in the 2^8 grid of benchmarks/RESULTS.md
+    # ("Maze-2^4 and 2^8: 300k steps, 5 seeds, all seven algorithms").
     model = train(algorithm, 8, steps, **kwargs)
     assert success_rate(model.policy, 8) >= 0.8

@@ -129,7 +129,7 @@ class MazeEnv(gym.Env):
     def actuator_bits(self) -> np.ndarray:
         """
         A-priori action metadata that does not reveal the effect: ``(|A|, k)`` float32 0/1, which of
-        the working actuators each action switches on (rows for ``action_features=``, RESULTS.md, "A million actions", 21).
+        the working actuators each action switches on (rows for ``action_features=``, RESULTS.md, "A million actions").
         """
         return actuator_subsets(self.active_actuators or self.n_actuators).astype(np.float32)
 

@@ -1,6 +1,6 @@
 // The exact mapping's first pass in one loop: every block of actions' best score for each query,
 // without writing the (batch, |A|) scores that a matmul followed by a max writes and reads again
-// (benchmarks/RESULTS.md, section 27). Compiled at first use by sb3_pgra/compiled_mapping.py, with
+// (benchmarks/RESULTS.md, "The mapping's first pass compiled"). Compiled at first use by sb3_pgra/compiled_mapping.py, with
 // SCORE_ROWS (d + 1) fixed so that the queries stay in registers.
 #ifndef SCORE_ROWS
 #error "compile with -DSCORE_ROWS=<rows of the score matrix>"
