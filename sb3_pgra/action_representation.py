@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any, Literal, cast
+from typing import Any, cast
 
 import numpy as np
 import torch as th
@@ -11,10 +11,10 @@ from gymnasium import spaces
 from torch import nn
 from torch.nn import functional as F
 
-from sb3_pgra import compiled_mapping, row_search
+from sb3_pgra import row_search, score_matrix
 from sb3_pgra.observation_view import ObservationView  # also unpickles models saved when it lived here
-
-METRICS = ("euclidean", "dot")
+from sb3_pgra.score_matrix import CachedScoreMatrix
+from sb3_pgra.table_spec import validate_initial_embeddings, validate_table_spec, validate_temperature
 
 
 class ActionRepresentation(nn.Module):
@@ -122,8 +122,7 @@ class ActionRepresentation(nn.Module):
         if self.temperature == "learned":
             self.log_temperature = nn.Parameter(th.zeros(()))
 
-        self._cache_version: tuple[tuple[int, th.device, int], ...] | None = None
-        self._cached_matrix: th.Tensor | None = None
+        self._score_cache = CachedScoreMatrix()  # the mapping's, not pickled
         # One chunk's scores (and masked flags) by dtype, kept between calls: a fresh 16 MiB tensor
         # per chunk cost more than the matmul that fills it (page faults; RESULTS-archive.md, "The mapping's scratch buffer").
         self._scratch: dict[th.dtype, th.Tensor] = {}
@@ -264,6 +263,9 @@ class ActionRepresentation(nn.Module):
         self.__dict__.setdefault("feature_net_arch", (64,))
         self.__dict__.setdefault("g_inputs", None)
         self.observation_view = ObservationView(self.observation_space, self.g_inputs)  # derived: not pickled
+        self._score_cache = CachedScoreMatrix()
+        for old in ("_cache_version", "_cached_matrix"):  # the cache's fields, pickled before it had its own class
+            self.__dict__.pop(old, None)
         self._buffers.setdefault("action_features", None)
         self._buffers.setdefault("retired", th.zeros(self.n_actions, dtype=th.bool))
         self.__dict__.pop("_owner_ref", None)  # pickled when a weak reference named the owning policy
@@ -273,8 +275,9 @@ class ActionRepresentation(nn.Module):
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
         # A copy is no policy's until one takes it; the cache is rebuilt on first use.
-        state.update(held_by_policy=False, _cache_version=None, _cached_matrix=None, _scratch={}, _retired_key=None)
-        state.pop("observation_view")
+        state.update(held_by_policy=False, _scratch={}, _retired_key=None)
+        for derived in ("observation_view", "_score_cache"):
+            state.pop(derived)
         return state
 
     # --- f̂ -----------------------------------------------------------------------------------
@@ -291,22 +294,12 @@ class ActionRepresentation(nn.Module):
         return th.tanh(F.embedding(action_ids, cast(nn.Parameter, self.raw_embeddings), sparse=True))
 
     def score_matrix(self, table: th.Tensor, out: th.Tensor | None = None) -> th.Tensor:
-        """
-        The similarity z_a of every action as one matmul: ``query(e) @ score_matrix(W)``, with the
-        ``(d + 1, |A|)`` matrix ``[Wᵀ; -‖w‖²]`` and the query ``[2e, 1]`` (Euclidean:
-        -‖e - w‖² = 2 e·w - ‖w‖² - ‖e‖², and the last term, the same for every action, changes
-        neither the argmax nor the softmax), or ``[Wᵀ; 0]`` and ``[e, 1]`` (dot product).
-
-        :param table: ``(n_actions, d)`` rows
-        :param out: Where to write it (no gradient flows through), else a new tensor
-        """
-        last = -(table * table).sum(dim=1) if self.metric == "euclidean" else table.new_zeros(len(table))
-        return th.cat([table.T, last[None, :]], dim=0, out=out)
+        """:return: :func:`sb3_pgra.score_matrix.score_matrix` of ``table`` under this module's metric."""
+        return score_matrix.score_matrix(table, self.metric, out=out)
 
     def query(self, emb: th.Tensor) -> th.Tensor:
         """:return: ``[2e, 1]`` (Euclidean) or ``[e, 1]`` (dot), the left factor of :meth:`score_matrix`."""
-        scale = 2.0 if self.metric == "euclidean" else 1.0
-        return th.cat([scale * emb, emb.new_ones(len(emb), 1)], dim=1)
+        return score_matrix.query(emb, self.metric)
 
     def _row_sources(self) -> list[th.Tensor]:
         return self.table_parameters() + ([] if self.action_features is None else [self.action_features])
@@ -318,33 +311,11 @@ class ActionRepresentation(nn.Module):
         ``.data`` and after stepping an optimiser of your own over the table that may write past
         the counter (a fused one, ``Adam(fused=True)``). The callback's trainer does so itself.
         """
-        self._cache_version = None
+        self._score_cache.invalidate()
 
     def _mapping_matrix(self) -> th.Tensor:
-        # The mapping runs every env step: keep score_matrix(tanh(W)) until W changes. An
-        # optimiser step or load_state_dict bumps the version counter (a fused step does not: the
-        # trainer invalidates after its steps); .to() moves the storage.
-        version = tuple((part.data_ptr(), part.device, part._version) for part in self._row_sources())
-        if version != self._cache_version:
-            with th.no_grad():
-                table = self.action_embeddings()
-                finite = th.isfinite(table).all(dim=1)
-                if not bool(finite.all()):  # a NaN row would otherwise attract every embedding
-                    rows = th.nonzero(~finite).flatten()
-                    raise ValueError(
-                        f"The action table has {len(rows)} non-finite row(s) (actions {rows[:10].tolist()}): its "
-                        "training diverged, e.g. on NaN/inf observations. Check the env's observations (VecCheckNan) "
-                        "or lower ActionRepresentationCallback's learning_rate, and reload a saved model."
-                    )
-                shape = (self.embedding_dim + 1, len(table))
-                old = self._cached_matrix
-                reusable = old is not None and (old.shape, old.dtype, old.device) == (shape, table.dtype, table.device)
-                # Rewritten in place where it can be: a fresh buffer's pages fault on first write.
-                out = old if reusable else compiled_mapping.staggered_empty(*shape, table.dtype, table.device)
-                self._cached_matrix = self.score_matrix(table, out=out)
-            self._cache_version = version
-        assert self._cached_matrix is not None
-        return self._cached_matrix
+        # The mapping runs every env step: keep score_matrix(tanh(W)) until W changes.
+        return self._score_cache.get(self._row_sources(), self.action_embeddings, self.metric)
 
     def _checked_valid(self, action_masks: th.Tensor | np.ndarray | None, batch: int) -> th.Tensor | None:
         """:return: ``(batch, n_actions)`` booleans, false where an action is masked or retired, or ``None`` if none is."""
@@ -377,19 +348,8 @@ class ActionRepresentation(nn.Module):
         valid = self._checked_valid(action_masks, len(emb))
         query = self.query(emb)
         return row_search.nearest_rows(
-            self._mapping_matrix(), query, valid, lambda: self._rounding_slack(query), self._scratch
+            self._mapping_matrix(), query, valid, lambda: score_matrix.rounding_slack(query, self.metric), self._scratch
         )
-
-    def _rounding_slack(self, query: th.Tensor) -> th.Tensor:
-        """
-        :param query: ``(batch, d + 1)`` queries
-        :return: Per query, a bound on how far two float32 sums of one score ``query @ matrix`` (in
-            different orders) can differ: 2 (d + 1) eps sum_k |q_k| max|m_k|, where the rows are
-            tanh-bounded (|w_k| <= 1, so ||w||^2 <= d)
-        """
-        magnitudes = query.new_ones(query.shape[1])
-        magnitudes[-1] = self.embedding_dim if self.metric == "euclidean" else 0.0
-        return 2 * query.shape[1] * th.finfo(th.float32).eps * (query.abs() @ magnitudes)
 
     @th.no_grad()
     def nearest_actions(
@@ -537,42 +497,3 @@ def raw_rows(table: np.ndarray) -> th.Tensor:
     """:return: The pre-tanh parameters of a table of rows in ``[-1, 1]``."""
     # Clipped away from ±1 so atanh stays finite and gradients do not vanish.
     return th.atanh(th.as_tensor(np.clip(table, -0.999, 0.999), dtype=th.float32))
-
-
-def validate_temperature(temperature: float | str) -> float | Literal["learned"]:
-    """:return: ``"learned"`` or τ as a float; a ``ValueError`` naming the fix otherwise."""
-    if temperature == "learned":
-        return cast(Literal["learned"], temperature)
-    if isinstance(temperature, str) or not np.isfinite(temperature) or temperature <= 0:
-        raise ValueError(f"temperature must be a positive number (the paper: 1.0) or 'learned', got {temperature!r}.")
-    return float(temperature)
-
-
-def validate_table_spec(n_actions: int, embedding_dim: int, metric: str) -> None:
-    """Raise a ``ValueError`` naming the fix when the table's size or metric is invalid."""
-    if int(n_actions) < 1:
-        raise ValueError(f"n_actions must be at least 1, got {n_actions}.")
-    if not float(embedding_dim).is_integer() or int(embedding_dim) < 1:
-        raise ValueError(f"embedding_dim must be a whole number >= 1, got {embedding_dim!r}.")
-    if metric not in METRICS:
-        raise ValueError(f"metric must be one of {METRICS}, got {metric!r}.")
-
-
-def validate_initial_embeddings(initial_embeddings: np.ndarray, n_actions: int, embedding_dim: int) -> np.ndarray:
-    """
-    :return: The a-priori table as float32, after checking its shape, finiteness and range.
-    """
-    table = np.asarray(initial_embeddings, dtype=np.float32)
-    if table.shape != (n_actions, embedding_dim):
-        raise ValueError(
-            f"initial_embeddings must have shape (n_actions, embedding_dim) = ({n_actions}, {embedding_dim}), "
-            f"got {table.shape}: one row per discrete action of the wrapped env, one column per embedding dimension."
-        )
-    if not np.all(np.isfinite(table)):
-        raise ValueError("initial_embeddings contains NaN or inf values.")
-    if np.abs(table).max(initial=0.0) > 1.0:
-        raise ValueError(
-            "initial_embeddings must lie in [-1, 1] (the table is tanh-bounded): rescale them, "
-            "e.g. table / np.abs(table).max()."
-        )
-    return table

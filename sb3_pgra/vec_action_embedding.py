@@ -14,8 +14,9 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecNormalize, unwrap_vec_wrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
-from sb3_pgra.action_representation import ActionRepresentation, validate_table_spec
+from sb3_pgra.action_representation import ActionRepresentation
 from sb3_pgra.embedding_space import EmbeddingSpace, PolicyEmbeddings  # EmbeddingSpace: where earlier saved models pickled it
+from sb3_pgra.table_spec import validate_table_spec
 from sb3_pgra.transitions import (
     Transitions,
     check_finite_observations,

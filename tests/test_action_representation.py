@@ -238,21 +238,21 @@ def test_the_trainer_invalidates_the_mapping_cache_after_its_steps():
     representation = ActionRepresentation(spaces.Box(0, 1, (2,)), 8, 2)
     trainer = RepresentationTrainer(representation, 1e-3, 4, None, np.random.default_rng(0))
     representation.map_to_actions(np.zeros((1, 2)))
-    assert representation._cache_version is not None
+    assert representation._score_cache.version is not None
     trainer.step(th.rand(4, 2), th.arange(4), th.rand(4, 2))
-    assert representation._cache_version is None
+    assert representation._score_cache.version is None
 
 
 def test_an_rl_step_that_leaves_the_table_alone_keeps_the_mapping_cache():
     representation = ActionRepresentation(spaces.Box(0, 1, (2,)), 8, 2)
     representation.map_to_actions(np.zeros((1, 2)))
-    cached = representation._cached_matrix
+    cached = representation._score_cache.matrix
     other = th.nn.Parameter(th.zeros(3))
     optimizer = th.optim.Adam([other, representation.raw_embeddings], lr=0.1, fused=True)  # as a policy's optimiser
     other.sum().backward()
     optimizer.step()
     representation.map_to_actions(np.zeros((1, 2)))
-    assert representation._cached_matrix is cached  # not rebuilt: the table had no gradient
+    assert representation._score_cache.matrix is cached  # not rebuilt: the table had no gradient
 
 
 # --- behaviours the mutation run found untested (benchmarks/RESULTS-archive.md, "Mutation testing, continued") ---------------
@@ -307,10 +307,11 @@ def test_pickling_drops_the_holder_and_the_cache_and_old_pickles_map():
     rep.held_by_policy = True
     rep.map_to_actions(np.zeros((1, 2)))  # fills the cache
     copy = pickle.loads(pickle.dumps(rep))
-    assert not copy.held_by_policy and copy._cache_version is None and copy._cached_matrix is None
+    assert not copy.held_by_policy and copy._score_cache.matrix is None and "_score_cache" not in rep.__getstate__()
     state = rep.__getstate__()
     del state["_scratch"], state["held_by_policy"]  # as pickled before they existed,
-    state.update(_owner_ref=None, owned_since=3)  # when a weak reference named the owner
+    state.update(_owner_ref=None, owned_since=3)  # when a weak reference named the owner,
+    state.update(_cache_version=None, _cached_matrix=None, observation_view=None)  # and the cache had no class
     old = ActionRepresentation.__new__(ActionRepresentation)
     old.__setstate__(state)
     assert old.map_to_actions(rep.action_embeddings()[[3]].detach()).tolist() == [3]

@@ -1,0 +1,94 @@
+"""
+The table as the mapping and the loss score it: the ``(d + 1, |A|)`` matrix ``[Wᵀ; -‖w‖²]`` whose
+product with a query ``[2e, 1]`` gives every action's similarity, and the mapping's cached copy
+of it, kept until the rows change.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import torch as th
+
+from sb3_pgra import compiled_mapping
+
+
+def score_matrix(table: th.Tensor, metric: str, out: th.Tensor | None = None) -> th.Tensor:
+    """
+    The similarity z_a of every action as one matmul: ``query(e) @ score_matrix(W)``, with the
+    ``(d + 1, |A|)`` matrix ``[Wᵀ; -‖w‖²]`` and the query ``[2e, 1]`` (Euclidean:
+    -‖e - w‖² = 2 e·w - ‖w‖² - ‖e‖², and the last term, the same for every action, changes
+    neither the argmax nor the softmax), or ``[Wᵀ; 0]`` and ``[e, 1]`` (dot product).
+
+    :param table: ``(n_actions, d)`` rows
+    :param metric: ``"euclidean"`` or ``"dot"``
+    :param out: Where to write it (no gradient flows through), else a new tensor
+    """
+    last = -(table * table).sum(dim=1) if metric == "euclidean" else table.new_zeros(len(table))
+    return th.cat([table.T, last[None, :]], dim=0, out=out)
+
+
+def query(embeddings: th.Tensor, metric: str) -> th.Tensor:
+    """:return: ``[2e, 1]`` (Euclidean) or ``[e, 1]`` (dot), the left factor of :func:`score_matrix`."""
+    scale = 2.0 if metric == "euclidean" else 1.0
+    return th.cat([scale * embeddings, embeddings.new_ones(len(embeddings), 1)], dim=1)
+
+
+def rounding_slack(query: th.Tensor, metric: str) -> th.Tensor:
+    """
+    :param query: ``(batch, d + 1)`` queries
+    :param metric: ``"euclidean"`` or ``"dot"``
+    :return: Per query, a bound on how far two float32 sums of one score ``query @ matrix`` (in
+        different orders) can differ: 2 (d + 1) eps sum_k |q_k| max|m_k|, where the rows are
+        tanh-bounded (|w_k| <= 1, so ||w||^2 <= d)
+    """
+    magnitudes = query.new_ones(query.shape[1])
+    magnitudes[-1] = query.shape[1] - 1 if metric == "euclidean" else 0.0
+    return 2 * query.shape[1] * th.finfo(th.float32).eps * (query.abs() @ magnitudes)
+
+
+class CachedScoreMatrix:
+    """
+    The mapping's copy of :func:`score_matrix`, rebuilt when the rows change. It follows the
+    version counters of the tensors the rows come from: an optimiser step or ``load_state_dict``
+    bumps them (a fused optimiser step does not: :meth:`invalidate` after it), and ``.to()`` moves
+    their storage. Rebuilt in place where it can be, in a buffer whose rows are staggered for the
+    compiled first pass (:func:`~sb3_pgra.compiled_mapping.staggered_empty`).
+    """
+
+    def __init__(self) -> None:
+        self.version: tuple[tuple[int, th.device, int], ...] | None = None
+        self.matrix: th.Tensor | None = None
+
+    def invalidate(self) -> None:
+        """Rebuild on next use."""
+        self.version = None
+
+    def get(self, sources: Sequence[th.Tensor], rows: Callable[[], th.Tensor], metric: str) -> th.Tensor:
+        """
+        :param sources: The tensors the rows are computed from (the free table, or h's weights and the features)
+        :param rows: Computes the ``(n_actions, d)`` rows
+        :param metric: ``"euclidean"`` or ``"dot"``
+        :return: The ``(d + 1, n_actions)`` score matrix of the current rows
+        """
+        version = tuple((part.data_ptr(), part.device, part._version) for part in sources)
+        if version != self.version:
+            with th.no_grad():
+                table = rows()
+                finite = th.isfinite(table).all(dim=1)
+                if not bool(finite.all()):  # a NaN row would otherwise attract every embedding
+                    bad = th.nonzero(~finite).flatten()
+                    raise ValueError(
+                        f"The action table has {len(bad)} non-finite row(s) (actions {bad[:10].tolist()}): its "
+                        "training diverged, e.g. on NaN/inf observations. Check the env's observations (VecCheckNan) "
+                        "or lower ActionRepresentationCallback's learning_rate, and reload a saved model."
+                    )
+                shape = (table.shape[1] + 1, len(table))
+                old = self.matrix
+                reusable = old is not None and (old.shape, old.dtype, old.device) == (shape, table.dtype, table.device)
+                # A fresh buffer's pages fault on first write.
+                out = old if reusable else compiled_mapping.staggered_empty(*shape, table.dtype, table.device)
+                self.matrix = score_matrix(table, metric, out=out)
+            self.version = version
+        assert self.matrix is not None
+        return self.matrix
