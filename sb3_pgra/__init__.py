@@ -43,11 +43,12 @@ def __getattr__(name: str) -> Any:
     return getattr(envs, name)
 
 
-__all__ = [  # noqa: RUF022 (grouped, not sorted: each alias beside its class)
-    # Each class under its canonical name, its SB3-style alias (the name user code writes) beside it.
-    "ActionRepresentation",
-    "ActionRepresentationCallback",
-    "BehaviourCloningCallback",
+__all__ = [  # noqa: RUF022 (in the order a user meets them, each alias beside its class)
+    # The env wrapper: embeddings in, the nearest row's discrete action out
+    "VecActionEmbedding",
+    "EmbeddingSpace",
+    # The policies acting in the embedding space, each class under its canonical name and its
+    # SB3-style alias (the name user code writes)
     "EmbeddingActorCriticPolicy",
     "PGRAPolicy",
     "MultiInputEmbeddingActorCriticPolicy",
@@ -56,11 +57,14 @@ __all__ = [  # noqa: RUF022 (grouped, not sorted: each alias beside its class)
     "PGRATD3Policy",
     "MultiInputEmbeddingTD3Policy",
     "MultiInputPGRATD3Policy",
-    "EmbeddingSpace",
-    "PolicyEmbeddings",
     "FourierFeaturesExtractor",
+    # The callback that fits the table f̂ and ĝ, the module it fits, and what it fits on
+    "ActionRepresentationCallback",
+    "ActionRepresentation",
     "Transitions",
-    "VecActionEmbedding",
+    "BehaviourCloningCallback",
+    # Evaluating and deploying: predictions that name their table, an eval env given the table
+    "PolicyEmbeddings",
     "sync_action_representation",
     "UnfittedTableWarning",
     # Built-in domains
