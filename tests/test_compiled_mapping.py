@@ -26,10 +26,12 @@ def torch_block_maxima(
 @pytest.mark.parametrize("batch", [8, 15, 16, 17, 40])
 @pytest.mark.parametrize("threads", [1, 2])
 @pytest.mark.parametrize("masks", [None, "per row", "one row for all"])
-def test_block_maxima_match_torch(rows, batch, threads, masks, monkeypatch):
+# Blocks of 8 (shorter than one AVX2 tile), 40 (a tile and a tail) and 256 (the mapping's).
+@pytest.mark.parametrize("block", [8, 40, 256])
+def test_block_maxima_match_torch(rows, batch, threads, masks, block, monkeypatch):
     monkeypatch.setattr(th, "get_num_threads", lambda: threads)
-    generator = th.Generator().manual_seed(rows * 100 + batch)
-    n_blocks, block = 37, 8
+    generator = th.Generator().manual_seed(rows * 100 + batch + block)
+    n_blocks = max(2, 296 // block)
     matrix = compiled_mapping.staggered_empty(rows, n_blocks * block + 5, th.float32, th.device("cpu"))  # a tail left out
     matrix.copy_(th.randn(matrix.shape, generator=generator))
     query = th.randn(batch, rows, generator=generator)

@@ -6,7 +6,8 @@
 #error "compile with -DSCORE_ROWS=<rows of the score matrix>"
 #endif
 
-// 16 queries at once: one AVX-512 register, two AVX2 ones (GCC and Clang vector extensions).
+// 16 queries at once: one AVX-512 register, two AVX2 ones (GCC and Clang vector extensions). The queries'
+// layout; how they are scored depends on the registers (score_blocks below).
 typedef float lanes __attribute__((vector_size(64)));
 typedef int lane_flags __attribute__((vector_size(64)));
 static const int LANES = 16;
@@ -22,6 +23,8 @@ static const unsigned char NO_FLAGS[MAX_BLOCK] = {};
 // torch's own threads: a second pool would spin against torch's on the same cores.
 // MASKED: `valid` holds the batch's flags (nonzero: valid), row r at valid + r * valid_ld, unit stride
 // along the actions, for the `batch` queries; a block's best is over its valid actions (-inf if none).
+#if defined(__AVX512F__)
+// AVX-512: a group's SCORE_ROWS query rows stay in 32 registers, and each action's entry is broadcast.
 template <bool MASKED>
 static void score_blocks(const float* matrix, long ld, long blocks, long block, const float* queries,
                          long groups, float* out, int threads, const unsigned char* valid, long valid_ld,
@@ -77,6 +80,92 @@ static void score_blocks(const float* matrix, long ld, long blocks, long block, 
     }
   }
 }
+
+#else
+// AVX2 and older (16 registers, too few for a group's SCORE_ROWS query rows, which then spill to the stack
+// and cost a load per multiply-add): vectors run along the actions instead, 8 per register, in tiles of
+// TILE_QUERIES queries x TILE_VECTORS vectors. Per row of the matrix a tile loads its vectors and
+// broadcasts its queries' entries, and its sums stay in registers.
+typedef float octet __attribute__((vector_size(32)));
+typedef float octet_u __attribute__((vector_size(32), aligned(4)));  // an unaligned load
+typedef int octet_flags __attribute__((vector_size(32)));
+typedef unsigned char octet_bytes __attribute__((vector_size(8), aligned(1)));
+static const int TILE_QUERIES = 2, TILE_VECTORS = 4, TILE_ACTIONS = 8 * TILE_VECTORS;
+
+static inline octet load8(const float* at) { return *(const octet_u*)at; }
+
+// The 8 actions' scores where `flags` (8 bytes, nonzero: valid) allow them, -inf elsewhere.
+static inline octet allowed8(octet score, const unsigned char* flags) {
+  octet_flags valid = __builtin_convertvector(*(const octet_bytes*)flags, octet_flags) != 0;
+  return valid ? score : (octet{} - __builtin_inff());
+}
+
+static inline float max8(octet v) {
+  float best = v[0];
+  for (int l = 1; l < 8; l++) best = v[l] > best ? v[l] : best;
+  return best;
+}
+
+template <bool MASKED>
+static void score_blocks(const float* matrix, long ld, long blocks, long block, const float* queries,
+                         long groups, float* out, int threads, const unsigned char* valid, long valid_ld,
+                         long batch) {
+#pragma omp parallel for schedule(static) num_threads(threads)
+  for (long b = 0; b < blocks; b++) {
+    const float* first = matrix + b * block;
+    for (long g = 0; g < groups; g++) {
+      for (int t = 0; t < LANES; t += TILE_QUERIES) {
+        const float* q = queries + g * SCORE_ROWS * LANES + t;  // entry k of query t + i at q[k * LANES + i]
+        const unsigned char* flags[TILE_QUERIES];
+        for (int i = 0; i < TILE_QUERIES; i++) {
+          long row = g * LANES + t + i;
+          flags[i] = MASKED && row < batch ? valid + row * valid_ld + b * block : NO_FLAGS;
+        }
+        octet best[TILE_QUERIES];
+        float tail_best[TILE_QUERIES];
+        for (int i = 0; i < TILE_QUERIES; i++) best[i] = octet{} - __builtin_inff(), tail_best[i] = -__builtin_inff();
+        long j = 0;
+        for (; j + TILE_ACTIONS <= block; j += TILE_ACTIONS) {
+          octet s[TILE_QUERIES][TILE_VECTORS];
+          const float* column = first + j;
+          for (int i = 0; i < TILE_QUERIES; i++) {
+            octet entry = octet{} + q[i];
+            for (int v = 0; v < TILE_VECTORS; v++) s[i][v] = load8(column + 8 * v) * entry;
+          }
+#pragma GCC unroll 64
+          for (int k = 1; k < SCORE_ROWS; k++) {
+            column += ld;
+            octet m[TILE_VECTORS];
+            for (int v = 0; v < TILE_VECTORS; v++) m[v] = load8(column + 8 * v);
+            for (int i = 0; i < TILE_QUERIES; i++) {
+              octet entry = octet{} + q[k * LANES + i];
+              for (int v = 0; v < TILE_VECTORS; v++) s[i][v] += m[v] * entry;
+            }
+          }
+          for (int i = 0; i < TILE_QUERIES; i++) {
+            for (int v = 0; v < TILE_VECTORS; v++) {
+              if constexpr (MASKED) s[i][v] = allowed8(s[i][v], flags[i] + j + 8 * v);
+              best[i] = s[i][v] > best[i] ? s[i][v] : best[i];
+            }
+          }
+        }
+        for (; j < block; j++) {  // a block that is not a multiple of TILE_ACTIONS (small tables): one at a time
+          for (int i = 0; i < TILE_QUERIES; i++) {
+            float score = first[j] * q[i];
+            for (int k = 1; k < SCORE_ROWS; k++) score += first[k * ld + j] * q[k * LANES + i];
+            bool allowed = !MASKED || flags[i][j] != 0;
+            if (allowed && score > tail_best[i]) tail_best[i] = score;
+          }
+        }
+        for (int i = 0; i < TILE_QUERIES; i++) {
+          float vector_best = max8(best[i]);
+          out[(g * LANES + t + i) * blocks + b] = vector_best > tail_best[i] ? vector_best : tail_best[i];
+        }
+      }
+    }
+  }
+}
+#endif
 
 extern "C" void block_maxima(const float* matrix, long ld, long blocks, long block, const float* queries,
                              long groups, float* out, int threads) {
