@@ -24,7 +24,8 @@ class BehaviourCloningCallback(BaseCallback):
     click logs (RESULTS, "A warm start from the click log": 1,498 and 1,844 rows in 16-D, about 26k distinct states), the
     deterministic PG-RA policy then took the logged action in 4-6% of the logged states, a softmax
     in 13-31%, with logged or modal targets alike; a cross-entropy through the table's own softmax
-    did no better. The same log warm-starts
+    did no better. Cloning closer (256 x 256 networks, 160 epochs: agreement 2-3x) halved both
+    learners' returns after RL ("A closer warm start"): a loose warm start served RL best. The same log warm-starts
     vanilla and PG-RA alike. The table, the std and the value head's own layers are left as they
     are (a features extractor the two heads share moves with the policy), and the policy's own
     optimiser is not stepped.
