@@ -23,61 +23,58 @@ static const unsigned char NO_FLAGS[MAX_BLOCK] = {};
 // torch's own threads: a second pool would spin against torch's on the same cores.
 // MASKED: `valid` holds the batch's flags (nonzero: valid), row r at valid + r * valid_ld, unit stride
 // along the actions, for the `batch` queries; a block's best is over its valid actions (-inf if none).
+// score_block: block b's best score for every query, into out; one of two bodies, by the registers at hand.
 #if defined(__AVX512F__)
 // AVX-512: a group's SCORE_ROWS query rows stay in 32 registers, and each action's entry is broadcast.
 template <bool MASKED>
-static void score_blocks(const float* matrix, long ld, long blocks, long block, const float* queries,
-                         long groups, float* out, int threads, const unsigned char* valid, long valid_ld,
-                         long batch) {
-#pragma omp parallel for schedule(static) num_threads(threads)
-  for (long b = 0; b < blocks; b++) {
-    // Per action of the block, one bit per query of the group: its flag (MASKED only).
-    unsigned int bits[MASKED ? MAX_BLOCK : 1];
-    for (long g = 0; g < groups; g++) {
-      lanes q[SCORE_ROWS];
-      // memcpy: the queries need not be 64-byte aligned, as a vector load through a pointer would assume.
-      for (int k = 0; k < SCORE_ROWS; k++) __builtin_memcpy(&q[k], queries + (g * SCORE_ROWS + k) * LANES, sizeof(lanes));
-      if constexpr (MASKED) {
-        // Each action's 16 flags gathered in one pass over the block (padding lanes read NO_FLAGS).
-        const unsigned char* flags[LANES];
-        for (long l = 0; l < LANES; l++) {
-          flags[l] = g * LANES + l < batch ? valid + (g * LANES + l) * valid_ld + b * block : NO_FLAGS;
-        }
-        for (long j = 0; j < block; j++) {
-          unsigned int word = 0;
+static inline void score_block(const float* matrix, long ld, long blocks, long block, long b, const float* queries,
+                               long groups, float* out, const unsigned char* valid, long valid_ld, long batch) {
+  // Per action of the block, one bit per query of the group: its flag (MASKED only).
+  unsigned int bits[MASKED ? MAX_BLOCK : 1];
+  for (long g = 0; g < groups; g++) {
+    lanes q[SCORE_ROWS];
+    // memcpy: the queries need not be 64-byte aligned, as a vector load through a pointer would assume.
+    for (int k = 0; k < SCORE_ROWS; k++) __builtin_memcpy(&q[k], queries + (g * SCORE_ROWS + k) * LANES, sizeof(lanes));
+    if constexpr (MASKED) {
+      // Each action's 16 flags gathered in one pass over the block (padding lanes read NO_FLAGS).
+      const unsigned char* flags[LANES];
+      for (long l = 0; l < LANES; l++) {
+        flags[l] = g * LANES + l < batch ? valid + (g * LANES + l) * valid_ld + b * block : NO_FLAGS;
+      }
+      for (long j = 0; j < block; j++) {
+        unsigned int word = 0;
 #pragma GCC unroll 16
-          for (int l = 0; l < LANES; l++) word |= (unsigned int)(flags[l][j] != 0) << l;
-          bits[j] = word;
-        }
+        for (int l = 0; l < LANES; l++) word |= (unsigned int)(flags[l][j] != 0) << l;
+        bits[j] = word;
       }
-      lanes best = lanes{} - __builtin_inff();
-      auto keep = [&](lanes score, long j) {
-        if constexpr (MASKED) {
-          lane_flags allowed = ((lane_flags{} + (int)bits[j]) & LANE_BITS) != 0;
-          best = (allowed & (score > best)) ? score : best;
-        } else {
-          best = score > best ? score : best;
-        }
-      };
-      const float* column = matrix + b * block;
-      // Four actions at a time: four independent sums hide the latency of the multiply-adds.
-      for (long j = 0; j < block; j += 4, column += 4) {
-        lanes s0 = column[0] * q[0], s1 = column[1] * q[0], s2 = column[2] * q[0], s3 = column[3] * q[0];
-#pragma GCC unroll 64
-        for (int k = 1; k < SCORE_ROWS; k++) {
-          const float* row = column + k * ld;
-          s0 += row[0] * q[k];
-          s1 += row[1] * q[k];
-          s2 += row[2] * q[k];
-          s3 += row[3] * q[k];
-        }
-        keep(s0, j);
-        keep(s1, j + 1);
-        keep(s2, j + 2);
-        keep(s3, j + 3);
-      }
-      for (int l = 0; l < LANES; l++) out[(g * LANES + l) * blocks + b] = best[l];
     }
+    lanes best = lanes{} - __builtin_inff();
+    auto keep = [&](lanes score, long j) {
+      if constexpr (MASKED) {
+        lane_flags allowed = ((lane_flags{} + (int)bits[j]) & LANE_BITS) != 0;
+        best = (allowed & (score > best)) ? score : best;
+      } else {
+        best = score > best ? score : best;
+      }
+    };
+    const float* column = matrix + b * block;
+    // Four actions at a time: four independent sums hide the latency of the multiply-adds.
+    for (long j = 0; j < block; j += 4, column += 4) {
+      lanes s0 = column[0] * q[0], s1 = column[1] * q[0], s2 = column[2] * q[0], s3 = column[3] * q[0];
+#pragma GCC unroll 64
+      for (int k = 1; k < SCORE_ROWS; k++) {
+        const float* row = column + k * ld;
+        s0 += row[0] * q[k];
+        s1 += row[1] * q[k];
+        s2 += row[2] * q[k];
+        s3 += row[3] * q[k];
+      }
+      keep(s0, j);
+      keep(s1, j + 1);
+      keep(s2, j + 2);
+      keep(s3, j + 3);
+    }
+    for (int l = 0; l < LANES; l++) out[(g * LANES + l) * blocks + b] = best[l];
   }
 }
 
@@ -107,65 +104,71 @@ static inline float max8(octet v) {
 }
 
 template <bool MASKED>
-static void score_blocks(const float* matrix, long ld, long blocks, long block, const float* queries,
-                         long groups, float* out, int threads, const unsigned char* valid, long valid_ld,
-                         long batch) {
-#pragma omp parallel for schedule(static) num_threads(threads)
-  for (long b = 0; b < blocks; b++) {
-    const float* first = matrix + b * block;
-    for (long g = 0; g < groups; g++) {
-      for (int t = 0; t < LANES; t += TILE_QUERIES) {
-        const float* q = queries + g * SCORE_ROWS * LANES + t;  // entry k of query t + i at q[k * LANES + i]
-        const unsigned char* flags[TILE_QUERIES];
+static inline void score_block(const float* matrix, long ld, long blocks, long block, long b, const float* queries,
+                               long groups, float* out, const unsigned char* valid, long valid_ld, long batch) {
+  const float* first = matrix + b * block;
+  for (long g = 0; g < groups; g++) {
+    for (int t = 0; t < LANES; t += TILE_QUERIES) {
+      const float* q = queries + g * SCORE_ROWS * LANES + t;  // entry k of query t + i at q[k * LANES + i]
+      const unsigned char* flags[TILE_QUERIES];
+      for (int i = 0; i < TILE_QUERIES; i++) {
+        long row = g * LANES + t + i;
+        flags[i] = MASKED && row < batch ? valid + row * valid_ld + b * block : NO_FLAGS;
+      }
+      octet best[TILE_QUERIES];
+      float tail_best[TILE_QUERIES];
+      for (int i = 0; i < TILE_QUERIES; i++) best[i] = octet{} - __builtin_inff(), tail_best[i] = -__builtin_inff();
+      long j = 0;
+      for (; j + TILE_ACTIONS <= block; j += TILE_ACTIONS) {
+        octet s[TILE_QUERIES][TILE_VECTORS];
+        const float* column = first + j;
         for (int i = 0; i < TILE_QUERIES; i++) {
-          long row = g * LANES + t + i;
-          flags[i] = MASKED && row < batch ? valid + row * valid_ld + b * block : NO_FLAGS;
+          octet entry = octet{} + q[i];
+          for (int v = 0; v < TILE_VECTORS; v++) s[i][v] = load8(column + 8 * v) * entry;
         }
-        octet best[TILE_QUERIES];
-        float tail_best[TILE_QUERIES];
-        for (int i = 0; i < TILE_QUERIES; i++) best[i] = octet{} - __builtin_inff(), tail_best[i] = -__builtin_inff();
-        long j = 0;
-        for (; j + TILE_ACTIONS <= block; j += TILE_ACTIONS) {
-          octet s[TILE_QUERIES][TILE_VECTORS];
-          const float* column = first + j;
-          for (int i = 0; i < TILE_QUERIES; i++) {
-            octet entry = octet{} + q[i];
-            for (int v = 0; v < TILE_VECTORS; v++) s[i][v] = load8(column + 8 * v) * entry;
-          }
 #pragma GCC unroll 64
-          for (int k = 1; k < SCORE_ROWS; k++) {
-            column += ld;
-            octet m[TILE_VECTORS];
-            for (int v = 0; v < TILE_VECTORS; v++) m[v] = load8(column + 8 * v);
-            for (int i = 0; i < TILE_QUERIES; i++) {
-              octet entry = octet{} + q[k * LANES + i];
-              for (int v = 0; v < TILE_VECTORS; v++) s[i][v] += m[v] * entry;
-            }
-          }
+        for (int k = 1; k < SCORE_ROWS; k++) {
+          column += ld;
+          octet m[TILE_VECTORS];
+          for (int v = 0; v < TILE_VECTORS; v++) m[v] = load8(column + 8 * v);
           for (int i = 0; i < TILE_QUERIES; i++) {
-            for (int v = 0; v < TILE_VECTORS; v++) {
-              if constexpr (MASKED) s[i][v] = allowed8(s[i][v], flags[i] + j + 8 * v);
-              best[i] = s[i][v] > best[i] ? s[i][v] : best[i];
-            }
-          }
-        }
-        for (; j < block; j++) {  // a block that is not a multiple of TILE_ACTIONS (small tables): one at a time
-          for (int i = 0; i < TILE_QUERIES; i++) {
-            float score = first[j] * q[i];
-            for (int k = 1; k < SCORE_ROWS; k++) score += first[k * ld + j] * q[k * LANES + i];
-            bool allowed = !MASKED || flags[i][j] != 0;
-            if (allowed && score > tail_best[i]) tail_best[i] = score;
+            octet entry = octet{} + q[k * LANES + i];
+            for (int v = 0; v < TILE_VECTORS; v++) s[i][v] += m[v] * entry;
           }
         }
         for (int i = 0; i < TILE_QUERIES; i++) {
-          float vector_best = max8(best[i]);
-          out[(g * LANES + t + i) * blocks + b] = vector_best > tail_best[i] ? vector_best : tail_best[i];
+          for (int v = 0; v < TILE_VECTORS; v++) {
+            if constexpr (MASKED) s[i][v] = allowed8(s[i][v], flags[i] + j + 8 * v);
+            best[i] = s[i][v] > best[i] ? s[i][v] : best[i];
+          }
         }
+      }
+      for (; j < block; j++) {  // a block that is not a multiple of TILE_ACTIONS (small tables): one at a time
+        for (int i = 0; i < TILE_QUERIES; i++) {
+          float score = first[j] * q[i];
+          for (int k = 1; k < SCORE_ROWS; k++) score += first[k * ld + j] * q[k * LANES + i];
+          bool allowed = !MASKED || flags[i][j] != 0;
+          if (allowed && score > tail_best[i]) tail_best[i] = score;
+        }
+      }
+      for (int i = 0; i < TILE_QUERIES; i++) {
+        float vector_best = max8(best[i]);
+        out[(g * LANES + t + i) * blocks + b] = vector_best > tail_best[i] ? vector_best : tail_best[i];
       }
     }
   }
 }
 #endif
+
+template <bool MASKED>
+static void score_blocks(const float* matrix, long ld, long blocks, long block, const float* queries,
+                         long groups, float* out, int threads, const unsigned char* valid, long valid_ld,
+                         long batch) {
+#pragma omp parallel for schedule(static) num_threads(threads)
+  for (long b = 0; b < blocks; b++) {
+    score_block<MASKED>(matrix, ld, blocks, block, b, queries, groups, out, valid, valid_ld, batch);
+  }
+}
 
 extern "C" void block_maxima(const float* matrix, long ld, long blocks, long block, const float* queries,
                              long groups, float* out, int threads) {
