@@ -227,3 +227,18 @@ def test_under_masks_an_exact_copy_of_the_nearest_row_in_a_later_block_never_win
     masks = np.ones((640, 2048), dtype=bool)
     masks[:, 5] = False
     assert (rep.map_to_actions(embeddings, masks).numpy() == 100).all()
+
+
+@needs_compiler
+@pytest.mark.parametrize("isa", ["-mavx512f", "-mno-avx512f"])
+def test_both_kernels_compile_whatever_this_machines_cpu(isa):
+    # Only one of the two bodies runs here (the one -march=native selects); the other must still build
+    # for the machines that take it.
+    import subprocess
+    from importlib import resources
+
+    source = resources.files("sb3_pgra") / "kernels" / "block_maxima.cpp"
+    with resources.as_file(source) as path:
+        command = [compiled_mapping.compiler(), "-fsyntax-only", "-O3", "-fopenmp", isa, "-DSCORE_ROWS=17", str(path)]
+        built = subprocess.run(command, capture_output=True, text=True)
+    assert built.returncode == 0, built.stderr
