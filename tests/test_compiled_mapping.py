@@ -1,6 +1,8 @@
 """The mapping's compiled first pass: each block's best score, against torch, and the mapping through it."""
 
+import subprocess
 import warnings
+from importlib import resources
 
 import numpy as np
 import pytest
@@ -234,9 +236,6 @@ def test_under_masks_an_exact_copy_of_the_nearest_row_in_a_later_block_never_win
 def test_both_kernels_compile_whatever_this_machines_cpu(isa):
     # Only one of the two bodies runs here (the one -march=native selects); the other must still build
     # for the machines that take it.
-    import subprocess
-    from importlib import resources
-
     source = resources.files("sb3_pgra") / "kernels" / "block_maxima.cpp"
     with resources.as_file(source) as path:
         command = [compiled_mapping.compiler(), "-fsyntax-only", "-O3", "-fopenmp", isa, "-DSCORE_ROWS=17", str(path)]
