@@ -53,9 +53,9 @@ class ActionRepresentation(nn.Module):
         trained with ĝ, starting at τ = 1; or a fixed positive number (the paper's 1.0). Inside the
         ``[-1, 1]^d`` box distances are bounded, so a fixed τ = 1 can only sharpen the softmax by
         pushing rows onto the box's edge (tanh saturation); a learned τ sharpens it instead.
-        Measured on the Maze (``benchmarks/RESULTS.md``, the Maze sections' runs "with the learned temperature"):
-        no saturated rows, table R² 0.77-0.89 → 0.86-0.94,
-        and more seeds solved by DDPG (2^8, 2^12), A2C (2^8, 2^16) and PPO (2^12)
+        Measured on the Maze (``benchmarks/RESULTS.md``, the Maze sections' runs "with the learned
+        temperature"): no saturated rows, table R² 0.77-0.89 → 0.86-0.94, and more seeds solved by
+        DDPG (2^8, 2^12), A2C (2^8, 2^16) and PPO (2^12)
     """
 
     # Buffers registered in __init__ (nn.Module's __getattr__ would type them as Tensor | Module).
