@@ -8,6 +8,7 @@ __version__ = "0.1.0"  # the one version source (pyproject.toml reads it)
 
 from sb3_pgra import envs
 from sb3_pgra.action_representation import ActionRepresentation
+from sb3_pgra.approximate_index import ApproximateIndex
 from sb3_pgra.behaviour_cloning import BehaviourCloningCallback
 from sb3_pgra.callbacks import ActionRepresentationCallback
 from sb3_pgra.diagnostics import box_shares, neighbour_agreement, structure_r2, table_geometry
@@ -47,6 +48,7 @@ __all__ = [  # noqa: RUF022 (in the order a user meets them, each alias beside i
     # The env wrapper: embeddings in, the nearest row's discrete action out
     "VecActionEmbedding",
     "EmbeddingSpace",
+    "ApproximateIndex",
     # The policies acting in the embedding space, each class under its canonical name and its
     # SB3-style alias (the name user code writes)
     "EmbeddingActorCriticPolicy",

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any, cast
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 import torch as th
@@ -15,6 +15,9 @@ from sb3_pgra import row_search, score_matrix
 from sb3_pgra.observation_view import ObservationView  # also unpickles models saved when it lived here
 from sb3_pgra.score_matrix import CachedScoreMatrix
 from sb3_pgra.table_spec import validate_initial_embeddings, validate_table_spec, validate_temperature
+
+if TYPE_CHECKING:
+    from sb3_pgra.approximate_index import ApproximateIndex
 
 
 class ActionRepresentation(nn.Module):
@@ -332,7 +335,10 @@ class ActionRepresentation(nn.Module):
 
     @th.no_grad()
     def map_to_actions(
-        self, embeddings: th.Tensor | np.ndarray, action_masks: th.Tensor | np.ndarray | None = None
+        self,
+        embeddings: th.Tensor | np.ndarray,
+        action_masks: th.Tensor | np.ndarray | None = None,
+        index: ApproximateIndex | None = None,
     ) -> th.Tensor:
         """
         Map a batch of embeddings to action ids: the most similar row of the table (of the valid
@@ -342,14 +348,30 @@ class ActionRepresentation(nn.Module):
         :param embeddings: Shape ``(batch, embedding_dim)``
         :param action_masks: Optional ``(batch, n_actions)`` booleans, true for the valid actions
             (sb3-contrib's convention); every row needs one
+        :param index: An approximate index over this table: the most similar valid row among the
+            ones it proposes, the exact search where it proposes none that is valid
         :return: Long tensor of shape ``(batch,)``
         """
         emb = self._checked_embeddings(embeddings)
         valid = self._checked_valid(action_masks, len(emb))
-        query = self.query(emb)
+        query, matrix = self.query(emb), self._mapping_matrix()
+        if index is None:
+            return self._exact_rows(matrix, query, valid)
+        best_score, best_index = row_search.best_of_candidates(matrix, query, index.propose(self, matrix, emb), valid)
+        unmatched = th.nonzero(best_score == -th.inf).flatten()
+        if len(unmatched):  # every candidate masked, retired or missing
+            best_index[unmatched] = self._exact_rows(matrix, query[unmatched], None if valid is None else valid[unmatched])
+        return best_index
+
+    def _exact_rows(self, matrix: th.Tensor, query: th.Tensor, valid: th.Tensor | None) -> th.Tensor:
         return row_search.nearest_rows(
-            self._mapping_matrix(), query, valid, lambda: score_matrix.rounding_slack(query, self.metric), self._scratch
+            matrix, query, valid, lambda: score_matrix.rounding_slack(query, self.metric), self._scratch
         )
+
+    @property
+    def changes_seen(self) -> int:
+        """How many times the mapping found the rows changed (its cached matrix rebuilt): an approximate index's clock."""
+        return self._score_cache.rebuilds
 
     @th.no_grad()
     def nearest_actions(

@@ -230,6 +230,26 @@ def best_in_blocks(
     return best, th.where(scores == best[:, None], ids, n_actions).amin(dim=1)
 
 
+def best_of_candidates(
+    matrix: th.Tensor, query: th.Tensor, candidates: th.Tensor, valid: th.Tensor | None
+) -> tuple[th.Tensor, th.Tensor]:
+    """
+    :param candidates: ``(batch, k)`` action ids to choose among (an approximate index's
+        proposals), ``-1`` for none
+    :return: Per row, the best score among its candidates (of the ``valid`` ones; -inf if none is)
+        and the lowest action id that holds it (``n_actions`` if none)
+    """
+    n_actions = matrix.shape[1]
+    present = candidates >= 0
+    ids = candidates.clamp(min=0)
+    scores = th.bmm(query[:, None, :], matrix[:, ids].permute(1, 0, 2)).squeeze(1)  # a gather, (batch, k)
+    if valid is not None:
+        present &= valid.gather(1, ids)
+    scores.masked_fill_(present.logical_not(), -th.inf)
+    best = scores.amax(dim=1)
+    return best, th.where(present & (scores == best[:, None]), ids, n_actions).amin(dim=1)
+
+
 def k_nearest_rows(matrix: th.Tensor, query: th.Tensor, k: int, valid: th.Tensor | None, scratch: Scratch) -> th.Tensor:
     """
     The ``k`` most similar rows of every query, most similar first, chunk by chunk in memory

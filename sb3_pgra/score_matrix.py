@@ -59,6 +59,7 @@ class CachedScoreMatrix:
     def __init__(self) -> None:
         self.version: tuple[tuple[int, th.device, int], ...] | None = None
         self.matrix: th.Tensor | None = None
+        self.rebuilds = 0  # how many times the rows were seen to change (an approximate index's clock)
 
     def invalidate(self) -> None:
         """Rebuild on next use."""
@@ -90,5 +91,6 @@ class CachedScoreMatrix:
                 out = old if reusable else compiled_mapping.staggered_empty(*shape, table.dtype, table.device)
                 self.matrix = score_matrix(table, metric, out=out)
             self.version = version
+            self.rebuilds += 1
         assert self.matrix is not None
         return self.matrix

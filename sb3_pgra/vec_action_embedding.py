@@ -15,6 +15,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecNormalize
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
 from sb3_pgra.action_representation import ActionRepresentation
+from sb3_pgra.approximate_index import ApproximateIndex
 from sb3_pgra.embedding_space import EmbeddingSpace, PolicyEmbeddings  # EmbeddingSpace: where earlier saved models pickled it
 from sb3_pgra.table_spec import validate_table_spec
 from sb3_pgra.transitions import (
@@ -93,6 +94,11 @@ class VecActionEmbedding(VecEnvWrapper):
     :param g_inputs: The parts of the observation ĝ(s, s') reads: Dict keys, or column indices into
         the flattened observation (default: all of it). Leave out an echo of the action (a
         recommender's "recommended" id), which the callback warns about
+    :param mapping: ``"exact"`` (default): the nearest valid row; ``"approximate"``: the nearest
+        valid row among those an inverted-file index proposes (:class:`~sb3_pgra.ApproximateIndex`,
+        needs ``pip install "sb3-pgra[ann]"``), for tables of millions of rows
+    :param mapping_kwargs: Settings of the approximate mapping's :class:`~sb3_pgra.ApproximateIndex`
+        (``n_probe``, ``candidates``, ``rebuild_every``, ...)
     """
 
     action_space: EmbeddingSpace  # always set from _make_space()
@@ -110,7 +116,15 @@ class VecActionEmbedding(VecEnvWrapper):
         action_features: np.ndarray | str | None = None,
         feature_net_arch: Sequence[int] | None = None,
         g_inputs: Sequence[str] | Sequence[int] | None = None,
+        mapping: str = "exact",
+        mapping_kwargs: dict[str, Any] | None = None,
     ):
+        if mapping not in ("exact", "approximate"):
+            raise ValueError(f'mapping must be "exact" or "approximate", got {mapping!r}.')
+        if mapping_kwargs and mapping == "exact":
+            raise ValueError('mapping_kwargs configure the approximate mapping: pass mapping="approximate" with them.')
+        self.mapping = mapping
+        self.approximate_index = ApproximateIndex(**(mapping_kwargs or {})) if mapping == "approximate" else None
         if not np.isfinite(action_bound) or action_bound < 1.0:
             raise ValueError(f"action_bound must be finite and >= 1 (the table spans [-1, 1]), got {action_bound}.")
         self.action_bound = float(action_bound)
@@ -288,7 +302,8 @@ class VecActionEmbedding(VecEnvWrapper):
             that is not retired (:meth:`~sb3_pgra.ActionRepresentation.retire_actions`), in the
             table of :meth:`table_for` these embeddings
         """
-        return self.table_for(embeddings).map_to_actions(np.asarray(embeddings), action_masks).cpu().numpy()
+        table = self.table_for(embeddings)
+        return table.map_to_actions(np.asarray(embeddings), action_masks, self.approximate_index).cpu().numpy()
 
     def table_for(self, embeddings: np.ndarray) -> ActionRepresentation:
         """
@@ -418,6 +433,8 @@ class VecActionEmbedding(VecEnvWrapper):
         self._recorded, self._last_obs, self._pending = [], None, None
         self.__dict__.setdefault("_warned_unfitted", False)  # pickled before it existed (set_venv sets the env's own)
         self.__dict__.setdefault("table_given", False)
+        self.__dict__.setdefault("mapping", "exact")  # pickled before the approximate mapping existed
+        self.__dict__.setdefault("approximate_index", None)
         self._known_fitted = None
 
     def set_venv(self, venv: VecEnv) -> None:

@@ -1,0 +1,162 @@
+"""
+The approximate mapping for large tables (``VecActionEmbedding(mapping="approximate")``): an
+inverted-file index over the table's rows (faiss's ``IndexIVFFlat``) proposes each embedding's
+nearest rows among the cells nearest it, and the table's current rows choose among them
+(:meth:`~sb3_pgra.ActionRepresentation.map_to_actions`). faiss is an optional dependency:
+``pip install "sb3-pgra[ann]"``. Measured against the exact mapping in benchmarks/RESULTS.md,
+"An approximate mapping".
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch as th
+
+if TYPE_CHECKING:
+    from sb3_pgra.action_representation import ActionRepresentation
+
+# faiss's k-means warns below 39 training rows per cell; 64 per cell keeps the cells stable.
+_TRAIN_PER_LIST = 64
+_ADD_CHUNK = 2**20
+
+
+def import_faiss() -> Any:
+    """:return: The faiss module, or an ImportError that names the extra to install."""
+    try:
+        import faiss
+    except ImportError as error:
+        raise ImportError(
+            'mapping="approximate" needs faiss: pip install "sb3-pgra[ann]" (or faiss-cpu), or keep the default '
+            'mapping="exact".'
+        ) from error
+    return faiss
+
+
+def rows_of(matrix: th.Tensor, which: slice | th.Tensor) -> np.ndarray:
+    """:return: The table's rows ``which``, a contiguous float32 ``(rows, d)`` array, from its ``(d + 1, n)`` score matrix."""
+    return np.ascontiguousarray(matrix[:-1, which].T.cpu().numpy(), dtype=np.float32)
+
+
+def default_lists(n_actions: int) -> int:
+    """:return: Cells of the inverted file for a table of ``n_actions`` rows: about 4 sqrt(n), a power of two."""
+    return max(1, min(2 ** round(math.log2(4 * math.sqrt(n_actions))), n_actions // _TRAIN_PER_LIST))
+
+
+class ApproximateIndex:
+    """
+    An inverted file over the rows of one table: the rows are clustered into ``n_lists`` cells
+    (k-means on a seeded sample), and an embedding is compared only with the rows of the
+    ``n_probe`` cells nearest it, which propose its ``candidates`` nearest rows. The table's
+    current rows then choose among the candidates, masks and retired actions honoured; a query
+    whose candidates are all invalid takes the exact search (so a mask is never broken, at the
+    exact mapping's cost for that query). The map is deterministic for a given table and build:
+    the same table, settings and seed give the same index, whatever the thread count.
+
+    The index is built at first use and rebuilt when the table's size changes, or when the mapping
+    has seen the table change ``rebuild_every`` times since the last build (its cached score
+    matrix rebuilt after an update). Between rebuilds the candidates come from the rows as they
+    were at the build and are ranked by the current ones: a learning table's drift costs recall,
+    not validity. A frozen table (``ActionRepresentationCallback(update_every=0)``) is indexed once.
+    Not pickled: a loaded wrapper rebuilds it from the loaded table.
+
+    :param n_lists: Cells of the inverted file (default: about ``4 sqrt(n_actions)``, a power of two)
+    :param n_probe: Cells searched per embedding: recall against cost
+    :param candidates: Rows proposed per embedding, among which the current rows choose
+    :param rebuild_every: Table changes seen by the mapping between rebuilds; ``None``: rebuild
+        only when the number of actions changes
+    :param seed: Seed of the training sample and of faiss's k-means
+    :param threads: faiss's threads (default: torch's ``get_num_threads()``)
+    """
+
+    def __init__(
+        self,
+        n_lists: int | None = None,
+        n_probe: int = 16,
+        candidates: int = 8,
+        rebuild_every: int | None = 100,
+        seed: int = 0,
+        threads: int | None = None,
+    ):
+        for name, value in (("n_lists", n_lists), ("rebuild_every", rebuild_every), ("threads", threads)):
+            if value is not None and (not isinstance(value, int) or value < 1):
+                raise ValueError(f"{name} must be a positive int or None, got {value!r}.")
+        for name, value in (("n_probe", n_probe), ("candidates", candidates)):
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be a positive int, got {value!r}.")
+        self.faiss = import_faiss()
+        self.n_lists, self.n_probe, self.candidates = n_lists, n_probe, candidates
+        self.rebuild_every, self.seed, self.threads = rebuild_every, seed, threads
+        self.builds = 0
+        self.build_seconds = 0.0  # of the last build
+        self._index: Any = None
+        self._coarse: Any = None
+        self._table: ActionRepresentation | None = None  # the table the index was built over
+        self._built_at = 0  # the table's changes_seen at the build
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state.update(faiss=None, _index=None, _coarse=None, _table=None)  # an index is rebuilt from the loaded table
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self.faiss = import_faiss()
+
+    def changes_since_build(self, table: ActionRepresentation) -> int | None:
+        """:return: Table changes the mapping saw since the index was built over ``table``; ``None`` if it was not."""
+        return None if self._table is not table else table.changes_seen - self._built_at
+
+    def stale(self, table: ActionRepresentation) -> bool:
+        """:return: Whether the next search rebuilds the index (a new table or size, or ``rebuild_every`` changes)."""
+        changes = self.changes_since_build(table)
+        if changes is None or self._index.ntotal != table.n_actions:
+            return True
+        return self.rebuild_every is not None and changes >= self.rebuild_every
+
+    def build(self, table: ActionRepresentation, matrix: th.Tensor) -> None:
+        """
+        Index the rows of ``table``.
+
+        :param matrix: The table's current ``(d + 1, n_actions)`` score matrix, whose first ``d``
+            rows are the table's transposed rows (both metrics)
+        """
+        faiss = self.faiss
+        start = time.perf_counter()
+        dim, n_actions = matrix.shape[0] - 1, matrix.shape[1]
+        n_lists = self.n_lists or default_lists(n_actions)
+        if n_lists > n_actions:
+            raise ValueError(f"n_lists={n_lists} exceeds the table's {n_actions} rows: lower n_lists.")
+        faiss.omp_set_num_threads(self.threads or th.get_num_threads())
+        metric = faiss.METRIC_L2 if table.metric == "euclidean" else faiss.METRIC_INNER_PRODUCT
+        coarse = faiss.IndexFlatL2(dim) if metric == faiss.METRIC_L2 else faiss.IndexFlatIP(dim)
+        index = faiss.IndexIVFFlat(coarse, dim, n_lists, metric)
+        index.cp.seed = self.seed
+        sample = np.sort(
+            np.random.default_rng(self.seed).choice(n_actions, min(n_actions, _TRAIN_PER_LIST * n_lists), replace=False)
+        )
+        index.train(rows_of(matrix, th.from_numpy(sample)))
+        for begin in range(0, n_actions, _ADD_CHUNK):  # rows copied out a chunk at a time: no second table in memory
+            index.add(rows_of(matrix, slice(begin, begin + _ADD_CHUNK)))
+        index.nprobe = min(self.n_probe, n_lists)
+        # faiss does not own the coarse quantizer: it lives as long as the index.
+        self._index, self._coarse, self._table, self._built_at = index, coarse, table, table.changes_seen
+        self.builds += 1
+        self.build_seconds = time.perf_counter() - start
+
+    def propose(self, table: ActionRepresentation, matrix: th.Tensor, embeddings: th.Tensor) -> th.Tensor:
+        """
+        :param table: The table mapped through
+        :param matrix: Its current score matrix (:meth:`build`)
+        :param embeddings: ``(batch, d)`` queries
+        :return: ``(batch, candidates)`` proposed action ids, ``-1`` where the probed cells held fewer
+        """
+        if self.stale(table):
+            self.build(table, matrix)
+        self.faiss.omp_set_num_threads(self.threads or th.get_num_threads())
+        queries = np.ascontiguousarray(embeddings.cpu().numpy(), dtype=np.float32)
+        _, ids = self._index.search(queries, min(self.candidates, table.n_actions))
+        return th.from_numpy(ids).to(matrix.device)
