@@ -1,27 +1,40 @@
 """
-Exact nearest-row search (the library's mapping) against faiss's indexes on one large table:
-does an approximate index beat exact search without losing accuracy?
+The exact mapping against the approximate one (``VecActionEmbedding(mapping="approximate")``, faiss's
+inverted file through :class:`sb3_pgra.ApproximateIndex`) and against hnswlib's graph index, on large
+tables: milliseconds per call, recall@1 against the exact row, the distance ratio of a miss, build
+time and the memory an index adds.
 
-``pip install faiss-cpu`` first (not a dependency of sb3-pgra: RESULTS.md, "An approximate index at 10^7 rows", says why).
-``python -m benchmarks.approximate_index --actions 10000000``
+``pip install "sb3-pgra[ann]" hnswlib`` first (hnswlib only for the comparison).
+``python -m benchmarks.approximate_index --actions 1e6 1e7 --output benchmark-results/approximate_index``
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
+import gc
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
 
-from sb3_pgra import ActionRepresentation
+from sb3_pgra import ActionRepresentation, ApproximateIndex
 
 from .speed import seconds_per_call
 
+Search = Callable[[np.ndarray], np.ndarray]
 
-def median_ms(search: Callable[[np.ndarray], np.ndarray], queries: list[np.ndarray]) -> float:
+
+def resident_bytes() -> int:
+    """:return: The process's resident memory now (Linux), to measure what an index adds."""
+    with open("/proc/self/statm") as statm:
+        return int(statm.read().split()[1]) * 4096
+
+
+def median_ms(search: Search, queries: list[np.ndarray]) -> float:
     """:return: Median milliseconds per call of ``search`` over the query batches (after one warm-up call)."""
     search(queries[0])
     return 1e3 * float(np.median(seconds_per_call(search, queries)))
@@ -40,67 +53,112 @@ def query_batches(table: np.ndarray, batch: int, calls: int, kind: str, seed: in
     return [(near + rng.normal(0.0, 0.05, shape)).astype(np.float32) for near in rows]
 
 
-def agreement(found: np.ndarray, exact: np.ndarray, table: np.ndarray, queries: np.ndarray) -> tuple[float, float]:
-    """:return: Share of queries given the exact nearest row, and the worst ratio of found to exact distance."""
+def agreement(found: np.ndarray, exact: np.ndarray, table: np.ndarray, queries: np.ndarray) -> tuple[float, float, float]:
+    """:return: Recall@1 (the share of queries given the exact row), the mean and worst ratio of found to exact distance."""
     found_distance = ((table[found] - queries) ** 2).sum(axis=1)
     exact_distance = ((table[exact] - queries) ** 2).sum(axis=1)
-    return float((found == exact).mean()), float(np.sqrt(found_distance / np.maximum(exact_distance, 1e-12)).max())
+    ratio = np.sqrt(found_distance / np.maximum(exact_distance, 1e-12))
+    return float((found == exact).mean()), float(ratio.mean()), float(ratio.max())
+
+
+def built(make: Callable[[], Search]) -> tuple[Search, float, float]:
+    """:return: The search ``make`` builds, its build seconds and the resident memory it added (GB)."""
+    gc.collect()
+    before, start = resident_bytes(), time.perf_counter()
+    search = make()
+    return search, time.perf_counter() - start, (resident_bytes() - before) / 1e9
+
+
+def approximate_search(representation: ActionRepresentation, settings: dict) -> Callable[[], Search]:
+    """The library's approximate mapping, built at its first call (timed here, not in the searches)."""
+
+    def make() -> Search:
+        index = ApproximateIndex(**settings)
+        representation.map_to_actions(np.zeros((1, representation.embedding_dim), np.float32), index=index)  # builds it
+        return lambda batch: representation.map_to_actions(batch, index=index).numpy()
+
+    return make
+
+
+def hnsw_search(table: np.ndarray, m: int, ef_construction: int, ef: int, threads: int) -> Callable[[], Search]:
+    """hnswlib's HNSW graph over the rows (built with ``threads``: a graph built on several is not reproducible)."""
+
+    def make() -> Search:
+        import hnswlib
+
+        index = hnswlib.Index(space="l2", dim=table.shape[1])
+        index.init_index(max_elements=len(table), M=m, ef_construction=ef_construction, random_seed=0)
+        index.add_items(table, num_threads=threads)
+        index.set_ef(ef)
+        index.set_num_threads(threads)
+        return lambda batch: index.knn_query(batch, k=1)[0][:, 0].astype(np.int64)
+
+    return make
+
+
+def measure(args: argparse.Namespace, n_actions: int, dim: int, writer: csv.DictWriter) -> None:
+    """Every search at one table shape: a row per (search, batch, query kind)."""
+    th.manual_seed(0)
+    representation = ActionRepresentation(spaces.Box(0.0, 1.0, (2,)), n_actions, dim)
+    representation.requires_grad_(False)
+    table = np.ascontiguousarray(representation.action_embeddings().numpy())
+    queries = {
+        (kind, batch): query_batches(table, batch, args.calls, kind, seed=1) for kind in args.kinds for batch in args.batches
+    }
+    exact: Search = lambda batch: representation.map_to_actions(batch).numpy()  # noqa: E731
+    truth = {key: np.concatenate([exact(batch) for batch in value]) for key, value in queries.items()}
+    searches: list[tuple[str, Callable[[], Search]]] = [("exact (sb3-pgra)", lambda: exact)]
+    for n_probe in args.n_probes:
+        settings = {"n_probe": n_probe, "candidates": args.candidates, "n_lists": args.n_lists, "threads": args.threads}
+        searches.append((f"approximate (faiss IVF), n_probe {n_probe}", approximate_search(representation, settings)))
+    if args.hnsw_ef:
+        for ef in args.hnsw_ef:
+            searches.append((f"hnswlib HNSW M {args.hnsw_m}, ef {ef}", hnsw_search(table, args.hnsw_m, 100, ef, args.threads)))
+    for name, make in searches:
+        search, build_seconds, memory = built(make)
+        for (kind, batch), batches in queries.items():
+            found = np.concatenate([search(queries_) for queries_ in batches])
+            recall, mean_ratio, worst_ratio = agreement(found, truth[kind, batch], table, np.concatenate(batches))
+            row = {
+                "actions": n_actions, "dim": dim, "batch": batch, "queries": kind, "search": name,
+                "build s": round(build_seconds, 3), "memory GB": round(memory, 2),
+                "ms/call": round(median_ms(search, batches), 3), "recall@1": round(recall, 4),
+                "mean distance ratio": round(mean_ratio, 4), "worst distance ratio": round(worst_ratio, 4),
+            }  # fmt: skip
+            writer.writerow(row)
+            print("| " + " | ".join(str(value) for value in row.values()) + " |", flush=True)
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--actions", type=int, default=10_000_000)
-    parser.add_argument("--dim", type=int, default=16)
-    parser.add_argument("--batch", type=int, default=16, help="embeddings per call (envs)")
-    parser.add_argument("--calls", type=int, default=30)
-    parser.add_argument("--nlist", type=int, default=4096, help="IVF cells")
-    parser.add_argument("--nprobes", nargs="+", type=int, default=[1, 8, 32, 128], help="IVF cells searched per query")
+    parser.add_argument("--actions", nargs="+", type=float, default=[1e6, 1e7], help="table sizes")
+    parser.add_argument("--dims", nargs="+", type=int, default=[2, 16])
+    parser.add_argument("--batches", nargs="+", type=int, default=[1, 16, 256], help="embeddings per call (envs)")
+    parser.add_argument("--kinds", nargs="+", choices=["box", "near"], default=["box", "near"])
+    parser.add_argument("--calls", type=int, default=20)
+    parser.add_argument("--n-lists", type=int, default=None, help="cells of the inverted file (default: ApproximateIndex's)")
+    parser.add_argument("--n-probes", nargs="+", type=int, default=[8, 32], help="cells searched per query")
+    parser.add_argument("--candidates", type=int, default=8, help="rows the index proposes per query")
+    parser.add_argument("--hnsw-ef", nargs="*", type=int, default=[16, 64], help="hnswlib's ef (none: leave hnswlib out)")
+    parser.add_argument("--hnsw-m", type=int, default=16)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--output", type=Path, default=Path("benchmark-results/approximate_index"))
     args = parser.parse_args(argv)
-    import faiss
-
     th.set_num_threads(args.threads)
-    faiss.omp_set_num_threads(args.threads)
-    th.manual_seed(0)
-    representation = ActionRepresentation(spaces.Box(0.0, 1.0, (2,)), args.actions, args.dim)
-    table = np.ascontiguousarray(representation.action_embeddings().detach().numpy())
-
-    def exact(batch: np.ndarray) -> np.ndarray:
-        return representation.map_to_actions(batch).numpy()
-
-    start = time.perf_counter()
-    flat = faiss.IndexFlatL2(args.dim)
-    flat.add(table)
-    flat_build = time.perf_counter() - start
-    start = time.perf_counter()
-    ivf = faiss.IndexIVFFlat(faiss.IndexFlatL2(args.dim), args.dim, args.nlist)
-    ivf.train(table[np.random.default_rng(0).choice(args.actions, min(args.actions, 256 * args.nlist), replace=False)])
-    ivf.add(table)
-    ivf_build = time.perf_counter() - start
-
-    def faiss_search(index, nprobe: int | None = None) -> Callable[[np.ndarray], np.ndarray]:
-        def search(batch: np.ndarray) -> np.ndarray:
-            if nprobe is not None:
-                index.nprobe = nprobe
-            return index.search(batch, 1)[1][:, 0]
-
-        return search
-
-    print(f"{args.actions:,} rows x d {args.dim}, {args.batch} embeddings per call, {args.threads} threads")
-    print("| queries | search | build s | median ms/call | same action as exact | worst distance ratio |")
-    print("|---|---|---|---|---|---|")
-    for kind in ("box", "near"):
-        queries = query_batches(table, args.batch, args.calls, kind, seed=1)
-        truth = [exact(batch) for batch in queries]
-        everything, truths = np.concatenate(queries), np.concatenate(truth)
-        searches = [("exact (sb3-pgra)", 0.0, exact), ("faiss IndexFlatL2 (exact)", flat_build, faiss_search(flat))]
-        for nprobe in args.nprobes:
-            searches.append((f"faiss IVF{args.nlist}, nprobe {nprobe}", ivf_build, faiss_search(ivf, nprobe)))
-        for name, build, search in searches:
-            found = np.concatenate([search(batch) for batch in queries])
-            same, ratio = agreement(found, truths, table, everything)
-            cells = (kind, name, f"{build:.1f}", f"{median_ms(search, queries):.2f}", f"{same:.4f}", f"{ratio:.4f}")
-            print("| " + " | ".join(cells) + " |", flush=True)
+    args.output.mkdir(parents=True, exist_ok=True)
+    columns = ["actions", "dim", "batch", "queries", "search", "build s", "memory GB", "ms/call", "recall@1",
+               "mean distance ratio", "worst distance ratio"]  # fmt: skip
+    path = args.output / "approximate_index.csv"
+    print(f"{args.threads} threads; rows into {path}")
+    print("| " + " | ".join(columns) + " |\n|" + "---|" * len(columns))
+    with path.open("a", newline="") as handle:
+        writer = csv.DictWriter(handle, columns)
+        if handle.tell() == 0:
+            writer.writeheader()
+        for n_actions in args.actions:
+            for dim in args.dims:
+                measure(args, int(n_actions), dim, writer)
+                handle.flush()
 
 
 if __name__ == "__main__":

@@ -2,6 +2,7 @@ import json
 import os
 
 import numpy as np
+import pandas as pd
 import pytest
 from stable_baselines3 import DDPG, TD3
 from stable_baselines3.common.vec_env import VecNormalize
@@ -211,10 +212,34 @@ def test_the_index_comparison_scores_a_search_against_the_exact_rows():
 
     table = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 2.0]], dtype=np.float32)
     queries = np.array([[0.1, 0.0], [0.9, 0.0]], dtype=np.float32)
-    same, ratio = agreement(np.array([0, 0]), np.array([0, 1]), table, queries)  # the second query given row 0
-    assert same == 0.5 and ratio == pytest.approx(9.0)  # 0.9 away instead of 0.1
+    same, mean_ratio, worst = agreement(np.array([0, 0]), np.array([0, 1]), table, queries)  # the second query given row 0
+    assert same == 0.5 and worst == pytest.approx(9.0) and mean_ratio == pytest.approx(5.0)  # 0.9 away instead of 0.1
     near = query_batches(table, batch=4, calls=3, kind="near", seed=0)
     assert len(near) == 3 and all(np.abs(batch[:, None] - table[None]).sum(axis=2).min(axis=1).max() < 0.5 for batch in near)
+
+
+def test_the_index_comparison_writes_a_row_per_search_batch_and_query_kind(tmp_path):
+    from benchmarks.approximate_index import main
+
+    main(["--actions", "5000", "--dims", "2", "--batches", "1", "4", "--calls", "2", "--n-probes", "1", "64",
+          "--hnsw-ef", "--threads", "1", "--output", str(tmp_path)])  # fmt: skip
+    rows = pd.read_csv(tmp_path / "approximate_index.csv")
+    assert len(rows) == 3 * 2 * 2 and set(rows["queries"]) == {"box", "near"}
+    exact = rows[rows["search"] == "exact (sb3-pgra)"]
+    assert (exact["recall@1"] == 1.0).all() and (exact["worst distance ratio"] == 1.0).all()
+    every_cell = rows[rows["search"].str.endswith("n_probe 64")]  # 5000 rows make 64 cells: all searched
+    assert (every_cell["recall@1"] == 1.0).all() and (every_cell["build s"] > 0).all()
+
+
+def test_the_staleness_probe_compares_a_stale_index_with_a_fresh_one(tmp_path):
+    from benchmarks.index_staleness import main
+
+    main(["--env", "maze8", "--steps", "800", "--every", "10", "--set", "pgra.initial_phase_steps=2000",
+          "--set", "wrapper.mapping_kwargs={rebuild_every: null, n_lists: 4, n_probe: 1}", "--output", str(tmp_path)])  # fmt: skip
+    rows = pd.read_csv(tmp_path / "maze8__a2c-pgra__seed0.csv")
+    assert list(rows["queries"].unique()) == ["rollout", "box"] and len(rows) == 2 * (800 // 40 // 10)
+    assert rows["recall fresh"].between(0, 1).all() and rows["table changes since build"].is_monotonic_increasing
+    assert rows["table changes since build"].iloc[-1] > 0  # the table learned online; the index was never rebuilt
 
 
 def test_choice_domains_carry_their_sigma_and_share_the_recommender_defaults(tmp_path):
