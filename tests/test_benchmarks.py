@@ -234,8 +234,9 @@ def test_the_index_comparison_writes_a_row_per_search_batch_and_query_kind(tmp_p
 def test_the_staleness_probe_compares_a_stale_index_with_a_fresh_one(tmp_path):
     from benchmarks.index_staleness import main
 
+    index = "wrapper.mapping_kwargs={rebuild_every: null, n_lists: 4, n_probe: 1}"
     main(["--env", "maze8", "--steps", "800", "--every", "10", "--set", "pgra.initial_phase_steps=2000",
-          "--set", "wrapper.mapping_kwargs={rebuild_every: null, n_lists: 4, n_probe: 1}", "--output", str(tmp_path)])  # fmt: skip
+          "--set", index, "--output", str(tmp_path)])  # fmt: skip
     rows = pd.read_csv(tmp_path / "maze8__a2c-pgra__seed0.csv")
     assert list(rows["queries"].unique()) == ["rollout", "box"] and len(rows) == 2 * (800 // 40 // 10)
     assert rows["recall fresh"].between(0, 1).all() and rows["table changes since build"].is_monotonic_increasing
