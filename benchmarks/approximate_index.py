@@ -26,6 +26,7 @@ from sb3_pgra import ActionRepresentation, ApproximateIndex
 from .speed import seconds_per_call
 
 Search = Callable[[np.ndarray], np.ndarray]
+Rows = Callable[[np.ndarray], np.ndarray]
 
 
 def resident_bytes() -> int:
@@ -40,23 +41,24 @@ def median_ms(search: Search, queries: list[np.ndarray]) -> float:
     return 1e3 * float(np.median(seconds_per_call(search, queries)))
 
 
-def query_batches(table: np.ndarray, batch: int, calls: int, kind: str, seed: int) -> list[np.ndarray]:
+def query_batches(rows: Rows, n_actions: int, dim: int, batch: int, calls: int, kind: str, seed: int) -> list[np.ndarray]:
     """
+    :param rows: Gives the table's rows of an array of action ids
     :param kind: ``"box"``: uniform points of ``[-1, 1]^d`` (undirected exploration); ``"near"``: rows
         plus Gaussian noise of std 0.05 (a policy that has settled near its actions)
     """
     rng = np.random.default_rng(seed)
-    shape = (batch, table.shape[1])
+    shape = (batch, dim)
     if kind == "box":
         return [rng.uniform(-1.0, 1.0, shape).astype(np.float32) for _ in range(calls)]
-    rows = [table[rng.integers(len(table), size=batch)] for _ in range(calls)]
-    return [(near + rng.normal(0.0, 0.05, shape)).astype(np.float32) for near in rows]
+    near = [rows(rng.integers(n_actions, size=batch)) for _ in range(calls)]
+    return [(row + rng.normal(0.0, 0.05, shape)).astype(np.float32) for row in near]
 
 
-def agreement(found: np.ndarray, exact: np.ndarray, table: np.ndarray, queries: np.ndarray) -> tuple[float, float, float]:
+def agreement(found: np.ndarray, exact: np.ndarray, rows: Rows, queries: np.ndarray) -> tuple[float, float, float]:
     """:return: Recall@1 (the share of queries given the exact row), the mean and worst ratio of found to exact distance."""
-    found_distance = ((table[found] - queries) ** 2).sum(axis=1)
-    exact_distance = ((table[exact] - queries) ** 2).sum(axis=1)
+    found_distance = ((rows(found) - queries) ** 2).sum(axis=1)
+    exact_distance = ((rows(exact) - queries) ** 2).sum(axis=1)
     ratio = np.sqrt(found_distance / np.maximum(exact_distance, 1e-12))
     return float((found == exact).mean()), float(ratio.mean()), float(ratio.max())
 
@@ -80,12 +82,15 @@ def approximate_search(representation: ActionRepresentation, settings: dict) -> 
     return make
 
 
-def hnsw_search(table: np.ndarray, m: int, ef_construction: int, ef: int, threads: int) -> Callable[[], Search]:
+def hnsw_search(
+    representation: ActionRepresentation, m: int, ef_construction: int, ef: int, threads: int
+) -> Callable[[], Search]:
     """hnswlib's HNSW graph over the rows (built with ``threads``: a graph built on several is not reproducible)."""
 
     def make() -> Search:
         import hnswlib
 
+        table = representation.action_embeddings().numpy()  # hnswlib keeps its own copy
         index = hnswlib.Index(space="l2", dim=table.shape[1])
         index.init_index(max_elements=len(table), M=m, ef_construction=ef_construction, random_seed=0)
         index.add_items(table, num_threads=threads)
@@ -101,9 +106,14 @@ def measure(args: argparse.Namespace, n_actions: int, dim: int, writer: csv.Dict
     th.manual_seed(0)
     representation = ActionRepresentation(spaces.Box(0.0, 1.0, (2,)), n_actions, dim)
     representation.requires_grad_(False)
-    table = np.ascontiguousarray(representation.action_embeddings().numpy())
+
+    def rows(ids: np.ndarray) -> np.ndarray:  # no copy of the whole table: at 10^8 rows it is 6.4 GB
+        return representation.rows(th.as_tensor(ids)).numpy()
+
     queries = {
-        (kind, batch): query_batches(table, batch, args.calls, kind, seed=1) for kind in args.kinds for batch in args.batches
+        (kind, batch): query_batches(rows, n_actions, dim, batch, args.calls, kind, seed=1)
+        for kind in args.kinds
+        for batch in args.batches
     }
     exact: Search = lambda batch: representation.map_to_actions(batch).numpy()  # noqa: E731
     truth = {key: np.concatenate([exact(batch) for batch in value]) for key, value in queries.items()}
@@ -113,12 +123,14 @@ def measure(args: argparse.Namespace, n_actions: int, dim: int, writer: csv.Dict
         searches.append((f"approximate (faiss IVF), n_probe {n_probe}", approximate_search(representation, settings)))
     if args.hnsw_ef:
         for ef in args.hnsw_ef:
-            searches.append((f"hnswlib HNSW M {args.hnsw_m}, ef {ef}", hnsw_search(table, args.hnsw_m, 100, ef, args.threads)))
+            searches.append(
+                (f"hnswlib HNSW M {args.hnsw_m}, ef {ef}", hnsw_search(representation, args.hnsw_m, 100, ef, args.threads))
+            )
     for name, make in searches:
         search, build_seconds, memory = built(make)
         for (kind, batch), batches in queries.items():
             found = np.concatenate([search(queries_) for queries_ in batches])
-            recall, mean_ratio, worst_ratio = agreement(found, truth[kind, batch], table, np.concatenate(batches))
+            recall, mean_ratio, worst_ratio = agreement(found, truth[kind, batch], rows, np.concatenate(batches))
             row = {
                 "actions": n_actions, "dim": dim, "batch": batch, "queries": kind, "search": name,
                 "build s": round(build_seconds, 3), "memory GB": round(memory, 2),

@@ -42,8 +42,12 @@ def rows_of(matrix: th.Tensor, which: slice | th.Tensor) -> np.ndarray:
 
 
 def default_lists(n_actions: int) -> int:
-    """:return: Cells of the inverted file for a table of ``n_actions`` rows: about 4 sqrt(n), a power of two."""
-    return max(1, min(2 ** round(math.log2(4 * math.sqrt(n_actions))), n_actions // _TRAIN_PER_LIST))
+    """
+    :return: Cells of the inverted file for a table of ``n_actions`` rows: about ``sqrt(n)``, a power
+        of two. faiss suggests 4-16 sqrt(n) for the fastest search; the build's k-means and its
+        assignment of every row cost O(n * cells), and fewer, larger cells keep a rebuild short
+    """
+    return max(1, min(2 ** round(math.log2(math.sqrt(n_actions))), n_actions // _TRAIN_PER_LIST))
 
 
 class ApproximateIndex:
@@ -63,7 +67,7 @@ class ApproximateIndex:
     not validity. A frozen table (``ActionRepresentationCallback(update_every=0)``) is indexed once.
     Not pickled: a loaded wrapper rebuilds it from the loaded table.
 
-    :param n_lists: Cells of the inverted file (default: about ``4 sqrt(n_actions)``, a power of two)
+    :param n_lists: Cells of the inverted file (default: about ``sqrt(n_actions)``, a power of two)
     :param n_probe: Cells searched per embedding: recall against cost
     :param candidates: Rows proposed per embedding, among which the current rows choose
     :param rebuild_every: Table changes seen by the mapping between rebuilds; ``None``: rebuild

@@ -52,9 +52,10 @@ def test_a_miss_is_still_a_near_row():
     rep = table()
     queries = box_points(500, 8)
     rows = rep.action_embeddings().detach().numpy()
-    exact, found = rep.map_to_actions(queries).numpy(), rep.map_to_actions(queries, index=ApproximateIndex(n_probe=4)).numpy()
-    ratio = np.linalg.norm(rows[found] - queries, axis=1) / np.linalg.norm(rows[exact] - queries, axis=1)
-    assert ratio.min() >= 1.0 - 1e-6 and np.median(ratio) == pytest.approx(1.0) and ratio.max() < 1.5
+    found = rep.map_to_actions(queries, index=ApproximateIndex(n_probe=4)).numpy()
+    distances = ((queries[:, None, :] - rows[None]) ** 2).sum(axis=2)
+    nearer = (distances < distances[np.arange(len(queries)), found][:, None]).sum(axis=1)  # rows nearer than the one found
+    assert np.median(nearer) == 0 and nearer.max() < 0.01 * rep.n_actions  # misses land among the nearest 1% of rows
 
 
 def test_masks_and_retired_actions_are_honoured():

@@ -212,9 +212,11 @@ def test_the_index_comparison_scores_a_search_against_the_exact_rows():
 
     table = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 2.0]], dtype=np.float32)
     queries = np.array([[0.1, 0.0], [0.9, 0.0]], dtype=np.float32)
-    same, mean_ratio, worst = agreement(np.array([0, 0]), np.array([0, 1]), table, queries)  # the second query given row 0
+    same, mean_ratio, worst = agreement(
+        np.array([0, 0]), np.array([0, 1]), table.__getitem__, queries
+    )  # the second query given row 0
     assert same == 0.5 and worst == pytest.approx(9.0) and mean_ratio == pytest.approx(5.0)  # 0.9 away instead of 0.1
-    near = query_batches(table, batch=4, calls=3, kind="near", seed=0)
+    near = query_batches(table.__getitem__, 3, 2, batch=4, calls=3, kind="near", seed=0)
     assert len(near) == 3 and all(np.abs(batch[:, None] - table[None]).sum(axis=2).min(axis=1).max() < 0.5 for batch in near)
 
 
