@@ -16,6 +16,7 @@ import gc
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch as th
@@ -82,23 +83,35 @@ def approximate_search(representation: ActionRepresentation, settings: dict) -> 
     return make
 
 
-def hnsw_search(
-    representation: ActionRepresentation, m: int, ef_construction: int, ef: int, threads: int
-) -> Callable[[], Search]:
-    """hnswlib's HNSW graph over the rows (built with ``threads``: a graph built on several is not reproducible)."""
+class HNSWGraph:
+    """
+    hnswlib's HNSW graph over the rows, built at the first ``ef`` searched and kept for the others
+    (built on ``threads``: a graph built on several threads is not reproducible).
+    """
 
-    def make() -> Search:
-        import hnswlib
+    def __init__(self, representation: ActionRepresentation, m: int, threads: int):
+        self.representation, self.m, self.threads = representation, m, threads
+        self.index: Any = None
 
-        table = representation.action_embeddings().numpy()  # hnswlib keeps its own copy
-        index = hnswlib.Index(space="l2", dim=table.shape[1])
-        index.init_index(max_elements=len(table), M=m, ef_construction=ef_construction, random_seed=0)
-        index.add_items(table, num_threads=threads)
-        index.set_ef(ef)
-        index.set_num_threads(threads)
-        return lambda batch: index.knn_query(batch, k=1)[0][:, 0].astype(np.int64)
+    def search(self, ef: int) -> Callable[[], Search]:
+        def make() -> Search:
+            import hnswlib
 
-    return make
+            if self.index is None:
+                table = self.representation.action_embeddings().numpy()  # hnswlib keeps its own copy
+                self.index = hnswlib.Index(space="l2", dim=table.shape[1])
+                self.index.init_index(max_elements=len(table), M=self.m, ef_construction=100, random_seed=0)
+                self.index.add_items(table, num_threads=self.threads)
+                self.index.set_num_threads(self.threads)
+            index = self.index
+
+            def search(batch: np.ndarray) -> np.ndarray:
+                index.set_ef(ef)
+                return index.knn_query(batch, k=1)[0][:, 0].astype(np.int64)
+
+            return search
+
+        return make
 
 
 def measure(args: argparse.Namespace, n_actions: int, dim: int, writer: csv.DictWriter) -> None:
@@ -121,11 +134,8 @@ def measure(args: argparse.Namespace, n_actions: int, dim: int, writer: csv.Dict
     for n_probe in args.n_probes:
         settings = {"n_probe": n_probe, "candidates": args.candidates, "n_lists": args.n_lists, "threads": args.threads}
         searches.append((f"approximate (faiss IVF), n_probe {n_probe}", approximate_search(representation, settings)))
-    if args.hnsw_ef:
-        for ef in args.hnsw_ef:
-            searches.append(
-                (f"hnswlib HNSW M {args.hnsw_m}, ef {ef}", hnsw_search(representation, args.hnsw_m, 100, ef, args.threads))
-            )
+    graph = HNSWGraph(representation, args.hnsw_m, args.threads)  # "build s" and "memory GB": the first ef's row
+    searches += [(f"hnswlib HNSW M {args.hnsw_m}, ef {ef}", graph.search(ef)) for ef in args.hnsw_ef]
     for name, make in searches:
         search, build_seconds, memory = built(make)
         for (kind, batch), batches in queries.items():
