@@ -2,7 +2,7 @@
 The exact mapping against the approximate one (``VecActionEmbedding(mapping="approximate")``, faiss's
 inverted file through :class:`sb3_pgra.ApproximateIndex`) and against hnswlib's graph index, on large
 tables: milliseconds per call, recall@1 against the exact row, the distance ratio of a miss, build
-time and the memory an index adds.
+time and the memory an index keeps.
 
 ``pip install "sb3-pgra[ann]" hnswlib`` first (hnswlib only for the comparison).
 ``python -m benchmarks.approximate_index --actions 1e6 1e7 --output benchmark-results/approximate_index``
@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import gc
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -23,17 +22,12 @@ import torch as th
 from gymnasium import spaces
 
 from sb3_pgra import ActionRepresentation, ApproximateIndex
+from sb3_pgra.approximate_index import default_lists
 
 from .speed import seconds_per_call
 
 Search = Callable[[np.ndarray], np.ndarray]
 Rows = Callable[[np.ndarray], np.ndarray]
-
-
-def resident_bytes() -> int:
-    """:return: The process's resident memory now (Linux), to measure what an index adds."""
-    with open("/proc/self/statm") as statm:
-        return int(statm.read().split()[1]) * 4096
 
 
 def median_ms(search: Search, queries: list[np.ndarray]) -> float:
@@ -56,20 +50,42 @@ def query_batches(rows: Rows, n_actions: int, dim: int, batch: int, calls: int, 
     return [(row + rng.normal(0.0, 0.05, shape)).astype(np.float32) for row in near]
 
 
-def agreement(found: np.ndarray, exact: np.ndarray, rows: Rows, queries: np.ndarray) -> tuple[float, float, float]:
-    """:return: Recall@1 (the share of queries given the exact row), the mean and worst ratio of found to exact distance."""
-    found_distance = ((rows(found) - queries) ** 2).sum(axis=1)
-    exact_distance = ((rows(exact) - queries) ** 2).sum(axis=1)
-    ratio = np.sqrt(found_distance / np.maximum(exact_distance, 1e-12))
-    return float((found == exact).mean()), float(ratio.mean()), float(ratio.max())
+def agreement(found: np.ndarray, exact: np.ndarray, rows: Rows, queries: np.ndarray) -> tuple[float, float, float, float]:
+    """
+    :return: Recall@1 (the share of queries given the exact mapping's row), the share given a row at
+        least as near as it (distances in float64: in a dense table the mapping's float32 scores can
+        rank near-ties either way), and the mean and worst ratio of found to exact distance
+    """
+    queries64 = queries.astype(np.float64)
+    found_distance = ((rows(found).astype(np.float64) - queries64) ** 2).sum(axis=1)
+    exact_distance = ((rows(exact).astype(np.float64) - queries64) ** 2).sum(axis=1)
+    ratio = np.sqrt(found_distance / np.maximum(exact_distance, 1e-300))
+    return (
+        float((found == exact).mean()),
+        float((found_distance <= exact_distance).mean()),
+        float(ratio.mean()),
+        float(ratio.max()),
+    )
 
 
-def built(make: Callable[[], Search]) -> tuple[Search, float, float]:
-    """:return: The search ``make`` builds, its build seconds and the resident memory it added (GB)."""
-    gc.collect()
-    before, start = resident_bytes(), time.perf_counter()
+def index_gigabytes(search: str, n_actions: int, dim: int, n_lists: int, m: int) -> float:
+    """
+    :return: What a search keeps beside the table, in GB: the exact mapping's cached score matrix
+        ``(d + 1) x n`` float32; faiss's inverted file, each row's d floats and int64 id, and the cells'
+        centroids; hnswlib's graph, each row's d floats, 2M level-0 links, their count and its label
+    """
+    if search.startswith("exact"):
+        return 4 * (dim + 1) * n_actions / 1e9
+    if search.startswith("approximate"):
+        return (n_actions * (4 * dim + 8) + n_lists * 4 * dim) / 1e9
+    return n_actions * (4 * dim + 4 * 2 * m + 4 + 8) / 1e9
+
+
+def timed(make: Callable[[], Search]) -> tuple[Search, float]:
+    """:return: The search ``make`` builds and its build seconds."""
+    start = time.perf_counter()
     search = make()
-    return search, time.perf_counter() - start, (resident_bytes() - before) / 1e9
+    return search, time.perf_counter() - start
 
 
 def approximate_search(representation: ActionRepresentation, settings: dict) -> Callable[[], Search]:
@@ -123,8 +139,8 @@ def measure(args: argparse.Namespace, n_actions: int, dim: int, writer: csv.Dict
     def rows(ids: np.ndarray) -> np.ndarray:  # no copy of the whole table: at 10^8 rows it is 6.4 GB
         return representation.rows(th.as_tensor(ids)).numpy()
 
-    queries = {
-        (kind, batch): query_batches(rows, n_actions, dim, batch, args.calls, kind, seed=1)
+    queries = {  # at least --queries queries per setting for its recall, in at least --calls calls for its time
+        (kind, batch): query_batches(rows, n_actions, dim, batch, max(args.calls, -(-args.queries // batch)), kind, seed=1)
         for kind in args.kinds
         for batch in args.batches
     }
@@ -134,17 +150,18 @@ def measure(args: argparse.Namespace, n_actions: int, dim: int, writer: csv.Dict
     for n_probe in args.n_probes:
         settings = {"n_probe": n_probe, "candidates": args.candidates, "n_lists": args.n_lists, "threads": args.threads}
         searches.append((f"approximate (faiss IVF), n_probe {n_probe}", approximate_search(representation, settings)))
-    graph = HNSWGraph(representation, args.hnsw_m, args.threads)  # "build s" and "memory GB": the first ef's row
+    graph = HNSWGraph(representation, args.hnsw_m, args.threads)  # "build s": the first ef's row
     searches += [(f"hnswlib HNSW M {args.hnsw_m}, ef {ef}", graph.search(ef)) for ef in args.hnsw_ef]
     for name, make in searches:
-        search, build_seconds, memory = built(make)
+        search, build_seconds = timed(make)
+        gigabytes = index_gigabytes(name, n_actions, dim, args.n_lists or default_lists(n_actions), args.hnsw_m)
         for (kind, batch), batches in queries.items():
             found = np.concatenate([search(queries_) for queries_ in batches])
-            recall, mean_ratio, worst_ratio = agreement(found, truth[kind, batch], rows, np.concatenate(batches))
+            recall, as_near, mean_ratio, worst_ratio = agreement(found, truth[kind, batch], rows, np.concatenate(batches))
             row = {
                 "actions": n_actions, "dim": dim, "batch": batch, "queries": kind, "search": name,
-                "build s": round(build_seconds, 3), "memory GB": round(memory, 2),
-                "ms/call": round(median_ms(search, batches), 3), "recall@1": round(recall, 4),
+                "build s": round(build_seconds, 3), "index GB": round(gigabytes, 3),
+                "ms/call": round(median_ms(search, batches), 3), "recall@1": round(recall, 4), "as near": round(as_near, 4),
                 "mean distance ratio": round(mean_ratio, 4), "worst distance ratio": round(worst_ratio, 4),
             }  # fmt: skip
             writer.writerow(row)
@@ -157,7 +174,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--dims", nargs="+", type=int, default=[2, 16])
     parser.add_argument("--batches", nargs="+", type=int, default=[1, 16, 256], help="embeddings per call (envs)")
     parser.add_argument("--kinds", nargs="+", choices=["box", "near"], default=["box", "near"])
-    parser.add_argument("--calls", type=int, default=20)
+    parser.add_argument("--calls", type=int, default=20, help="calls timed per setting, at least")
+    parser.add_argument("--queries", type=int, default=1024, help="queries judged per setting, at least")
     parser.add_argument("--n-lists", type=int, default=None, help="cells of the inverted file (default: ApproximateIndex's)")
     parser.add_argument("--n-probes", nargs="+", type=int, default=[8, 32], help="cells searched per query")
     parser.add_argument("--candidates", type=int, default=8, help="rows the index proposes per query")
@@ -168,7 +186,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     th.set_num_threads(args.threads)
     args.output.mkdir(parents=True, exist_ok=True)
-    columns = ["actions", "dim", "batch", "queries", "search", "build s", "memory GB", "ms/call", "recall@1",
+    columns = ["actions", "dim", "batch", "queries", "search", "build s", "index GB", "ms/call", "recall@1", "as near",
                "mean distance ratio", "worst distance ratio"]  # fmt: skip
     path = args.output / "approximate_index.csv"
     print(f"{args.threads} threads; rows into {path}")

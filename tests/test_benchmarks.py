@@ -212,10 +212,11 @@ def test_the_index_comparison_scores_a_search_against_the_exact_rows():
 
     table = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 2.0]], dtype=np.float32)
     queries = np.array([[0.1, 0.0], [0.9, 0.0]], dtype=np.float32)
-    same, mean_ratio, worst = agreement(
-        np.array([0, 0]), np.array([0, 1]), table.__getitem__, queries
-    )  # the second query given row 0
-    assert same == 0.5 and worst == pytest.approx(9.0) and mean_ratio == pytest.approx(5.0)  # 0.9 away instead of 0.1
+    rows = table.__getitem__
+    same, as_near, mean_ratio, worst = agreement(np.array([0, 0]), np.array([0, 1]), rows, queries)  # the second: row 0
+    assert same == as_near == 0.5 and worst == pytest.approx(9.0) and mean_ratio == pytest.approx(5.0)  # 0.9 away, not 0.1
+    tie = np.array([[0.5, 0.0]], dtype=np.float32)  # as near to row 1 as to row 0
+    assert agreement(np.array([1]), np.array([0]), rows, tie)[:2] == (0.0, 1.0)
     near = query_batches(table.__getitem__, 3, 2, batch=4, calls=3, kind="near", seed=0)
     assert len(near) == 3 and all(np.abs(batch[:, None] - table[None]).sum(axis=2).min(axis=1).max() < 0.5 for batch in near)
 
@@ -223,7 +224,7 @@ def test_the_index_comparison_scores_a_search_against_the_exact_rows():
 def test_the_index_comparison_writes_a_row_per_search_batch_and_query_kind(tmp_path):
     from benchmarks.approximate_index import main
 
-    main(["--actions", "5000", "--dims", "2", "--batches", "1", "4", "--calls", "2", "--n-probes", "1", "64",
+    main(["--actions", "5000", "--dims", "2", "--batches", "1", "4", "--calls", "2", "--queries", "8", "--n-probes", "1", "64",
           "--hnsw-ef", "--threads", "1", "--output", str(tmp_path)])  # fmt: skip
     rows = pd.read_csv(tmp_path / "approximate_index.csv")
     assert len(rows) == 3 * 2 * 2 and set(rows["queries"]) == {"box", "near"}
