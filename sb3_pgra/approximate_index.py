@@ -1,7 +1,8 @@
 """
 The approximate mapping for large tables (``VecActionEmbedding(mapping="approximate")``): an
-inverted-file index over the table's rows (faiss's ``IndexIVFFlat``) proposes each embedding's
-nearest rows among the cells nearest it, and the table's current rows choose among them
+inverted-file index over the table's rows with 4-bit codes (faiss's ``IndexIVFPQFastScan``)
+proposes each embedding's nearest rows among the cells nearest it, and the table's current rows
+choose among them
 (:meth:`~sb3_pgra.ActionRepresentation.map_to_actions`). faiss is an optional dependency:
 ``pip install "sb3-pgra[ann]"``. Measured against the exact mapping in benchmarks/RESULTS.md,
 "An approximate mapping".
@@ -53,9 +54,10 @@ def default_lists(n_actions: int) -> int:
 class ApproximateIndex:
     """
     An inverted file over the rows of one table: the rows are clustered into ``n_lists`` cells
-    (k-means on a seeded sample), and an embedding is compared only with the rows of the
-    ``n_probe`` cells nearest it, which propose its ``candidates`` nearest rows. The table's
-    current rows then choose among the candidates, masks and retired actions honoured; a query
+    (k-means on a seeded sample) and stored as codes of 4 bits per coordinate; an embedding is
+    compared only with the codes of the ``n_probe`` cells nearest it, which propose its
+    ``candidates`` nearest rows. The table's current rows then choose among the candidates
+    (exact distances), masks and retired actions honoured; a query
     whose candidates are all invalid takes the exact search (so a mask is never broken, at the
     exact mapping's cost for that query). The map is deterministic for a given table and build:
     the same table, settings and seed give the same index, whatever the thread count.
@@ -79,8 +81,8 @@ class ApproximateIndex:
     def __init__(
         self,
         n_lists: int | None = None,
-        n_probe: int = 16,
-        candidates: int = 8,
+        n_probe: int = 32,
+        candidates: int = 32,
         rebuild_every: int | None = 100,
         seed: int = 0,
         threads: int | None = None,
@@ -97,13 +99,12 @@ class ApproximateIndex:
         self.builds = 0
         self.build_seconds = 0.0  # of the last build
         self._index: Any = None
-        self._coarse: Any = None
         self._table: ActionRepresentation | None = None  # the table the index was built over
         self._built_at = 0  # the table's changes_seen at the build
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
-        state.update(faiss=None, _index=None, _coarse=None, _table=None)  # an index is rebuilt from the loaded table
+        state.update(faiss=None, _index=None, _table=None)  # an index is rebuilt from the loaded table
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
@@ -136,18 +137,16 @@ class ApproximateIndex:
             raise ValueError(f"n_lists={n_lists} exceeds the table's {n_actions} rows: lower n_lists.")
         faiss.omp_set_num_threads(self.threads or th.get_num_threads())
         metric = faiss.METRIC_L2 if table.metric == "euclidean" else faiss.METRIC_INNER_PRODUCT
-        coarse = faiss.IndexFlatL2(dim) if metric == faiss.METRIC_L2 else faiss.IndexFlatIP(dim)
-        index = faiss.IndexIVFFlat(coarse, dim, n_lists, metric)
-        index.cp.seed = self.seed
-        sample = np.sort(
-            np.random.default_rng(self.seed).choice(n_actions, min(n_actions, _TRAIN_PER_LIST * n_lists), replace=False)
-        )
-        index.train(rows_of(matrix, th.from_numpy(sample)))
+        # Codes of 4 bits per coordinate, scanned 32 rows at a time in SIMD registers: they only rank
+        # the candidates, which the current rows then choose among (measured: RESULTS.md, "An approximate mapping").
+        index = faiss.index_factory(dim, f"IVF{n_lists},PQ{dim}x4fs", metric)  # an IndexIVFPQFastScan
+        index.cp.seed = index.pq.cp.seed = self.seed
+        sample = np.random.default_rng(self.seed).choice(n_actions, min(n_actions, _TRAIN_PER_LIST * n_lists), replace=False)
+        index.train(rows_of(matrix, th.from_numpy(np.sort(sample))))
         for begin in range(0, n_actions, _ADD_CHUNK):  # rows copied out a chunk at a time: no second table in memory
             index.add(rows_of(matrix, slice(begin, begin + _ADD_CHUNK)))
         index.nprobe = min(self.n_probe, n_lists)
-        # faiss does not own the coarse quantizer: it lives as long as the index.
-        self._index, self._coarse, self._table, self._built_at = index, coarse, table, table.changes_seen
+        self._index, self._table, self._built_at = index, table, table.changes_seen
         self.builds += 1
         self.build_seconds = time.perf_counter() - start
 

@@ -43,7 +43,7 @@ def test_more_probes_find_more_exact_rows_and_every_probe_finds_them_all():
     queries = box_points(500, 8)
     exact = rep.map_to_actions(queries).numpy()
     recall = [(rep.map_to_actions(queries, index=ApproximateIndex(n_probe=p)).numpy() == exact).mean() for p in (1, 8)]
-    everything = ApproximateIndex(n_probe=default_lists(rep.n_actions), candidates=1)
+    everything = ApproximateIndex(n_probe=default_lists(rep.n_actions), candidates=64)  # every cell, 64 by the codes
     assert recall[0] < recall[1] < 1.0
     np.testing.assert_array_equal(rep.map_to_actions(queries, index=everything).numpy(), exact)
 
