@@ -71,13 +71,14 @@ def agreement(found: np.ndarray, exact: np.ndarray, rows: Rows, queries: np.ndar
 def index_gigabytes(search: str, n_actions: int, dim: int, n_lists: int, m: int) -> float:
     """
     :return: What a search keeps beside the table, in GB: the exact mapping's cached score matrix
-        ``(d + 1) x n`` float32; faiss's inverted file, each row's d floats and int64 id, and the cells'
-        centroids; hnswlib's graph, each row's d floats, 2M level-0 links, their count and its label
+        ``(d + 1) x n`` float32; faiss's inverted file, each row's code of 4 bits per coordinate (an
+        even number of them) and int64 id, and the cells' centroids; hnswlib's graph, each row's d
+        floats, 2M level-0 links, their count and its label
     """
     if search.startswith("exact"):
         return 4 * (dim + 1) * n_actions / 1e9
     if search.startswith("approximate"):
-        return (n_actions * (4 * dim + 8) + n_lists * 4 * dim) / 1e9
+        return (n_actions * ((dim + 1) // 2 + 8) + n_lists * 4 * dim) / 1e9
     return n_actions * (4 * dim + 4 * 2 * m + 4 + 8) / 1e9
 
 
@@ -149,7 +150,9 @@ def measure(args: argparse.Namespace, n_actions: int, dim: int, writer: csv.Dict
     searches: list[tuple[str, Callable[[], Search]]] = [("exact (sb3-pgra)", lambda: exact)]
     for n_probe in args.n_probes:
         settings = {"n_probe": n_probe, "candidates": args.candidates, "n_lists": args.n_lists, "threads": args.threads}
-        searches.append((f"approximate (faiss IVF), n_probe {n_probe}", approximate_search(representation, settings)))
+        searches.append(
+            (f"approximate (faiss IVF-PQ fast scan), n_probe {n_probe}", approximate_search(representation, settings))
+        )
     graph = HNSWGraph(representation, args.hnsw_m, args.threads)  # "build s": the first ef's row
     searches += [(f"hnswlib HNSW M {args.hnsw_m}, ef {ef}", graph.search(ef)) for ef in args.hnsw_ef]
     for name, make in searches:
