@@ -4,8 +4,8 @@ inverted file through :class:`sb3_pgra.ApproximateIndex`) and against hnswlib's 
 tables: milliseconds per call, recall@1 against the exact row, the distance ratio of a miss, build
 time and the memory an index keeps.
 
-``pip install "sb3-pgra[ann]" hnswlib`` first (hnswlib only for the comparison).
-``python -m benchmarks.approximate_index --actions 1e6 1e7 --output benchmark-results/approximate_index``
+``pip install "sb3-pgra[ann]"`` first, and ``pip install hnswlib`` for ``--hnsw-ef``.
+``python -m benchmarks.approximate_index --actions 1e6 1e7 --hnsw-ef 16 64 --output benchmark-results/approximate_index``
 """
 
 from __future__ import annotations
@@ -182,7 +182,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--n-lists", type=int, default=None, help="cells of the inverted file (default: ApproximateIndex's)")
     parser.add_argument("--n-probes", nargs="+", type=int, default=[8, 32], help="cells searched per query")
     parser.add_argument("--candidates", type=int, default=8, help="rows the index proposes per query")
-    parser.add_argument("--hnsw-ef", nargs="*", type=int, default=[16, 64], help="hnswlib's ef (none: leave hnswlib out)")
+    parser.add_argument(
+        "--hnsw-ef", nargs="*", type=int, default=[], help="hnswlib's ef values to measure it at (pip install hnswlib)"
+    )
     parser.add_argument("--hnsw-m", type=int, default=16)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--output", type=Path, default=Path("benchmark-results/approximate_index"))

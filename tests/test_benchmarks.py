@@ -225,7 +225,7 @@ def test_the_index_comparison_writes_a_row_per_search_batch_and_query_kind(tmp_p
     from benchmarks.approximate_index import main
 
     main(["--actions", "5000", "--dims", "2", "--batches", "1", "4", "--calls", "2", "--queries", "8", "--n-probes", "1", "64",
-          "--hnsw-ef", "--threads", "1", "--output", str(tmp_path)])  # fmt: skip
+          "--threads", "1", "--output", str(tmp_path)])  # fmt: skip
     rows = pd.read_csv(tmp_path / "approximate_index.csv")
     assert len(rows) == 3 * 2 * 2 and set(rows["queries"]) == {"box", "near"}
     exact = rows[rows["search"] == "exact (sb3-pgra)"]
