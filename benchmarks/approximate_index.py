@@ -71,14 +71,15 @@ def agreement(found: np.ndarray, exact: np.ndarray, rows: Rows, queries: np.ndar
 def index_gigabytes(search: str, n_actions: int, dim: int, n_lists: int, m: int) -> float:
     """
     :return: What a search keeps beside the table, in GB: the exact mapping's cached score matrix
-        ``(d + 1) x n`` float32; faiss's inverted file, each row's code of 4 bits per coordinate (an
-        even number of them) and int64 id, and the cells' centroids; hnswlib's graph, each row's d
+        ``(d + 1) x n`` float32; faiss's inverted file, each row's code of 4 bits per coordinate (d >= 8)
+        or its d floats, its int64 id, and the cells' centroids; hnswlib's graph, each row's d
         floats, 2M level-0 links, their count and its label
     """
     if search.startswith("exact"):
         return 4 * (dim + 1) * n_actions / 1e9
     if search.startswith("approximate"):
-        return (n_actions * ((dim + 1) // 2 + 8) + n_lists * 4 * dim) / 1e9
+        per_row = (dim + 1) // 2 if dim >= 8 else 4 * dim  # ApproximateIndex's codes, or the rows themselves
+        return (n_actions * (per_row + 8) + n_lists * 4 * dim) / 1e9
     return n_actions * (4 * dim + 4 * 2 * m + 4 + 8) / 1e9
 
 

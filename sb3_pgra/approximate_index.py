@@ -1,6 +1,7 @@
 """
 The approximate mapping for large tables (``VecActionEmbedding(mapping="approximate")``): an
-inverted-file index over the table's rows with 4-bit codes (faiss's ``IndexIVFPQFastScan``)
+inverted-file index over the table's rows with 4-bit codes (faiss's ``IndexIVFPQFastScan``; the
+rows themselves below 8 dimensions)
 proposes each embedding's nearest rows among the cells nearest it, and the table's current rows
 choose among them
 (:meth:`~sb3_pgra.ActionRepresentation.map_to_actions`). faiss is an optional dependency:
@@ -23,6 +24,7 @@ if TYPE_CHECKING:
 # faiss's k-means warns below 39 training rows per cell; 64 per cell keeps the cells stable.
 _TRAIN_PER_LIST = 64
 _ADD_CHUNK = 2**20
+_CODED_DIM = 8  # rows of at least this many coordinates are stored as 4-bit codes
 
 
 def import_faiss() -> Any:
@@ -54,7 +56,8 @@ def default_lists(n_actions: int) -> int:
 class ApproximateIndex:
     """
     An inverted file over the rows of one table: the rows are clustered into ``n_lists`` cells
-    (k-means on a seeded sample) and stored as codes of 4 bits per coordinate; an embedding is
+    (k-means on a seeded sample) and stored as codes of 4 bits per coordinate (for ``d >= 8``;
+    smaller rows are stored whole); an embedding is
     compared only with the codes of the ``n_probe`` cells nearest it, which propose its
     ``candidates`` nearest rows. The table's current rows then choose among the candidates
     (exact distances), masks and retired actions honoured; a query
@@ -137,10 +140,14 @@ class ApproximateIndex:
             raise ValueError(f"n_lists={n_lists} exceeds the table's {n_actions} rows: lower n_lists.")
         faiss.omp_set_num_threads(self.threads or th.get_num_threads())
         metric = faiss.METRIC_L2 if table.metric == "euclidean" else faiss.METRIC_INNER_PRODUCT
-        # Codes of 4 bits per coordinate, scanned 32 rows at a time in SIMD registers: they only rank
-        # the candidates, which the current rows then choose among (measured: RESULTS.md, "An approximate mapping").
-        index = faiss.index_factory(dim, f"IVF{n_lists},PQ{dim}x4fs", metric)  # an IndexIVFPQFastScan
-        index.cp.seed = index.pq.cp.seed = self.seed
+        # Codes of 4 bits per coordinate, scanned 32 rows at a time in SIMD registers, rank the candidates
+        # that the current rows choose among; in a few dimensions 16 levels cannot tell near rows apart,
+        # and the rows are stored whole (measured at d = 16 and 2: RESULTS.md, "Large action sets", §38).
+        codes = f"PQ{dim}x4fs" if dim >= _CODED_DIM else "Flat"
+        index = faiss.index_factory(dim, f"IVF{n_lists},{codes}", metric)  # IndexIVFPQFastScan or IndexIVFFlat
+        index.cp.seed = self.seed
+        if hasattr(index, "pq"):
+            index.pq.cp.seed = self.seed
         sample = np.random.default_rng(self.seed).choice(n_actions, min(n_actions, _TRAIN_PER_LIST * n_lists), replace=False)
         index.train(rows_of(matrix, th.from_numpy(np.sort(sample))))
         for begin in range(0, n_actions, _ADD_CHUNK):  # rows copied out a chunk at a time: no second table in memory

@@ -168,3 +168,14 @@ def test_a2c_trains_through_the_approximate_mapping_and_a_frozen_table_is_indexe
     queries = box_points(256, 2)
     exact = env.action_representation.map_to_actions(queries).numpy()
     assert (env.embeddings_to_actions(queries) == exact).mean() >= 0.9
+
+
+@pytest.mark.parametrize(("dim", "kind"), [(2, "IndexIVFFlat"), (16, "IndexIVFPQFastScan")])
+def test_rows_of_few_coordinates_are_stored_whole_and_both_layouts_find_the_rows(dim, kind):
+    # 16 levels per coordinate cannot tell near rows apart in 2-D: codes there returned far rows
+    rep = table(n_actions=50_000, dim=dim)
+    queries = near_rows(rep, 300, noise=0.01)
+    index = ApproximateIndex()
+    found = rep.map_to_actions(queries, index=index).numpy()
+    assert type(index._index).__name__ == kind
+    assert (found == rep.map_to_actions(queries).numpy()).mean() >= 0.97
