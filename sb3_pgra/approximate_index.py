@@ -1,12 +1,11 @@
 """
 The approximate mapping for large tables (``VecActionEmbedding(mapping="approximate")``): an
-inverted-file index over the table's rows with 4-bit codes (faiss's ``IndexIVFPQFastScan``; the
-rows themselves below 8 dimensions)
-proposes each embedding's nearest rows among the cells nearest it, and the table's current rows
-choose among them
+inverted-file index over the table's rows (faiss's ``IndexIVFPQFastScan``, 4-bit codes; below 8
+dimensions ``IndexIVFFlat``, the rows themselves) proposes each embedding's nearest rows among the
+cells nearest it, and the table's current rows choose among them
 (:meth:`~sb3_pgra.ActionRepresentation.map_to_actions`). faiss is an optional dependency:
-``pip install "sb3-pgra[ann]"``. Measured against the exact mapping in benchmarks/RESULTS.md,
-"An approximate mapping".
+``pip install "sb3-pgra[ann]"``. Measured against the exact mapping and hnswlib in
+benchmarks/RESULTS.md, "Large action sets", §38.
 """
 
 from __future__ import annotations
@@ -56,11 +55,10 @@ def default_lists(n_actions: int) -> int:
 class ApproximateIndex:
     """
     An inverted file over the rows of one table: the rows are clustered into ``n_lists`` cells
-    (k-means on a seeded sample) and stored as codes of 4 bits per coordinate (for ``d >= 8``;
-    smaller rows are stored whole); an embedding is
-    compared only with the codes of the ``n_probe`` cells nearest it, which propose its
-    ``candidates`` nearest rows. The table's current rows then choose among the candidates
-    (exact distances), masks and retired actions honoured; a query
+    (k-means on a seeded sample) and stored as codes of 4 bits per coordinate (rows of fewer than
+    8 coordinates whole); an embedding is compared only with the rows of the ``n_probe`` cells
+    nearest it, which propose its ``candidates`` nearest rows. The table's current rows then
+    choose among the candidates by exact distance, masks and retired actions honoured; a query
     whose candidates are all invalid takes the exact search (so a mask is never broken, at the
     exact mapping's cost for that query). The map is deterministic for a given table and build:
     the same table, settings and seed give the same index, whatever the thread count.
@@ -69,7 +67,7 @@ class ApproximateIndex:
     has seen the table change ``rebuild_every`` times since the last build (its cached score
     matrix rebuilt after an update). Between rebuilds the candidates come from the rows as they
     were at the build and are ranked by the current ones: a learning table's drift costs recall,
-    not validity. A frozen table (``ActionRepresentationCallback(update_every=0)``) is indexed once.
+    not validity. A frozen table (``ActionRepresentationCallback(freeze=True)``) is indexed once.
     Not pickled: a loaded wrapper rebuilds it from the loaded table.
 
     :param n_lists: Cells of the inverted file (default: about ``sqrt(n_actions)``, a power of two)
@@ -142,7 +140,7 @@ class ApproximateIndex:
         metric = faiss.METRIC_L2 if table.metric == "euclidean" else faiss.METRIC_INNER_PRODUCT
         # Codes of 4 bits per coordinate, scanned 32 rows at a time in SIMD registers, rank the candidates
         # that the current rows choose among; in a few dimensions 16 levels cannot tell near rows apart,
-        # and the rows are stored whole (measured at d = 16 and 2: RESULTS.md, "Large action sets", §38).
+        # and the rows are stored whole (measured at d = 16 and 2: RESULTS.md, §38).
         codes = f"PQ{dim}x4fs" if dim >= _CODED_DIM else "Flat"
         index = faiss.index_factory(dim, f"IVF{n_lists},{codes}", metric)  # IndexIVFPQFastScan or IndexIVFFlat
         index.cp.seed = self.seed
