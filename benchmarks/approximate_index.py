@@ -151,9 +151,7 @@ def measure(args: argparse.Namespace, n_actions: int, dim: int, writer: csv.Dict
     searches: list[tuple[str, Callable[[], Search]]] = [("exact (sb3-pgra)", lambda: exact)]
     for n_probe in args.n_probes:
         settings = {"n_probe": n_probe, "candidates": args.candidates, "n_lists": args.n_lists, "threads": args.threads}
-        searches.append(
-            (f"approximate (faiss IVF-PQ fast scan), n_probe {n_probe}", approximate_search(representation, settings))
-        )
+        searches.append((f"approximate (sb3-pgra, faiss), n_probe {n_probe}", approximate_search(representation, settings)))
     graph = HNSWGraph(representation, args.hnsw_m, args.threads)  # "build s": the first ef's row
     searches += [(f"hnswlib HNSW M {args.hnsw_m}, ef {ef}", graph.search(ef)) for ef in args.hnsw_ef]
     for name, make in searches:
@@ -182,7 +180,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--queries", type=int, default=1024, help="queries judged per setting, at least")
     parser.add_argument("--n-lists", type=int, default=None, help="cells of the inverted file (default: ApproximateIndex's)")
     parser.add_argument("--n-probes", nargs="+", type=int, default=[8, 32], help="cells searched per query")
-    parser.add_argument("--candidates", type=int, default=8, help="rows the index proposes per query")
+    parser.add_argument(
+        "--candidates", type=int, default=32, help="rows the index proposes per query (ApproximateIndex's default)"
+    )
     parser.add_argument(
         "--hnsw-ef", nargs="*", type=int, default=[], help="hnswlib's ef values to measure it at (pip install hnswlib)"
     )
