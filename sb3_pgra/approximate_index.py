@@ -73,8 +73,10 @@ class ApproximateIndex:
     :param n_lists: Cells of the inverted file (default: about ``sqrt(n_actions)``, a power of two)
     :param n_probe: Cells searched per embedding: recall against cost
     :param candidates: Rows proposed per embedding, among which the current rows choose
-    :param rebuild_every: Table changes seen by the mapping between rebuilds; ``None``: rebuild
-        only when the number of actions changes
+    :param rebuild_every: Table changes seen by the mapping between rebuilds (default 1: a rebuild
+        at every change; measured on Maze-2^16 with rows from features, where an update moves every
+        row, one change left a stale index 0.62 recall on the box, 0.83 on the policy's own
+        embeddings: RESULTS.md, §38); ``None``: rebuild only when the number of actions changes
     :param seed: Seed of the training sample and of faiss's k-means
     :param threads: faiss's threads (default: torch's ``get_num_threads()``)
     """
@@ -84,7 +86,7 @@ class ApproximateIndex:
         n_lists: int | None = None,
         n_probe: int = 32,
         candidates: int = 32,
-        rebuild_every: int | None = 100,
+        rebuild_every: int | None = 1,
         seed: int = 0,
         threads: int | None = None,
     ):
