@@ -150,7 +150,8 @@ def measure(args: argparse.Namespace, n_actions: int, dim: int, writer: csv.Dict
     truth = {key: np.concatenate([exact(batch) for batch in value]) for key, value in queries.items()}
     searches: list[tuple[str, Callable[[], Search]]] = [("exact (sb3-pgra)", lambda: exact)]
     for n_probe in args.n_probes:
-        settings = {"n_probe": n_probe, "candidates": args.candidates, "n_lists": args.n_lists, "threads": args.threads}
+        settings = {"n_probe": n_probe, "n_lists": args.n_lists, "threads": args.threads}
+        settings.update({} if args.candidates is None else {"candidates": args.candidates})
         searches.append((f"approximate (sb3-pgra, faiss), n_probe {n_probe}", approximate_search(representation, settings)))
     graph = HNSWGraph(representation, args.hnsw_m, args.threads)  # "build s": the first ef's row
     searches += [(f"hnswlib HNSW M {args.hnsw_m}, ef {ef}", graph.search(ef)) for ef in args.hnsw_ef]

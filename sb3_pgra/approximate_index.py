@@ -72,7 +72,9 @@ class ApproximateIndex:
 
     :param n_lists: Cells of the inverted file (default: about ``sqrt(n_actions)``, a power of two)
     :param n_probe: Cells searched per embedding: recall against cost
-    :param candidates: Rows proposed per embedding, among which the current rows choose
+    :param candidates: Rows proposed per embedding, among which the current rows choose (8: at
+        10^7 rows 32 found no more exact rows and cost 1.6-1.9x the time, RESULTS.md, §38). With masks
+        that leave few actions valid, raise it: a query whose candidates are all masked is searched exactly
     :param rebuild_every: Table changes seen by the mapping between rebuilds (default 1: a rebuild
         at every change; measured on Maze-2^16 with rows from features, where an update moves every
         row, one change left a stale index 0.62 recall on the box, 0.83 on the policy's own
@@ -85,7 +87,7 @@ class ApproximateIndex:
         self,
         n_lists: int | None = None,
         n_probe: int = 32,
-        candidates: int = 32,
+        candidates: int = 8,
         rebuild_every: int | None = 1,
         seed: int = 0,
         threads: int | None = None,
