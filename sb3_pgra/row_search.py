@@ -226,6 +226,11 @@ def best_in_blocks(
     if valid is not None:
         flags = valid.gather(1, ids) if rows is None else valid[rows[:, None], ids]
         scores.masked_fill_(flags.logical_not(), -th.inf)
+    return best_with_lowest_id(scores, ids, n_actions)
+
+
+def best_with_lowest_id(scores: th.Tensor, ids: th.Tensor, n_actions: int) -> tuple[th.Tensor, th.Tensor]:
+    """:return: Per row of ``(batch, k)`` scores, the best score and the lowest of the ``ids`` that hold it."""
     best = scores.amax(dim=1)
     return best, th.where(scores == best[:, None], ids, n_actions).amin(dim=1)
 
@@ -236,18 +241,16 @@ def best_of_candidates(
     """
     :param candidates: ``(batch, k)`` action ids to choose among (an approximate index's
         proposals), ``-1`` for none
-    :return: Per row, the best score among its candidates (of the ``valid`` ones; -inf if none is)
-        and the lowest action id that holds it (``n_actions`` if none)
+    :return: Per row, the best score among its candidates (of the ``valid`` ones; -inf if none is,
+        and then no meaningful id) and the lowest action id that holds it
     """
-    n_actions = matrix.shape[1]
     present = candidates >= 0
     ids = candidates.clamp(min=0)
     scores = th.bmm(query[:, None, :], matrix[:, ids].permute(1, 0, 2)).squeeze(1)  # a gather, (batch, k)
     if valid is not None:
         present &= valid.gather(1, ids)
     scores.masked_fill_(present.logical_not(), -th.inf)
-    best = scores.amax(dim=1)
-    return best, th.where(present & (scores == best[:, None]), ids, n_actions).amin(dim=1)
+    return best_with_lowest_id(scores, ids, matrix.shape[1])
 
 
 def k_nearest_rows(matrix: th.Tensor, query: th.Tensor, k: int, valid: th.Tensor | None, scratch: Scratch) -> th.Tensor:
