@@ -390,14 +390,14 @@ def held_out_items_report(env_ids: list[str], seeds: list[int], logged: int, hel
                     trainer = RepresentationTrainer(rep, 1e-2, 512, None, np.random.default_rng(seed))
                     fit = Transitions(*select_rows(data, keep))
                     start = time.perf_counter()
-                    rep.fit_input_normalization(*trainer.to_tensors(fit)[::2])
+                    rep.transition_encoder.fit_input_normalization(*trainer.to_tensors(fit)[::2])
                     trainer.fit_until_plateau(fit, 100, 2e-3, 3)
                     fit_time = time.perf_counter() - start
                     table = rep.action_embeddings().detach().numpy()
                     cells = [env_id, seed, rows, fitted_on]
                     for items in (held, ~held):
                         obs, actions, next_obs = select_rows(trainer.to_tensors(test), th.as_tensor(items[test.actions]))
-                        queries = rep.encode_transitions(obs, next_obs).detach()
+                        queries = rep.transition_encoder.encode(obs, next_obs).detach()
                         top10 = (rep.nearest_actions(queries, 10) == actions[:, None]).any(dim=1).float().mean().item()
                         accuracy = rep.accuracy(obs, actions, next_obs)
                         cells += (

@@ -1,7 +1,8 @@
 """
 Where the initial phase's time goes (``python -m benchmarks.initial_phase``): for each env and
 seed, the initial phase of :class:`~sb3_pgra.ActionRepresentationCallback` run alone (``learn(1)``)
-at each ``--sizes`` (``initial_phase_steps``: the default ``"auto"``, and ``"adaptive"``'s rounds),
+at each ``--sizes`` (``initial_phase_steps``: ``"fixed"``, 50 steps per action, and ``"adaptive"``'s
+rounds, which ``"auto"`` is for this A2C model),
 its random env steps timed against the same env stepped bare, its fitting epochs and their cost,
 and the table it leaves (R² against the true moves, loss against an untrained table's, and the
 mean move a uniform point of the box picks, against the a-priori table's). The
@@ -27,6 +28,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.utils import set_random_seed
 
 from sb3_pgra import ActionRepresentation, ActionRepresentationCallback, PGRAPolicy, VecActionEmbedding, structure_r2
+from sb3_pgra.initial_phase import PHASE_SIZES
 from sb3_pgra.trainer import RepresentationTrainer
 from sb3_pgra.transitions import Transitions, collect_random_transitions, select_rows
 
@@ -51,7 +53,7 @@ def bare_steps_per_second(env_name: str, steps: int, seed: int) -> float:
 
 
 def phase_row(env_name: str, seed: int, size: str = "auto") -> dict[str, float]:
-    """:return: The initial phase's figures on one env and seed at ``initial_phase_steps=size`` ("auto" or "adaptive")."""
+    """:return: The initial phase's figures on one env and seed at ``initial_phase_steps=size`` (a named size)."""
     set_random_seed(seed)
     venv = make_vec_env(env_id_for(env_name), n_envs=8, seed=seed, env_kwargs=env_kwargs_for(env_name))
     model = A2C(PGRAPolicy, VecActionEmbedding(venv, embedding_dim=2), seed=seed)
@@ -82,7 +84,7 @@ def curve_rows(env_name: str, sizes: list[int], seed: int) -> list[dict[str, flo
         trainer = RepresentationTrainer(representation, 1e-2, 512, "auto", np.random.default_rng(seed))
         train = trainer.to_tensors(Transitions(*select_rows(data, slice(0, size))))
         held = trainer.to_tensors(Transitions(*select_rows(data, slice(max(sizes), None))))
-        representation.fit_input_normalization(train[0], train[2])
+        representation.transition_encoder.fit_input_normalization(train[0], train[2])
         start, best, flat, epochs = time.perf_counter(), np.inf, 0, 0
         while flat < 3 and epochs < 100:
             for rows_of_batch in th.split(th.as_tensor(trainer.rng.permutation(size)), trainer.batch_size):
@@ -107,7 +109,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--envs", nargs="+", default=["maze8", "maze12", "moves2000", "maze16"])
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
     parser.add_argument("--curve", nargs="+", type=int, default=None, metavar="N", help="training-set sizes (see above)")
-    parser.add_argument("--sizes", nargs="+", choices=["auto", "adaptive"], default=["auto"], help="initial_phase_steps")
+    parser.add_argument("--sizes", nargs="+", choices=PHASE_SIZES, default=["fixed"], help="initial_phase_steps")
     args = parser.parse_args(argv)
     th.set_num_threads(1)
     if args.curve:

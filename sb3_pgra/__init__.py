@@ -21,6 +21,7 @@ from sb3_pgra.policies import (
     MultiInputPGRAPolicy,
     PGRAPolicy,
 )
+from sb3_pgra.table_sync import sync_action_representation
 from sb3_pgra.td3_policies import (
     EmbeddingTD3Policy,
     MultiInputEmbeddingTD3Policy,
@@ -28,7 +29,7 @@ from sb3_pgra.td3_policies import (
     PGRATD3Policy,
 )
 from sb3_pgra.transitions import Transitions
-from sb3_pgra.vec_action_embedding import UnfittedTableWarning, VecActionEmbedding, sync_action_representation
+from sb3_pgra.vec_action_embedding import UnfittedTableWarning, VecActionEmbedding
 
 if TYPE_CHECKING:
     from sb3_pgra.envs import NGramRecommenderEnv, synthetic_click_log, synthetic_item_structure

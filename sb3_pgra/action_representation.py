@@ -1,4 +1,4 @@
-"""The action-representation module: the table f̂ and the transition encoder ĝ(s, s')."""
+"""The action-representation module: the table f̂ (rows, growth, retired actions, the mapping's entry) and the loss with ĝ."""
 
 from __future__ import annotations
 
@@ -12,9 +12,16 @@ from torch import nn
 from torch.nn import functional as F
 
 from sb3_pgra import row_search, score_matrix
-from sb3_pgra.observation_view import ObservationView  # also unpickles models saved when it lived here
+from sb3_pgra.observation_view import ObservationView  # noqa: F401  (unpickles models saved when it lived here)
 from sb3_pgra.score_matrix import CachedScoreMatrix
-from sb3_pgra.table_spec import validate_initial_embeddings, validate_table_spec, validate_temperature
+from sb3_pgra.table_spec import (
+    validate_action_features,
+    validate_embeddings,
+    validate_initial_embeddings,
+    validate_table_spec,
+    validate_temperature,
+)
+from sb3_pgra.transition_encoder import TransitionEncoder, mlp_layers
 
 if TYPE_CHECKING:
     from sb3_pgra.approximate_index import ApproximateIndex
@@ -27,9 +34,10 @@ class ActionRepresentation(nn.Module):
     - f̂: a learnable table ``W`` of shape ``(n_actions, embedding_dim)``; rows are bounded in
       ``[-1, 1]`` by ``tanh``. An embedding is mapped to the action whose row is the most similar
       (smallest squared Euclidean distance by default, largest dot product as an option).
-    - ĝ(s, s'): the flattened features of ``s`` and ``s'`` (or the parts ``g_inputs`` names)
-      concatenated (as ``[s, s' - s]``, standardised: see :meth:`encoder_inputs`), then an MLP
-      (``g_net_arch``; the paper's single layer by default) and ``tanh``.
+    - ĝ(s, s'), ``transition_encoder`` (:class:`~sb3_pgra.transition_encoder.TransitionEncoder`):
+      the flattened features of ``s`` and ``s'`` (or the parts ``g_inputs`` names) as
+      ``[s, s' - s]``, standardised, then an MLP (``g_net_arch``; the paper's single layer by
+      default) and ``tanh``.
 
     Both are trained by minimising ``-log P̂(a | s, s')`` with ``P̂`` a softmax over the
     similarities between ĝ(s, s') and every row divided by a temperature τ (the paper fixes τ = 1;
@@ -62,8 +70,6 @@ class ActionRepresentation(nn.Module):
     """
 
     # Buffers registered in __init__ (nn.Module's __getattr__ would type them as Tensor | Module).
-    input_mean: th.Tensor
-    input_std: th.Tensor
     fitted: th.Tensor
     retired: th.Tensor
     action_features: th.Tensor | None
@@ -96,11 +102,12 @@ class ActionRepresentation(nn.Module):
 
         self.random_table = initial_embeddings is None
         self.feature_net_arch = tuple(int(width) for width in feature_net_arch)
-        self.register_buffer("action_features", None if action_features is None else self._checked_features(action_features))
+        features = None if action_features is None else validate_action_features(action_features, self.n_actions)
+        self.register_buffer("action_features", features)
         if self.action_features is not None:  # rows = tanh(h(features)): no free table
             self.raw_embeddings = None
-            self.row_encoder: nn.Sequential | None = mlp(
-                self.action_features.shape[1], self.feature_net_arch, self.embedding_dim
+            self.row_encoder: nn.Sequential | None = nn.Sequential(
+                *mlp_layers(self.action_features.shape[1], self.feature_net_arch, self.embedding_dim)
             )
         else:
             if initial_embeddings is None:
@@ -112,15 +119,11 @@ class ActionRepresentation(nn.Module):
 
         # A tuple of keys or of indices (checked by observation_columns below).
         self.g_inputs = None if g_inputs is None else cast("tuple[str, ...] | tuple[int, ...]", tuple(g_inputs))
-        self.observation_view = ObservationView(observation_space, self.g_inputs)
-        width = 2 * self.observation_view.width
-        self.register_buffer("input_mean", th.zeros(width))
-        self.register_buffer("input_std", th.ones(width))
         # Saved with the weights: a loaded, already fitted module skips the random initial phase.
         self.register_buffer("fitted", th.tensor(False))
         # Per action, True: never mapped to (retire_actions); saved with the weights.
         self.register_buffer("retired", th.zeros(self.n_actions, dtype=th.bool))
-        self.transition_encoder = mlp(width, self.g_net_arch, self.embedding_dim)
+        self.transition_encoder = TransitionEncoder(observation_space, self.embedding_dim, self.g_net_arch, self.g_inputs)
         # Only a learned τ is state (saved with the weights); a fixed one is a setting.
         if self.temperature == "learned":
             self.log_temperature = nn.Parameter(th.zeros(()))
@@ -149,26 +152,10 @@ class ActionRepresentation(nn.Module):
                 layer.reset_parameters()
         self.invalidate_cache()
 
-    def _checked_features(self, features: np.ndarray | int, n_rows: int | None = None) -> th.Tensor:
-        n_rows = self.n_actions if n_rows is None else n_rows
-        if isinstance(features, (int, np.integer)):
-            return th.zeros(n_rows, int(features))
-        table = th.as_tensor(np.array(features, dtype=np.float32))  # a copy: the env may hand out a read-only view
-        known = getattr(self, "action_features", None)  # None while the constructor builds it
-        width = None if known is None else known.shape[1]
-        if table.ndim != 2 or len(table) != n_rows or (width is not None and table.shape[1] != width):
-            raise ValueError(
-                f"action_features must have shape ({n_rows}, {'k' if width is None else width}): one row of features per "
-                f"action, got {tuple(table.shape)}."
-            )
-        if not bool(th.isfinite(table).all()):
-            raise ValueError("action_features contains NaN or inf values.")
-        return table
-
     @property
     def device(self) -> th.device:
         """The device the module's tensors live on."""
-        return self.input_mean.device
+        return self.fitted.device
 
     def table_parameters(self) -> list[nn.Parameter]:
         """:return: What the rows are made of: the free table ``W``, or the feature network h's weights."""
@@ -200,7 +187,7 @@ class ActionRepresentation(nn.Module):
         if self.action_features is not None:  # rows from features: the new actions' features are their rows
             if features is None or rows is not None:
                 raise ValueError("Rows come from action_features here: pass the new actions' features, not rows.")
-            added = self._checked_features(features, int(n_new)).to(self.device)
+            added = validate_action_features(features, int(n_new), self.action_features.shape[1]).to(self.device)
             self.action_features = th.cat([self.action_features, added])
         else:
             if features is not None:
@@ -254,6 +241,9 @@ class ActionRepresentation(nn.Module):
     def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args: Any) -> None:
         # Models saved before actions could be retired: none is.
         state_dict.setdefault(prefix + "retired", th.zeros(self.n_actions, dtype=th.bool))
+        for name in ("input_mean", "input_std"):  # saved when ĝ's standardisation was the table's
+            if prefix + name in state_dict:
+                state_dict.setdefault(f"{prefix}transition_encoder.{name}", state_dict.pop(prefix + name))
         super()._load_from_state_dict(state_dict, prefix, *args)
 
     # --- pickling ----------------------------------------------------------------------------
@@ -265,7 +255,9 @@ class ActionRepresentation(nn.Module):
             self.__dict__.setdefault("row_encoder", None)
         self.__dict__.setdefault("feature_net_arch", (64,))
         self.__dict__.setdefault("g_inputs", None)
-        self.observation_view = ObservationView(self.observation_space, self.g_inputs)  # derived: not pickled
+        self.__dict__.pop("observation_view", None)  # ĝ's now
+        if not isinstance(self.transition_encoder, TransitionEncoder):  # pickled when ĝ was a plain Sequential
+            self._upgrade_transition_encoder()
         self._score_cache = CachedScoreMatrix()
         for old in ("_cache_version", "_cached_matrix"):  # the cache's fields, pickled before it had its own class
             self.__dict__.pop(old, None)
@@ -279,9 +271,16 @@ class ActionRepresentation(nn.Module):
         state = self.__dict__.copy()
         # A copy is no policy's until one takes it; the cache is rebuilt on first use.
         state.update(held_by_policy=False, _scratch={}, _retired_key=None)
-        for derived in ("observation_view", "_score_cache"):
-            state.pop(derived)
+        state.pop("_score_cache")
         return state
+
+    def _upgrade_transition_encoder(self) -> None:
+        layers = self._modules.pop("transition_encoder")
+        assert isinstance(layers, nn.Sequential)
+        encoder = TransitionEncoder(self.observation_space, self.embedding_dim, self.g_net_arch, self.g_inputs)
+        state = {name: self._buffers.pop(name) for name in ("input_mean", "input_std")}
+        encoder.load_state_dict({**layers.state_dict(), **state})
+        self.transition_encoder = encoder.to(self.device)
 
     # --- f̂ -----------------------------------------------------------------------------------
     def action_embeddings(self) -> th.Tensor:
@@ -352,7 +351,7 @@ class ActionRepresentation(nn.Module):
             ones it proposes, the exact search where it proposes none that is valid
         :return: Long tensor of shape ``(batch,)``
         """
-        emb = self._checked_embeddings(embeddings)
+        emb = validate_embeddings(embeddings, self.embedding_dim, self.device)
         valid = self._checked_valid(action_masks, len(emb))
         query, matrix = self.query(emb), self._mapping_matrix()
         if index is None:
@@ -389,58 +388,11 @@ class ActionRepresentation(nn.Module):
         """
         if not 1 <= k <= self.n_actions:
             raise ValueError(f"k must be between 1 and the number of actions ({self.n_actions}), got {k}.")
-        emb = self._checked_embeddings(embeddings)
+        emb = validate_embeddings(embeddings, self.embedding_dim, self.device)
         valid = self._checked_valid(action_masks, len(emb))
         return row_search.k_nearest_rows(self._mapping_matrix(), self.query(emb), k, valid, self._scratch)
 
-    def _checked_embeddings(self, embeddings: th.Tensor | np.ndarray) -> th.Tensor:
-        emb = th.as_tensor(embeddings, dtype=th.float32, device=self.device)
-        if emb.ndim != 2 or emb.shape[1] != self.embedding_dim:
-            raise ValueError(f"Expected embeddings of shape (batch, {self.embedding_dim}), got {tuple(emb.shape)}.")
-        finite = th.isfinite(emb).all(dim=1)
-        if not bool(finite.all()):
-            raise ValueError(
-                f"NaN or inf embeddings in row(s) {th.nonzero(~finite).flatten().tolist()} of the batch "
-                "(one row per sub-env or observation): the policy has diverged. Lower the learning rate or "
-                "clip gradients (max_grad_norm), and check the observations for NaN (VecCheckNan)."
-            )
-        return emb
-
-    # --- ĝ and the supervised loss --------------------------------------------------------------
-    def encoder_inputs(self, obs: th.Tensor | dict[str, th.Tensor], next_obs: th.Tensor | dict[str, th.Tensor]) -> th.Tensor:
-        """
-        ĝ's input: ``[φ(s), φ(s') - φ(s)]``, standardised. This is the paper's concatenation
-        ``[φ(s), φ(s')]`` under an invertible linear change of coordinates (the same function
-        class for ĝ's first layer), but well conditioned: what an action changes is small next to
-        where the agent is, and would otherwise take ĝ many epochs to single out.
-        """
-        flat_obs, flat_next = self.observation_view(obs), self.observation_view(next_obs)
-        return (th.cat([flat_obs, flat_next - flat_obs], dim=1) - self.input_mean) / self.input_std
-
-    @th.no_grad()
-    def fit_input_normalization(
-        self, obs: th.Tensor | dict[str, th.Tensor], next_obs: th.Tensor | dict[str, th.Tensor]
-    ) -> None:
-        """
-        Set the standardisation of ĝ's inputs from a batch of transitions (the initial phase's).
-
-        :param obs: Observations s
-        :param next_obs: Next observations s'
-        """
-        self.input_mean.zero_()
-        self.input_std.fill_(1.0)
-        inputs = self.encoder_inputs(obs, next_obs)
-        self.input_mean.copy_(inputs.mean(dim=0))
-        # Constant features (e.g. one-hot entries never seen) keep a unit scale.
-        std = inputs.std(dim=0)
-        self.input_std.copy_(th.where(std > 1e-6, std, th.ones_like(std)))
-
-    def encode_transitions(
-        self, obs: th.Tensor | dict[str, th.Tensor], next_obs: th.Tensor | dict[str, th.Tensor]
-    ) -> th.Tensor:
-        """:return: ĝ(s, s'), shape ``(batch, embedding_dim)``, in ``[-1, 1]``."""
-        return self.transition_encoder(self.encoder_inputs(obs, next_obs))
-
+    # --- the supervised loss -------------------------------------------------------------------
     def logit_scale(self) -> th.Tensor | float:
         """:return: ``1 / τ``, differentiable when τ is learned."""
         return th.exp(-self.log_temperature) if self.temperature == "learned" else 1.0 / self.temperature
@@ -456,7 +408,7 @@ class ActionRepresentation(nn.Module):
 
     def scaled_query(self, obs: th.Tensor | dict[str, th.Tensor], next_obs: th.Tensor | dict[str, th.Tensor]) -> th.Tensor:
         """:return: :meth:`query` of ĝ(s, s') times 1/τ: its product with :meth:`score_matrix` gives the logits."""
-        return self.query(self.encode_transitions(obs, next_obs)) * self.logit_scale()
+        return self.query(self.transition_encoder.encode(obs, next_obs)) * self.logit_scale()
 
     def loss(
         self,
@@ -502,17 +454,8 @@ class ActionRepresentation(nn.Module):
         :param next_obs: Next observations s'
         :return: The share of transitions whose action is recovered, in ``[0, 1]``
         """
-        predicted = self.map_to_actions(self.encode_transitions(obs, next_obs))
+        predicted = self.map_to_actions(self.transition_encoder.encode(obs, next_obs))
         return (predicted == actions.long().reshape(-1)).float().mean().item()
-
-
-def mlp(width: int, hidden: Sequence[int], out: int) -> nn.Sequential:
-    """:return: ReLU layers of the ``hidden`` sizes, then a linear layer to ``out`` and ``tanh`` (ĝ's and h's shape)."""
-    layers: list[nn.Module] = []
-    for size in hidden:
-        layers += [nn.Linear(width, size), nn.ReLU()]
-        width = size
-    return nn.Sequential(*layers, nn.Linear(width, out), nn.Tanh())
 
 
 def raw_rows(table: np.ndarray) -> th.Tensor:

@@ -3,24 +3,25 @@
 from __future__ import annotations
 
 import time
-import warnings
 from contextlib import AbstractContextManager
 from typing import Any, Literal, cast
 
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from stable_baselines3.common.vec_env import VecEnv, unwrap_vec_wrapper
 
 from sb3_pgra.action_representation import ActionRepresentation
 from sb3_pgra.action_set_growth import collect_on_new_actions, grow_action_set, new_action_count
-from sb3_pgra.diagnostics import action_echo
 from sb3_pgra.initial_phase import (
+    PHASE_SIZES,
     AdaptiveSize,
-    RoundRecord,
     announcement,
-    auto_initial_phase_steps,
     fit_in_rounds,
+    phase_size,
+    prepare_first_fit,
     progress,
+    rounds_statistics,
     summary,
     warn_if_nothing_learned,
 )
@@ -68,12 +69,15 @@ class ActionRepresentationCallback(BaseCallback):
     updates: on up to 4,096 initial transitions after the initial phase, on 64 transitions of
     the last minibatch after each later update.
 
-    :param initial_phase_steps: Random-action env steps for the initial phase; ``"auto"``
-        scales with |A| for a free table and is 20k for rows from ``action_features``
-        (:func:`~sb3_pgra.initial_phase.auto_initial_phase_steps`), or is 0 when ``initial_transitions`` are given;
-        ``"adaptive"``, for a free table, takes them in rounds until the table generalises to
-        held-out steps, at most the ``"auto"`` size (:class:`~sb3_pgra.initial_phase.AdaptiveSize`,
-        with what it was measured to cost and give); 0 and no ``initial_transitions`` skips the phase
+    :param initial_phase_steps: Random-action env steps for the initial phase, or a named size
+        (:func:`~sb3_pgra.initial_phase.phase_size`, 0 when ``initial_transitions`` are given):
+        ``"fixed"``, 50 per action and at least 20k for a free table, 20k for rows from
+        ``action_features`` (:func:`~sb3_pgra.initial_phase.auto_initial_phase_steps`);
+        ``"adaptive"``, for a free table, rounds until the table generalises to held-out steps, at
+        most the fixed size (:class:`~sb3_pgra.initial_phase.AdaptiveSize`, with what it was
+        measured to cost and give); ``"auto"`` (the default): adaptive for on-policy learners
+        (A2C, PPO, TRPO), fixed for off-policy ones (DDPG, TD3); 0 and no ``initial_transitions``
+        skips the phase
     :param initial_transitions: (s, a, s') transitions to fit the initial phase on, in the
         env's own observation encoding, besides (or instead of) random ones
     :param transition_filter: Name of a boolean ``info`` entry: only transitions where it is true
@@ -128,10 +132,10 @@ class ActionRepresentationCallback(BaseCallback):
         verbose: int = 1,
     ):
         super().__init__(verbose)
-        if initial_phase_steps not in ("auto", "adaptive") and (
-            not isinstance(initial_phase_steps, int) or initial_phase_steps < 0
-        ):
-            raise ValueError(f"initial_phase_steps must be 'auto', 'adaptive' or an int >= 0, got {initial_phase_steps!r}.")
+        if initial_phase_steps not in PHASE_SIZES and (not isinstance(initial_phase_steps, int) or initial_phase_steps < 0):
+            raise ValueError(
+                f"initial_phase_steps must be 'auto', 'adaptive', 'fixed' or an int >= 0, got {initial_phase_steps!r}."
+            )
         if negative_samples not in ("auto", None) and (not isinstance(negative_samples, int) or negative_samples < 1):
             raise ValueError(f"negative_samples must be 'auto', None or an int >= 1, got {negative_samples!r}.")
         if not n_epochs > 0:
@@ -263,7 +267,7 @@ class ActionRepresentationCallback(BaseCallback):
         if len(self.buffer) < self.batch_size:
             return  # too few transitions yet: minibatches would repeat the same few
         if not bool(self.representation.fitted):  # no initial phase: standardise ĝ's inputs now
-            self.representation.fit_input_normalization(
+            self.representation.transition_encoder.fit_input_normalization(
                 *self.trainer.to_tensors(self.buffer.sample(len(self.buffer), self._rng))[::2]
             )
             self.representation.fitted.fill_(True)
@@ -291,17 +295,15 @@ class ActionRepresentationCallback(BaseCallback):
 
     # --- the initial phase ------------------------------------------------------------------------
     def _initial_phase_size(self) -> int | AdaptiveSize:
-        if self.initial_phase_steps in ("auto", "adaptive"):
-            if self.initial_transitions is not None:
-                return 0
-            representation = self.representation
-            feature_rows = representation.action_features is not None
-            cap = auto_initial_phase_steps(representation.n_actions, feature_rows)
-            if feature_rows or self.initial_phase_steps == "auto":
-                return cap
-            full_softmax = negative_count(self.negative_samples, representation.n_actions) is None
-            return AdaptiveSize.for_actions(representation.n_actions, cap, full_softmax)
-        return int(self.initial_phase_steps)
+        representation = self.representation
+        return phase_size(
+            self.initial_phase_steps,
+            representation.n_actions,
+            feature_rows=representation.action_features is not None,
+            full_softmax=negative_count(self.negative_samples, representation.n_actions) is None,
+            given=self.initial_transitions is not None,
+            on_policy=isinstance(self.model, OnPolicyAlgorithm),
+        )
 
     def run_initial_phase(self, n_steps: int | AdaptiveSize, progress_bar: bool = False) -> dict[str, float]:
         """
@@ -318,8 +320,8 @@ class ActionRepresentationCallback(BaseCallback):
         wrapper = self.wrapper
         assert wrapper is not None
         start, collect_time = time.perf_counter(), 0.0
+        given = 0 if self.initial_transitions is None else self.initial_transitions.size
         if self.verbose >= 1:
-            given = 0 if self.initial_transitions is None else self.initial_transitions.size
             print(announcement(n_steps, self.representation.n_actions, given, self.max_initial_epochs), flush=True)
 
         def collect(steps: int) -> Transitions:
@@ -334,39 +336,30 @@ class ActionRepresentationCallback(BaseCallback):
         def epoch_bar() -> AbstractContextManager[Any]:
             return progress(progress_bar, total=self.max_initial_epochs, desc="PG-RA initial phase: fitting", unit="epoch")
 
-        rounds: list[RoundRecord] = []
         if isinstance(n_steps, AdaptiveSize):
             data, rounds = fit_in_rounds(n_steps, self.trainer, collect, self._prepare_fit, self.max_initial_epochs, epoch_bar)
-            epochs, random_steps = sum(record.epochs for record in rounds), rounds[-1].random_steps
-            loss, accuracy = rounds[-1].training_loss, rounds[-1].accuracy
+            fit, classes = rounds_statistics(rounds), self.representation.n_actions  # the rounds' losses are over all
         else:
             parts = [] if self.initial_transitions is None else [self.initial_transitions]
             parts += [collect(n_steps)] if n_steps > 0 else []
-            data, random_steps = self._prepare_fit(concatenate_transitions(parts) if parts else None), n_steps
+            data = self._prepare_fit(concatenate_transitions(parts) if parts else None)
             with epoch_bar() as bar:
                 epochs, loss, accuracy = self.trainer.fit_until_plateau(
                     data, self.max_initial_epochs, self.plateau_tolerance, self.plateau_patience, bar
                 )
+            fit = {"random_steps": float(n_steps), "epochs": float(epochs), "loss": loss, "accuracy": accuracy}
+            classes = self.trainer.loss_classes
         self.buffer.add(data)
         self.representation.fitted.fill_(True)
         self.initial_phase_stats = {
             "transitions": float(data.size),
-            "random_steps": float(random_steps),
-            "given_transitions": float(0 if self.initial_transitions is None else self.initial_transitions.size),
-            "epochs": float(epochs),
-            "loss": loss,
-            # an unlearned table's loss, to compare with (the rounds measure theirs over all actions)
-            "uniform_loss": float(np.log(self.representation.n_actions if rounds else self.trainer.loss_classes)),
-            "accuracy": accuracy,
+            "given_transitions": float(given),
+            **fit,
+            "uniform_loss": float(np.log(classes)),  # an unlearned table's loss, to compare with
             "collect_time_s": collect_time,
             "fit_time_s": time.perf_counter() - start - collect_time,
+            **geometry_of(self.representation, wrapper.venv),
         }
-        if rounds:
-            last = rounds[-1]
-            self.initial_phase_stats.update(
-                rounds=float(len(rounds)), held_out_loss=last.held_out_loss, gap_share=last.gap_share
-            )
-        self.initial_phase_stats.update(geometry_of(self.representation, wrapper.venv))
         self._log_table_picture()
         for key, value in self.initial_phase_stats.items():
             self.logger.record(f"pgra/initial_{key}", value)
@@ -445,22 +438,8 @@ class ActionRepresentationCallback(BaseCallback):
         return {"epochs": float(epochs), "loss": loss, "accuracy": accuracy, "fit_time_s": time.perf_counter() - start}
 
     def _prepare_fit(self, data: Transitions | None) -> Transitions:
-        """Before the first fit: refuse an empty phase, check for an echo, standardise ĝ's inputs. :return: ``data``"""
         assert self.wrapper is not None
-        if data is None or data.size == 0:
-            raise ValueError(
-                "The initial phase has no transition to fit: its random steps kept none under "
-                f"transition_filter={self.wrapper.informative_key!r}. Take more steps, or pass initial_transitions."
-            )
-        self._check_action_echo(data)
-        self.representation.fit_input_normalization(*self.trainer.to_tensors(data)[::2])
-        return data
-
-    def _check_action_echo(self, data: Transitions) -> None:
-        representation = self.representation
-        echo = action_echo(representation.observation_space, data, representation.g_inputs, seed=self.seed or 0)
-        if echo.decodes_actions:
-            warnings.warn(f"PG-RA's initial phase: {echo.describe()}", stacklevel=4)
+        return prepare_first_fit(self.trainer, data, self.wrapper.informative_key, self.seed or 0)
 
     def _restart_episodes(self) -> None:
         # The random phase stepped the envs: start RL from a fresh reset, through every wrapper.

@@ -48,6 +48,19 @@ class EmbeddingSpace(spaces.Box):
         self.representation_kwargs = dict(representation_kwargs)
         self.representation = representation
 
+    @classmethod
+    def of_table(cls, representation: ActionRepresentation, bound: float = 10.0) -> EmbeddingSpace:
+        """:return: The space of this table, carrying it and its layout (the inverse of :meth:`build_representation`)."""
+        rep = representation
+        kwargs: dict[str, Any] = dict(
+            observation_space=rep.observation_space, metric=rep.metric, g_net_arch=rep.g_net_arch, temperature=rep.temperature
+        )
+        if rep.g_inputs is not None:
+            kwargs["g_inputs"] = rep.g_inputs
+        if rep.action_features is not None:  # the width only: the features are saved with the weights
+            kwargs.update(action_features=rep.action_features.shape[1], feature_net_arch=rep.feature_net_arch)
+        return cls(rep.n_actions, rep.embedding_dim, kwargs, bound=bound, representation=rep)
+
     def build_representation(self) -> ActionRepresentation:
         """:return: A new (untrained) module of the right shape, e.g. to load saved weights into."""
         representation = ActionRepresentation(

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common import callbacks as sb3_callbacks
 
+from sb3_pgra.diagnostics import action_echo
 from sb3_pgra.trainer import RepresentationTrainer
 from sb3_pgra.transitions import Transitions, concatenate_transitions, select_rows
 
@@ -60,6 +61,39 @@ def auto_initial_phase_steps(n_actions: int, feature_rows: bool = False) -> int:
     :param feature_rows: The rows come from ``action_features``
     """
     return 20_000 if feature_rows else max(20_000, 50 * int(n_actions))
+
+
+PHASE_SIZES = ("auto", "adaptive", "fixed")  # initial_phase_steps' named sizes
+
+
+def phase_size(
+    setting: int | str, n_actions: int, feature_rows: bool, full_softmax: bool, given: bool, on_policy: bool
+) -> int | AdaptiveSize:
+    """
+    The initial phase's random steps for ``initial_phase_steps=setting``: an int as it is; a named
+    size (:data:`PHASE_SIZES`) 0 when transitions are given. ``"fixed"``:
+    :func:`auto_initial_phase_steps`. ``"adaptive"``: rounds until the table generalises
+    (:class:`AdaptiveSize`), for a free table (rows from features take the fixed 20k).
+    ``"auto"``: ``"adaptive"`` for an on-policy learner (A2C, PPO, TRPO), whose Gaussian explores
+    from its own mean, and ``"fixed"`` for an off-policy one (DDPG, TD3), whose uniform warm-up
+    explores through the table's spread over the box, which the adaptive rule's earlier stop
+    narrows (measured: ``benchmarks/RESULTS.md``, "A user's first hour").
+
+    :param n_actions: |A|
+    :param feature_rows: The rows come from ``action_features``
+    :param full_softmax: The later updates use the full softmax
+    :param given: ``initial_transitions`` are given
+    :param on_policy: The learner is on-policy (SB3's ``OnPolicyAlgorithm``)
+    """
+    if not isinstance(setting, str):
+        return int(setting)
+    if given:
+        return 0
+    cap = auto_initial_phase_steps(n_actions, feature_rows)
+    rounds = setting == "adaptive" or (setting == "auto" and on_policy)
+    if feature_rows or not rounds:
+        return cap
+    return AdaptiveSize.for_actions(n_actions, cap, full_softmax)
 
 
 @contextmanager
@@ -197,6 +231,46 @@ def fit_in_rounds(
             return concatenate_transitions([train, held]), records
         train = concatenate_transitions([train, held, collect(more)])
         steps += more
+
+
+def prepare_first_fit(
+    trainer: RepresentationTrainer, data: Transitions | None, informative_key: str | None, seed: int
+) -> Transitions:
+    """
+    Before a table's first fit: refuse an empty phase, warn if the observations echo the action
+    (:func:`~sb3_pgra.diagnostics.action_echo`), standardise ĝ's inputs.
+
+    :param trainer: The table's trainer
+    :param data: The phase's transitions
+    :param informative_key: The filter the random steps were kept by (named in the error)
+    :param seed: The echo check's seed
+    :return: ``data``
+    """
+    if data is None or data.size == 0:
+        raise ValueError(
+            "The initial phase has no transition to fit: its random steps kept none under "
+            f"transition_filter={informative_key!r}. Take more steps, or pass initial_transitions."
+        )
+    representation = trainer.representation
+    echo = action_echo(representation.observation_space, data, representation.g_inputs, seed=seed)
+    if echo.decodes_actions:
+        warnings.warn(f"PG-RA's initial phase: {echo.describe()}", stacklevel=4)
+    representation.transition_encoder.fit_input_normalization(*trainer.to_tensors(data)[::2])
+    return data
+
+
+def rounds_statistics(rounds: list[RoundRecord]) -> dict[str, float]:
+    """:return: An adaptive phase's figures: its random steps, epochs, rounds, and the last round's losses and accuracy"""
+    last = rounds[-1]
+    return {
+        "random_steps": float(last.random_steps),
+        "epochs": float(sum(record.epochs for record in rounds)),
+        "loss": last.training_loss,
+        "accuracy": last.accuracy,
+        "rounds": float(len(rounds)),
+        "held_out_loss": last.held_out_loss,
+        "gap_share": last.gap_share,
+    }
 
 
 # A phase whose loss is less than 1% below the untrained table's has learned nothing.

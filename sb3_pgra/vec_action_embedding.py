@@ -17,7 +17,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepR
 from sb3_pgra.action_representation import ActionRepresentation
 from sb3_pgra.approximate_index import ApproximateIndex
 from sb3_pgra.embedding_space import EmbeddingSpace, PolicyEmbeddings  # EmbeddingSpace: where earlier saved models pickled it
-from sb3_pgra.table_spec import validate_table_spec
+from sb3_pgra.table_spec import check_shared_table, validate_table_spec
 from sb3_pgra.transitions import (
     Transitions,
     check_finite_observations,
@@ -63,7 +63,7 @@ class VecActionEmbedding(VecEnvWrapper):
 
     Whose table it maps through, explicitly: a model built on this wrapper takes the wrapper's
     table (one table for env and policy); the callback gives the wrapper the model's table (after
-    ``A2C.load(path, env=...)``); :func:`sync_action_representation` gives an evaluation env the
+    ``A2C.load(path, env=...)``); :func:`~sb3_pgra.sync_action_representation` gives an evaluation env the
     training env's or a model's; ``action_representation=`` shares one from the start. A wrapper
     left with a random table that nothing fitted, gave or holds (an evaluation env) maps the
     embeddings a PG-RA policy predicts through that policy's table (they name it:
@@ -160,24 +160,17 @@ class VecActionEmbedding(VecEnvWrapper):
                 g_inputs,
             )
         else:
-            shared = action_representation
-            arch = None if g_net_arch is None else tuple(g_net_arch)
-            inputs = None if g_inputs is None else tuple(g_inputs)
-            settings = (("embedding_dim", embedding_dim, shared.embedding_dim), ("metric", metric, shared.metric),
-                        ("g_net_arch", arch, shared.g_net_arch), ("temperature", temperature, shared.temperature),
-                        ("g_inputs", inputs, shared.g_inputs))  # fmt: skip
-            conflicts = [name for name, value, own in settings if value is not None and value != own]
-            given = {
-                "initial_embeddings": initial_embeddings,
-                "action_features": action_features,
-                "feature_net_arch": feature_net_arch,
-            }
-            conflicts += [name for name, value in given.items() if value is not None]
-            if conflicts:
-                raise ValueError(
-                    f"{', '.join(conflicts)} conflict with the shared action_representation: pass only "
-                    "action_representation (its table fixes them), or build a new table without it."
-                )
+            check_shared_table(
+                action_representation,
+                embedding_dim=embedding_dim,
+                metric=metric,
+                g_net_arch=None if g_net_arch is None else tuple(g_net_arch),
+                temperature=temperature,
+                g_inputs=None if g_inputs is None else tuple(g_inputs),
+                initial_embeddings=initial_embeddings,
+                action_features=action_features,
+                feature_net_arch=feature_net_arch,
+            )
         self.recording = False
         self.informative_key: str | None = None
         self._recorded: list[tuple[VecEnvObs, np.ndarray, VecEnvObs, np.ndarray, np.ndarray]] = []
@@ -232,15 +225,7 @@ class VecActionEmbedding(VecEnvWrapper):
             )
 
     def _make_space(self) -> EmbeddingSpace:
-        rep = self.action_representation
-        kwargs: dict[str, Any] = dict(
-            observation_space=rep.observation_space, metric=rep.metric, g_net_arch=rep.g_net_arch, temperature=rep.temperature
-        )
-        if rep.g_inputs is not None:
-            kwargs["g_inputs"] = rep.g_inputs
-        if rep.action_features is not None:  # the width only: the features are saved with the weights
-            kwargs.update(action_features=rep.action_features.shape[1], feature_net_arch=rep.feature_net_arch)
-        return EmbeddingSpace(rep.n_actions, rep.embedding_dim, kwargs, bound=self.action_bound, representation=rep)
+        return EmbeddingSpace.of_table(self.action_representation, self.action_bound)
 
     def publish_action_space(self, model: BaseAlgorithm | None = None, env: VecEnv | None = None) -> None:
         """
@@ -268,7 +253,7 @@ class VecActionEmbedding(VecEnvWrapper):
         """
         Map through another module from now on, e.g. ``model.policy.action_representation`` after
         ``A2C.load(path, env=...)`` (the :class:`~sb3_pgra.ActionRepresentationCallback` does this
-        itself; :func:`sync_action_representation` finds the wrapper in a stack of VecEnv wrappers).
+        itself; :func:`~sb3_pgra.sync_action_representation` finds the wrapper in a stack of VecEnv wrappers).
 
         :param action_representation: The module to use; its table must have one row per action
         """
@@ -472,35 +457,3 @@ class VecActionEmbedding(VecEnvWrapper):
             raise TypeError(f"{load_path} does not hold a VecActionEmbedding (got {type(wrapper).__name__}).")
         wrapper.set_venv(venv)
         return wrapper
-
-
-def sync_action_representation(source: VecEnv | BaseAlgorithm, eval_env: VecEnv) -> None:
-    """
-    Give ``eval_env``'s :class:`VecActionEmbedding` the table of ``source``, as SB3's
-    ``sync_envs_normalization`` gives an evaluation env the training env's ``VecNormalize``
-    statistics. The module is shared, not copied: the evaluation env follows it as it learns.
-
-    :param source: A PG-RA model (its policy's table) or a VecEnv with a :class:`VecActionEmbedding`
-        in its wrapper stack (that wrapper's table)
-    :param eval_env: A VecEnv with a :class:`VecActionEmbedding` in its wrapper stack
-    """
-    if isinstance(source, BaseAlgorithm):
-        table = getattr(source.policy, "action_representation", None)
-        if not isinstance(table, ActionRepresentation):
-            raise TypeError(f"{type(source.policy).__name__} holds no action table: pass a PG-RA model (PGRAPolicy).")
-    else:
-        wrapper = unwrap_vec_wrapper(source, VecActionEmbedding)
-        if not isinstance(wrapper, VecActionEmbedding):
-            raise TypeError(f"{type(source).__name__} has no VecActionEmbedding in its wrapper stack: pass the training env.")
-        table = wrapper.action_representation
-    target = unwrap_vec_wrapper(eval_env, VecActionEmbedding)
-    if not isinstance(target, VecActionEmbedding):
-        raise TypeError(
-            f"The evaluation env ({type(eval_env).__name__}) has no VecActionEmbedding in its wrapper stack: wrap it, "
-            "VecActionEmbedding(venv, embedding_dim=d), before syncing."
-        )
-    if target.action_representation is not table:
-        target.set_action_representation(table)
-        target.publish_action_space(env=eval_env)  # wrappers above it carry the new table's space
-    else:
-        target.table_given = True

@@ -89,7 +89,7 @@ def test_held_out_actions_get_rows_near_their_structural_peers():
         th.manual_seed(0)
         rep = ActionRepresentation(venv.observation_space, 64, 2, **kwargs)
         trainer = RepresentationTrainer(rep, 1e-2, 512, None, np.random.default_rng(0))
-        rep.fit_input_normalization(*trainer.to_tensors(data)[::2])
+        rep.transition_encoder.fit_input_normalization(*trainer.to_tensors(data)[::2])
         trainer.fit_until_plateau(data, 100, 2e-3, 3)
         table = rep.action_embeddings().detach().numpy()
         r2[name] = (structure_r2(table[seen], truth[seen]), structure_r2(table[held], truth[held]))

@@ -128,7 +128,7 @@ def toy_problem(
     actions = rng.integers(n_actions, size=size)
     tensors = th.as_tensor(obs), th.as_tensor(actions), th.as_tensor(obs + 0.2 * moves[actions])
     rep = ActionRepresentation(spaces.Box(-2, 2, shape=(2,), dtype=np.float32), n_actions, 2, temperature=temperature)
-    rep.fit_input_normalization(tensors[0], tensors[2])
+    rep.transition_encoder.fit_input_normalization(tensors[0], tensors[2])
     return rep, tensors, rng
 
 
@@ -145,7 +145,7 @@ def test_supervised_loss_learns_which_action_caused_the_transition():
     assert rep.accuracy(*tensors) > 0.9
     # P̂ is a softmax over negative squared distances divided by τ: the logits agree with that definition.
     logits = rep.action_logits(tensors[0][:5], tensors[2][:5])
-    g = rep.encode_transitions(tensors[0][:5], tensors[2][:5])
+    g = rep.transition_encoder.encode(tensors[0][:5], tensors[2][:5])
     neg_dist = -(th.cdist(g, rep.action_embeddings()) ** 2) / rep.current_temperature()
     th.testing.assert_close(th.log_softmax(logits, 1), th.log_softmax(neg_dist, 1), atol=1e-4, rtol=1e-4)
 
@@ -259,7 +259,7 @@ def test_an_rl_step_that_leaves_the_table_alone_keeps_the_mapping_cache():
 def test_a_fixed_temperature_divides_dot_product_logits():
     rep = ActionRepresentation(random_obs_space(3), 8, 2, metric="dot", temperature=2.0)
     obs, next_obs = th.rand(5, 3), th.rand(5, 3)
-    expected = rep.encode_transitions(obs, next_obs) @ rep.action_embeddings().T / 2.0
+    expected = rep.transition_encoder.encode(obs, next_obs) @ rep.action_embeddings().T / 2.0
     th.testing.assert_close(rep.action_logits(obs, next_obs), expected)
     assert rep.logit_scale() == 0.5 and rep.current_temperature() == 2.0
 
@@ -270,11 +270,11 @@ def test_encoder_inputs_are_standardised_and_deep_encoders_keep_every_layer():
     assert [(layer.in_features, layer.out_features) for layer in linears] == [(6, 16), (16, 8), (8, 2)]
     obs = th.rand(400, 3) + 5.0  # far from zero mean and unit scale
     next_obs = obs + 0.1 * th.randn(400, 3)
-    rep.fit_input_normalization(obs, next_obs)
-    inputs = rep.encoder_inputs(obs, next_obs)
+    rep.transition_encoder.fit_input_normalization(obs, next_obs)
+    inputs = rep.transition_encoder.inputs(obs, next_obs)
     th.testing.assert_close(inputs.mean(dim=0), th.zeros(6), atol=1e-4, rtol=0)
     th.testing.assert_close(inputs.std(dim=0), th.ones(6), atol=1e-4, rtol=0)
-    assert rep.encode_transitions(obs, next_obs).shape == (400, 2)
+    assert rep.transition_encoder.encode(obs, next_obs).shape == (400, 2)
 
 
 def test_table_initialisation_stays_in_its_bounds():
@@ -361,15 +361,15 @@ def test_g_inputs_name_the_parts_g_reads_by_key_or_column():
     obs = {"pos": th.rand(5, 2), "echo": th.tensor([0, 1, 2, 0, 1])}
     next_obs = {"pos": th.rand(5, 2), "echo": th.tensor([2, 2, 0, 1, 0])}
     other_echo = {"pos": next_obs["pos"], "echo": th.tensor([0, 0, 0, 0, 0])}
-    th.testing.assert_close(rep.encode_transitions(obs, next_obs), rep.encode_transitions(obs, other_echo))
+    th.testing.assert_close(rep.transition_encoder.encode(obs, next_obs), rep.transition_encoder.encode(obs, other_echo))
     # Keys left out are never flattened (an id's one-hot costs nothing): ĝ runs without them.
-    only_pos = rep.encode_transitions({"pos": obs["pos"]}, {"pos": next_obs["pos"]})
-    th.testing.assert_close(only_pos, rep.encode_transitions(obs, next_obs))
+    only_pos = rep.transition_encoder.encode({"pos": obs["pos"]}, {"pos": next_obs["pos"]})
+    th.testing.assert_close(only_pos, rep.transition_encoder.encode(obs, next_obs))
     by_column = ActionRepresentation(space, n_actions=3, embedding_dim=2, g_inputs=[3, 4])  # the same part, by index
     assert by_column.transition_encoder[0].in_features == 4
     full = ActionRepresentation(space, n_actions=3, embedding_dim=2)
     assert full.transition_encoder[0].in_features == 10
-    assert not th.allclose(full.encode_transitions(obs, next_obs), full.encode_transitions(obs, other_echo))
+    assert not th.allclose(full.transition_encoder.encode(obs, next_obs), full.transition_encoder.encode(obs, other_echo))
     restored = pickle.loads(pickle.dumps(rep))
     assert restored.g_inputs == ("pos",)
-    th.testing.assert_close(restored.encode_transitions(obs, next_obs), rep.encode_transitions(obs, next_obs))
+    th.testing.assert_close(restored.transition_encoder.encode(obs, next_obs), rep.transition_encoder.encode(obs, next_obs))

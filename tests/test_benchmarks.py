@@ -333,7 +333,7 @@ def test_the_initial_phase_measurement_prints_its_tables(capsys):
     initial_phase.main(["--envs", "maze4", "--seeds", "0", "--curve", "500", "1000"])
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| maze4")]
     assert [row.split(" | ")[2] for row in rows] == ["500", "1,000"]
-    row = initial_phase.phase_row("maze4", seed=0)  # the default phase: max(20k, 50 per action) random steps
+    row = initial_phase.phase_row("maze4", seed=0, size="fixed")  # max(20k, 50 per action) random steps
     assert row["random_steps"] == 20_000 and row["n_actions"] == 16 and row["loss"] < row["uniform_loss"]
 
 

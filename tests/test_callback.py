@@ -144,9 +144,9 @@ def test_without_an_initial_phase_inputs_are_standardised_on_the_first_batch():
     representation = model.policy.action_representation
     callback = ActionRepresentationCallback(initial_phase_steps=0, batch_size=64)
     model.learn(32, callback=callback)  # 32 transitions < one batch: nothing trained yet
-    assert not bool(representation.fitted) and th.all(representation.input_std == 1)
+    assert not bool(representation.fitted) and th.all(representation.transition_encoder.input_std == 1)
     model.learn(64, callback=callback, reset_num_timesteps=False)
-    assert bool(representation.fitted) and not th.all(representation.input_std == 1)
+    assert bool(representation.fitted) and not th.all(representation.transition_encoder.input_std == 1)
 
 
 class HalfShownEnv(gym.Env):
@@ -221,7 +221,8 @@ def test_a_learned_temperature_keeps_the_maze_table_off_the_box_edge():
     set_random_seed(1)
     venv = maze_venv(8, n_envs=8, seed=1)
     model = A2C(PGRAPolicy, VecActionEmbedding(venv, embedding_dim=2, temperature="learned"), n_steps=5, seed=1)
-    callback = ActionRepresentationCallback(freeze=True)
+    # The fixed phase: what an off-policy learner gets by default, whose warm-up explores the box
+    callback = ActionRepresentationCallback(initial_phase_steps="fixed", freeze=True)
     model.learn(1, callback=callback)
     representation = model.policy.action_representation
     table = representation.action_embeddings().detach().numpy()
@@ -334,8 +335,8 @@ def test_the_initial_phase_standardises_the_encoders_inputs_on_its_own_data():
     data = callback.buffer.contents()  # the phase's data, nothing else yet
     inputs = np.hstack([data.observations, data.next_observations - data.observations])
     representation = model.policy.action_representation
-    np.testing.assert_allclose(representation.input_mean.numpy(), inputs.mean(axis=0), atol=1e-5)
-    np.testing.assert_allclose(representation.input_std.numpy(), inputs.std(axis=0, ddof=1), rtol=1e-3)
+    np.testing.assert_allclose(representation.transition_encoder.input_mean.numpy(), inputs.mean(axis=0), atol=1e-5)
+    np.testing.assert_allclose(representation.transition_encoder.input_std.numpy(), inputs.std(axis=0, ddof=1), rtol=1e-3)
 
 
 def test_the_table_goes_to_the_embedding_projector_labelled_by_item_id(tmp_path):
@@ -422,14 +423,15 @@ def test_table_images_come_every_k_updates_and_the_input_standardisation_stays()
 
     def spy() -> None:
         pictured.append(callback.n_updates)
-        standardisation.append(representation.input_mean.clone())
+        standardisation.append(representation.transition_encoder.input_mean.clone())
         original()
 
     callback._log_table_picture = spy
     model.learn(2000, callback=callback)
     assert callback.n_updates >= 6
     assert pictured == [0] + [update for update in range(1, callback.n_updates + 1) if update % 3 == 0]
-    th.testing.assert_close(representation.input_mean, standardisation[0])  # fitted once, in the initial phase
+    # fitted once, in the initial phase
+    th.testing.assert_close(representation.transition_encoder.input_mean, standardisation[0])
 
 
 def test_an_explicit_seed_fixes_the_random_phase_whatever_the_models():

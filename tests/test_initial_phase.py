@@ -1,10 +1,17 @@
 import numpy as np
 import pytest
-from stable_baselines3 import A2C
+from stable_baselines3 import A2C, DDPG
 from stable_baselines3.common.utils import set_random_seed
 
-from sb3_pgra import ActionRepresentation, ActionRepresentationCallback, PGRAPolicy, VecActionEmbedding, structure_r2
-from sb3_pgra.initial_phase import AdaptiveSize, fit_in_rounds
+from sb3_pgra import (
+    ActionRepresentation,
+    ActionRepresentationCallback,
+    PGRAPolicy,
+    PGRATD3Policy,
+    VecActionEmbedding,
+    structure_r2,
+)
+from sb3_pgra.initial_phase import AdaptiveSize, fit_in_rounds, phase_size
 from sb3_pgra.trainer import RepresentationTrainer
 from sb3_pgra.transitions import collect_random_transitions
 from tests.conftest import maze_venv
@@ -32,7 +39,7 @@ def rounds_on_maze(rule: AdaptiveSize, seed: int = 0):
         return collect_random_transitions(venv, steps, np.random.default_rng(len(taken)))
 
     def prepare(data):
-        representation.fit_input_normalization(*trainer.to_tensors(data)[::2])
+        representation.transition_encoder.fit_input_normalization(*trainer.to_tensors(data)[::2])
 
     data, records = fit_in_rounds(rule, trainer, collect, prepare, max_epochs=100)
     return venv, representation, data, records, taken
@@ -74,5 +81,33 @@ def test_the_callbacks_adaptive_phase_fits_a_maze_table_from_fewer_steps(capsys)
     assert stats["structure_r2"] > 0.82  # measured 0.85-0.88; the default's 0.86
     out = capsys.readouterr().out
     assert "in rounds, 2,048 (8 per action of 256) doubling up to 20,000" in out and "rounds)" in out
-    with pytest.raises(ValueError, match="'auto', 'adaptive' or an int"):
+    with pytest.raises(ValueError, match="'auto', 'adaptive', 'fixed' or an int"):
         ActionRepresentationCallback(initial_phase_steps="sometimes")
+
+
+def test_each_named_size_gives_its_phase():
+    def size(setting, on_policy=True, feature_rows=False, given=False):
+        return phase_size(setting, 2000, feature_rows, full_softmax=True, given=given, on_policy=on_policy)
+
+    rounds = AdaptiveSize.for_actions(2000, 100_000)
+    assert size("auto") == size("adaptive") == size("adaptive", on_policy=False) == rounds
+    assert size("auto", on_policy=False) == size("fixed") == size("fixed", on_policy=False) == 100_000
+    assert size("auto", feature_rows=True) == size("adaptive", feature_rows=True) == 20_000  # no rounds for h
+    assert size("auto", given=True) == size("fixed", given=True) == 0 and size(3000, given=True) == 3000
+
+
+@pytest.mark.parametrize("algorithm", ["a2c", "ddpg"])
+def test_the_default_phase_takes_rounds_for_on_policy_learners_and_the_fixed_size_for_off_policy_ones(algorithm):
+    set_random_seed(0)
+    env = VecActionEmbedding(maze_venv(4, n_envs=8, seed=0), embedding_dim=2)
+    if algorithm == "a2c":
+        model = A2C(PGRAPolicy, env, n_steps=5, seed=0)
+    else:
+        model = DDPG(PGRATD3Policy, env, learning_starts=10, seed=0)
+    callback = ActionRepresentationCallback(freeze=True, seed=0, verbose=0)
+    model.learn(1, callback=callback)
+    stats = callback.initial_phase_stats
+    if algorithm == "a2c":
+        assert stats["rounds"] >= 1 and stats["random_steps"] < 20_000
+    else:  # the uniform warm-up explores through the table's spread: the full phase
+        assert "rounds" not in stats and stats["random_steps"] == 20_000

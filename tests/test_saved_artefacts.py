@@ -4,6 +4,7 @@ import warnings
 from pathlib import Path
 
 import numpy as np
+import torch as th
 from conftest import maze_venv
 from stable_baselines3 import A2C
 
@@ -25,6 +26,12 @@ def test_a_saved_model_and_wrapper_load_and_map_as_they_did():
         infos = wrapper.step(saved["embeddings"][:2])[3]
     assert [info["discrete_action"] for info in infos] == saved["mapped"][:2].tolist()
     assert not hasattr(wrapper.action_representation, "_owner_ref")
+    # ĝ was saved as a plain Sequential beside the table's standardisation buffers: both ways in keep it whole.
+    obs = th.as_tensor(saved["observations"])
+    from_zip = model.policy.action_representation.transition_encoder
+    from_pickle = wrapper.action_representation.transition_encoder
+    assert not th.all(from_zip.input_std == 1)  # the fitted standardisation, not a fresh one
+    th.testing.assert_close(from_zip.encode(obs, obs.flip(0)), from_pickle.encode(obs, obs.flip(0)))
 
 
 def test_a_saved_model_given_a_fresh_env_maps_its_predictions_through_its_table():
