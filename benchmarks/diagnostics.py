@@ -79,7 +79,7 @@ from .references import evaluate_policy_returns, most_likely_next, one_step_gree
 def fitted_model(
     n_actuators: int,
     seed: int,
-    transitions: int | str = "auto",
+    transitions: int | str = "fixed",
     temperature: float | str = 1.0,
     g_net_arch: tuple[int, ...] = (),
     given: Transitions | None = None,
@@ -271,7 +271,10 @@ def exploration_report(n_actuators: int, steps: int, seeds: list[int], episodes:
             policy_kwargs = dict(log_std_init=0.239, squash_mean=True, **extra)
             model = A2C(PGRAPolicy, VecActionEmbedding(venv, embedding_dim=2), seed=seed, policy_kwargs=policy_kwargs)
             probe = CoverageProbe()
-            model.learn(steps, callback=[ActionRepresentationCallback(freeze=True, seed=seed, verbose=0), probe])
+            model.learn(
+                steps,
+                callback=[ActionRepresentationCallback(initial_phase_steps="fixed", freeze=True, seed=seed, verbose=0), probe],
+            )
             print(f"- {name}, seed {seed}: " + " ".join(f"{cells}/{goals}" for cells, goals in probe.windows), flush=True)
 
 
@@ -321,8 +324,8 @@ def table_structure(model: A2C, domain_name: str, held_out) -> dict[str, float]:
 def recommender_table_report(env_ids: list[str], seeds: list[int], logged: int, online_steps: int) -> None:
     """The table from each initial-phase source, then after online updates on all vs followed transitions."""
     sources = {
-        "random actions, all transitions": dict(initial_phase_steps="auto", transition_filter=None),
-        "random actions, followed only": dict(initial_phase_steps="auto", transition_filter="accepted"),
+        "random actions, all transitions": dict(initial_phase_steps="fixed", transition_filter=None),
+        "random actions, followed only": dict(initial_phase_steps="fixed", transition_filter="accepted"),
         f"click log ({logged} transitions)": dict(initial_phase_steps=0, logged=logged),
     }
     print("| env | seed | initial phase | online updates | transitions fitted | epochs | loss (uniform) "
@@ -582,7 +585,9 @@ def main(argv: list[str] | None = None) -> None:
     table = sub.add_parser("table")
     table.add_argument("--mazes", nargs="+", type=int, default=[4, 8, 12])
     table.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    table.add_argument("--transitions", type=int, default=None, help="initial-phase size (default: auto)")
+    table.add_argument(
+        "--transitions", type=int, default=None, help="initial-phase size (default: the fixed size, 50 per action)"
+    )
     table.add_argument("--temperatures", nargs="+", type=lambda t: t if t == "learned" else float(t), default=[1.0],
                        help="softmax temperatures τ: numbers or 'learned'")  # fmt: skip
     table.add_argument("--g-net-arch", nargs="*", type=int, default=[], help="hidden layers of ĝ (default: none)")
@@ -634,7 +639,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     th.set_num_threads(1)
     if args.command == "table":
-        transitions = args.transitions or "auto"
+        transitions = args.transitions or "fixed"
         table_report(args.mazes, args.seeds, transitions, args.temperatures, tuple(args.g_net_arch), args.bit_rows)
     elif args.command == "obstruction":
         obstruction_report(args.mazes, args.seeds, tuple(args.g_net_arch))

@@ -277,10 +277,9 @@ class ActionRepresentation(nn.Module):
     def _upgrade_transition_encoder(self) -> None:
         layers = self._modules.pop("transition_encoder")
         assert isinstance(layers, nn.Sequential)
-        encoder = TransitionEncoder(self.observation_space, self.embedding_dim, self.g_net_arch, self.g_inputs)
-        state = {name: self._buffers.pop(name) for name in ("input_mean", "input_std")}
-        encoder.load_state_dict({**layers.state_dict(), **state})
-        self.transition_encoder = encoder.to(self.device)
+        mean, std = self._buffers.pop("input_mean"), self._buffers.pop("input_std")
+        assert mean is not None and std is not None  # registered with ĝ's layers
+        self.transition_encoder = TransitionEncoder.from_layers(layers, self.observation_space, self.g_inputs, mean, std)
 
     # --- f̂ -----------------------------------------------------------------------------------
     def action_embeddings(self) -> th.Tensor:

@@ -312,8 +312,8 @@ class ActionRepresentationCallback(BaseCallback):
         returns ``initial_phase_stats``.
 
         :param n_steps: Number of random-action env steps, or the rule that takes them in rounds
-            until the table generalises (:class:`~sb3_pgra.initial_phase.AdaptiveSize`,
-            ``initial_phase_steps="adaptive"`` on a free table)
+            until the table generalises (:class:`~sb3_pgra.initial_phase.AdaptiveSize`:
+            :func:`~sb3_pgra.initial_phase.phase_size` of ``initial_phase_steps``)
         :param progress_bar: Show a bar for the random steps and one for the fitting epochs (with
             the loss), as SB3's ``learn(progress_bar=True)`` does for training, which turns them on
         """
@@ -353,11 +353,15 @@ class ActionRepresentationCallback(BaseCallback):
         self.representation.fitted.fill_(True)
         self.initial_phase_stats = {
             "transitions": float(data.size),
+            "random_steps": fit.pop("random_steps"),
             "given_transitions": float(given),
-            **fit,
+            "epochs": fit.pop("epochs"),
+            "loss": fit.pop("loss"),
             "uniform_loss": float(np.log(classes)),  # an unlearned table's loss, to compare with
+            "accuracy": fit.pop("accuracy"),
             "collect_time_s": collect_time,
             "fit_time_s": time.perf_counter() - start - collect_time,
+            **fit,  # the rounds' own figures
             **geometry_of(self.representation, wrapper.venv),
         }
         self._log_table_picture()

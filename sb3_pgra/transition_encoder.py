@@ -47,9 +47,36 @@ class TransitionEncoder(nn.Sequential):
     ):
         view = ObservationView(observation_space, g_inputs)
         super().__init__(*mlp_layers(2 * view.width, net_arch, embedding_dim))
-        self.observation_space, self.g_inputs, self.view = observation_space, g_inputs, view
-        self.register_buffer("input_mean", th.zeros(2 * view.width))
-        self.register_buffer("input_std", th.ones(2 * view.width))
+        self._attach(observation_space, g_inputs, th.zeros(2 * view.width), th.ones(2 * view.width))
+
+    @classmethod
+    def from_layers(
+        cls,
+        layers: nn.Sequential,
+        observation_space: spaces.Space,
+        g_inputs: Sequence[str] | Sequence[int] | None,
+        input_mean: th.Tensor,
+        input_std: th.Tensor,
+    ) -> TransitionEncoder:
+        """:return: ĝ made of these layers and standardisation, as they are (no new draws: a loaded model's)."""
+        encoder = cls.__new__(cls)
+        nn.Sequential.__init__(encoder, *layers)
+        encoder._attach(observation_space, g_inputs, input_mean, input_std)
+        return encoder.train(layers.training)
+
+    def _attach(
+        self, observation_space: spaces.Space, g_inputs: Sequence[str] | Sequence[int] | None, mean: th.Tensor, std: th.Tensor
+    ) -> None:
+        self.observation_space, self.g_inputs = observation_space, g_inputs
+        self.view = ObservationView(observation_space, g_inputs)
+        self.register_buffer("input_mean", mean)
+        self.register_buffer("input_std", std)
+
+    def __getitem__(self, idx: slice | int) -> nn.Sequential | nn.Module:
+        # A slice is layers only (nn.Sequential would call this class's constructor with them).
+        if isinstance(idx, slice):
+            return nn.Sequential(*list(self._modules.values())[idx])
+        return super().__getitem__(idx)
 
     def inputs(self, obs: th.Tensor | dict[str, th.Tensor], next_obs: th.Tensor | dict[str, th.Tensor]) -> th.Tensor:
         """

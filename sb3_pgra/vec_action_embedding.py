@@ -457,3 +457,12 @@ class VecActionEmbedding(VecEnvWrapper):
             raise TypeError(f"{load_path} does not hold a VecActionEmbedding (got {type(wrapper).__name__}).")
         wrapper.set_venv(venv)
         return wrapper
+
+
+def __getattr__(name: str) -> Any:
+    # Imported from here before it had its own module (table_sync imports this one, hence no plain import).
+    if name == "sync_action_representation":
+        from sb3_pgra.table_sync import sync_action_representation
+
+        return sync_action_representation
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -275,6 +275,8 @@ def test_encoder_inputs_are_standardised_and_deep_encoders_keep_every_layer():
     th.testing.assert_close(inputs.mean(dim=0), th.zeros(6), atol=1e-4, rtol=0)
     th.testing.assert_close(inputs.std(dim=0), th.ones(6), atol=1e-4, rtol=0)
     assert rep.transition_encoder.encode(obs, next_obs).shape == (400, 2)
+    before_tanh = rep.transition_encoder[:-1]  # a slice is its layers, as a plain Sequential's
+    th.testing.assert_close(th.tanh(before_tanh(inputs)), rep.transition_encoder.encode(obs, next_obs))
 
 
 def test_table_initialisation_stays_in_its_bounds():

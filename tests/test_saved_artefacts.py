@@ -18,7 +18,11 @@ def test_a_saved_model_and_wrapper_load_and_map_as_they_did():
     model = A2C.load(DATA / "a2c_pgra_maze4.zip")
     np.testing.assert_array_equal(model.policy.predict_discrete(saved["observations"]), saved["predicted"])
     assert model.action_space.representation is None  # the saved space names no table; the policy holds its own
+    th.manual_seed(0)
     wrapper = VecActionEmbedding.load(str(DATA / "vec_action_embedding_maze4.pkl"), maze_venv(4))
+    drawn = th.rand(3)
+    th.manual_seed(0)
+    th.testing.assert_close(drawn, th.rand(3))  # loading draws nothing: a seeded run after it goes on as before
     with warnings.catch_warnings():
         warnings.simplefilter("error", UnfittedTableWarning)  # its table was fitted before it was saved
         np.testing.assert_array_equal(wrapper.embeddings_to_actions(saved["embeddings"]), saved["mapped"])
