@@ -16,6 +16,7 @@ SHORT_BUDGETS = """
 import stable_baselines3.common.off_policy_algorithm as off_policy
 import stable_baselines3.common.on_policy_algorithm as on_policy
 import sb3_pgra.callbacks as callbacks
+import sb3_pgra.initial_phase as initial_phase
 
 BUDGET = 2_000
 
@@ -29,7 +30,7 @@ def cut(learn):
 
 on_policy.OnPolicyAlgorithm.learn = cut(on_policy.OnPolicyAlgorithm.learn)
 off_policy.OffPolicyAlgorithm.learn = cut(off_policy.OffPolicyAlgorithm.learn)
-callbacks.auto_initial_phase_steps = lambda n_actions, feature_rows=False: 4_000
+initial_phase.auto_initial_phase_steps = lambda n_actions, feature_rows=False: 4_000
 init = callbacks.ActionRepresentationCallback.__init__
 
 
@@ -73,3 +74,16 @@ def test_readme_block_runs_as_written(block, tmp_path):
         [sys.executable, "-c", SHORT_BUDGETS + "\n" + block], cwd=tmp_path, capture_output=True, text=True, timeout=600
     )
     assert done.returncode == 0, f"stdout:\n{done.stdout}\nstderr:\n{done.stderr}"
+
+
+def test_the_short_budgets_reach_every_initial_phase():
+    # If the cut missed the phase's size (its function moved), the blocks would run their full phases.
+    probe = """
+from sb3_pgra.initial_phase import phase_size
+for on_policy in (True, False):
+    print(phase_size("auto", 4096, False, True, False, on_policy))
+"""
+    done = subprocess.run([sys.executable, "-c", SHORT_BUDGETS + probe], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    rounds, fixed = done.stdout.split("\n")[:2]
+    assert "max_steps=4000" in rounds and fixed == "4000"
