@@ -5,7 +5,7 @@ dimensions ``IndexIVFFlat``, the rows themselves) proposes each embedding's near
 cells nearest it, and the table's current rows choose among them
 (:meth:`~sb3_pgra.ActionRepresentation.map_to_actions`). faiss is an optional dependency:
 ``pip install "sb3-pgra[ann]"``. Measured against the exact mapping and hnswlib in
-benchmarks/RESULTS.md, "Large action sets", §38.
+benchmarks/RESULTS.md, "Large action sets", its approximate mapping.
 """
 
 from __future__ import annotations
@@ -73,12 +73,12 @@ class ApproximateIndex:
     :param n_lists: Cells of the inverted file (default: about ``sqrt(n_actions)``, a power of two)
     :param n_probe: Cells searched per embedding: recall against cost
     :param candidates: Rows proposed per embedding, among which the current rows choose (8: at
-        10^7 rows 32 found no more exact rows and cost 1.6-1.9x the time, RESULTS.md, §38). With masks
+        10^7 rows 32 found no more exact rows and cost 1.6-1.9x the time, RESULTS.md, "Large action sets"). With masks
         that leave few actions valid, raise it: a query whose candidates are all masked is searched exactly
     :param rebuild_every: Table changes seen by the mapping between rebuilds (default 1: a rebuild
         at every change; measured on Maze-2^16 with rows from features, where an update moves every
         row, one change left a stale index 0.62 recall on the box, 0.83 on the policy's own
-        embeddings: RESULTS.md, §38); ``None``: rebuild only when the number of actions changes
+        embeddings: RESULTS.md, "Large action sets"); ``None``: rebuild only when the number of actions changes
     :param seed: Seed of the training sample and of faiss's k-means
     :param threads: faiss's threads (default: torch's ``get_num_threads()``)
     """
@@ -144,7 +144,7 @@ class ApproximateIndex:
         metric = faiss.METRIC_L2 if table.metric == "euclidean" else faiss.METRIC_INNER_PRODUCT
         # Codes of 4 bits per coordinate, scanned 32 rows at a time in SIMD registers, rank the candidates
         # that the current rows choose among; in a few dimensions 16 levels cannot tell near rows apart,
-        # and the rows are stored whole (measured at d = 16 and 2: RESULTS.md, §38).
+        # and the rows are stored whole (measured at d = 16 and 2: RESULTS.md, "Large action sets").
         codes = f"PQ{dim}x4fs" if dim >= _CODED_DIM else "Flat"
         index = faiss.index_factory(dim, f"IVF{n_lists},{codes}", metric)  # IndexIVFPQFastScan or IndexIVFFlat
         index.cp.seed = self.seed
