@@ -375,3 +375,23 @@ def test_g_inputs_name_the_parts_g_reads_by_key_or_column():
     restored = pickle.loads(pickle.dumps(rep))
     assert restored.g_inputs == ("pos",)
     th.testing.assert_close(restored.transition_encoder.encode(obs, next_obs), rep.transition_encoder.encode(obs, next_obs))
+
+
+def test_a_pickle_from_before_g_had_its_module_loads_into_it_with_its_inputs_and_mode():
+    import pickle
+
+    space = spaces.Dict({"pos": spaces.Box(-1, 1, (2,)), "echo": spaces.Discrete(3)})
+    rep = ActionRepresentation(space, 10, 2, g_inputs=["pos"])
+    rep.transition_encoder.input_std.fill_(2.0)
+    rep.eval()
+    state = pickle.loads(pickle.dumps(rep)).__dict__
+    encoder = state["_modules"]["transition_encoder"]  # as pickled then: the layers, and the buffers on the table
+    state["_modules"]["transition_encoder"] = th.nn.Sequential(*encoder).train(False)
+    state["_buffers"].update(input_mean=encoder.input_mean, input_std=encoder.input_std)
+    old = ActionRepresentation.__new__(ActionRepresentation)
+    old.__setstate__(state)
+    obs = {"pos": th.rand(4, 2), "echo": th.tensor([0, 1, 2, 0])}
+    next_obs = {"pos": th.rand(4, 2), "echo": th.tensor([2, 2, 1, 0])}
+    th.testing.assert_close(old.transition_encoder.encode(obs, next_obs), rep.transition_encoder.encode(obs, next_obs))
+    assert not old.transition_encoder.training and old.transition_encoder.view.width == 2  # "pos" only
+    assert set(old._buffers) == {"action_features", "fitted", "retired"}

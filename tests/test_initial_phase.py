@@ -25,6 +25,13 @@ def test_the_adaptive_rule_scales_its_rounds_with_the_actions_and_keeps_to_its_c
     assert AdaptiveSize.for_actions(4096, 204_800, full_softmax=False).negative_samples is None  # the user's own loss
     tight = AdaptiveSize.for_actions(256, 4000)  # a cap below a first round and its held-out steps
     assert tight.first_round + tight.held_out == 4000 and tight.held_out == 800
+    exact = AdaptiveSize.for_actions(256, 4096)  # a cap that a first round and its held-out steps just fill
+    assert (exact.first_round, exact.held_out) == (2048, 2048)
+    tiny = AdaptiveSize.for_actions(256, 2)
+    assert (tiny.first_round, tiny.held_out) == (1, 1)
+    # the rounds' sampled softmax starts above 1,024 actions
+    assert AdaptiveSize.for_actions(1024, 51_200).negative_samples is None
+    assert AdaptiveSize.for_actions(1025, 51_250).negative_samples == 255
 
 
 def rounds_on_maze(rule: AdaptiveSize, seed: int = 0):
@@ -78,6 +85,7 @@ def test_the_callbacks_adaptive_phase_fits_a_maze_table_from_fewer_steps(capsys)
     assert stats["rounds"] >= 1 and stats["random_steps"] < 20_000  # the "auto" size
     assert stats["transitions"] == stats["random_steps"] == len(callback.buffer)
     assert stats["gap_share"] < 0.15 and stats["loss"] < stats["uniform_loss"] - 1.0
+    assert stats["loss"] <= stats["held_out_loss"] < stats["uniform_loss"] - 1.0  # the last round's held-out steps
     assert stats["structure_r2"] > 0.82  # measured 0.85-0.88; the default's 0.86
     out = capsys.readouterr().out
     assert "in rounds, 2,048 (8 per action of 256) doubling up to 20,000" in out and "rounds)" in out

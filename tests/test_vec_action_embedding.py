@@ -236,6 +236,8 @@ def test_sync_action_representation_gives_the_eval_env_the_models_or_the_trainin
         sync_action_representation(model, maze_venv(4))
     with pytest.raises(TypeError, match="pass the training env"):
         sync_action_representation(maze_venv(4), other_eval)
+    with pytest.raises(TypeError, match="holds no action table: pass a PG-RA model"):
+        sync_action_representation(A2C("MlpPolicy", maze_venv(4), n_steps=2), other_eval)
     with pytest.raises(ValueError, match="has 256 rows but the wrapped env has 16 actions"):
         sync_action_representation(A2C(PGRAPolicy, VecActionEmbedding(maze_venv(8), embedding_dim=2)), other_eval)
 
@@ -390,7 +392,14 @@ def test_a_shared_table_refuses_conflicting_settings():
     for conflict in (dict(g_net_arch=[16]), dict(temperature=1.0), dict(embedding_dim=3), dict(metric="dot")):
         with pytest.raises(ValueError, match=f"{next(iter(conflict))} conflict with the shared"):
             VecActionEmbedding(maze_venv(4), action_representation=shared, **conflict)
-    VecActionEmbedding(maze_venv(4), action_representation=shared, g_net_arch=[], temperature="learned")  # agreeing
+    # agreeing: each layout setting may repeat the shared table's own value
+    VecActionEmbedding(
+        maze_venv(4), action_representation=shared, embedding_dim=2, metric="euclidean", g_net_arch=[], temperature="learned"
+    )
+    with_inputs = ActionRepresentation(maze_venv(4).observation_space, 16, 2, g_inputs=[0, 1])
+    VecActionEmbedding(maze_venv(4), action_representation=with_inputs, g_inputs=[0, 1])
+    with pytest.raises(ValueError, match="g_inputs conflict with the shared"):
+        VecActionEmbedding(maze_venv(4), action_representation=with_inputs, g_inputs=[0])
 
 
 class ReusedBufferVecEnv(DummyVecEnv):
