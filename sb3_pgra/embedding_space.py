@@ -49,7 +49,7 @@ class EmbeddingSpace(spaces.Box):
         self.representation = representation
 
     @classmethod
-    def of_table(cls, representation: ActionRepresentation, bound: float = 10.0) -> EmbeddingSpace:
+    def of_table(cls, representation: ActionRepresentation, bound: float) -> EmbeddingSpace:
         """:return: The space of this table, carrying it and its layout (the inverse of :meth:`build_representation`)."""
         rep = representation
         kwargs: dict[str, Any] = dict(
