@@ -283,7 +283,7 @@ def announcement(n_steps: int | AdaptiveSize, n_actions: int, given: int, max_ep
         sources = [
             f"random env steps in rounds, {n_steps.first_round:,} ({n_steps.first_round / n_actions:.0f} per action "
             f"of {n_actions:,}) doubling up to {n_steps.max_steps:,} until the table predicts held-out steps about "
-            "as well as the ones it fits,"
+            "as well as the ones it fits"
         ]
     else:
         per_action = n_steps / n_actions
