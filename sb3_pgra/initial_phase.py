@@ -1,7 +1,8 @@
 """
-How many random transitions the initial phase takes when its size is ``"adaptive"``, and how long it
-fits them: rounds of random steps, doubling, each fitted until the loss on held-out steps stops
-improving, until the table predicts held-out steps about as well as those it was fitted on.
+How many random transitions the initial phase takes (:func:`phase_size`), and, when it is
+``"adaptive"``, how long it fits them: rounds of random steps, doubling, each fitted until the
+loss on held-out steps stops improving, until the table predicts held-out steps about as well as
+those it was fitted on.
 
 Measured (``benchmarks/RESULTS.md``, "A user's first hour"): a fixed 50 transitions per action
 spent most of the phase fitting data the table did not need. At 16 per action, Maze-2^8 and 2^12
@@ -17,10 +18,13 @@ sampled one (255 negatives): on Maze-2^12 at 32,768 transitions it reached the f
 (0.866 against 0.868 after 20 epochs) at a fifth of its time per epoch. The losses the rounds
 compare are always measured over all actions.
 
-Its effect against the ``"auto"`` phase (``python -m benchmarks.initial_phase --sizes auto
-adaptive``, 2 seeds): R² as high or higher on Maze-2^8, 2^12 and the 2,000 moves, in 0.50-0.65,
-0.25-0.39 and 0.15-0.17 of the wall time; but rows less spread over the box on Maze-2^8 (a
-uniform box point picks a move of mean length 0.44 against 0.55-0.57), so it is not the default.
+Its effect against the fixed phase (``python -m benchmarks.initial_phase --sizes fixed
+adaptive``, 2 seeds): R² as high or higher on Maze-2^8, 2^12 and the 2,000 moves, in 0.53-0.61,
+0.32-0.39 and 0.13-0.21 of the wall time; but rows less spread over the box on Maze-2^8 (a
+uniform box point picks a move of mean length 0.44 against 0.55-0.57). So it is the default
+(``"auto"``) for on-policy learners, which explore from their Gaussian's mean (A2C and PPO
+solved every Maze-2^8 and 2^12 seed with it), not for DDPG and TD3, whose uniform warm-up reads
+that spread (:func:`phase_size`).
 """
 
 from __future__ import annotations
