@@ -182,7 +182,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--n-lists", type=int, default=None, help="cells of the inverted file (default: ApproximateIndex's)")
     parser.add_argument("--n-probes", nargs="+", type=int, default=[8, 32], help="cells searched per query")
     parser.add_argument(
-        "--candidates", type=int, default=32, help="rows the index proposes per query (ApproximateIndex's default)"
+        "--candidates", type=int, default=None, help="rows the index proposes per query (default: ApproximateIndex's, 8)"
     )
     parser.add_argument(
         "--hnsw-ef", nargs="*", type=int, default=[], help="hnswlib's ef values to measure it at (pip install hnswlib)"
