@@ -27,7 +27,7 @@ ALGORITHMS = {
     "td3-pgra": "td3",
 }
 FIXED_EMBEDDINGS = {"ddpg": "random", "ddpg-prior": "prior"}
-MAZES = {"maze4": 4, "maze8": 8, "maze12": 12, "maze16": 16, "maze20": 20}
+MAZES = {"maze4": 4, "maze8": 8, "maze12": 12, "maze16": 16, "maze20": 20, "maze24": 24}
 # "-choice": the same logs with a choice-model user (sb3_pgra.envs.responses.ChoiceResponse); a name
 # may end in "-sigma<σ>", its per-item bias (e.g. tutorials-choice-sigma4), 0 without it. Any
 # recommender's name may end in "-echo": its observation echoes the recommended item's id

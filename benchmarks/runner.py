@@ -58,7 +58,8 @@ def evaluation_seed(seed: int, episode: int) -> int:
 class EvaluationCurve(BaseCallback):
     """
     Every ``eval_freq`` env steps, ``n_episodes`` deterministic episodes on a fresh, un-wrapped
-    env: discrete actions from ``predict_discrete`` for PG-RA (how the agent is deployed), from
+    env: discrete actions from ``predict_discrete`` for PG-RA (how the agent is deployed, through the
+    training wrapper's mapping), from
     ``predict`` otherwise. Success is the last step's ``info["is_success"]`` (missing: a failure;
     NaN if no episode reports it). Logs ``eval/...`` and appends a row to a CSV file.
 
@@ -105,8 +106,9 @@ class EvaluationCurve(BaseCallback):
     def act(self, obs: np.ndarray) -> int:
         """:return: The deployed agent's discrete action for one observation."""
         policy = self.model.policy
-        if hasattr(policy, "predict_discrete"):
-            return int(policy.predict_discrete(obs, deterministic=True))
+        if hasattr(policy, "predict_discrete"):  # through the training wrapper's mapping, exact or approximate
+            index = getattr(self.model.get_env(), "approximate_index", None)
+            return int(policy.predict_discrete(obs, deterministic=True, index=index))
         return int(self.model.predict(obs, deterministic=True)[0])
 
     def evaluate(self) -> dict[str, float]:
@@ -278,7 +280,8 @@ def run_one(
     if config.uses_pgra:
         stats = callbacks[0].initial_phase_stats
         result["initial_phase"] = stats
-        table = model.policy.action_representation.action_embeddings().detach().cpu().numpy()
+        with th.no_grad():  # rows from features are computed in chunks without a graph
+            table = model.policy.action_representation.action_embeddings().cpu().numpy()
         np.save(run_dir / "table.npy", table)
         truth = getattr(curve.eval_env.unwrapped, "action_displacements", None)
         if truth is not None:

@@ -26,6 +26,9 @@ from sb3_pgra.transition_encoder import TransitionEncoder, mlp_layers
 if TYPE_CHECKING:
     from sb3_pgra.approximate_index import ApproximateIndex
 
+# Actions per pass of the feature network h when no gradient is taken (the mapping's rows).
+ROW_CHUNK = 2**18
+
 
 class ActionRepresentation(nn.Module):
     """
@@ -283,10 +286,18 @@ class ActionRepresentation(nn.Module):
 
     # --- f̂ -----------------------------------------------------------------------------------
     def action_embeddings(self) -> th.Tensor:
-        """:return: The rows, ``tanh(W)`` or ``tanh(h(features))``, shape ``(n_actions, embedding_dim)``, differentiable."""
-        if self.row_encoder is not None:
-            return self.row_encoder(self.action_features)
-        return th.tanh(cast(nn.Parameter, self.raw_embeddings))
+        """
+        :return: The rows, ``tanh(W)`` or ``tanh(h(features))``, shape ``(n_actions, embedding_dim)``,
+            differentiable where autograd is on (without it, h runs over the features in chunks)
+        """
+        if self.row_encoder is None:
+            return th.tanh(cast(nn.Parameter, self.raw_embeddings))
+        features = cast(th.Tensor, self.action_features)
+        if th.is_grad_enabled():
+            return self.row_encoder(features)
+        # h's hidden activations for every action at once would be (|A|, width) floats: 4.3 GB at
+        # 2^24 actions and width 64, where the rows themselves are 134 MB.
+        return th.cat([self.row_encoder(part) for part in features.split(ROW_CHUNK)])
 
     def rows(self, action_ids: th.Tensor) -> th.Tensor:
         """:return: The rows of these actions, differentiable; a sparse gradient for the free table."""

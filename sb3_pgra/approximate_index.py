@@ -52,6 +52,16 @@ def default_lists(n_actions: int) -> int:
     return max(1, min(2 ** round(math.log2(math.sqrt(n_actions))), n_actions // _TRAIN_PER_LIST))
 
 
+def default_probes(dim: int) -> int:
+    """
+    :return: Cells searched per embedding for rows of ``dim`` coordinates: 4 below 3 (in the plane a
+        cell has few neighbours: at d = 2, 2^16-2^24 rows, recall@1 was the same at 4 as at 32, at a
+        fifth to a half of the time), else 32 (at d = 16, 10^7 rows: 0.992 on the box against 0.965 at 16;
+        RESULTS.md, "Large action sets")
+    """
+    return 4 if dim <= 2 else 32
+
+
 class ApproximateIndex:
     """
     An inverted file over the rows of one table: the rows are clustered into ``n_lists`` cells
@@ -71,7 +81,8 @@ class ApproximateIndex:
     Not pickled: a loaded wrapper rebuilds it from the loaded table.
 
     :param n_lists: Cells of the inverted file (default: about ``sqrt(n_actions)``, a power of two)
-    :param n_probe: Cells searched per embedding: recall against cost
+    :param n_probe: Cells searched per embedding, recall against cost (default: :func:`default_probes`
+        of the table's width, 4 at d <= 2, else 32)
     :param candidates: Rows proposed per embedding, among which the current rows choose (8: at
         10^7 rows 32 found no more exact rows and cost 1.6-1.9x the time, RESULTS.md, "Large action sets"). With masks
         that leave few actions valid, raise it: a query whose candidates are all masked is searched exactly
@@ -86,18 +97,18 @@ class ApproximateIndex:
     def __init__(
         self,
         n_lists: int | None = None,
-        n_probe: int = 32,
+        n_probe: int | None = None,
         candidates: int = 8,
         rebuild_every: int | None = 1,
         seed: int = 0,
         threads: int | None = None,
     ):
-        for name, value in (("n_lists", n_lists), ("rebuild_every", rebuild_every), ("threads", threads)):
+        optional = (("n_lists", n_lists), ("n_probe", n_probe), ("rebuild_every", rebuild_every), ("threads", threads))
+        for name, value in optional:
             if value is not None and (not isinstance(value, int) or value < 1):
                 raise ValueError(f"{name} must be a positive int or None, got {value!r}.")
-        for name, value in (("n_probe", n_probe), ("candidates", candidates)):
-            if not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be a positive int, got {value!r}.")
+        if not isinstance(candidates, int) or candidates < 1:
+            raise ValueError(f"candidates must be a positive int, got {candidates!r}.")
         self.faiss = import_faiss()
         self.n_lists, self.n_probe, self.candidates = n_lists, n_probe, candidates
         self.rebuild_every, self.seed, self.threads = rebuild_every, seed, threads
@@ -154,7 +165,7 @@ class ApproximateIndex:
         index.train(rows_of(matrix, th.from_numpy(np.sort(sample))))
         for begin in range(0, n_actions, _ADD_CHUNK):  # rows copied out a chunk at a time: no second table in memory
             index.add(rows_of(matrix, slice(begin, begin + _ADD_CHUNK)))
-        index.nprobe = min(self.n_probe, n_lists)
+        index.nprobe = min(self.n_probe or default_probes(dim), n_lists)
         self._index, self._table, self._built_at = index, table, table.changes_seen
         self.builds += 1
         self.build_seconds = time.perf_counter() - start

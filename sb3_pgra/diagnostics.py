@@ -112,7 +112,8 @@ def table_geometry(
         ``box_effect_prior`` (the same through the a-priori table: what the learned one should match)
     """
     shares = box_shares(representation, n_points, seed)
-    table = representation.action_embeddings().detach().cpu().numpy()
+    with th.no_grad():
+        table = representation.action_embeddings().cpu().numpy()
     geometry = {
         "box_rows_reached": float((shares > 0).mean()),
         "box_largest_share": float(shares.max()),
@@ -140,7 +141,9 @@ def table_geometry(
     return geometry
 
 
-def table_image(table: np.ndarray | th.Tensor, action_features: np.ndarray | None = None, size: int = 256) -> np.ndarray:
+def table_image(
+    table: np.ndarray | th.Tensor, action_features: np.ndarray | None = None, size: int = 256, max_rows: int = 2**18
+) -> np.ndarray:
     """
     The table as a picture (the paper's Fig. 3), for TensorBoard: every row a dot at its first two
     coordinates (the first two principal components when ``d > 2``) in the box ``[-1, 1]^2``,
@@ -151,9 +154,14 @@ def table_image(table: np.ndarray | th.Tensor, action_features: np.ndarray | Non
     :param table: ``(n_actions, d)`` rows, in ``[-1, 1]``
     :param action_features: Optional ``(n_actions, k)`` a-priori features
     :param size: Width and height in pixels
+    :param max_rows: Rows drawn at most: beyond, a seeded sample of them, in id order (a 256 x 256 picture
+        of 2^24 rows took 29 s whole)
     :return: ``(size, size, 3)`` uint8 image, white background
     """
     table = as_array(table)
+    if len(table) > max_rows:
+        keep = np.sort(np.random.default_rng(0).choice(len(table), max_rows, replace=False))
+        table, action_features = table[keep], None if action_features is None else np.asarray(action_features)[keep]
     points = table[:, :2] if table.shape[1] <= 2 else _principal_components(table, 2)
     if points.shape[1] == 1:
         points = np.hstack([points, np.zeros_like(points)])

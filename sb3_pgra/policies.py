@@ -13,6 +13,7 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.torch_layers import CombinedExtractor
 
 from sb3_pgra.action_representation import ActionRepresentation
+from sb3_pgra.approximate_index import ApproximateIndex
 from sb3_pgra.embedding_space import EmbeddingSpace, name_table
 
 
@@ -84,6 +85,7 @@ class DiscreteDeploymentMixin:
         observation: np.ndarray | dict[str, np.ndarray],
         deterministic: bool = True,
         action_masks: np.ndarray | None = None,
+        index: ApproximateIndex | None = None,
     ) -> np.ndarray:
         """
         Deploy the overall policy π_o = f̂ ∘ π_i: observations in, discrete action ids out,
@@ -95,11 +97,13 @@ class DiscreteDeploymentMixin:
         :param action_masks: Optional booleans, true for the valid actions: ``(n_actions,)`` for one
             observation, ``(batch, n_actions)`` for a batch (sb3-contrib's convention); the nearest
             valid row is taken
+        :param index: The approximate mapping's index (a ``VecActionEmbedding(mapping="approximate")``'s
+            ``approximate_index``), to deploy the map the agent trained through; ``None``: the exact mapping
         :return: An action id (for one observation) or an array of ids (for a batch)
         """
         embeddings, _ = self.predict(observation, deterministic=deterministic)
         batch = embeddings.reshape(-1, self.action_representation.embedding_dim)
-        actions = self.action_representation.map_to_actions(batch, action_masks).cpu().numpy()
+        actions = self.action_representation.map_to_actions(batch, action_masks, index).cpu().numpy()
         return actions if embeddings.ndim == 2 else actions[0]
 
 

@@ -58,7 +58,9 @@ def log_table_picture(logger: Logger, representation: ActionRepresentation, venv
 
     :param step: The projector's step (the callback's update count)
     """
-    picture = table_image(representation.action_embeddings(), env_attribute(venv, "action_features"))
+    with th.no_grad():
+        table = representation.action_embeddings()
+    picture = table_image(table, env_attribute(venv, "action_features"))
     logger.record("pgra/table", Image(picture, "HWC"), exclude=("stdout", "log", "json", "csv"))
     if not projector or logger.dir is None:
         return
@@ -67,6 +69,4 @@ def log_table_picture(logger: Logger, representation: ActionRepresentation, venv
     names = env_attribute(venv, "item_ids")
     labels = [str(name) for name in (range(representation.n_actions) if names is None else names)]
     with SummaryWriter(logger.dir) as writer:
-        writer.add_embedding(
-            representation.action_embeddings().detach().cpu(), metadata=labels, tag="pgra_table", global_step=step
-        )
+        writer.add_embedding(table.cpu(), metadata=labels, tag="pgra_table", global_step=step)

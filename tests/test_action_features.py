@@ -135,3 +135,16 @@ def test_the_automatic_initial_phase_of_feature_rows_does_not_grow_with_the_acti
 def test_features_named_by_an_env_attribute_that_does_not_exist_get_a_clear_error():
     with pytest.raises(ValueError, match="action_features='bits' names no attribute of the env"):
         VecActionEmbedding(maze(4), embedding_dim=2, action_features="bits")
+
+
+def test_rows_from_features_without_a_graph_are_computed_in_chunks_and_equal_the_whole(monkeypatch):
+    rep = ActionRepresentation(random_obs_space(2), 1000, 3, action_features=actuator_subsets(10)[:1000])
+    whole = rep.action_embeddings().detach()
+    monkeypatch.setattr("sb3_pgra.action_representation.ROW_CHUNK", 64)
+    calls = []
+    rep.row_encoder.register_forward_hook(lambda module, args, out: calls.append(len(args[0])))
+    with th.no_grad():
+        chunked = rep.action_embeddings()
+    assert calls == [64] * 15 + [40]  # h never saw more than a chunk
+    th.testing.assert_close(chunked, whole, rtol=0, atol=1e-6)
+    assert rep.action_embeddings().requires_grad  # with autograd on: one differentiable pass

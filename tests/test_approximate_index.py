@@ -10,7 +10,7 @@ from gymnasium import spaces
 from stable_baselines3 import A2C
 
 from sb3_pgra import ActionRepresentation, ActionRepresentationCallback, ApproximateIndex, PGRAPolicy, VecActionEmbedding
-from sb3_pgra.approximate_index import default_lists
+from sb3_pgra.approximate_index import default_lists, default_probes
 
 
 def table(n_actions: int = 20_000, dim: int = 8, metric: str = "euclidean", seed: int = 0) -> ActionRepresentation:
@@ -170,6 +170,21 @@ def test_a2c_trains_through_the_approximate_mapping_and_a_frozen_table_is_indexe
     assert (env.embeddings_to_actions(queries) == exact).mean() >= 0.9
 
 
+@pytest.mark.filterwarnings("ignore::sb3_pgra.UnfittedTableWarning")  # a random table is enough here
+def test_the_deployed_policy_maps_through_the_index_it_is_given(monkeypatch):
+    env = VecActionEmbedding(maze_venv(12, n_envs=2), embedding_dim=2, mapping="approximate",
+                             mapping_kwargs={"n_lists": 64, "n_probe": 1})  # fmt: skip
+    policy = A2C(PGRAPolicy, env, seed=0).policy
+    embeddings = box_points(256, 2)
+    monkeypatch.setattr(policy, "predict", lambda observation, deterministic: (embeddings, None))
+    observations = np.zeros((256, 2), dtype=np.float32)
+    through_index = policy.predict_discrete(observations, index=env.approximate_index)
+    exact = policy.predict_discrete(observations)
+    np.testing.assert_array_equal(through_index, env.embeddings_to_actions(embeddings))  # the map it trained through
+    np.testing.assert_array_equal(exact, env.action_representation.map_to_actions(embeddings).numpy())
+    assert (through_index != exact).any()  # one cell of 64 searched: the two maps differ here
+
+
 @pytest.mark.parametrize(("dim", "kind"), [(2, "IndexIVFFlat"), (16, "IndexIVFPQFastScan")])
 def test_rows_of_few_coordinates_are_stored_whole_and_both_layouts_find_the_rows(dim, kind):
     # 16 levels per coordinate cannot tell near rows apart in 2-D: codes there returned far rows
@@ -179,3 +194,14 @@ def test_rows_of_few_coordinates_are_stored_whole_and_both_layouts_find_the_rows
     found = rep.map_to_actions(queries, index=index).numpy()
     assert type(index._index).__name__ == kind
     assert (found == rep.map_to_actions(queries).numpy()).mean() >= 0.97
+
+
+@pytest.mark.parametrize(("dim", "probes"), [(2, 4), (16, 32)])
+def test_the_cells_searched_follow_the_rows_width_unless_set(dim, probes):
+    rep = table(5_000, dim)
+    index = ApproximateIndex()
+    rep.map_to_actions(box_points(4, dim), index=index)
+    assert index._index.nprobe == probes == default_probes(dim)
+    chosen = ApproximateIndex(n_probe=3)
+    rep.map_to_actions(box_points(4, dim), index=chosen)
+    assert chosen._index.nprobe == 3

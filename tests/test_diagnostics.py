@@ -96,6 +96,18 @@ def test_the_table_image_puts_each_row_where_it_is_and_colours_it_by_its_structu
     assert wide.shape == (256, 256, 3) and wide.dtype == np.uint8
 
 
+def test_a_table_too_large_to_draw_whole_is_drawn_from_a_sample_of_its_rows():
+    rng = np.random.default_rng(0)
+    table = np.vstack([rng.uniform(-1, 1, (1000, 2)), [[0.95, 0.95]]])  # one row alone in the top right
+    features = np.vstack([rng.uniform(-1, 1, (1000, 2)), [[1.0, 0.0]]])
+    whole = table_image(table, action_features=features, max_rows=len(table))
+    np.testing.assert_array_equal(table_image(table, action_features=features), whole)  # under the cap: every row
+    sampled = table_image(table, action_features=features, max_rows=100)
+    drawn = lambda image: (image != 255).any(axis=2).sum()  # noqa: E731
+    assert 0 < drawn(sampled) < drawn(whole) / 3  # about a tenth of the dots
+    np.testing.assert_array_equal(sampled, table_image(table, action_features=features, max_rows=100))  # seeded
+
+
 def test_obstruction_report_counts_the_transitions_that_hide_their_action(capsys):
     from benchmarks.diagnostics import obstruction_report
 

@@ -27,6 +27,19 @@ def test_registered_ids_and_action_table(n):
     assert gym.make("sb3_pgra/Maze-v0", n_actuators=n).action_space.n == 2**n
 
 
+def test_envs_of_one_size_share_one_read_only_displacement_table_and_one_table_of_bits():
+    first, second, other = MazeEnv(n_actuators=10), MazeEnv(n_actuators=10), MazeEnv(n_actuators=10, active_actuators=6)
+    assert first.action_displacements is second.action_displacements  # 8 sub-envs at 2^24 would hold 2.1 GB
+    assert not first.action_displacements.flags.writeable
+    np.testing.assert_array_equal(first.action_displacements, action_displacements(10))
+    assert first.actuator_bits is second.actuator_bits and not first.actuator_bits.flags.writeable
+    assert first.actuator_bits.dtype == np.float32 and other.actuator_bits.shape == (2**6, 6)
+    np.testing.assert_array_equal(first.actuator_bits, (np.arange(2**10)[:, None] >> np.arange(10)) & 1)
+    assert gym.spec("sb3_pgra/Maze24-v0").kwargs == {"n_actuators": 24}
+    with pytest.raises(ValueError, match="between 1 and 24"):
+        MazeEnv(n_actuators=25)
+
+
 def test_displacement_is_the_sum_of_switched_on_actuators():
     table = action_displacements(4)  # actuators point right, up, left, down
     scale = 1 / np.sqrt(2)  # the largest sum is two neighbouring actuators

@@ -55,7 +55,7 @@ MAZE_MAX_EPISODE_STEPS = 150
 
 def register_envs() -> None:
     """
-    Register ``sb3_pgra/Maze-v0`` (kwarg ``n_actuators``), ``sb3_pgra/Maze{4,8,12,16,20}-v0``, the
+    Register ``sb3_pgra/Maze-v0`` (kwarg ``n_actuators``), ``sb3_pgra/Maze{4,8,12,16,20,24}-v0``, the
     synthetic recommender domains ``sb3_pgra/Tutorials-v0`` (1498 items) and
     ``sb3_pgra/SoftwareTools-v0`` (1843 items), and the same with a choice-model user,
     ``sb3_pgra/TutorialsChoice-v0`` and ``sb3_pgra/SoftwareToolsChoice-v0`` (kwarg
@@ -66,7 +66,7 @@ def register_envs() -> None:
     if "sb3_pgra/Maze-v0" in gym.registry:
         return
     gym.register("sb3_pgra/Maze-v0", entry_point=entry_point, max_episode_steps=MAZE_MAX_EPISODE_STEPS)
-    for n_actuators in (4, 8, 12, 16, 20):
+    for n_actuators in (4, 8, 12, 16, 20, 24):
         gym.register(
             f"sb3_pgra/Maze{n_actuators}-v0",
             entry_point=entry_point,

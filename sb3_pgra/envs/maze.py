@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import weakref
 from typing import Any, ClassVar
 
 import gymnasium as gym
@@ -18,11 +19,16 @@ WALLS = np.array([(0.0, 0.25, 0.50, 0.30), (0.50, 0.25, 0.55, 0.80)])
 WALL_WIDTH = 0.05
 SUB_STEP = WALL_WIDTH - 0.005  # one sub-step never jumps across a wall
 SUB_STEPS = 4  # int(0.2 / SUB_STEP): a full-strength action moves the agent 0.18
+MAX_ACTUATORS = 24  # 2^24 = 16,777,216 actions, the largest Maze measured
 
 
 def actuator_subsets(n_actuators: int) -> np.ndarray:
-    """:return: ``(2^n, n)`` 0/1 matrix; row ``a`` holds the bits of ``a`` (actuator ``i`` is bit ``i``)."""
-    return (np.arange(2**n_actuators)[:, None] >> np.arange(n_actuators)) & 1
+    """:return: ``(2^n, n)`` float32 0/1 matrix; row ``a`` holds the bits of ``a`` (actuator ``i`` is bit ``i``)."""
+    ids = np.arange(2**n_actuators, dtype=np.uint32)
+    bits = np.empty((len(ids), n_actuators), dtype=np.float32)
+    for i in range(n_actuators):  # a column at a time: at n = 24 an int64 shift-and-mask of the whole took 3.2 GB
+        bits[:, i] = (ids >> i) & 1
+    return bits
 
 
 def spread_order(n_actuators: int) -> np.ndarray:
@@ -53,10 +59,35 @@ def action_displacements(n_actuators: int, active_actuators: int | None = None) 
     """
     angles = np.linspace(0.0, 2.0 * np.pi, n_actuators, endpoint=False)
     directions = np.stack([np.cos(angles), np.sin(angles)], axis=1)
-    scale = np.linalg.norm(subset_sums(directions), axis=1).max()
+    sums = subset_sums(directions)
+    scale = np.linalg.norm(sums, axis=1).max()
     if active_actuators is not None:
-        directions = directions[spread_order(n_actuators)[:active_actuators]]
-    return subset_sums(directions) / scale
+        sums = subset_sums(directions[spread_order(n_actuators)[:active_actuators]])
+    sums /= scale
+    return sums
+
+
+# One table of each kind per size, shared by every env that uses it: the displacements are (2^n, 2)
+# float64, 268 MB at n = 24, and a VecEnv of 8 copies plus an evaluation env would hold nine.
+_SHARED: weakref.WeakValueDictionary[tuple[str, int, int | None], np.ndarray] = weakref.WeakValueDictionary()
+
+
+def shared_table(kind: str, n_actuators: int, active_actuators: int | None) -> np.ndarray:
+    """
+    :param kind: ``"displacements"`` (:func:`action_displacements`) or ``"bits"`` (:func:`actuator_subsets`
+        of the working actuators)
+    :return: The table, read-only, the same array for every caller while one holds it
+    """
+    key = (kind, n_actuators, active_actuators)
+    table = _SHARED.get(key)
+    if table is None:
+        if kind == "displacements":
+            table = action_displacements(n_actuators, active_actuators)
+        else:
+            table = actuator_subsets(active_actuators or n_actuators)
+        table.flags.writeable = False
+        _SHARED[key] = table
+    return table
 
 
 def subset_sums(directions: np.ndarray) -> np.ndarray:
@@ -105,8 +136,8 @@ class MazeEnv(gym.Env):
         goal_reward: float = 100.0,
         render_mode: str | None = None,
     ):
-        if not 1 <= int(n_actuators) <= 20:
-            raise ValueError(f"n_actuators must be between 1 and 20 (2^n actions), got {n_actuators}.")
+        if not 1 <= int(n_actuators) <= MAX_ACTUATORS:
+            raise ValueError(f"n_actuators must be between 1 and {MAX_ACTUATORS} (2^n actions), got {n_actuators}.")
         self.n_actuators = int(n_actuators)
         if active_actuators is not None and not 1 <= int(active_actuators) <= self.n_actuators:
             raise ValueError(f"active_actuators must be between 1 and n_actuators ({n_actuators}), got {active_actuators}.")
@@ -115,7 +146,8 @@ class MazeEnv(gym.Env):
         self.step_reward = float(step_reward)
         self.goal_reward = float(goal_reward)
         self.render_mode = render_mode
-        self.action_displacements = action_displacements(self.n_actuators, self.active_actuators)
+        self.action_displacements = shared_table("displacements", self.n_actuators, self.active_actuators)
+        self._actuator_bits: np.ndarray | None = None
         self.action_space = spaces.Discrete(len(self.action_displacements))
         self.observation_space = spaces.Box(0.0, 1.0, shape=(2,), dtype=np.float32)
         self._position = np.array(START, dtype=np.float64)
@@ -131,7 +163,9 @@ class MazeEnv(gym.Env):
         A-priori action metadata that does not reveal the effect: ``(|A|, k)`` float32 0/1, which of
         the working actuators each action switches on (rows for ``action_features=``, RESULTS.md, "A million actions").
         """
-        return actuator_subsets(self.active_actuators or self.n_actuators).astype(np.float32)
+        if self._actuator_bits is None:  # on first use (SB3's has_attr reads it from every sub-env), then held
+            self._actuator_bits = shared_table("bits", self.n_actuators, self.active_actuators)
+        return self._actuator_bits
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
