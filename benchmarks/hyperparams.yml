@@ -6,7 +6,7 @@
 # A string for wrapper.action_features names an attribute of the env that holds them, e.g.
 # --set wrapper.action_features=actuator_bits (the Maze's actuator bits: rows = h(bits)).
 
-maze:                      # maze4, maze8, maze12, maze16, maze20 (sb3_pgra/Maze{n}-v0)
+maze:                      # maze4, maze8, maze12, maze16, maze20, maze24 (sb3_pgra/Maze{n}-v0)
   n_envs: 8                # ours: 2 cores, cheap env
   features: fourier        # paper, Appendix D: 3rd-order coupled Fourier basis of the position
   embedding_dim: 2         # paper, Appendix D: d = 2 on the Maze

@@ -161,7 +161,7 @@ def table_image(
     table = as_array(table)
     if len(table) > max_rows:
         keep = np.sort(np.random.default_rng(0).choice(len(table), max_rows, replace=False))
-        table, action_features = table[keep], None if action_features is None else np.asarray(action_features)[keep]
+        table, action_features = table[keep], None if action_features is None else as_array(action_features)[keep]
     points = table[:, :2] if table.shape[1] <= 2 else _principal_components(table, 2)
     if points.shape[1] == 1:
         points = np.hstack([points, np.zeros_like(points)])

@@ -32,7 +32,8 @@ def test_envs_of_one_size_share_one_read_only_displacement_table_and_one_table_o
     assert first.action_displacements is second.action_displacements  # 8 sub-envs at 2^24 would hold 2.1 GB
     assert not first.action_displacements.flags.writeable
     np.testing.assert_array_equal(first.action_displacements, action_displacements(10))
-    assert first.actuator_bits is second.actuator_bits and not first.actuator_bits.flags.writeable
+    bits = first.actuator_bits  # shared while held: SB3's has_attr reads every sub-env's at once
+    assert second.actuator_bits is bits and not bits.flags.writeable
     assert first.actuator_bits.dtype == np.float32 and other.actuator_bits.shape == (2**6, 6)
     np.testing.assert_array_equal(first.actuator_bits, (np.arange(2**10)[:, None] >> np.arange(10)) & 1)
     assert gym.spec("sb3_pgra/Maze24-v0").kwargs == {"n_actuators": 24}

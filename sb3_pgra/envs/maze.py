@@ -147,7 +147,6 @@ class MazeEnv(gym.Env):
         self.goal_reward = float(goal_reward)
         self.render_mode = render_mode
         self.action_displacements = shared_table("displacements", self.n_actuators, self.active_actuators)
-        self._actuator_bits: np.ndarray | None = None
         self.action_space = spaces.Discrete(len(self.action_displacements))
         self.observation_space = spaces.Box(0.0, 1.0, shape=(2,), dtype=np.float32)
         self._position = np.array(START, dtype=np.float64)
@@ -163,9 +162,9 @@ class MazeEnv(gym.Env):
         A-priori action metadata that does not reveal the effect: ``(|A|, k)`` float32 0/1, which of
         the working actuators each action switches on (rows for ``action_features=``, RESULTS.md, "A million actions").
         """
-        if self._actuator_bits is None:  # on first use (SB3's has_attr reads it from every sub-env), then held
-            self._actuator_bits = shared_table("bits", self.n_actuators, self.active_actuators)
-        return self._actuator_bits
+        # Not held by the env: a table built from them copies them, and 2^24 actions' bits are 1.6 GB.
+        # SB3's has_attr reads them from every sub-env at once, which then share one array.
+        return shared_table("bits", self.n_actuators, self.active_actuators)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
