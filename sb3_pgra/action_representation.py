@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
@@ -26,7 +26,7 @@ from sb3_pgra.transition_encoder import TransitionEncoder, mlp_layers
 if TYPE_CHECKING:
     from sb3_pgra.approximate_index import ApproximateIndex
 
-# Actions per pass of the feature network h when no gradient is taken (the mapping's rows).
+# Actions per block of rows computed without a graph (the mapping's score matrix is filled a block at a time).
 ROW_CHUNK = 2**18
 
 
@@ -292,12 +292,20 @@ class ActionRepresentation(nn.Module):
         """
         if self.row_encoder is None:
             return th.tanh(cast(nn.Parameter, self.raw_embeddings))
-        features = cast(th.Tensor, self.action_features)
         if th.is_grad_enabled():
-            return self.row_encoder(features)
-        # h's hidden activations for every action at once would be (|A|, width) floats: 4.3 GB at
-        # 2^24 actions and width 64, where the rows themselves are 134 MB.
-        return th.cat([self.row_encoder(part) for part in features.split(ROW_CHUNK)])
+            return self.row_encoder(self.action_features)
+        return th.cat(list(self.row_blocks()))
+
+    def row_blocks(self) -> Iterator[th.Tensor]:
+        """:return: The rows, :meth:`action_embeddings`, ``ROW_CHUNK`` actions at a time, without a graph."""
+        for begin in range(0, self.n_actions, ROW_CHUNK):
+            block = slice(begin, begin + ROW_CHUNK)
+            with th.no_grad():  # not held across the yield: the caller's own grad mode stays its own
+                if self.row_encoder is None:
+                    rows = th.tanh(cast(nn.Parameter, self.raw_embeddings)[block])
+                else:  # h's activations for every action at once: (|A|, width) floats, 4.3 GB at 2^24 and width 64
+                    rows = self.row_encoder(cast(th.Tensor, self.action_features)[block])
+            yield rows
 
     def rows(self, action_ids: th.Tensor) -> th.Tensor:
         """:return: The rows of these actions, differentiable; a sparse gradient for the free table."""
@@ -305,9 +313,9 @@ class ActionRepresentation(nn.Module):
             return self.row_encoder(cast(th.Tensor, self.action_features)[action_ids])
         return th.tanh(F.embedding(action_ids, cast(nn.Parameter, self.raw_embeddings), sparse=True))
 
-    def score_matrix(self, table: th.Tensor, out: th.Tensor | None = None) -> th.Tensor:
+    def score_matrix(self, table: th.Tensor) -> th.Tensor:
         """:return: :func:`sb3_pgra.score_matrix.score_matrix` of ``table`` under this module's metric."""
-        return score_matrix.score_matrix(table, self.metric, out=out)
+        return score_matrix.score_matrix(table, self.metric)
 
     def query(self, emb: th.Tensor) -> th.Tensor:
         """:return: ``[2e, 1]`` (Euclidean) or ``[e, 1]`` (dot), the left factor of :meth:`score_matrix`."""
@@ -327,7 +335,7 @@ class ActionRepresentation(nn.Module):
 
     def _mapping_matrix(self) -> th.Tensor:
         # The mapping runs every env step: keep score_matrix(tanh(W)) until W changes.
-        return self._score_cache.get(self._row_sources(), self.action_embeddings, self.metric)
+        return self._score_cache.get(self._row_sources(), self.row_blocks, self.n_actions, self.metric)
 
     def _checked_valid(self, action_masks: th.Tensor | np.ndarray | None, batch: int) -> th.Tensor | None:
         """:return: ``(batch, n_actions)`` booleans, false where an action is masked or retired, or ``None`` if none is."""

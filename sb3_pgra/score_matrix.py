@@ -6,14 +6,14 @@ of it, kept until the rows change.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 
 import torch as th
 
 from sb3_pgra import compiled_mapping
 
 
-def score_matrix(table: th.Tensor, metric: str, out: th.Tensor | None = None) -> th.Tensor:
+def score_matrix(table: th.Tensor, metric: str) -> th.Tensor:
     """
     The similarity z_a of every action as one matmul: ``query(e) @ score_matrix(W)``, with the
     ``(d + 1, |A|)`` matrix ``[Wᵀ; -‖w‖²]`` and the query ``[2e, 1]`` (Euclidean:
@@ -22,10 +22,9 @@ def score_matrix(table: th.Tensor, metric: str, out: th.Tensor | None = None) ->
 
     :param table: ``(n_actions, d)`` rows
     :param metric: ``"euclidean"`` or ``"dot"``
-    :param out: Where to write it (no gradient flows through), else a new tensor
     """
     last = -(table * table).sum(dim=1) if metric == "euclidean" else table.new_zeros(len(table))
-    return th.cat([table.T, last[None, :]], dim=0, out=out)
+    return th.cat([table.T, last[None, :]], dim=0)
 
 
 def query(embeddings: th.Tensor, metric: str) -> th.Tensor:
@@ -65,32 +64,55 @@ class CachedScoreMatrix:
         """Rebuild on next use."""
         self.version = None
 
-    def get(self, sources: Sequence[th.Tensor], rows: Callable[[], th.Tensor], metric: str) -> th.Tensor:
+    def get(
+        self, sources: Sequence[th.Tensor], blocks: Callable[[], Iterable[th.Tensor]], n_rows: int, metric: str
+    ) -> th.Tensor:
         """
         :param sources: The tensors the rows are computed from (the free table, or h's weights and the features)
-        :param rows: Computes the ``(n_actions, d)`` rows
+        :param blocks: Computes the ``(n_rows, d)`` rows as consecutive blocks, each written into the
+            matrix as it comes (the rows whole would sit beside it: 6.4 GB at 10^8 rows × d = 16)
+        :param n_rows: The number of rows
         :param metric: ``"euclidean"`` or ``"dot"``
-        :return: The ``(d + 1, n_actions)`` score matrix of the current rows
+        :return: The ``(d + 1, n_rows)`` score matrix of the current rows
         """
         version = tuple((part.data_ptr(), part.device, part._version) for part in sources)
         if version != self.version:
             with th.no_grad():
-                table = rows()
-                finite = th.isfinite(table).all(dim=1)
-                if not bool(finite.all()):  # a NaN row would otherwise attract every embedding
-                    bad = th.nonzero(~finite).flatten()
-                    raise ValueError(
-                        f"The action table has {len(bad)} non-finite row(s) (actions {bad[:10].tolist()}): its "
-                        "training diverged, e.g. on NaN/inf observations. Check the env's observations (VecCheckNan) "
-                        "or lower ActionRepresentationCallback's learning_rate, and reload a saved model."
-                    )
-                shape = (table.shape[1] + 1, len(table))
-                old = self.matrix
-                reusable = old is not None and (old.shape, old.dtype, old.device) == (shape, table.dtype, table.device)
-                # A fresh buffer's pages fault on first write.
-                out = old if reusable else compiled_mapping.staggered_empty(*shape, table.dtype, table.device)
-                self.matrix = score_matrix(table, metric, out=out)
+                begin, bad, out = 0, [], None
+                for block in blocks():
+                    bad.append(th.nonzero(~th.isfinite(block).all(dim=1)).flatten() + begin)
+                    out = self._buffer((block.shape[1] + 1, n_rows), block) if out is None else out
+                    write_scores(block, metric, out[:, begin : begin + len(block)])
+                    begin += len(block)
+                check_finite(th.cat(bad))
+                self.matrix = out
             self.version = version
             self.rebuilds += 1
         assert self.matrix is not None
         return self.matrix
+
+    def _buffer(self, shape: tuple[int, int], like: th.Tensor) -> th.Tensor:
+        old = self.matrix
+        if old is not None and (old.shape, old.dtype, old.device) == (shape, like.dtype, like.device):
+            return old
+        self.matrix = None  # the old buffer freed before the new one is taken
+        return compiled_mapping.staggered_empty(*shape, like.dtype, like.device)  # its pages fault on first write
+
+
+def check_finite(bad: th.Tensor) -> None:
+    """Raise a ``ValueError`` naming the actions ``bad`` whose rows are not finite, if there are any."""
+    if len(bad):  # a NaN row would otherwise attract every embedding
+        raise ValueError(
+            f"The action table has {len(bad)} non-finite row(s) (actions {bad[:10].tolist()}): its "
+            "training diverged, e.g. on NaN/inf observations. Check the env's observations (VecCheckNan) "
+            "or lower ActionRepresentationCallback's learning_rate, and reload a saved model."
+        )
+
+
+def write_scores(block: th.Tensor, metric: str, out: th.Tensor) -> None:
+    """Write :func:`score_matrix` of a block of rows into ``out``, its ``(d + 1, rows)`` columns of the matrix."""
+    out[:-1] = block.T
+    if metric == "euclidean":
+        th.sum(block * block, dim=1, out=out[-1]).neg_()
+    else:
+        out[-1] = 0.0

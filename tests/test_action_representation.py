@@ -6,7 +6,7 @@ import torch as th
 from conftest import random_obs_space
 from gymnasium import spaces
 
-from sb3_pgra import ActionRepresentation, observation_view, row_search
+from sb3_pgra import ActionRepresentation, observation_view, row_search, score_matrix
 from sb3_pgra.trainer import minimize, representation_optimizers
 
 
@@ -395,3 +395,24 @@ def test_a_pickle_from_before_g_had_its_module_loads_into_it_with_its_inputs_and
     th.testing.assert_close(old.transition_encoder.encode(obs, next_obs), rep.transition_encoder.encode(obs, next_obs))
     assert not old.transition_encoder.training and old.transition_encoder.view.width == 2  # "pos" only
     assert set(old._buffers) == {"action_features", "fitted", "retired"}
+
+
+@pytest.mark.parametrize("metric", ["euclidean", "dot"])
+@pytest.mark.parametrize("rows_from", ["free", "features"])
+def test_the_mapping_matrix_is_filled_a_block_of_rows_at_a_time_and_equals_the_whole(monkeypatch, metric, rows_from):
+    features = np.random.default_rng(0).normal(size=(1000, 5)) if rows_from == "features" else None
+    rep = ActionRepresentation(random_obs_space(2), 1000, 3, metric, action_features=features)
+    whole = rep.score_matrix(rep.action_embeddings().detach())
+    monkeypatch.setattr("sb3_pgra.action_representation.ROW_CHUNK", 64)
+    blocks = []
+    monkeypatch.setattr("sb3_pgra.score_matrix.write_scores", lambda block, *args, write=score_matrix.write_scores: (
+        blocks.append(len(block)), write(block, *args)))  # fmt: skip
+    rep.invalidate_cache()
+    th.testing.assert_close(rep._mapping_matrix()[:, :1000], whole, rtol=0, atol=0)
+    assert blocks == [64] * 15 + [40]
+    if rows_from == "free":  # a bad row in two blocks: both named, none mapped to
+        with th.no_grad():
+            rep.raw_embeddings[[5, 70], 0] = float("nan")
+        rep.invalidate_cache()
+        with pytest.raises(ValueError, match=r"2 non-finite row\(s\) \(actions \[5, 70\]\)"):
+            rep.map_to_actions(th.zeros(1, 3))
