@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import warnings
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch as th
@@ -13,8 +13,10 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.torch_layers import CombinedExtractor
 
 from sb3_pgra.action_representation import ActionRepresentation
-from sb3_pgra.approximate_index import ApproximateIndex
 from sb3_pgra.embedding_space import EmbeddingSpace, name_table
+
+if TYPE_CHECKING:  # a type only: the index's module is not needed to deploy exactly
+    from sb3_pgra.approximate_index import ApproximateIndex
 
 
 def check_embedding_space(action_space: spaces.Space, policy_name: str) -> None:
