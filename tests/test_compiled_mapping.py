@@ -28,8 +28,8 @@ def torch_block_maxima(
 @pytest.mark.parametrize("batch", [8, 15, 16, 17, 40])
 @pytest.mark.parametrize("threads", [1, 2])
 @pytest.mark.parametrize("masks", [None, "per row", "one row for all"])
-# Blocks of 8 (shorter than one AVX2 tile), 40 (a tile and a tail) and 256 (the mapping's).
-@pytest.mark.parametrize("block", [8, 40, 256])
+# Blocks of 4 (shorter than one AVX2 tile of 8 actions), 12 (a tile and a tail) and 256 (the mapping's).
+@pytest.mark.parametrize("block", [4, 12, 256])
 def test_block_maxima_match_torch(rows, batch, threads, masks, block, monkeypatch):
     monkeypatch.setattr(th, "get_num_threads", lambda: threads)
     generator = th.Generator().manual_seed(rows * 100 + batch + block)

@@ -82,12 +82,15 @@ static inline void score_block(const float* matrix, long ld, long blocks, long b
 // AVX2 and older (16 registers, too few for a group's SCORE_ROWS query rows, which then spill to the stack
 // and cost a load per multiply-add): vectors run along the actions instead, 8 per register, in tiles of
 // TILE_QUERIES queries x TILE_VECTORS vectors. Per row of the matrix a tile loads its vectors and
-// broadcasts its queries' entries, and its sums stay in registers.
+// broadcasts its queries' entries, and its sums stay in registers. 8 queries x 1 vector: each loaded
+// vector feeds 8 multiply-adds whose broadcast entries the compiler folds in as memory operands, the
+// tile shape measured fastest on Zen 3 (1.3-1.5x the 2 x 4 tile through the mapping; benchmarks/RESULTS.md,
+// "The exact mapping on an AVX2 machine, near its floor").
 typedef float octet __attribute__((vector_size(32)));
 typedef float octet_u __attribute__((vector_size(32), aligned(4)));  // an unaligned load
 typedef int octet_flags __attribute__((vector_size(32)));
 typedef unsigned char octet_bytes __attribute__((vector_size(8), aligned(1)));
-static const int TILE_QUERIES = 2, TILE_VECTORS = 4, TILE_ACTIONS = 8 * TILE_VECTORS;
+static const int TILE_QUERIES = 8, TILE_VECTORS = 1, TILE_ACTIONS = 8 * TILE_VECTORS;
 
 static inline octet load8(const float* at) { return *(const octet_u*)at; }
 
