@@ -10,6 +10,7 @@ from stable_baselines3.common.vec_env import SubprocVecEnv
 from sb3_pgra import NGramRecommenderEnv, synthetic_click_log
 from sb3_pgra.envs.click_logs import DOMAINS, synthetic_item_structure
 from sb3_pgra.envs.click_model import build_click_model, ranked_rewards, sparse_rewards
+from sb3_pgra.envs.ngrams import _count_ngrams
 
 A, B, C = 0, 1, 2  # action ids of the items "a" < "b" < "c"
 
@@ -376,3 +377,46 @@ def test_without_the_recsys_extra_the_recommender_side_names_it(monkeypatch):
     with pytest.raises(ModuleNotFoundError, match=hint):
         gym.make("sb3_pgra/Tutorials-v0")
     gym.make("sb3_pgra/Maze4-v0").close()  # the Maze needs neither
+
+
+def test_action_of_finds_text_ids_and_refuses_unknown_or_mistyped_ones():
+    env = NGramRecommenderEnv.from_log(clicks("abc", "cab"), "session", "item", "t", n=2, min_clicks=0, feature_dim=1)
+    assert [env.action_of(item) for item in "abc"] == [A, B, C]
+    for unknown in ("0", "bb", "z", 5):  # before the first, between two, past the last, another type
+        with pytest.raises(KeyError):
+            env.action_of(unknown)
+
+
+def test_ngrams_of_a_catalogue_whose_pair_keys_would_overflow_64_bits():
+    # (K + 1)^3 > 2^62 at K = 2 * 10^6: the (context, next) pairs are keyed by the context's rank instead.
+    n_items, top = 2_000_000, 1_999_999
+    items = np.array([top, 5, top, 5, 7, top, 5], dtype=np.int64)  # sessions "top 5 top", "5 7 top 5"
+    ngram = _count_ngrams(items, np.array([0, 3]), np.array([3, 4]), n_items, 3, 1)
+    assert ngram.distribution([top, 5])[[top, 7]].tolist() == [1 / 2, 0.0] and ngram.distribution([top, 5])[-1] == 1 / 2
+    assert ngram.distribution([5, 7])[top] == 1.0 and ngram.distribution([7, top])[5] == 1.0
+    assert ngram.distribution([n_items, n_items])[[top, 5]].tolist() == [1 / 2, 1 / 2]  # the sessions' first clicks
+    with pytest.raises(ValueError, match="overflows the 64-bit context keys"):
+        _count_ngrams(items, np.array([0]), np.array([7]), 10**7, 4, 1)
+
+
+def test_next_events_drawn_by_integer_search_match_the_float_inversion():
+    ngram = model_of(synthetic_click_log(40, 300, seed=2), order_col="position", min_clicks=0).ngram
+    rng = np.random.default_rng(0)
+    for row, token, uniform in zip(rng.integers(len(ngram.indptr) - 1, size=300), rng.integers(41, size=300), rng.random(300)):
+        count, below = ngram.count(row, token)
+        value = uniform * (ngram.total(row) - count)
+        value += count if value >= below else 0
+        lo, hi = ngram.indptr[row], ngram.indptr[row + 1]
+        expected = ngram.next_tokens[lo + np.searchsorted(ngram.cum_counts[lo:hi].astype(float), value, side="right")]
+        assert ngram.sample_excluding(row, token, uniform) == expected
+
+
+def test_a_subset_of_logged_windows_is_the_seeded_sample_of_all_of_them():
+    model = model_of(synthetic_click_log(30, 200, seed=4), order_col="position", min_clicks=0, n=4)
+    everything = model.logged_windows()
+    picked = np.sort(np.random.default_rng(9).choice(len(everything), size=150, replace=False))
+    np.testing.assert_array_equal(model.logged_windows(150, seed=9), everything[picked])
+    # Each window is its click's 3 predecessors in the session, start tokens before the first
+    first = model.session_starts[1]
+    np.testing.assert_array_equal(everything[first], [model.ngram.end] * 3 + [model.clicks[first]])
+    np.testing.assert_array_equal(everything[first + 2], [model.ngram.end, *model.clicks[first : first + 3]])

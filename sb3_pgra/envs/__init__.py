@@ -10,6 +10,7 @@ import gymnasium as gym
 from sb3_pgra.envs.maze import MazeEnv
 
 if TYPE_CHECKING:
+    from sb3_pgra.envs.catalogue import make_catalogue_recommender, synthetic_item_features
     from sb3_pgra.envs.click_logs import make_synthetic_recommender, synthetic_click_log, synthetic_item_structure
     from sb3_pgra.envs.click_model import ClickModel, build_click_model
     from sb3_pgra.envs.ngrams import NGramModel
@@ -22,6 +23,7 @@ if TYPE_CHECKING:
 # first use, so that Maze users neither install nor pay for them.
 _LAZY = {
     **dict.fromkeys(["make_synthetic_recommender", "synthetic_click_log", "synthetic_item_structure"], "click_logs"),
+    **dict.fromkeys(["make_catalogue_recommender", "synthetic_item_features"], "catalogue"),
     **dict.fromkeys(["PlannedPolicy", "PlanningResult", "plan_recommender"], "planning"),
     **dict.fromkeys(["ClickModel", "build_click_model"], "click_model"),
     "NGramModel": "ngrams",
@@ -60,7 +62,8 @@ def register_envs() -> None:
     ``sb3_pgra/SoftwareTools-v0`` (1843 items), and the same with a choice-model user,
     ``sb3_pgra/TutorialsChoice-v0`` and ``sb3_pgra/SoftwareToolsChoice-v0`` (kwarg
     ``item_bias_std``, the per-item bias σ, 0 by default; kwarg ``repeats``, ``"choice"`` by default
-    or ``"log"`` for a user whom recommending what they just clicked does not sway). Idempotent.
+    or ``"log"`` for a user whom recommending what they just clicked does not sway), and the synthetic
+    catalogue ``sb3_pgra/Catalogue-v0`` (kwarg ``n_items``, 10^6 by default). Idempotent.
     """
     entry_point = "sb3_pgra.envs.maze:MazeEnv"
     if "sb3_pgra/Maze-v0" in gym.registry:
@@ -80,6 +83,7 @@ def register_envs() -> None:
                 entry_point="sb3_pgra.envs:make_synthetic_recommender",  # through __getattr__: the recsys hint
                 kwargs={"domain": domain, "response": response},
             )
+    gym.register("sb3_pgra/Catalogue-v0", entry_point="sb3_pgra.envs:make_catalogue_recommender")
 
 
 __all__ = [
@@ -94,10 +98,12 @@ __all__ = [
     "PlanningResult",
     "ResponseModel",
     "build_click_model",
+    "make_catalogue_recommender",
     "make_synthetic_recommender",
     "neighbour_transfer",
     "plan_recommender",
     "register_envs",
     "synthetic_click_log",
+    "synthetic_item_features",
     "synthetic_item_structure",
 ]

@@ -18,7 +18,7 @@ import pandas as pd
 from scipy import sparse
 from scipy.sparse.linalg import svds
 
-from sb3_pgra.envs.ngrams import NGramModel, _count_ngrams, _ranges
+from sb3_pgra.envs.ngrams import NGramModel, _count_ngrams
 
 PAPER_MIN_CLICKS = 100  # items with fewer clicks were discarded
 PAPER_REWARD_FRACTION = 0.05  # 5% of the items carry a reward ...
@@ -105,16 +105,15 @@ class ClickModel:
         :return: ``(clicks, n)`` tokens, the click last
         """
         pad = self.ngram.n - 1
-        lengths = self._session_lengths()
-        padded_starts = np.r_[0, np.cumsum(lengths + pad)[:-1]]
-        padded = np.full(int((lengths + pad).sum()), self.ngram.end, dtype=np.int64)
-        click_positions = _ranges(padded_starts + pad, lengths)
-        padded[click_positions] = self.clicks
-        if max_transitions is not None and max_transitions < len(click_positions):
-            rng = np.random.default_rng(seed)
-            click_positions = np.sort(rng.choice(click_positions, size=max_transitions, replace=False))
-        # Context of the click at p: padded[p - pad : p]; the next context: padded[p - pad + 1 : p + 1].
-        return padded[click_positions[:, None] + np.arange(-pad, 1)]
+        clicks = np.arange(len(self.clicks))
+        if max_transitions is not None and max_transitions < len(clicks):
+            # The subset's clicks alone are windowed: no padded copy of a log of 10^8 clicks.
+            clicks = np.sort(np.random.default_rng(seed).choice(len(clicks), size=max_transitions, replace=False))
+        position = clicks - self.session_starts[np.searchsorted(self.session_starts, clicks, side="right") - 1]
+        back = np.arange(-pad, 1)
+        # The n-1 tokens before a click are its session's clicks, or the start token before the session's first.
+        before = np.where(position[:, None] + back >= 0, self.clicks[np.maximum(clicks[:, None] + back, 0)], self.ngram.end)
+        return before.astype(np.int64)
 
 
 def build_click_model(

@@ -100,7 +100,9 @@ class NGramModel:
         if value >= below:
             value += count
         lo, hi = self.indptr[row], self.indptr[row + 1]
-        return int(self.next_tokens[lo + int(np.searchsorted(self.cum_counts[lo:hi], value, side="right"))])
+        # The counts are integers: the first above value is the first above its floor. A float would make
+        # searchsorted copy the row as floats, O(row length) where a unigram row holds 10^6 items.
+        return int(self.next_tokens[lo + int(np.searchsorted(self.cum_counts[lo:hi], int(value), side="right"))])
 
     def distribution(self, context: list[int]) -> np.ndarray:
         """:return: P̂(· | context) as a dense ``(K + 1,)`` vector, the end event last."""
@@ -117,9 +119,12 @@ def _count_ngrams(
     """
     Count next events after every context of order 0 .. n-1 in one pass per order, vectorised;
     contexts of order >= 1 seen fewer than ``min_context_count`` times get no row (they back off).
+    A (context, next) pair is keyed by the context's rank among the seen contexts, not by its key,
+    so catalogues of 10^7 items fit n = 3 in 64 bits (the keys need (K + 1)^(n-1) < 2^62, the
+    pairs as many contexts as the log has clicks, times K + 1).
     """
     base = n_items + 1
-    if float(base) ** n >= 2**62:
+    if float(base) ** (n - 1) >= 2**62:
         raise ValueError(f"n={n} with {n_items} items overflows the 64-bit context keys; use a smaller n.")
     # Each session becomes [start]*(n-1) + items + [end]; a next event's context is simply the n-1
     # tokens before it in that padded sequence, so no session-boundary logic is needed.
@@ -131,28 +136,30 @@ def _count_ngrams(
     events = _ranges(first_events, lengths + 1)
     next_tokens = padded[events]
     keys = np.zeros(len(events), dtype=np.int64)
-    rows_tokens, rows_counts, indptr_list, context_keys, row_starts = [], [], [0], [], []
+    tokens_per_order, counts_per_order, lengths_per_order, context_keys = [], [], [], []
     for order in range(n):
         if order:
             keys += padded[events - order] * base ** (order - 1)
-        pairs, counts = np.unique(keys * base + next_tokens, return_counts=True)
-        contexts, first, row_lengths = np.unique(pairs // base, return_index=True, return_counts=True)
+        contexts, rank = np.unique(keys, return_inverse=True)
+        pairs, counts = np.unique(rank * base + next_tokens, return_counts=True)
+        row_lengths = np.bincount(pairs // base, minlength=len(contexts))
         if order:
-            seen = np.add.reduceat(counts, first) >= min_context_count
+            seen = np.bincount(pairs // base, weights=counts, minlength=len(contexts)) >= min_context_count
             kept = np.repeat(seen, row_lengths)
             pairs, counts, contexts, row_lengths = pairs[kept], counts[kept], contexts[seen], row_lengths[seen]
-        row_starts.append(len(indptr_list) - 1)
         context_keys.append(contexts)
-        indptr_list.extend((indptr_list[-1] + np.cumsum(row_lengths)).tolist())
-        rows_tokens.append(pairs % base)
-        rows_counts.append(counts)
-    indptr = np.asarray(indptr_list, dtype=np.int64)
-    counts = np.concatenate(rows_counts)
-    cum_counts = np.cumsum(counts) - np.repeat(np.r_[0, np.cumsum(counts)[indptr[1:-1] - 1]], np.diff(indptr))
-    arrays = (indptr, np.concatenate(rows_tokens), counts, cum_counts)
+        tokens_per_order.append(pairs % base)
+        counts_per_order.append(counts)
+        lengths_per_order.append(row_lengths)
+    row_lengths = np.concatenate(lengths_per_order)
+    indptr = np.r_[0, np.cumsum(row_lengths)].astype(np.int64)
+    row_starts = tuple(int(start) for start in np.cumsum([0] + [len(keys) for keys in context_keys[:-1]]))
+    counts = np.concatenate(counts_per_order)
+    cum_counts = np.cumsum(counts) - np.repeat(np.r_[0, np.cumsum(counts)[indptr[1:-1] - 1]], row_lengths)
+    arrays = (indptr, np.concatenate(tokens_per_order), counts, cum_counts)
     for array in (*arrays, *context_keys):
         array.setflags(write=False)
-    return NGramModel(n, n_items, tuple(context_keys), tuple(row_starts), *arrays)
+    return NGramModel(n, n_items, tuple(context_keys), row_starts, *arrays)
 
 
 def _ranges(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:

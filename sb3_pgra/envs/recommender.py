@@ -150,7 +150,6 @@ class NGramRecommenderEnv(gym.Env):
         state = spaces.Box(np.tile(low, context), np.tile(high, context), dtype=np.float32)
         echoed = {"context": state, "recommended": spaces.Discrete(n_items + 1)}  # n_items: none yet
         self.observation_space: spaces.Box | spaces.Dict = spaces.Dict(echoed) if self.echo_recommendation else state
-        self._action_of = {raw: action for action, raw in enumerate(model.item_ids.tolist())}
         self._context = [n_items] * context
         self._row = model.ngram.row(self._context)
         self._recommended = n_items
@@ -242,7 +241,15 @@ class NGramRecommenderEnv(gym.Env):
 
     def action_of(self, raw_id: Any) -> int:
         """:return: The action id of a raw item id (``KeyError`` if it was dropped or never in the log)."""
-        return self._action_of[raw_id]
+        # A search in the sorted ids, not a dict per env: a dict of 10^7 ids costs about 1 GB in every sub-env.
+        ids = self.model.item_ids
+        try:
+            index = int(np.searchsorted(ids, raw_id))
+        except TypeError:  # an id that does not compare with the log's (e.g. text against numbers)
+            raise KeyError(raw_id) from None
+        if index < len(ids) and ids[index] == raw_id:
+            return index
+        raise KeyError(raw_id)
 
     def next_event_distribution(self) -> np.ndarray:
         """:return: P̂(· | current context) from the log, ``(K + 1,)``, the end of the session last."""
