@@ -47,6 +47,9 @@ _NOREPEAT = "-norepeat"
 _ECHO = "-echo"
 # "moves<n>": a user's own env of n actions, each a fixed random 2-D move (benchmarks.domains).
 _MOVES = re.compile(r"^moves(?P<n>[0-9]+)$")
+# "catalogue<n>": the synthetic catalogue of n items (sb3_pgra/Catalogue-v0), e.g. catalogue1000000;
+# a recommender, with the recommenders' defaults.
+_CATALOGUE = re.compile(r"^catalogue(?P<n>[0-9]+)$")
 
 
 @dataclass
@@ -98,6 +101,9 @@ def split_env_name(env: str) -> tuple[str, dict[str, Any]]:
     moves = _MOVES.match(env)
     if moves:
         return "moves", {"n_actions": int(moves["n"])}
+    catalogue = _CATALOGUE.match(env)
+    if catalogue:
+        return "catalogue", {"n_items": int(catalogue["n"])}
     match = _SIGMA.match(env)
     if match:
         try:
@@ -120,6 +126,8 @@ def env_id_for(env: str) -> str:
         return f"sb3_pgra:sb3_pgra/{RECOMMENDERS[env]}-v0"
     if env == "moves":
         return f"{__package__}.domains:sb3_pgra_benchmarks/RandomMoves-v0"
+    if env == "catalogue":
+        return "sb3_pgra:sb3_pgra/Catalogue-v0"
     return env
 
 
@@ -135,7 +143,7 @@ def family_of(env: str) -> str:
         return "maze"
     if env == "moves":
         return "moves"
-    return "recommender" if env in RECOMMENDERS else "default"
+    return "recommender" if env in RECOMMENDERS or env == "catalogue" else "default"
 
 
 def resolve(env: str, algorithm: str, overrides: dict[str, Any] | None = None, path: Path = CONFIG_PATH) -> RunConfig:

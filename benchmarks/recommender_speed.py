@@ -1,13 +1,18 @@
 """
-Cost of the recommender MDPs (``python -m benchmarks.recommender_speed``), in one process: seconds to
-build an env from a synthetic click log of ``--clicks`` clicks (log generation timed apart), and
-plain ``env.step`` steps/s with uniformly random actions, for that env and the two registered domains.
+Cost of the recommender MDPs (``python -m benchmarks.recommender_speed``): seconds to build an env
+from a synthetic click log of ``--clicks`` clicks (log generation timed apart), and plain
+``env.step`` steps/s with uniformly random actions, for that env and the registered domains; with
+``--catalogue`` sizes, the same for ``sb3_pgra/Catalogue-v0`` of that many items, each built in a
+process of its own so that its peak memory is its own.
 """
 
 from __future__ import annotations
 
 import argparse
+import resource
 import time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
 
 import gymnasium as gym
 import numpy as np
@@ -28,13 +33,33 @@ def steps_per_second(env: gym.Env, steps: int, seed: int = 0) -> float:
     return steps / (time.perf_counter() - start)
 
 
+def catalogue_cost(n_items: int, steps: int) -> dict:
+    """:return: A row of the table for ``sb3_pgra/Catalogue-v0`` of ``n_items`` items, built in this process."""
+    start = time.perf_counter()
+    env = gym.make("sb3_pgra/Catalogue-v0", n_items=n_items).unwrapped
+    built = time.perf_counter() - start
+    peak_build = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB on Linux
+    return {
+        "env": f"sb3_pgra/Catalogue-v0 n_items={n_items:.0e}: {len(env.model.clicks):,} clicks, {env.action_space.n:,} items",
+        "log s": np.nan,
+        "build s": built,  # the log's generation included
+        "steps/s": steps_per_second(env, steps),
+        "peak GiB": peak_build,
+        "n-gram rows": len(env.model.ngram.indptr) - 1,
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--clicks", type=float, default=1e7, help="size of the synthetic log")
     parser.add_argument("--items", type=int, default=5000)
     parser.add_argument("--steps", type=int, default=100_000, help="env steps per measurement")
+    parser.add_argument("--catalogue", nargs="*", type=float, default=[], help="sizes of sb3_pgra/Catalogue-v0 to build")
     args = parser.parse_args()
     rows = []
+    for n_items in args.catalogue:  # first, so the other rows' memory does not count
+        with ProcessPoolExecutor(1, mp_context=get_context("spawn")) as pool:
+            rows.append(pool.submit(catalogue_cost, int(n_items), args.steps).result())
     start = time.perf_counter()
     log = synthetic_click_log(args.items, n_sessions=int(args.clicks / 12), seed=0)
     generated = time.perf_counter()

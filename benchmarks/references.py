@@ -19,6 +19,10 @@ from sb3_pgra.envs.planning import PlannedPolicy, plan_recommender
 from .runner import evaluation_seed
 
 Policy = Callable[[NGramRecommenderEnv], int]
+# Past this many items only the references that cost O(K) a step are run: the planner keeps a dense
+# (states, K) acceptance (10^12 entries for the 10^6-item catalogue), and "one item for everyone"
+# plays 20 episodes per rewarded item (50,000 of them there).
+LARGEST_PLANNED_CATALOGUE = 20_000
 SELECTION_SEED = 10_000  # offsets the episodes a reference policy is chosen on from the evaluation's
 
 
@@ -71,15 +75,20 @@ def planned_policies(env: NGramRecommenderEnv) -> tuple[dict[str, Policy], float
     return policies, horizon_plan.start_value
 
 
-def reference_policies(env: NGramRecommenderEnv, seed: int) -> dict[str, Policy]:
-    """:return: Name -> policy: uniformly random (seeded), most likely next item, one-step greedy, one item for everyone."""
+def reference_policies(env: NGramRecommenderEnv, seed: int, constant: bool = True) -> dict[str, Policy]:
+    """
+    :param constant: Include "one item for everyone" (its choice plays episodes per rewarded item)
+    :return: Name -> policy: uniformly random (seeded), most likely next item, one-step greedy, one item for everyone.
+    """
     rng = np.random.default_rng(seed)
-    return {
+    policies: dict[str, Policy] = {
         "uniformly random": lambda e: int(rng.integers(e.action_space.n)),
         "most likely next item": most_likely_next,
         "one-step greedy": one_step_greedy,
-        "one item for everyone": one_item_for_everyone(env, seed),
     }
+    if constant:
+        policies["one item for everyone"] = one_item_for_everyone(env, seed)
+    return policies
 
 
 def evaluate_policy_returns(env: NGramRecommenderEnv, policy: Policy, seed: int, episodes: int) -> dict[str, float]:
@@ -117,7 +126,8 @@ def reference_results(
     """
     The reference policies' results for one env, one per policy and seed, shaped like the
     learners' ``result.json`` (``algorithm`` prefixed ``ref:``); cached in ``<out_dir>/references``.
-    Empty for envs that are not :class:`~sb3_pgra.NGramRecommenderEnv`.
+    Empty for envs that are not :class:`~sb3_pgra.NGramRecommenderEnv`; past
+    ``LARGEST_PLANNED_CATALOGUE`` items, without the planner's and "one item for everyone".
 
     :param env_kwargs: Keyword arguments of the env's constructor (``gym.make``'s); the cache is
         named by ``env_name``, so a name must stand for one set of them (the benchmark's names
@@ -130,9 +140,10 @@ def reference_results(
     if path.exists():
         return json.loads(path.read_text())
     results = []
-    planned, optimum = planned_policies(env)  # the same for every seed
+    small = env.action_space.n <= LARGEST_PLANNED_CATALOGUE
+    planned, optimum = planned_policies(env) if small else ({}, float("nan"))  # the same for every seed
     for seed in seeds:
-        for name, policy in {**reference_policies(env, seed), **planned}.items():
+        for name, policy in {**reference_policies(env, seed, small), **planned}.items():
             stats = evaluate_policy_returns(env, policy, seed, episodes)
             result = {
                 "env": env_name,

@@ -355,3 +355,24 @@ def test_tuning_samples_over_the_benchmarks_settings_and_resumes(tmp_path):
     assert len(tune.study_of("maze4", "a2c", tmp_path).trials) == 2
     tune.tune("maze4", "a2c", 2, 256, 1, tmp_path)  # finished: no new trial
     assert len(tune.study_of("maze4", "a2c", tmp_path).trials) == 2
+
+
+def test_catalogue_names_resolve_to_the_catalogue_with_the_recommenders_defaults(tmp_path, monkeypatch):
+    from benchmarks import references
+
+    config = resolve("catalogue3000", "a2c-pgra")
+    assert config.env_id == "sb3_pgra:sb3_pgra/Catalogue-v0" and config.env_kwargs == {"n_items": 3000}
+    assert config.pgra == resolve("tutorials", "a2c-pgra").pgra  # the logged initial phase, a learning table
+    # Past LARGEST_PLANNED_CATALOGUE items only the O(K)-a-step references run.
+    monkeypatch.setattr(references, "LARGEST_PLANNED_CATALOGUE", 1000)
+    results = references.reference_results("catalogue3000", "sb3_pgra/Catalogue-v0", [0], 2, tmp_path, {"n_items": 3000})
+    names = {result["algorithm"] for result in results}
+    assert names == {"ref: uniformly random", "ref: most likely next item", "ref: one-step greedy"}
+
+
+def test_the_catalogue_cost_row_names_its_size_and_memory():
+    from benchmarks.recommender_speed import catalogue_cost
+
+    row = catalogue_cost(2000, steps=200)
+    assert "n_items=2e+03" in row["env"] and row["build s"] > 0 and row["steps/s"] > 0
+    assert row["peak GiB"] > 0.05 and row["n-gram rows"] > 1
