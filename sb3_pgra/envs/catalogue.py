@@ -85,7 +85,7 @@ def catalogue_click_model(
     n_sessions = max(1, round(n_items * clicks_per_item / SESSION_LENGTH))
     log = synthetic_click_log(
         n_items, n_sessions, None, SESSION_LENGTH, p_forward=P_FORWARD, p_repeat=P_REPEAT, p_related=P_RELATED, seed=seed
-    )
+    ).astype(np.int32)  # half the log's memory while the model is built: 1.2 GB at 10^8 clicks
     structure = synthetic_item_structure(n_items, None, seed)
     # The Tutorials domain's rule: the 5% of items deepest in their progression, in proportion to depth.
     depth = structure["depth"].to_numpy()
