@@ -3,7 +3,8 @@ Cost of the recommender MDPs (``python -m benchmarks.recommender_speed``): secon
 from a synthetic click log of ``--clicks`` clicks (log generation timed apart), and plain
 ``env.step`` steps/s with uniformly random actions, for that env and the registered domains; with
 ``--catalogue`` sizes, the same for ``sb3_pgra/Catalogue-v0`` of that many items, each built in a
-process of its own so that its peak memory is its own.
+process of its own so that its peak memory (``ru_maxrss``: the interpreter and its imports
+included, about 0.35 GiB) is its own.
 """
 
 from __future__ import annotations
@@ -40,13 +41,22 @@ def catalogue_cost(n_items: int, steps: int) -> dict:
     built = time.perf_counter() - start
     peak_build = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB on Linux
     return {
-        "env": f"sb3_pgra/Catalogue-v0 n_items={n_items:.0e}: {len(env.model.clicks):,} clicks, {env.action_space.n:,} items",
+        "env": f"sb3_pgra/Catalogue-v0 n_items={n_items:,}: {len(env.model.clicks):,} clicks, {env.action_space.n:,} kept",
         "log s": np.nan,
         "build s": built,  # the log's generation included
         "steps/s": steps_per_second(env, steps),
         "peak GiB": peak_build,
         "n-gram rows": len(env.model.ngram.indptr) - 1,
     }
+
+
+def catalogue_rows(sizes: list[int], steps: int) -> list[dict]:
+    """:return: :func:`catalogue_cost` of every size, each in a fresh (spawned) process of its own."""
+    rows = []
+    for n_items in sizes:
+        with ProcessPoolExecutor(1, mp_context=get_context("spawn")) as pool:
+            rows.append(pool.submit(catalogue_cost, n_items, steps).result())
+    return rows
 
 
 def main() -> None:
@@ -57,9 +67,7 @@ def main() -> None:
     parser.add_argument("--catalogue", nargs="*", type=float, default=[], help="sizes of sb3_pgra/Catalogue-v0 to build")
     args = parser.parse_args()
     rows = []
-    for n_items in args.catalogue:  # first, so the other rows' memory does not count
-        with ProcessPoolExecutor(1, mp_context=get_context("spawn")) as pool:
-            rows.append(pool.submit(catalogue_cost, int(n_items), args.steps).result())
+    rows += catalogue_rows([int(n_items) for n_items in args.catalogue], args.steps)
     start = time.perf_counter()
     log = synthetic_click_log(args.items, n_sessions=int(args.clicks / 12), seed=0)
     generated = time.perf_counter()

@@ -370,9 +370,9 @@ def test_catalogue_names_resolve_to_the_catalogue_with_the_recommenders_defaults
     assert names == {"ref: uniformly random", "ref: most likely next item", "ref: one-step greedy"}
 
 
-def test_the_catalogue_cost_row_names_its_size_and_memory():
-    from benchmarks.recommender_speed import catalogue_cost
+def test_the_catalogue_cost_rows_name_their_size_and_memory_from_a_process_of_their_own():
+    from benchmarks.recommender_speed import catalogue_rows
 
-    row = catalogue_cost(2000, steps=200)
-    assert "n_items=2e+03" in row["env"] and row["build s"] > 0 and row["steps/s"] > 0
-    assert row["peak GiB"] > 0.05 and row["n-gram rows"] > 1
+    (row,) = catalogue_rows([2500], steps=200)
+    assert "n_items=2,500" in row["env"] and row["build s"] > 0 and row["steps/s"] > 0
+    assert 0.05 < row["peak GiB"] < 4 and row["n-gram rows"] > 1  # GiB, not KiB or bytes

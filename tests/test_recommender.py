@@ -1,3 +1,5 @@
+import dataclasses
+
 import gymnasium as gym
 import numpy as np
 import pandas as pd
@@ -382,9 +384,15 @@ def test_without_the_recsys_extra_the_recommender_side_names_it(monkeypatch):
 def test_action_of_finds_text_ids_and_refuses_unknown_or_mistyped_ones():
     env = NGramRecommenderEnv.from_log(clicks("abc", "cab"), "session", "item", "t", n=2, min_clicks=0, feature_dim=1)
     assert [env.action_of(item) for item in "abc"] == [A, B, C]
-    for unknown in ("0", "bb", "z", 5):  # before the first, between two, past the last, another type
+    for unknown in ("0", "bb", "z", 5, ["a"]):  # before the first, between two, past the last, another type, unhashable
         with pytest.raises(KeyError):
             env.action_of(unknown)
+    mixed = NGramRecommenderEnv.from_log(
+        pd.DataFrame({"session": [0, 0, 0, 1, 1], "item": [2, "x", 1, "x", 2]}), min_clicks=0, feature_dim=1
+    )
+    assert [mixed.action_of(item) for item in mixed.item_ids] == [0, 1, 2] and mixed.action_of("x") == 2
+    narrow = NGramRecommenderEnv(dataclasses.replace(model_of(clicks("ab", "ba"), n=2), item_ids=np.array([10, 20], np.int32)))
+    assert narrow.action_of(20) == 1 and narrow.action_of(np.int64(10)) == 0 and narrow.action_of(20.0) == 1
 
 
 def test_ngrams_of_a_catalogue_whose_pair_keys_would_overflow_64_bits():

@@ -7,7 +7,9 @@ from the log's latent structure with noise, and the Tutorials domain's depth rew
 Two choices differ from the 1,500-item domains, both for scale: every clicked item is kept (the
 paper's 100-click filter keeps only a catalogue's head: a power law leaves most items with a few
 clicks), and the features come from the structure rather than an SVD of the (K, K) transition
-matrix, which at 10^7 items costs more than the MDP. The features are independent of the rewards.
+matrix, which at 10^7 items costs more than the MDP. The features are not derived from the rewards,
+but one of them is the item's depth, which the rewards rank: like a catalogue's metadata (a
+tutorial's level), they describe what makes an item worth recommending.
 """
 
 from __future__ import annotations
@@ -40,8 +42,11 @@ def synthetic_item_features(
     groups, neighbours on the ring, point alike), and the item's depth in its progression in [-1, 1];
     then Gaussian noise of std ``noise`` on every entry, and each dimension scaled to [-1, 1].
 
+    :param n_items: Items of the log
+    :param n_groups: Its progressions (default: one per 20 items)
     :param dim: Feature dimension (at least 2: the group's direction and the depth)
     :param noise: Std of the noise, relative to the unit-length group direction
+    :param seed: The log's seed (the features draw from a stream of their own)
     :return: ``(n_items, dim)`` float32, indexed by raw item id, sorted
     """
     if dim < 2:
@@ -62,7 +67,6 @@ def synthetic_item_features(
     return pd.DataFrame(features, index=structure.index)
 
 
-@lru_cache(maxsize=4)
 def catalogue_click_model(
     n_items: int = CATALOGUE_ITEMS,
     clicks_per_item: float = CLICKS_PER_ITEM,
@@ -72,8 +76,9 @@ def catalogue_click_model(
     seed: int = 0,
 ) -> ClickModel:
     """
-    One catalogue :class:`~sb3_pgra.envs.click_model.ClickModel` per process and argument set,
-    shared by all envs built on it (the log itself is not kept).
+    The catalogue's :class:`~sb3_pgra.envs.click_model.ClickModel`, shared by all envs built on it
+    (the log itself is not kept). The last one built stays cached in the process: at 10^7 items
+    one takes gigabytes, so a second size replaces it.
 
     :param n_items: Items of the catalogue
     :param clicks_per_item: The log's clicks per item, on average (sessions of 12 clicks on average)
@@ -81,7 +86,16 @@ def catalogue_click_model(
     :param feature_dim: Dimension of the item features (:func:`synthetic_item_features`)
     :param feature_noise: Their noise
     :param seed: Seed of the log, the features and the rewards
+    :return: The model
     """
+    settings = (int(n_items), float(clicks_per_item), int(n), int(feature_dim), float(feature_noise), int(seed))
+    return _catalogue_click_model(*settings)  # one cache entry however the arguments were passed
+
+
+@lru_cache(maxsize=1)
+def _catalogue_click_model(
+    n_items: int, clicks_per_item: float, n: int, feature_dim: int, feature_noise: float, seed: int
+) -> ClickModel:
     n_sessions = max(1, round(n_items * clicks_per_item / SESSION_LENGTH))
     log = synthetic_click_log(
         n_items, n_sessions, None, SESSION_LENGTH, p_forward=P_FORWARD, p_repeat=P_REPEAT, p_related=P_RELATED, seed=seed
@@ -116,7 +130,13 @@ def make_catalogue_recommender(
     with Shani et al.'s boost (the paper's user) on :func:`catalogue_click_model`'s model. Rows of
     PG-RA's table from the items' features: ``VecActionEmbedding(..., action_features="action_features")``.
 
+    :param n_items: Items of the catalogue
+    :param clicks_per_item: The log's clicks per item, on average
+    :param n: n-gram order
+    :param feature_dim: Dimension of the item features
+    :param feature_noise: Their noise
+    :param seed: Seed of the log, the features and the rewards
     :param env_kwargs: Passed to :class:`~sb3_pgra.envs.recommender.NGramRecommenderEnv`
     """
-    settings = (int(n_items), float(clicks_per_item), int(n), int(feature_dim), float(feature_noise), int(seed))
-    return NGramRecommenderEnv(catalogue_click_model(*settings), **env_kwargs)
+    model = catalogue_click_model(n_items, clicks_per_item, n, feature_dim, feature_noise, seed)
+    return NGramRecommenderEnv(model, **env_kwargs)

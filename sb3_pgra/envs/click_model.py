@@ -63,6 +63,12 @@ class ClickModel:
         return np.diff(np.r_[self.session_starts, len(self.clicks)])
 
     @cached_property
+    def item_index(self) -> pd.Index:
+        """The raw item ids as a pandas Index: its hash table (built at the first lookup, shared by every env on
+        this model) finds an id's action in O(1), whatever the ids' type."""
+        return pd.Index(self.item_ids)
+
+    @cached_property
     def _token_features(self) -> np.ndarray:
         # Row K is the start token's all-zero features, so one fancy index builds an observation.
         return np.vstack([self.features, np.zeros((1, self.features.shape[1]), dtype=np.float32)])
@@ -113,7 +119,7 @@ class ClickModel:
         back = np.arange(-pad, 1)
         # The n-1 tokens before a click are its session's clicks, or the start token before the session's first.
         before = np.where(position[:, None] + back >= 0, self.clicks[np.maximum(clicks[:, None] + back, 0)], self.ngram.end)
-        return before.astype(np.int64)
+        return before.astype(np.int64, copy=False)
 
 
 def build_click_model(

@@ -144,7 +144,7 @@ def _count_ngrams(
         pairs, counts = np.unique(rank * base + next_tokens, return_counts=True)
         row_lengths = np.bincount(pairs // base, minlength=len(contexts))
         if order:
-            seen = np.bincount(pairs // base, weights=counts, minlength=len(contexts)) >= min_context_count
+            seen = np.bincount(rank, minlength=len(contexts)) >= min_context_count  # each context's events
             kept = np.repeat(seen, row_lengths)
             pairs, counts, contexts, row_lengths = pairs[kept], counts[kept], contexts[seen], row_lengths[seen]
         context_keys.append(contexts)
@@ -153,7 +153,7 @@ def _count_ngrams(
         lengths_per_order.append(row_lengths)
     row_lengths = np.concatenate(lengths_per_order)
     indptr = np.r_[0, np.cumsum(row_lengths)].astype(np.int64)
-    row_starts = tuple(int(start) for start in np.cumsum([0] + [len(keys) for keys in context_keys[:-1]]))
+    row_starts = tuple(int(start) for start in np.cumsum([0] + [len(seen_keys) for seen_keys in context_keys[:-1]]))
     counts = np.concatenate(counts_per_order)
     cum_counts = np.cumsum(counts) - np.repeat(np.r_[0, np.cumsum(counts)[indptr[1:-1] - 1]], row_lengths)
     arrays = (indptr, np.concatenate(tokens_per_order), counts, cum_counts)

@@ -241,15 +241,11 @@ class NGramRecommenderEnv(gym.Env):
 
     def action_of(self, raw_id: Any) -> int:
         """:return: The action id of a raw item id (``KeyError`` if it was dropped or never in the log)."""
-        # A search in the sorted ids, not a dict per env: a dict of 10^7 ids costs about 1 GB in every sub-env.
-        ids = self.model.item_ids
+        # The model's one index, not a dict per env: a dict of 10^7 ids costs about 1 GB in every sub-env.
         try:
-            index = int(np.searchsorted(ids, raw_id))
-        except TypeError:  # an id that does not compare with the log's (e.g. text against numbers)
+            return int(self.model.item_index.get_loc(raw_id))
+        except (TypeError, pd.errors.InvalidIndexError):  # an unhashable id (a list) cannot name an item
             raise KeyError(raw_id) from None
-        if index < len(ids) and ids[index] == raw_id:
-            return index
-        raise KeyError(raw_id)
 
     def next_event_distribution(self) -> np.ndarray:
         """:return: P̂(· | current context) from the log, ``(K + 1,)``, the end of the session last."""
