@@ -86,7 +86,8 @@ def first_pass(representation: ActionRepresentation, batch: int) -> str:
         return "torch, one pass"
     probe = th.zeros(batch, representation.embedding_dim + 1)
     block = mapping_block(mapping_chunk(batch))
-    return "torch" if compiled_mapping.block_maxima(representation._mapping_matrix(), probe, block, 1) is None else "compiled"
+    compiled = compiled_mapping.block_maxima(representation._mapping_matrix(), probe, block, block)
+    return "torch" if compiled is None else "compiled"
 
 
 def interleaved_seconds(calls: dict[str, tuple[Callable[..., object], list[tuple]]]) -> dict[str, np.ndarray]:

@@ -3,8 +3,8 @@ The mapping's search: the nearest valid row of the table for a batch of embeddin
 table's cached ``(d + 1, |A|)`` score matrix and the queries
 (:meth:`~sb3_pgra.ActionRepresentation.score_matrix`, :meth:`~sb3_pgra.ActionRepresentation.query`).
 Scores come in chunks of actions, through a scratch buffer the caller keeps; past one chunk, in
-two passes: the best score of every block of actions (compiled where a compiler is found,
-:mod:`sb3_pgra.compiled_mapping`), then the index within the best blocks. Masks lower the
+two passes: the best score of every block of actions, then the index within the best blocks (both
+compiled where a compiler is found, :mod:`sb3_pgra.compiled_mapping`). Masks lower the
 scores of invalid actions inside the matmul.
 """
 
@@ -177,21 +177,17 @@ def best_of_all_blocks(
     matrix: th.Tensor, query: th.Tensor, valid: th.Tensor | None, block: int, scratch: Scratch
 ) -> tuple[th.Tensor, th.Tensor]:
     """:return: As :func:`best_in_blocks`, in each row's first block with the best (valid) score"""
+    compiled = compiled_mapping.nearest_in_blocks(matrix, query, block, valid)
+    if compiled is not None:
+        return compiled
     best_block = row_max(block_maxima(matrix, query, valid, block, scratch))[1][:, None]
     return best_in_blocks(matrix, query, valid, best_block, block)
 
 
 def block_maxima(matrix: th.Tensor, query: th.Tensor, valid: th.Tensor | None, block: int, scratch: Scratch) -> th.Tensor:
     """:return: ``(batch, blocks)``: each block of ``block`` actions' best score, of the ``valid`` ones if given"""
-    n_actions = matrix.shape[1]
-    full = n_actions // block
-    compiled = compiled_mapping.block_maxima(matrix, query, block, full, valid)
+    compiled = compiled_mapping.block_maxima(matrix, query, block, matrix.shape[1], valid)
     if compiled is not None:
-        if full * block < n_actions:  # the table's last, shorter block
-            last = query @ matrix[:, full * block :]
-            if valid is not None:
-                last.masked_fill_(valid[:, full * block :].logical_not(), -th.inf)
-            compiled = th.cat([compiled, last.amax(dim=1, keepdim=True)], dim=1)
         return compiled
     maxima = []
     for _, scores in chunk_scores(matrix, query, valid, scratch):

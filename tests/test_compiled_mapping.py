@@ -15,12 +15,12 @@ needs_compiler = pytest.mark.skipif(compiled_mapping.compiler() is None, reason=
 
 
 def torch_block_maxima(
-    matrix: th.Tensor, query: th.Tensor, block: int, n_blocks: int, valid: th.Tensor | None = None
+    matrix: th.Tensor, query: th.Tensor, block: int, n_actions: int, valid: th.Tensor | None = None
 ) -> th.Tensor:
-    scores = query.double() @ matrix.double()
+    scores = query.double() @ matrix[:, :n_actions].double()
     if valid is not None:
-        scores.masked_fill_(valid.logical_not(), -th.inf)
-    return scores[:, : n_blocks * block].view(len(query), n_blocks, block).amax(dim=2)
+        scores.masked_fill_(valid[:, :n_actions].logical_not(), -th.inf)
+    return th.stack([scores[:, start : start + block].amax(dim=1) for start in range(0, n_actions, block)], dim=1)
 
 
 @needs_compiler
@@ -28,13 +28,15 @@ def torch_block_maxima(
 @pytest.mark.parametrize("batch", [8, 15, 16, 17, 40])
 @pytest.mark.parametrize("threads", [1, 2])
 @pytest.mark.parametrize("masks", [None, "per row", "one row for all"])
-# Blocks of 4 (shorter than one AVX2 tile of 8 actions), 12 (a tile and a tail) and 256 (the mapping's).
+# Blocks of 4 (shorter than one AVX2 tile of 8 actions), 12 (a tile and a tail) and 256 (the mapping's);
+# the table's last block whole, or 5 actions long.
 @pytest.mark.parametrize("block", [4, 12, 256])
-def test_block_maxima_match_torch(rows, batch, threads, masks, block, monkeypatch):
+@pytest.mark.parametrize("short_block", [0, 5])
+def test_block_maxima_match_torch(rows, batch, threads, masks, block, short_block, monkeypatch):
     monkeypatch.setattr(th, "get_num_threads", lambda: threads)
     generator = th.Generator().manual_seed(rows * 100 + batch + block)
-    n_blocks = max(2, 296 // block)
-    matrix = compiled_mapping.staggered_empty(rows, n_blocks * block + 5, th.float32, th.device("cpu"))  # a tail left out
+    n_actions = max(2, 296 // block) * block + short_block
+    matrix = compiled_mapping.staggered_empty(rows, n_actions + 3, th.float32, th.device("cpu"))  # 3 actions left out
     matrix.copy_(th.randn(matrix.shape, generator=generator))
     query = th.randn(batch, rows, generator=generator)
     valid = None
@@ -42,19 +44,51 @@ def test_block_maxima_match_torch(rows, batch, threads, masks, block, monkeypatc
         valid = th.rand(batch if masks == "per row" else 1, matrix.shape[1], generator=generator) < 0.3
         valid[0, :block] = False  # a block with no valid action: -inf
         valid = valid.expand(batch, -1)  # "one row for all": a row stride of 0, as for retired actions
-    maxima = compiled_mapping.block_maxima(matrix, query, block, n_blocks, valid)
-    assert maxima is not None and maxima.shape == (batch, n_blocks)
-    expected = torch_block_maxima(matrix, query, block, n_blocks, valid)
+    maxima = compiled_mapping.block_maxima(matrix, query, block, n_actions, valid)
+    assert maxima is not None and maxima.shape == (batch, -(-n_actions // block))
+    expected = torch_block_maxima(matrix, query, block, n_actions, valid)
     th.testing.assert_close(maxima.double(), expected, rtol=1e-5, atol=1e-5)
+
+
+@needs_compiler
+@pytest.mark.parametrize("masks", [None, "per row", "one row for all"])
+@pytest.mark.parametrize("n_actions", [1024, 1029])
+def test_nearest_in_blocks_finds_each_querys_best_action_and_its_score(masks, n_actions):
+    generator = th.Generator().manual_seed(n_actions)
+    matrix = compiled_mapping.staggered_empty(5, n_actions, th.float32, th.device("cpu"))
+    matrix.copy_(th.randn(matrix.shape, generator=generator))
+    query = th.randn(20, 5, generator=generator)
+    valid = None
+    if masks is not None:
+        valid = (th.rand(20 if masks == "per row" else 1, n_actions, generator=generator) < 0.5).expand(20, -1)
+    found = compiled_mapping.nearest_in_blocks(matrix, query, 256, valid)
+    assert found is not None
+    scores = (query.double() @ matrix.double()).masked_fill(th.zeros(1, dtype=th.bool) if valid is None else ~valid, -th.inf)
+    best, index = found
+    assert th.equal(index, scores.argmax(dim=1))
+    th.testing.assert_close(best.double(), scores.amax(dim=1), rtol=1e-5, atol=1e-5)
+
+
+@needs_compiler
+def test_nearest_in_blocks_breaks_ties_to_the_lowest_id_and_reports_a_row_with_no_valid_action():
+    matrix = th.zeros(3, 600)
+    matrix[:, [10, 300, 301]] = th.tensor([1.0, 1.0, 0.0])[:, None]  # equal best columns in blocks 0 and 1
+    query = th.ones(16, 3)
+    valid = th.ones(16, 600, dtype=th.bool)
+    valid[1, 10] = False  # row 1: the tie in block 1, where 300 comes first
+    valid[2] = False  # row 2: nothing valid
+    best, index = compiled_mapping.nearest_in_blocks(matrix, query, 256, valid)
+    assert index[0] == 10 and index[1] == 300 and index[2] == 600 and best[2] == -th.inf
+    assert th.equal(index[3:], th.full((13,), 10))
 
 
 @needs_compiler
 def test_block_maxima_read_a_plain_contiguous_matrix_and_an_offset_view():
     matrix, query = th.randn(5, 4 * 64 + 4), th.randn(16, 5)
     for view in (matrix[:, : 4 * 64], matrix[:, 4:]):
-        maxima = compiled_mapping.block_maxima(view, query, 64, 4)
+        maxima = compiled_mapping.block_maxima(view, query, 64, 4 * 64)
         assert maxima is not None
-        th.testing.assert_close(maxima.double(), torch_block_maxima(view, query, 64, 4), rtol=1e-5, atol=1e-5)
+        th.testing.assert_close(maxima.double(), torch_block_maxima(view, query, 64, 4 * 64), rtol=1e-5, atol=1e-5)
 
 
 def test_staggered_rows_start_one_cache_line_past_4_kib():
@@ -99,17 +133,20 @@ def test_the_kernel_declines_what_it_does_not_cover(case, monkeypatch):
     elif case == "strided actions":
         matrix = th.randn(matrix.shape[1], 3).T
     monkeypatch.setattr(compiled_mapping, "kernel", lambda rows: pytest.fail("the kernel was not to be built"))
-    assert compiled_mapping.block_maxima(matrix, query, block, matrix.shape[1] // block, valid) is None
+    assert compiled_mapping.block_maxima(matrix, query, block, matrix.shape[1], valid) is None
+    assert compiled_mapping.nearest_in_blocks(matrix, query, block, valid) is None
 
 
 def test_block_maxima_refuse_operands_the_kernel_would_read_past():
     matrix, query = th.randn(3, 64), th.randn(16, 3)
     with pytest.raises(ValueError, match="queries of shape"):
-        compiled_mapping.block_maxima(matrix, query[:, :2], 8, 8)
+        compiled_mapping.block_maxima(matrix, query[:, :2], 8, 64)
     with pytest.raises(ValueError, match="72 actions asked of a matrix of 64"):
-        compiled_mapping.block_maxima(matrix, query, 8, 9)
+        compiled_mapping.block_maxima(matrix, query, 8, 72)
     with pytest.raises(ValueError, match="flags of shape"):
-        compiled_mapping.block_maxima(matrix, query, 8, 8, th.ones(15, 64, dtype=th.bool))
+        compiled_mapping.block_maxima(matrix, query, 8, 64, th.ones(15, 64, dtype=th.bool))
+    with pytest.raises(ValueError, match="flags of shape"):
+        compiled_mapping.nearest_in_blocks(matrix, query, 8, th.ones(16, 60, dtype=th.bool))
 
 
 @needs_compiler
@@ -117,11 +154,13 @@ def test_block_maxima_are_float32_whatever_torchs_default_dtype():
     matrix, query = th.randn(3, 64), th.randn(16, 3)
     th.set_default_dtype(th.float64)
     try:
-        maxima = compiled_mapping.block_maxima(matrix, query, 8, 8)
+        maxima = compiled_mapping.block_maxima(matrix, query, 8, 64)
+        nearest = compiled_mapping.nearest_in_blocks(matrix, query, 8)
     finally:
         th.set_default_dtype(th.float32)
     assert maxima is not None and maxima.dtype == th.float32
-    th.testing.assert_close(maxima.double(), torch_block_maxima(matrix, query, 8, 8), rtol=1e-5, atol=1e-5)
+    assert nearest is not None and nearest[0].dtype == th.float32 and nearest[1].dtype == th.long
+    th.testing.assert_close(maxima.double(), torch_block_maxima(matrix, query, 8, 64), rtol=1e-5, atol=1e-5)
 
 
 def refuse_to_load(path):
@@ -142,7 +181,7 @@ def test_without_a_working_kernel_the_mapping_warns_once_and_declines(case, monk
             assert compiled_mapping.kernel(3) is None
         with warnings.catch_warnings():
             warnings.simplefilter("error")  # the warning came once; the next call declines quietly
-            assert compiled_mapping.block_maxima(th.randn(3, 64), th.randn(16, 3), 8, 8) is None
+            assert compiled_mapping.block_maxima(th.randn(3, 64), th.randn(16, 3), 8, 64) is None
     finally:
         compiled_mapping.kernel.cache_clear()
 
@@ -158,14 +197,14 @@ def test_the_mapping_takes_the_kernel_for_large_tables_and_finds_the_nearest_row
     # 2,000 actions in chunks of 512: two passes with blocks of 256, and a short last block of 208.
     monkeypatch.setattr(row_search, "_MAPPING_CHUNK", 512)
     monkeypatch.setattr(row_search, "_SCRATCH_SCORES", 0)
-    calls = []
-    real = compiled_mapping.block_maxima
-    monkeypatch.setattr(compiled_mapping, "block_maxima", lambda *args: calls.append(real(*args)) or calls[-1])
+    calls = []  # the first pass's maxima, whichever of the module's functions ran it
+    real = compiled_mapping._first_pass
+    monkeypatch.setattr(compiled_mapping, "_first_pass", lambda *args: calls.append(real(*args)) or calls[-1])
     th.manual_seed(batch)
     rep = ActionRepresentation(random_obs_space(), n_actions=2000, embedding_dim=4)
     embeddings = np.random.default_rng(batch).normal(size=(batch, 4)).astype(np.float32)
     found = rep.map_to_actions(embeddings).numpy()
-    assert calls and calls[0] is not None and calls[0].shape == (batch, 2000 // 256)
+    assert calls and calls[0].shape == (batch, -(-2000 // 256))
     np.testing.assert_array_equal(found, brute_force_nearest(embeddings, rep.action_embeddings().detach().numpy()))
     masks = np.random.default_rng(0).random((batch, 2000)) < 0.9  # most valid: the bounded search on the kernel's maxima
     table = rep.action_embeddings().detach().numpy().astype(np.float64)
@@ -176,12 +215,13 @@ def test_the_mapping_takes_the_kernel_for_large_tables_and_finds_the_nearest_row
     dense = np.random.default_rng(1).random((batch, 2000)) < 0.1  # mostly masked: the masked kernel over every block
     calls.clear()
     masked_dense = rep.map_to_actions(embeddings, dense).numpy()
-    assert any(maxima is not None for maxima in calls)
+    assert calls
     assert dense[np.arange(batch), masked_dense].all()
     np.testing.assert_allclose(
         distances[np.arange(batch), masked_dense], np.where(dense, distances, np.inf).min(axis=1), atol=1e-5
     )
     monkeypatch.setenv(compiled_mapping.SWITCH, "0")
+    np.testing.assert_array_equal(rep.map_to_actions(embeddings).numpy(), found)
     np.testing.assert_array_equal(rep.map_to_actions(embeddings, masks).numpy(), masked)
     np.testing.assert_array_equal(rep.map_to_actions(embeddings, dense).numpy(), masked_dense)
 

@@ -18,7 +18,7 @@ static const unsigned char NO_FLAGS[MAX_BLOCK] = {};
 
 // matrix: (SCORE_ROWS, ld) float32, column a holding action a's [w, -|w|^2] (or [w, 0]);
 // queries: (groups, SCORE_ROWS, LANES), each group's queries as columns; out: (groups * LANES, blocks).
-// Scores `blocks` blocks of `block` actions each (a multiple of 4, at most MAX_BLOCK) on `threads`
+// Scores the blocks of `block` actions each (a multiple of 4, at most MAX_BLOCK) that cover n_actions on `threads`
 // OpenMP threads. Built with -fopenmp, the library binds to the libgomp torch has loaded, so these are
 // torch's own threads: a second pool would spin against torch's on the same cores.
 // MASKED: `valid` holds the batch's flags (nonzero: valid), row r at valid + r * valid_ld, unit stride
@@ -163,23 +163,79 @@ static inline void score_block(const float* matrix, long ld, long blocks, long b
 }
 #endif
 
+// Query r's score of action a (the queries in the first pass's layout) with the vector bodies' arithmetic:
+// the same products and multiply-adds in the same order, so a block's scores here equal its scores there.
+static inline float score_of(const float* matrix, long ld, long a, const float* queries, long r) {
+  const float* q = queries + (r / LANES) * SCORE_ROWS * LANES + r % LANES;
+  float score = matrix[a] * q[0];
+  for (int k = 1; k < SCORE_ROWS; k++) score += matrix[k * ld + a] * q[k * LANES];
+  return score;
+}
+
+// The table's last block when it is shorter than `block` (width actions from `start`), one action at a
+// time for both bodies: a few dozen actions, not worth a vector body's tail.
 template <bool MASKED>
-static void score_blocks(const float* matrix, long ld, long blocks, long block, const float* queries,
-                         long groups, float* out, int threads, const unsigned char* valid, long valid_ld,
-                         long batch) {
-#pragma omp parallel for schedule(static) num_threads(threads)
-  for (long b = 0; b < blocks; b++) {
-    score_block<MASKED>(matrix, ld, blocks, block, b, queries, groups, out, valid, valid_ld, batch);
+static void score_short_block(const float* matrix, long ld, long blocks, long start, long width, long b,
+                              const float* queries, long groups, float* out, const unsigned char* valid,
+                              long valid_ld, long batch) {
+  for (long r = 0; r < groups * LANES; r++) {
+    float best = -__builtin_inff();
+    for (long a = start; a < start + width; a++) {
+      float score = score_of(matrix, ld, a, queries, r);
+      bool allowed = !MASKED || (r < batch && valid[r * valid_ld + a] != 0);
+      if (allowed && score > best) best = score;
+    }
+    out[r * blocks + b] = best;
   }
 }
 
-extern "C" void block_maxima(const float* matrix, long ld, long blocks, long block, const float* queries,
-                             long groups, float* out, int threads) {
-  score_blocks<false>(matrix, ld, blocks, block, queries, groups, out, threads, nullptr, 0, 0);
+template <bool MASKED>
+static void score_blocks(const float* matrix, long ld, long n_actions, long block, const float* queries,
+                         long groups, float* out, int threads, const unsigned char* valid, long valid_ld,
+                         long batch) {
+  long full = n_actions / block, blocks = (n_actions + block - 1) / block;
+#pragma omp parallel for schedule(static) num_threads(threads)
+  for (long b = 0; b < full; b++) {
+    score_block<MASKED>(matrix, ld, blocks, block, b, queries, groups, out, valid, valid_ld, batch);
+  }
+  if (full < blocks) {
+    score_short_block<MASKED>(matrix, ld, blocks, full * block, n_actions - full * block, full, queries, groups, out,
+                              valid, valid_ld, batch);
+  }
 }
 
-extern "C" void masked_block_maxima(const float* matrix, long ld, long blocks, long block, const float* queries,
+// The first pass: (groups * LANES, ceil(n_actions / block)) maxima into out; the last block may be short.
+extern "C" void block_maxima(const float* matrix, long ld, long n_actions, long block, const float* queries,
+                             long groups, float* out, int threads) {
+  score_blocks<false>(matrix, ld, n_actions, block, queries, groups, out, threads, nullptr, 0, 0);
+}
+
+extern "C" void masked_block_maxima(const float* matrix, long ld, long n_actions, long block, const float* queries,
                                     long groups, float* out, int threads, const unsigned char* valid,
                                     long valid_ld, long batch) {
-  score_blocks<true>(matrix, ld, blocks, block, queries, groups, out, threads, valid, valid_ld, batch);
+  score_blocks<true>(matrix, ld, n_actions, block, queries, groups, out, threads, valid, valid_ld, batch);
+}
+
+// The second pass, for each of the `batch` queries: its first block with the best of its row of `maxima`
+// (the first pass's out), searched action by action with the first pass's arithmetic: the best (valid)
+// score, and the lowest action id that holds it (n_actions where the block has no valid action).
+// A few thousand maxima and one block a query: microseconds, where torch's gather and its small ops
+// took about half a millisecond at 10^6 actions (benchmarks/RESULTS.md, "The exact mapping on an AVX2
+// machine, near its floor").
+extern "C" void best_in_best_blocks(const float* matrix, long ld, long n_actions, long block, const float* queries,
+                                    const float* maxima, long blocks, long batch, const unsigned char* valid,
+                                    long valid_ld, float* best_score, long* best_index) {
+  for (long r = 0; r < batch; r++) {
+    const float* row = maxima + r * blocks;
+    long best_block = 0;
+    for (long b = 1; b < blocks; b++) best_block = row[b] > row[best_block] ? b : best_block;
+    float best = -__builtin_inff();
+    long index = n_actions, end = (best_block + 1) * block < n_actions ? (best_block + 1) * block : n_actions;
+    for (long a = best_block * block; a < end; a++) {
+      float score = score_of(matrix, ld, a, queries, r);
+      if ((valid == nullptr || valid[r * valid_ld + a] != 0) && score > best) best = score, index = a;
+    }
+    best_score[r] = best;
+    best_index[r] = index;
+  }
 }
