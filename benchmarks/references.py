@@ -133,12 +133,12 @@ def reference_results(
         named by ``env_name``, so a name must stand for one set of them (the benchmark's names
         carry them, e.g. ``tutorials-choice-sigma2``)
     """
+    path = Path(out_dir) / "references" / f"{env_name}__seeds{'-'.join(map(str, seeds))}__episodes{episodes}.json"
+    if path.exists():  # written for recommenders only; read before building the env (minutes at 10^7 items)
+        return json.loads(path.read_text())
     env = gym.make(env_id, **(env_kwargs or {})).unwrapped
     if not isinstance(env, NGramRecommenderEnv):
         return []
-    path = Path(out_dir) / "references" / f"{env_name}__seeds{'-'.join(map(str, seeds))}__episodes{episodes}.json"
-    if path.exists():
-        return json.loads(path.read_text())
     results = []
     small = env.action_space.n <= LARGEST_PLANNED_CATALOGUE
     planned, optimum = planned_policies(env) if small else ({}, float("nan"))  # the same for every seed

@@ -3,6 +3,7 @@ import pytest
 import torch as th
 from gymnasium import spaces
 
+from benchmarks import references
 from benchmarks.diagnostics import walk_through_table
 from benchmarks.references import reference_results
 from sb3_pgra import ActionRepresentation, MazeEnv, neighbour_agreement, structure_r2, table_geometry
@@ -23,14 +24,16 @@ def test_structure_r2_is_one_for_any_affine_image_and_low_for_noise():
         structure_r2(truth[:10], truth)
 
 
-def test_reference_policies_are_ordered_up_to_the_planning_optimum(tmp_path):
+def test_reference_policies_are_ordered_up_to_the_planning_optimum(tmp_path, monkeypatch):
     results = reference_results("tutorials", "sb3_pgra/Tutorials-v0", seeds=[0], episodes=60, out_dir=tmp_path)
     returns = {result["algorithm"]: result["final_mean_return"] for result in results}
     # 200 episodes: random 45.9, most likely 186.3, optimum 339.9 (expected 332.5)
     assert returns["ref: planning optimum"] > returns["ref: most likely next item"] > 2 * returns["ref: uniformly random"]
     optimum = next(result for result in results if result["algorithm"] == "ref: planning optimum")
     assert optimum["expected_return"] == pytest.approx(optimum["final_mean_return"], rel=0.15)
-    cached = reference_results("tutorials", "sb3_pgra/Tutorials-v0", [0], 60, tmp_path)
+    with monkeypatch.context() as patched:  # read from the cache without building the env (minutes at 10^7 items)
+        patched.setattr(references.gym, "make", lambda *args, **kwargs: pytest.fail("the env was built"))
+        cached = reference_results("tutorials", "sb3_pgra/Tutorials-v0", [0], 60, tmp_path)
     assert len(list(tmp_path.glob("references/*.json"))) == 1
     assert [result["final_mean_return"] for result in cached] == list(returns.values())
     assert reference_results("maze4", "sb3_pgra/Maze4-v0", [0], 60, tmp_path) == []  # no known model
