@@ -83,6 +83,24 @@ def test_nearest_in_blocks_breaks_ties_to_the_lowest_id_and_reports_a_row_with_n
 
 
 @needs_compiler
+@pytest.mark.parametrize("rows", [3, 17, 19, 33])
+@pytest.mark.parametrize("n_actions", [512, 513, 1029])
+def test_both_passes_give_an_action_the_same_score_wherever_it_sits(rows, n_actions):
+    # Every column equal: every block, the short last one too, must score it alike (the lowest id wins), and
+    # the second pass's score must be the first pass's maximum to the bit. Summed in another order or fused
+    # another way, 1 in 3 of these rows went to a later block (d + 1 > 17).
+    generator = th.Generator().manual_seed(rows * 7 + n_actions)
+    matrix = th.randn(rows, 1, generator=generator).expand(rows, n_actions).contiguous()
+    query = th.randn(32, rows, generator=generator)
+    maxima = compiled_mapping.block_maxima(matrix, query, 256, n_actions)
+    assert th.equal(maxima, maxima[:, :1].expand_as(maxima))
+    assert th.equal(compiled_mapping.nearest_in_blocks(matrix, query, 256)[1], th.zeros(32, dtype=th.long))
+    distinct = th.randn(rows, n_actions, generator=generator)
+    best, _ = compiled_mapping.nearest_in_blocks(distinct, query, 256)
+    assert th.equal(best, compiled_mapping.block_maxima(distinct, query, 256, n_actions).amax(dim=1))
+
+
+@needs_compiler
 def test_block_maxima_read_a_plain_contiguous_matrix_and_an_offset_view():
     matrix, query = th.randn(5, 4 * 64 + 4), th.randn(16, 5)
     for view in (matrix[:, : 4 * 64], matrix[:, 4:]):

@@ -8,12 +8,33 @@
 
 // 16 queries at once: one AVX-512 register, two AVX2 ones (GCC and Clang vector extensions). The queries'
 // layout; how they are scored depends on the registers (score_blocks below).
+// Every score is a chain of multiply-adds from zero (0 + m0 q0, then + mk qk), one product per addition:
+// -ffp-contract=fast then fuses each step the one way, and the one-action-at-a-time paths (score_at) fuse
+// explicitly, so every path gives an action the same float32 score. A sum started from the product m0 q0 could
+// be fused either way, and GCC fused a rolled scalar loop not at all: an exact copy of a row in the short last
+// block then beat the original by a rounding step.
 typedef float lanes __attribute__((vector_size(64)));
 typedef int lane_flags __attribute__((vector_size(64)));
 static const int LANES = 16;
 static const lane_flags LANE_BITS = {1 << 0, 1 << 1, 1 << 2,  1 << 3,  1 << 4,  1 << 5,  1 << 6,  1 << 7,
                                      1 << 8, 1 << 9, 1 << 10, 1 << 11, 1 << 12, 1 << 13, 1 << 14, 1 << 15};
 static const long MAX_BLOCK = 4096;
+static const lanes ZERO = {};
+
+static inline float multiply_add(float a, float b, float c) {
+#ifdef __FMA__
+  return __builtin_fmaf(a, b, c);  // as the vector bodies' contracted sums, on CPUs with FMA
+#else
+  return a * b + c;  // no FMA instruction: the vector bodies multiply and add too
+#endif
+}
+
+// One action's score for one query: the column's entries `ld` apart, the query's `LANES` apart (its layout).
+static inline float score_at(const float* column, long ld, const float* query) {
+  float score = 0.0f;
+  for (int k = 0; k < SCORE_ROWS; k++) score = multiply_add(column[k * ld], query[k * LANES], score);
+  return score;
+}
 static const unsigned char NO_FLAGS[MAX_BLOCK] = {};
 
 // matrix: (SCORE_ROWS, ld) float32, column a holding action a's [w, -|w|^2] (or [w, 0]);
@@ -60,7 +81,8 @@ static inline void score_block(const float* matrix, long ld, long blocks, long b
     const float* column = matrix + b * block;
     // Four actions at a time: four independent sums hide the latency of the multiply-adds.
     for (long j = 0; j < block; j += 4, column += 4) {
-      lanes s0 = column[0] * q[0], s1 = column[1] * q[0], s2 = column[2] * q[0], s3 = column[3] * q[0];
+      lanes s0 = ZERO + column[0] * q[0], s1 = ZERO + column[1] * q[0], s2 = ZERO + column[2] * q[0],
+            s3 = ZERO + column[3] * q[0];
 #pragma GCC unroll 64
       for (int k = 1; k < SCORE_ROWS; k++) {
         const float* row = column + k * ld;
@@ -127,7 +149,7 @@ static inline void score_block(const float* matrix, long ld, long blocks, long b
         const float* column = first + j;
         for (int i = 0; i < TILE_QUERIES; i++) {
           octet entry = octet{} + q[i];
-          for (int v = 0; v < TILE_VECTORS; v++) s[i][v] = load8(column + 8 * v) * entry;
+          for (int v = 0; v < TILE_VECTORS; v++) s[i][v] = octet{} + load8(column + 8 * v) * entry;
         }
 #pragma GCC unroll 64
         for (int k = 1; k < SCORE_ROWS; k++) {
@@ -148,8 +170,7 @@ static inline void score_block(const float* matrix, long ld, long blocks, long b
       }
       for (; j < block; j++) {  // a block that is not a multiple of TILE_ACTIONS (small tables): one at a time
         for (int i = 0; i < TILE_QUERIES; i++) {
-          float score = first[j] * q[i];
-          for (int k = 1; k < SCORE_ROWS; k++) score += first[k * ld + j] * q[k * LANES + i];
+          float score = score_at(first + j, ld, q + i);
           bool allowed = !MASKED || flags[i][j] != 0;
           if (allowed && score > tail_best[i]) tail_best[i] = score;
         }
@@ -163,13 +184,10 @@ static inline void score_block(const float* matrix, long ld, long blocks, long b
 }
 #endif
 
-// Query r's score of action a (the queries in the first pass's layout) with the vector bodies' arithmetic:
-// the same products and multiply-adds in the same order, so a block's scores here equal its scores there.
+// Query r's score of action a (the queries in the first pass's layout) with the vector bodies' arithmetic
+// (score_at), so a block's scores here equal its scores there.
 static inline float score_of(const float* matrix, long ld, long a, const float* queries, long r) {
-  const float* q = queries + (r / LANES) * SCORE_ROWS * LANES + r % LANES;
-  float score = matrix[a] * q[0];
-  for (int k = 1; k < SCORE_ROWS; k++) score += matrix[k * ld + a] * q[k * LANES];
-  return score;
+  return score_at(matrix + a, ld, queries + (r / LANES) * SCORE_ROWS * LANES + r % LANES);
 }
 
 // The table's last block when it is shorter than `block` (width actions from `start`), one action at a
