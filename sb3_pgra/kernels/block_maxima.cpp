@@ -1,26 +1,30 @@
-// The exact mapping's first pass in one loop: every block of actions' best score for each query,
-// without writing the (batch, |A|) scores that a matmul followed by a max writes and reads again
-// (benchmarks/RESULTS.md, "The mapping's first pass compiled"). Compiled at first use by sb3_pgra/compiled_mapping.py, with
-// SCORE_ROWS (d + 1) fixed so that the queries stay in registers.
+// The exact mapping's two passes: every block of actions' best score for each query, in one loop, without
+// writing the (batch, |A|) scores that a matmul followed by a max writes and reads again (benchmarks/RESULTS.md,
+// "The mapping's first pass compiled"); then each query's best block searched for its action
+// (best_in_best_blocks, at the end). Compiled at first use by sb3_pgra/compiled_mapping.py, with SCORE_ROWS
+// (d + 1) fixed so that the queries stay in registers.
+#include <cstdint>
+
 #ifndef SCORE_ROWS
 #error "compile with -DSCORE_ROWS=<rows of the score matrix>"
 #endif
 
 // 16 queries at once: one AVX-512 register, two AVX2 ones (GCC and Clang vector extensions). The queries'
 // layout; how they are scored depends on the registers (score_blocks below).
-// Every score is a chain of multiply-adds from zero (0 + m0 q0, then + mk qk), one product per addition:
-// -ffp-contract=fast then fuses each step the one way, and the one-action-at-a-time paths (score_at) fuse
-// explicitly, so every path gives an action the same float32 score. A sum started from the product m0 q0 could
-// be fused either way, and GCC fused a rolled scalar loop not at all: an exact copy of a row in the short last
-// block then beat the original by a rounding step.
 typedef float lanes __attribute__((vector_size(64)));
 typedef int lane_flags __attribute__((vector_size(64)));
 static const int LANES = 16;
 static const lane_flags LANE_BITS = {1 << 0, 1 << 1, 1 << 2,  1 << 3,  1 << 4,  1 << 5,  1 << 6,  1 << 7,
                                      1 << 8, 1 << 9, 1 << 10, 1 << 11, 1 << 12, 1 << 13, 1 << 14, 1 << 15};
 static const long MAX_BLOCK = 4096;
+static const unsigned char NO_FLAGS[MAX_BLOCK] = {};
 static const lanes ZERO = {};
 
+// Every score is a chain of multiply-adds from zero (0 + m0 q0, then + mk qk), one product per addition:
+// -ffp-contract=fast then fuses each step the one way, and the one-action-at-a-time paths (score_at) fuse
+// explicitly, so every path gives an action the same float32 score. A sum started from the product m0 q0 could
+// be fused either way, and GCC fused a rolled scalar loop not at all: an exact copy of a row in the short last
+// block then beat the original by a rounding step.
 static inline float multiply_add(float a, float b, float c) {
 #ifdef __FMA__
   return __builtin_fmaf(a, b, c);  // as the vector bodies' contracted sums, on CPUs with FMA
@@ -35,7 +39,6 @@ static inline float score_at(const float* column, long ld, const float* query) {
   for (int k = 0; k < SCORE_ROWS; k++) score = multiply_add(column[k * ld], query[k * LANES], score);
   return score;
 }
-static const unsigned char NO_FLAGS[MAX_BLOCK] = {};
 
 // matrix: (SCORE_ROWS, ld) float32, column a holding action a's [w, -|w|^2] (or [w, 0]);
 // queries: (groups, SCORE_ROWS, LANES), each group's queries as columns; out: (groups * LANES, blocks).
@@ -242,7 +245,7 @@ extern "C" void masked_block_maxima(const float* matrix, long ld, long n_actions
 // machine, near its floor").
 extern "C" void best_in_best_blocks(const float* matrix, long ld, long n_actions, long block, const float* queries,
                                     const float* maxima, long blocks, long batch, const unsigned char* valid,
-                                    long valid_ld, float* best_score, long* best_index) {
+                                    long valid_ld, float* best_score, int64_t* best_index) {
   for (long r = 0; r < batch; r++) {
     const float* row = maxima + r * blocks;
     long best_block = 0;
