@@ -7,7 +7,7 @@ import pytest
 
 from sb3_pgra import NGramRecommenderEnv
 from sb3_pgra.envs.click_model import build_click_model
-from sb3_pgra.envs.planning import PlannedPolicy, plan_recommender
+from sb3_pgra.envs.planning import PlannedPolicy, plan_recommender, planned_action_values
 from sb3_pgra.envs.responses import ChoiceResponse, context_interests
 
 A, B, C = 0, 1, 2  # action ids of the items "a" < "b" < "c"
@@ -181,6 +181,24 @@ def test_value_iteration_is_the_limit_of_horizon_plans_and_beats_fixed_policies(
     greedy = policy_values(env, lambda context: plan.action(list(context)), 0.9)
     for context, value in greedy.items():
         assert plan.values[plan.state(list(context))] == pytest.approx(value, abs=1e-6)
+
+
+@pytest.mark.parametrize("response", ["boost", "choice with item bias"])
+def test_action_values_are_a_lookahead_on_the_planned_values(response):
+    env = small_n3_env(acceptance_boost=2.0, acceptance_floor=0.1) if response == "boost" else choice_env(1.5)
+    plan = plan_recommender(env, gamma=0.8)
+    contexts = all_contexts(env)
+    q = planned_action_values(env, [list(context) for context in contexts], gamma=0.8)
+    end, rewards = env.model.ngram.end, env.model.rewards
+    for row, context in zip(q, contexts):  # from the documented model, not the library's reduced MDP
+        for action in range(env.action_space.n):
+            lookahead = sum(
+                probability * (0.0 if x == end else rewards[x] + 0.8 * plan.values[plan.state([*context[1:], x])])
+                for probability, x in transitions(env, context, action)
+            )
+            assert row[action] == pytest.approx(lookahead, rel=1e-9)
+        assert row.max() == pytest.approx(plan.values[plan.state(list(context))], rel=1e-7)
+        assert row.argmax() == plan.action(list(context))
 
 
 def test_rejects_unsupported_orders_and_arguments():

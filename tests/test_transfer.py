@@ -3,8 +3,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from sb3_pgra import NGramRecommenderEnv
 from sb3_pgra.envs import neighbour_transfer
+from sb3_pgra.envs.planning import planned_action_values
 from sb3_pgra.envs.click_model import build_click_model
+from sb3_pgra.envs.responses import BoostResponse
 
 
 class FixedResponse:
@@ -20,10 +23,10 @@ class FixedResponse:
         return np.tile(self.values, (len(rows), 1))
 
 
-def small_model():
+def small_model(rewards=None):
     log = pd.DataFrame({"session": [0, 0, 1, 1, 2, 2], "item": list("abcdab"), "t": [0, 1] * 3})
     features = {"a": [0.0], "b": [1.0], "c": [10.0], "d": [11.0]}
-    return build_click_model(log, order_col="t", n=2, min_clicks=0, features=features)
+    return build_click_model(log, order_col="t", n=2, min_clicks=0, features=features, rewards=rewards)
 
 
 def test_carry_over_by_hand():
@@ -37,6 +40,44 @@ def test_carry_over_by_hand():
     flipped = neighbour_transfer(model, table=table, response=FixedResponse([0.9, 0.6, 0.1, 0.2]), k=1)
     assert flipped.carry_over == pytest.approx((0.1 - 0.45) / (0.9 - 0.45))
     assert "carry-over -0.78" in str(flipped)
+
+
+def test_expected_reward_by_hand():
+    # Acceptance × reward: a 0.9·0, b 0.6·10, c 0.1·0, d 0.2·5 = (0, 6, 0, 1). Best b, its neighbour a (0), random 7/4.
+    model = small_model(rewards={"b": 10.0, "d": 5.0})
+    transfer = neighbour_transfer(model, response=FixedResponse([0.9, 0.6, 0.1, 0.2]), k=1, value="reward")
+    assert (transfer.best, transfer.neighbours, transfer.random) == pytest.approx((6.0, 0.0, 1.75))
+    assert transfer.carry_over == pytest.approx(-1.75 / 4.25) and transfer.value == "acceptance × reward"
+    # Acceptance alone carries over (b's neighbour a is the most accepted item): the reward is what does not
+    assert neighbour_transfer(model, response=FixedResponse([0.9, 0.6, 0.1, 0.2]), k=1).carry_over > 0
+
+
+def test_long_run_value_by_hand():
+    # n = 2, γ = 0.5, only b rewarded (10), the boost p = min(1, 0.1 + 3·P(r|c)). After b or d the session
+    # ends unless a recommendation is followed (p = 0.1): V(b) = V(d) = 0.1·(10 + 0.5·V(b)) = 1/0.95 (recommend b).
+    # In a the user clicks b anyway: V(a) = 10 + 0.5·V(b) = 10.526; in c, d anyway: V(c) = 0.1·10.526 + 0.9·0.526 = 1.526.
+    # Q* at the start (a 2/3, c 1/3 under the log): a 0.5·V(a) = 5.263 (p = 1), b 0.1·10.526 + 0.9·B with
+    # B = (2/3)·5.263 + (1/3)·0.763 = 3.763: 4.439; c 0.763 (p = 1); d 0.1·0.526 + 0.9·B = 3.439.
+    model = small_model(rewards={"b": 10.0})
+    response = BoostResponse(3.0, 0.1)
+    env = NGramRecommenderEnv(model, response=response)
+    q = planned_action_values(env, [[model.ngram.end], [0], [2]], gamma=0.5)
+    assert q[0] == pytest.approx([5.263158, 4.439474, 0.763158, 3.439474], abs=1e-6)
+    assert q[1] == pytest.approx([10.0, 10.526316, 9.55, 9.526316], abs=1e-6)  # in a
+    assert q[2] == pytest.approx([1.0, 1.526316, 0.55, 0.526316], abs=1e-6)  # in c
+    # Clicks drawn from the log see the start 1/2, a 1/3, c 1/6 of the time; k = 1 pairs a-b and c-d.
+    transfer = neighbour_transfer(model, response=response, k=1, n_contexts=4000, seed=1, value="return", gamma=0.5)
+    assert transfer.best == pytest.approx(5.263158 / 2 + 10.526316 / 3 + 1.526316 / 6, abs=0.05)
+    assert transfer.neighbours == pytest.approx(4.439474 / 2 + 10.0 / 3 + 1.0 / 6, abs=0.05)
+    assert transfer.random == pytest.approx(3.476316 / 2 + 9.900658 / 3 + 0.900658 / 6, abs=0.05)
+    assert transfer.value == "Q* (γ 0.5)"
+
+
+def test_value_choices_are_checked():
+    with pytest.raises(ValueError, match=r"value must be one of \('chance', 'reward', 'return'\), got 'q'"):
+        neighbour_transfer(small_model(), value="q")
+    with pytest.raises(ValueError, match=r'value="return" plans under the user.s response.*pass response='):
+        neighbour_transfer(small_model(), value="return")
 
 
 def test_next_click_mass_by_hand():

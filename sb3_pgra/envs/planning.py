@@ -31,6 +31,8 @@ from sb3_pgra.envs.recommender import NGramRecommenderEnv
 from sb3_pgra.envs.responses import ResponseModel, next_item_probabilities
 
 MAX_PLANNING_ORDER = 3
+VALUE_TOLERANCE = 1e-8  # value iteration stops once no value changes by this much ...
+MAX_VALUE_ITERATIONS = 10_000  # ... or after this many sweeps
 CHUNK_STATES = 2048  # states per dense block of Q: a (2048, K) float64 array, ~30 MB for K ≈ 1800
 # The dense acceptance of every (state, item) is kept: n_states × K × 16 bytes, about 216 MB for the
 # SoftwareTools domain (7,335 states × 1,843 items); a sweep then reads it once.
@@ -126,8 +128,8 @@ def plan_recommender(
     env: gym.Env,
     gamma: float = 0.9,
     horizon: int | None = None,
-    tolerance: float = 1e-8,
-    max_iterations: int = 10_000,
+    tolerance: float = VALUE_TOLERANCE,
+    max_iterations: int = MAX_VALUE_ITERATIONS,
 ) -> PlanningResult:
     """
     Optimal values and policy of the env's known user model, by dynamic programming.
@@ -143,6 +145,14 @@ def plan_recommender(
     :param tolerance: Stopping threshold on the largest value change of a sweep
     :param max_iterations: Sweeps at most (infinite horizon); a warning if they do not converge
     """
+    recommender, model = _checked_model(env, gamma, horizon, max_iterations)
+    return _solve(model, recommender, gamma, None if horizon is None else int(horizon), tolerance, max_iterations)
+
+
+def _checked_model(
+    env: gym.Env, gamma: float, horizon: int | None, max_iterations: int
+) -> tuple[NGramRecommenderEnv, _StateModel]:
+    """:return: The recommender under ``env`` and its reduced MDP, once :func:`plan_recommender`'s arguments are checked"""
     env = env.unwrapped
     if not isinstance(env, NGramRecommenderEnv):
         raise TypeError(f"plan_recommender needs an NGramRecommenderEnv, got {type(env).__name__}.")
@@ -161,10 +171,16 @@ def plan_recommender(
             raise ValueError(f"horizon must be at least 1 (or None), got {horizon}.")
         if not 0.0 <= gamma <= 1.0:
             raise ValueError(f"gamma must be in [0, 1], got {gamma}.")
-        horizon = int(horizon)
     if horizon is None and int(max_iterations) < 1:
         raise ValueError(f"max_iterations must be at least 1, got {max_iterations}.")
-    model = _StateModel.build(ngram, env.response)
+    return env, _StateModel.build(ngram, env.response)
+
+
+def _solve(
+    model: _StateModel, env: NGramRecommenderEnv, gamma: float, horizon: int | None, tolerance: float, max_iterations: int
+) -> PlanningResult:
+    """:func:`plan_recommender` on the reduced MDP already built for ``env``'s model and response."""
+    ngram = env.model.ngram
     rewards = np.asarray(env.model.rewards, dtype=np.float64)
     values = np.zeros(model.n_states)
     if horizon is not None:
@@ -186,6 +202,24 @@ def plan_recommender(
     values.setflags(write=False)
     policy.setflags(write=False)
     return PlanningResult(values, policy, model.seen_keys, ngram.n, ngram.n_items, float(gamma), horizon, iterations)
+
+
+def planned_action_values(env: gym.Env, contexts: list[list[int]], gamma: float = 0.9) -> np.ndarray:
+    """
+    The long-run value of every recommendation: ``Q*(c, r)``, recommending r in context c and acting
+    optimally afterwards, under the env's known user model (the infinite-horizon discounted plan of
+    :func:`plan_recommender`).
+
+    :param env: The env (wrappers are looked through)
+    :param contexts: Contexts, each the last n-1 tokens oldest first (token K: the start padding)
+    :param gamma: Discount, below 1
+    :return: ``(len(contexts), K)`` action values
+    """
+    recommender, model = _checked_model(env, gamma, None, MAX_VALUE_ITERATIONS)
+    plan = _solve(model, recommender, gamma, None, VALUE_TOLERANCE, MAX_VALUE_ITERATIONS)
+    states = np.array([plan.state(list(context)) for context in contexts], dtype=np.int64)
+    rewards = np.asarray(recommender.model.rewards, dtype=np.float64)
+    return model.action_values(states, *model.gains(plan.values, rewards, gamma))
 
 
 @dataclass(frozen=True)
@@ -267,18 +301,30 @@ class _StateModel:
         :param next_values: Values of the next states
         :return: ``max_r Q(s, r)`` and its argmax for every state
         """
-        # G depends on the state only through its last token: one (K + 1, K) table per sweep.
+        values = np.empty(self.n_states)
+        policy = np.empty(self.n_states, dtype=np.int32)
+        gains, mean_gains = self.gains(next_values, rewards, gamma)
+        for lo in range(0, self.n_states, CHUNK_STATES):
+            q = self.action_values(np.arange(lo, min(lo + CHUNK_STATES, self.n_states)), gains, mean_gains)
+            best = q.argmax(axis=1)
+            policy[lo : lo + len(q)] = best
+            values[lo : lo + len(q)] = q[np.arange(len(q)), best]
+        return values, policy
+
+    def gains(self, next_values: np.ndarray, rewards: np.ndarray, gamma: float) -> tuple[np.ndarray, np.ndarray]:
+        """
+        :return: ``G``, the ``(K + 1, K)`` gain of a click on item x after last token t
+            (``R(x) + γ·V(next state)``: it depends on the state only through t), and ``B(s)``,
+            every state's mean gain under the log
+        """
         gains = rewards + gamma * next_values[self.next_states]
         entry_gains = gains[self.last_tokens[self.entry_states], self.entry_items]
         mean_gains = np.bincount(self.entry_states, self.entry_probabilities * entry_gains, minlength=self.n_states)
-        values = np.empty(self.n_states)
-        policy = np.empty(self.n_states, dtype=np.int32)
-        for lo in range(0, self.n_states, CHUNK_STATES):
-            hi = min(lo + CHUNK_STATES, self.n_states)
-            q = gains[self.last_tokens[lo:hi]]  # a fresh (chunk, K) array
-            q *= self.gain_weights[lo:hi]
-            q += self.mean_weights[lo:hi] * mean_gains[lo:hi, None]
-            best = q.argmax(axis=1)
-            policy[lo:hi] = best
-            values[lo:hi] = q[np.arange(hi - lo), best]
-        return values, policy
+        return gains, mean_gains
+
+    def action_values(self, states: np.ndarray, gains: np.ndarray, mean_gains: np.ndarray) -> np.ndarray:
+        """:return: ``(len(states), K)`` ``Q(s, r) = (p - w·P)·G + w·B`` of the given states, a fresh array"""
+        q = gains[self.last_tokens[states]]
+        q *= self.gain_weights[states]
+        q += self.mean_weights[states] * mean_gains[states, None]
+        return q

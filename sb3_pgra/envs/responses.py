@@ -347,17 +347,25 @@ def context_interests(ngram: NGramModel, features: np.ndarray) -> np.ndarray:
     return np.asarray(items @ features) / np.maximum(mass, 1.0)[:, None]
 
 
-def logged_context_rows(model: ClickModel, n_contexts: int, rng: np.random.Generator) -> np.ndarray:
-    """:return: The n-gram rows of the contexts of ``n_contexts`` clicks drawn uniformly from the log (with replacement)"""
+def logged_contexts(model: ClickModel, n_contexts: int, rng: np.random.Generator) -> list[list[int]]:
+    """
+    :return: The contexts (the last n-1 tokens, oldest first, padded with the start token) of
+        ``n_contexts`` clicks drawn uniformly from the log (with replacement)
+    """
     ngram, pad = model.ngram, model.ngram.n - 1
     positions = rng.integers(0, len(model.clicks), n_contexts)
     session_of = np.searchsorted(model.session_starts, positions, side="right") - 1
     offset = positions - model.session_starts[session_of]
-    rows = []
+    contexts = []
     for position, depth in zip(positions.tolist(), offset.tolist()):
         history = model.clicks[max(position - pad, position - depth) : position].tolist()
-        rows.append(ngram.row([ngram.end] * (pad - len(history)) + history))
-    return np.asarray(rows, dtype=np.int64)
+        contexts.append([ngram.end] * (pad - len(history)) + history)
+    return contexts
+
+
+def logged_context_rows(model: ClickModel, n_contexts: int, rng: np.random.Generator) -> np.ndarray:
+    """:return: The n-gram rows of :func:`logged_contexts`"""
+    return np.asarray([model.ngram.row(context) for context in logged_contexts(model, n_contexts, rng)], dtype=np.int64)
 
 
 def make_response(

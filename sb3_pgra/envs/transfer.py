@@ -3,6 +3,12 @@ Will PG-RA help on my log? How much of the value of recommending the best item i
 over to the items nearest it in a table (the item features, or a learned table). PG-RA's policy
 gradient moves the embedding it recommends through, so what it learns about one item reaches the
 items whose rows lie near it: that pays only where those items are nearly as good.
+
+"Good" has three readings, from what the user does to what the learner is paid: the chance that
+the item is clicked (``value="chance"``), that chance times the item's reward (``"reward"``), and
+the long-run value of recommending it, ``Q*`` under the known user model (``"return"``). Where
+only a few items carry a reward, an item's neighbours can be clicked as readily and still be
+worth nothing: read the last two before expecting a gain.
 """
 
 from __future__ import annotations
@@ -13,7 +19,11 @@ import numpy as np
 
 from sb3_pgra.diagnostics import as_array, nearest_rows
 from sb3_pgra.envs.click_model import ClickModel
-from sb3_pgra.envs.responses import ResponseModel, logged_context_rows, next_item_probabilities
+from sb3_pgra.envs.planning import planned_action_values
+from sb3_pgra.envs.recommender import NGramRecommenderEnv
+from sb3_pgra.envs.responses import ResponseModel, logged_contexts, next_item_probabilities
+
+VALUES = ("chance", "reward", "return")
 
 
 @dataclass(frozen=True)
@@ -26,8 +36,9 @@ class NeighbourTransfer:
     :param random: Value of a uniformly random item
     :param carry_over: ``(neighbours - random) / (best - random)``: 1 where the nearest rows are as
         good as the best item, 0 where they are no better than random items
-    :param value: What was measured: ``"next-click mass"`` (the log's P̂(item | context)) or
-        ``"acceptance"`` (the response model's chance to follow a recommendation)
+    :param value: What was measured: ``"next-click mass"`` (the log's P̂(item | context)),
+        ``"acceptance"`` (the response model's chance to follow a recommendation), either
+        ``"... × reward"``, or ``"Q* (γ ...)"`` (the long-run value under the known user model)
     :param k: Neighbours per item
     :param contexts: Contexts measured
     """
@@ -54,6 +65,8 @@ def neighbour_transfer(
     k: int = 10,
     n_contexts: int = 1000,
     seed: int = 0,
+    value: str = "chance",
+    gamma: float = NGramRecommenderEnv.gamma,
 ) -> NeighbourTransfer:
     """
     In contexts drawn as the log's clicks see them, compare the best item's value with that of its
@@ -67,6 +80,12 @@ def neighbour_transfer(
     clicked, which only logged responses to recommendations (or a simulator's ``response``) reveal.
     With ``response`` the value is its acceptance probability.
 
+    ``value="reward"`` weighs that chance by the item's reward (``model.rewards``): the expected
+    reward of the next click, as far as the recommended item's own click pays. ``value="return"``
+    is ``Q*(c, r)``: recommending r, then acting optimally, under ``response`` (needed) and the
+    n-gram model (:func:`~sb3_pgra.envs.planning.planned_action_values`; n ≤ 3). It is the value
+    the policy gradient climbs, and the carry-over PG-RA's premise is about.
+
     :param model: The click model (from :func:`~sb3_pgra.envs.click_model.build_click_model`)
     :param table: ``(K, d)`` rows whose neighbourhoods are measured: a learned table
         (``policy.action_representation.action_embeddings()``) or the item features (``None``)
@@ -74,16 +93,31 @@ def neighbour_transfer(
     :param k: Neighbours per item
     :param n_contexts: Contexts drawn from the log
     :param seed: Seeds the contexts
+    :param value: ``"chance"``, ``"reward"`` or ``"return"`` (above)
+    :param gamma: Discount of ``value="return"``
     """
+    if value not in VALUES:
+        raise ValueError(f"value must be one of {VALUES}, got {value!r}.")
+    if value == "return" and response is None:
+        raise ValueError(
+            'value="return" plans under the user\'s response to recommendations: pass response= (e.g. env.response).'
+        )
     rows = np.asarray(model.features if table is None else as_array(table), dtype=np.float64)
     if rows.shape[0] != model.ngram.n_items:
         raise ValueError(f"The table has {rows.shape[0]} rows but the log has {model.ngram.n_items} items: one row per item.")
     neighbours = nearest_rows(rows, k)
-    contexts = logged_context_rows(model, n_contexts, np.random.default_rng(seed))
-    if response is None:
-        values, name = next_item_probabilities(model.ngram, contexts), "next-click mass"
+    contexts = logged_contexts(model, n_contexts, np.random.default_rng(seed))
+    if value == "return":
+        values = planned_action_values(NGramRecommenderEnv(model, response=response), contexts, gamma)
+        name = f"Q* (γ {gamma:g})"
     else:
-        values, name = response.acceptance_table(model.ngram, contexts), "acceptance"
+        context_rows = np.array([model.ngram.row(context) for context in contexts], dtype=np.int64)
+        if response is None:
+            values, name = next_item_probabilities(model.ngram, context_rows), "next-click mass"
+        else:
+            values, name = response.acceptance_table(model.ngram, context_rows), "acceptance"
+        if value == "reward":
+            values, name = values * model.rewards, f"{name} × reward"
     best = values.argmax(axis=1)
     best_value = float(values[np.arange(len(contexts)), best].mean())
     neighbour_value = float(np.take_along_axis(values, neighbours[best], axis=1).mean())
