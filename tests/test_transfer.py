@@ -5,8 +5,8 @@ import pytest
 
 from sb3_pgra import NGramRecommenderEnv
 from sb3_pgra.envs import neighbour_transfer
-from sb3_pgra.envs.planning import planned_action_values
 from sb3_pgra.envs.click_model import build_click_model
+from sb3_pgra.envs.planning import planned_action_values
 from sb3_pgra.envs.responses import BoostResponse
 
 
