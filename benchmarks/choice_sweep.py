@@ -51,20 +51,27 @@ def user_of(env: str) -> str:
     return "choice-norepeat" if env_kwargs_for(env).get("repeats") == "log" else "choice"
 
 
-def transfer_of(env: str, out_dir: Path) -> float:
-    """:return: The neighbour-transfer carry-over of the env's user model over the item features (cached in ``out_dir``)"""
-    path = out_dir / "transfer" / f"{env}.json"
+def transfer_of(env: str, out_dir: Path, value: str = "chance") -> float:
+    """
+    :param value: What carries over (``neighbour_transfer``'s ``value``): the chance of a click, its expected
+        reward, or Q* under the env's user model
+    :return: The neighbour-transfer carry-over of the env's user model over the item features (cached in ``out_dir``)
+    """
+    path = out_dir / "transfer" / (f"{env}.json" if value == "chance" else f"{env}__{value}.json")
     if path.exists():
         return json.loads(path.read_text())["carry_over"]
     recommender = gym.make(env_id_for(env), **env_kwargs_for(env)).unwrapped
-    transfer = neighbour_transfer(recommender.model, response=recommender.response)
+    transfer = neighbour_transfer(recommender.model, response=recommender.response, value=value)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(vars(transfer), indent=2))
     return transfer.carry_over
 
 
 def sweep_table(results: list[dict], out_dir: Path) -> pd.DataFrame:
-    """One row per env: σ, the carry-over, every algorithm's IQM, the references, and PG-RA over vanilla."""
+    """
+    One row per env: σ, the carry-overs (of acceptance, of its expected reward, of Q*), every algorithm's IQM, the
+    references, and PG-RA over vanilla.
+    """
     scores = aggregate_table(results)
     rows = []
     for env, group in scores.groupby("env", sort=False):
@@ -72,6 +79,8 @@ def sweep_table(results: list[dict], out_dir: Path) -> pd.DataFrame:
         sigma = env_kwargs_for(env).get("item_bias_std", 0.0) if "-choice" in env else float("nan")
         row: dict = {"env": env, "user": user_of(env), "σ": sigma}
         row["carry-over"] = transfer_of(env, out_dir)
+        row["carry-over of the reward"] = transfer_of(env, out_dir, "reward")
+        row["carry-over of Q*"] = transfer_of(env, out_dir, "return")
         row.update(iqm)
         for learner, vanilla in PAIRS:
             if learner in iqm and vanilla in iqm:
@@ -83,7 +92,7 @@ def sweep_table(results: list[dict], out_dir: Path) -> pd.DataFrame:
 def plot_sweep(table: pd.DataFrame, out_dir: Path) -> Path:
     """
     PG-RA's IQM over vanilla's against σ (a line per domain and choice user; the boost as a dotted
-    level) and against the carry-over.
+    level) and against the carry-over of Q*, the value the policy gradient climbs.
     """
     fig, (by_sigma, by_transfer) = plt.subplots(1, 2, figsize=(11, 4))
     for domain, marker in zip(DOMAINS, ("o", "s")):
@@ -99,7 +108,8 @@ def plot_sweep(table: pd.DataFrame, out_dir: Path) -> Path:
                 if len(choice):
                     label = f"{domain}, {user}: {column}"
                     line = by_sigma.plot(choice["σ"], choice[column], marker=marker, label=label)[0]
-                    by_transfer.scatter(choice["carry-over"], choice[column], marker=marker, color=line.get_color())
+                    x = choice["carry-over of Q*"]
+                    by_transfer.scatter(x, choice[column], marker=marker, color=line.get_color())
             if len(boost) and np.isfinite(boost[column]).all():
                 color = None if line is None else line.get_color()
                 by_sigma.axhline(float(boost[column].iloc[0]), color=color, linestyle=":", linewidth=1)
@@ -107,7 +117,7 @@ def plot_sweep(table: pd.DataFrame, out_dir: Path) -> Path:
         ax.axhline(1.0, color="k", linewidth=0.8)
         ax.set_ylabel("IQM return, PG-RA / vanilla")
     by_sigma.set(xlabel="σ, the choice model's per-item bias (dotted: Shani's boost)", title="against the dial")
-    by_transfer.set(xlabel="carry-over to the 10 nearest items (acceptance)", title="against the diagnostic")
+    by_transfer.set(xlabel="carry-over of Q* to the 10 nearest items", title="against the diagnostic")
     by_sigma.legend(fontsize=7)
     fig.tight_layout()
     path = out_dir / "choice_sweep.png"

@@ -293,11 +293,14 @@ def test_the_sweep_table_divides_pgra_by_vanilla_and_reads_the_carry_over(tmp_pa
         for seed, value in enumerate(np.array([1.0, 1.0, 1.0]) * base * scale)
     ]
     (tmp_path / "transfer").mkdir()
-    for env, carry in (("tutorials", 0.01), ("tutorials-choice-sigma4", 0.44)):
+    for env, carry in (("tutorials", 0.01), ("tutorials-choice-sigma4", 0.44)):  # cached: the sweep reads, not measures
         (tmp_path / "transfer" / f"{env}.json").write_text(json.dumps({"carry_over": carry}))
+        (tmp_path / "transfer" / f"{env}__reward.json").write_text(json.dumps({"carry_over": carry / 4}))
+        (tmp_path / "transfer" / f"{env}__return.json").write_text(json.dumps({"carry_over": carry / 2}))
     table = choice_sweep.sweep_table(results, tmp_path)
     assert table["a2c-pgra / a2c"].tolist() == pytest.approx([2.0, 2.0])
     assert table["σ"].tolist()[1] == 4.0 and np.isnan(table["σ"].tolist()[0]) and table["carry-over"].tolist() == [0.01, 0.44]
+    assert table["carry-over of the reward"].tolist() == [0.0025, 0.11] and table["carry-over of Q*"].tolist() == [0.005, 0.22]
     assert choice_sweep.plot_sweep(table, tmp_path).exists()
 
 
@@ -376,3 +379,28 @@ def test_the_catalogue_cost_rows_name_their_size_and_memory_from_a_process_of_th
     (row,) = catalogue_rows([2500], steps=200)
     assert "n_items=2,500" in row["env"] and row["build s"] > 0 and row["steps/s"] > 0
     assert 0.05 < row["peak GiB"] < 4 and row["n-gram rows"] > 1  # GiB, not KiB or bytes
+
+
+def test_the_per_state_ascent_climbs_the_gaussian_objective_to_a_better_row():
+    from gymnasium import spaces
+
+    import torch as th
+
+    from benchmarks.gaussian_reach import ascend, reach, scaled_values
+    from sb3_pgra import ActionRepresentation
+
+    # Three 1-D rows; in state 0 the right row is best, in state 1 the left one. Both means start in the middle row's
+    # cell, which is worth nothing: a std wide enough to sample both neighbours leads the ascent out of it.
+    rows = np.array([[-0.8], [0.0], [0.8]], dtype=np.float32)
+    table = ActionRepresentation(spaces.Box(-1, 1, (1,)), 3, 1, initial_embeddings=rows)
+    values = scaled_values(np.array([[0.0, 0.1, 1.0], [1.0, 0.1, 0.0]]))
+    assert values.max(1).values.tolist() == [1.0, 1.0] and values.mean(1).abs().max() < 1e-6  # best 1, the mean item 0
+    th.manual_seed(0)
+    start = th.full((2, 1), 0.05)
+    best = th.tensor([2, 0])
+    assert reach(table, values, th.tanh(start), 0.3, best)["maps to the best item"] == 0.0
+    climbed = ascend(table, values, start, std=0.3, steps=100, samples=64)
+    assert reach(table, values, climbed, 0.3, best) == pytest.approx(
+        {"deployed value": 1.0, "sampled value": 1.0, "maps to the best item": 1.0}, abs=0.15
+    )
+    assert climbed[0, 0] > 0.4 and climbed[1, 0] < -0.4
