@@ -58,7 +58,12 @@ def run_tables(runs: list[Path]) -> list[tuple[str, str, np.ndarray]]:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.carry_over", description=__doc__)
-    parser.add_argument("--envs", nargs="+", default=["tutorials-choice-norepeat-sigma0", "software-choice-norepeat-sigma0"])
+    parser.add_argument(
+        "--envs",
+        nargs="*",
+        default=["tutorials-choice-norepeat-sigma0", "software-choice-norepeat-sigma0"],
+        help="over item features",
+    )
     parser.add_argument("--runs", nargs="*", type=Path, default=[], help="run folders whose learned tables to measure too")
     parser.add_argument("--contexts", type=int, default=1000, help="contexts drawn from the log")
     parser.add_argument("--seed", type=int, default=0)

@@ -104,7 +104,7 @@ def measure(
         obs = th.as_tensor(observations, dtype=th.float32)
         mean = policy.get_distribution(obs).distribution.mean  # squashed or not, as the policy is configured
         rows = representation.action_embeddings()
-    own_std = float(th.exp(policy.log_std).mean())
+    own_std = float(th.exp(policy.log_std.detach()).mean())
     best = values.argmax(1)
     starts = {
         "policy mean": unsquashed(mean),

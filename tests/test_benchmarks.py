@@ -382,9 +382,8 @@ def test_the_catalogue_cost_rows_name_their_size_and_memory_from_a_process_of_th
 
 
 def test_the_per_state_ascent_climbs_the_gaussian_objective_to_a_better_row():
-    from gymnasium import spaces
-
     import torch as th
+    from gymnasium import spaces
 
     from benchmarks.gaussian_reach import ascend, reach, scaled_values
     from sb3_pgra import ActionRepresentation

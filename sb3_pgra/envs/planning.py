@@ -204,7 +204,9 @@ def _solve(
     return PlanningResult(values, policy, model.seen_keys, ngram.n, ngram.n_items, float(gamma), horizon, iterations)
 
 
-def planned_action_values(env: gym.Env, contexts: list[list[int]], gamma: float = 0.9) -> np.ndarray:
+def planned_action_values(
+    env: gym.Env, contexts: list[list[int]], gamma: float = 0.9, tolerance: float = VALUE_TOLERANCE
+) -> np.ndarray:
     """
     The long-run value of every recommendation: ``Q*(c, r)``, recommending r in context c and acting
     optimally afterwards, under the env's known user model (the infinite-horizon discounted plan of
@@ -213,10 +215,11 @@ def planned_action_values(env: gym.Env, contexts: list[list[int]], gamma: float 
     :param env: The env (wrappers are looked through)
     :param contexts: Contexts, each the last n-1 tokens oldest first (token K: the start padding)
     :param gamma: Discount, below 1
+    :param tolerance: Value iteration's stopping threshold (:func:`plan_recommender`)
     :return: ``(len(contexts), K)`` action values
     """
     recommender, model = _checked_model(env, gamma, None, MAX_VALUE_ITERATIONS)
-    plan = _solve(model, recommender, gamma, None, VALUE_TOLERANCE, MAX_VALUE_ITERATIONS)
+    plan = _solve(model, recommender, gamma, None, tolerance, MAX_VALUE_ITERATIONS)
     states = np.array([plan.state(list(context)) for context in contexts], dtype=np.int64)
     rewards = np.asarray(recommender.model.rewards, dtype=np.float64)
     return model.action_values(states, *model.gains(plan.values, rewards, gamma))
@@ -305,7 +308,7 @@ class _StateModel:
         policy = np.empty(self.n_states, dtype=np.int32)
         gains, mean_gains = self.gains(next_values, rewards, gamma)
         for lo in range(0, self.n_states, CHUNK_STATES):
-            q = self.action_values(np.arange(lo, min(lo + CHUNK_STATES, self.n_states)), gains, mean_gains)
+            q = self.action_values(slice(lo, lo + CHUNK_STATES), gains, mean_gains)  # a slice: views, not copies
             best = q.argmax(axis=1)
             policy[lo : lo + len(q)] = best
             values[lo : lo + len(q)] = q[np.arange(len(q)), best]
@@ -322,8 +325,8 @@ class _StateModel:
         mean_gains = np.bincount(self.entry_states, self.entry_probabilities * entry_gains, minlength=self.n_states)
         return gains, mean_gains
 
-    def action_values(self, states: np.ndarray, gains: np.ndarray, mean_gains: np.ndarray) -> np.ndarray:
-        """:return: ``(len(states), K)`` ``Q(s, r) = (p - w·P)·G + w·B`` of the given states, a fresh array"""
+    def action_values(self, states: np.ndarray | slice, gains: np.ndarray, mean_gains: np.ndarray) -> np.ndarray:
+        """:return: ``(n, K)`` ``Q(s, r) = (p - w·P)·G + w·B`` of the given n states (indices or a slice), a fresh array"""
         q = gains[self.last_tokens[states]]
         q *= self.gain_weights[states]
         q += self.mean_weights[states] * mean_gains[states, None]

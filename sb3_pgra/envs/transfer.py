@@ -24,6 +24,8 @@ from sb3_pgra.envs.recommender import NGramRecommenderEnv
 from sb3_pgra.envs.responses import ResponseModel, logged_contexts, next_item_probabilities
 
 VALUES = ("chance", "reward", "return")
+# Q* to within this of its fixed point is plenty for a ratio of value differences, and takes half the sweeps of 1e-8.
+RETURN_TOLERANCE = 1e-4
 
 
 @dataclass(frozen=True)
@@ -108,7 +110,8 @@ def neighbour_transfer(
     neighbours = nearest_rows(rows, k)
     contexts = logged_contexts(model, n_contexts, np.random.default_rng(seed))
     if value == "return":
-        values = planned_action_values(NGramRecommenderEnv(model, response=response), contexts, gamma)
+        recommender = NGramRecommenderEnv(model, response=response)
+        values = planned_action_values(recommender, contexts, gamma, RETURN_TOLERANCE)
         name = f"Q* (γ {gamma:g})"
     else:
         context_rows = np.array([model.ngram.row(context) for context in contexts], dtype=np.int64)
