@@ -33,8 +33,15 @@ from .runner import build_model, evaluation_seed
 STARTS = ("policy mean", "rows' centroid", "best item's row")
 
 
+def deployed_actions(model, observations: np.ndarray) -> np.ndarray:
+    """:return: The deployed (deterministic) policy's item ids: through the table for PG-RA, the softmax's mode otherwise"""
+    if hasattr(model.policy, "predict_discrete"):
+        return np.asarray(model.policy.predict_discrete(observations, deterministic=True))
+    return np.asarray(model.predict(observations, deterministic=True)[0])
+
+
 def visited_states(model, env: NGramRecommenderEnv, seed: int, episodes: int) -> tuple[np.ndarray, list[list[int]]]:
-    """:return: Observations and contexts of the states the deployed (deterministic) policy visits"""
+    """:return: Observations and contexts of the states the deployed policy visits"""
     observations, contexts = [], []
     for episode in range(episodes):
         obs, _ = env.reset(seed=evaluation_seed(seed, episode))
@@ -42,7 +49,7 @@ def visited_states(model, env: NGramRecommenderEnv, seed: int, episodes: int) ->
         while not done:
             observations.append(obs)
             contexts.append(list(env._context))
-            obs, _, terminated, truncated, _ = env.step(int(model.policy.predict_discrete(obs, deterministic=True)))
+            obs, _, terminated, truncated, _ = env.step(int(deployed_actions(model, obs[None])[0]))
             done = terminated or truncated
     return np.stack(observations), contexts
 
@@ -89,13 +96,36 @@ def unsquashed(points: th.Tensor) -> th.Tensor:
     return th.atanh(points.clamp(-0.999, 0.999))
 
 
+def trained(algorithm: str, env_name: str, seed: int, steps: int, overrides: dict, out_dir: Path):
+    """:return: A model of ``algorithm`` trained as the benchmark trains it, and its config"""
+    config = resolve(env_name, algorithm, overrides)
+    model, callbacks = build_model(config, seed, out_dir / "tb")
+    model.learn(steps, callback=callbacks)
+    return model, config
+
+
+def vanilla_reach(env_name: str, seed: int, steps: int, overrides: dict, episodes: int, out_dir: Path) -> dict:
+    """Train vanilla A2C alike and score its deployed recommendations on the states it visits, on the same scale."""
+    model, config = trained("a2c", env_name, seed, steps, overrides, out_dir)
+    env = gym.make(config.env_id, **config.env_kwargs).unwrapped
+    observations, contexts = visited_states(model, env, seed, episodes)
+    values = scaled_values(planned_action_values(env, contexts, NGramRecommenderEnv.gamma))
+    deployed = th.as_tensor(deployed_actions(model, observations), dtype=th.int64)
+    return {
+        "env": env_name,
+        "seed": seed,
+        "steps": model.num_timesteps,
+        "states": len(contexts),
+        "deployed value": float(values.gather(1, deployed[:, None]).mean()),
+        "maps to the best item": float((deployed == values.argmax(1)).float().mean()),
+    }
+
+
 def measure(
     env_name: str, seed: int, steps: int, overrides: dict, stds: list[float], ascent_steps: int, episodes: int, out_dir: Path
 ) -> dict:
     """Train one A2C + PG-RA run (TensorBoard logs in ``out_dir``), then measure the policy and the per-state ascent."""
-    config = resolve(env_name, "a2c-pgra", overrides)
-    model, callbacks = build_model(config, seed, out_dir / "tb")
-    model.learn(steps, callback=callbacks)
+    model, config = trained("a2c-pgra", env_name, seed, steps, overrides, out_dir)
     env = gym.make(config.env_id, **config.env_kwargs).unwrapped
     observations, contexts = visited_states(model, env, seed, episodes)
     values = scaled_values(planned_action_values(env, contexts, NGramRecommenderEnv.gamma))
@@ -124,12 +154,17 @@ def measure(
     return result
 
 
-def report(results: list[dict]) -> str:
-    """:return: A markdown table: per env, seed and std, where the ascent ends from each start"""
+def report(results: list[dict], vanilla: list[dict]) -> str:
+    """:return: A markdown table: per env, seed and std, where the ascent ends from each start; vanilla A2C's deployed value"""
     lines = [
         "| env | seed | std | from | deployed value | sampled value | maps to the best item |",
         "|---|---|---|---|---|---|---|",
     ]
+    for result in vanilla:
+        lines.append(
+            f"| {result['env']} | {result['seed']} | – | vanilla A2C, the states it visits | {result['deployed value']:.2f} "
+            f"| – | {result['maps to the best item']:.2f} |"
+        )
     for result in results:
         policy = result["policy"]
         lines.append(
@@ -154,23 +189,29 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--stds", nargs="+", type=float, default=[0.25, 0.5, 0.7, 1.0, 1.5])
     parser.add_argument("--ascent-steps", type=int, default=300, help="Adam steps of the per-state ascent")
     parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes whose states are measured")
+    parser.add_argument("--vanilla", action="store_true", help="also train vanilla A2C alike and score what it deploys")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--output", type=Path, default=Path("benchmark-results/gaussian_reach"))
     args = parser.parse_args(argv)
     overrides = dict(parse_override(text) for text in args.overrides)
     args.output.mkdir(parents=True, exist_ok=True)
-    results = []
+    th.set_num_threads(1)
+    results, vanilla = [], []
     for env_name in args.envs:
         for seed in args.seeds:
             path = args.output / f"{env_name}__seed{seed}.json"
             if not path.exists():  # a killed measurement resumes
-                th.set_num_threads(1)
                 result = measure(
                     env_name, seed, args.steps, overrides, args.stds, args.ascent_steps, args.episodes, args.output
                 )
                 path.write_text(json.dumps(result, indent=2))
             results.append(json.loads(path.read_text()))
-    table = report(results)
+            path = args.output / f"{env_name}__seed{seed}__a2c.json"
+            if args.vanilla and not path.exists():
+                path.write_text(json.dumps(vanilla_reach(env_name, seed, args.steps, overrides, args.episodes, args.output)))
+            if path.exists():
+                vanilla.append(json.loads(path.read_text()))
+    table = report(results, vanilla)
     (args.output / "gaussian_reach.md").write_text(table + "\n")
     print(table)
 

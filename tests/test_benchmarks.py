@@ -403,3 +403,16 @@ def test_the_per_state_ascent_climbs_the_gaussian_objective_to_a_better_row():
         {"deployed value": 1.0, "sampled value": 1.0, "maps to the best item": 1.0}, abs=0.15
     )
     assert climbed[0, 0] > 0.4 and climbed[1, 0] < -0.4
+
+
+def test_the_reach_report_has_a_row_per_start_and_std_and_one_for_vanilla():
+    from benchmarks.gaussian_reach import STARTS, report
+
+    cell = {"deployed value": 0.5, "sampled value": 0.25, "maps to the best item": 0.125}
+    result = {"env": "e", "seed": 0, "policy std": 0.45, "policy": cell, "ascent": {"0.5": dict.fromkeys(STARTS, cell)}}
+    vanilla = {"env": "e", "seed": 0, "deployed value": 0.75, "maps to the best item": 0.5}
+    lines = report([result], [vanilla]).splitlines()
+    assert len(lines) == 2 + 1 + 1 + len(STARTS)
+    assert lines[2] == "| e | 0 | – | vanilla A2C, the states it visits | 0.75 | – | 0.50 |"
+    assert lines[3] == "| e | 0 | 0.45 | the trained policy, no ascent | 0.50 | 0.25 | 0.12 |"
+    assert lines[-1] == "| e | 0 | 0.5 | best item's row | 0.50 | 0.25 | 0.12 |"
