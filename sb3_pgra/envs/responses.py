@@ -363,9 +363,14 @@ def logged_contexts(model: ClickModel, n_contexts: int, rng: np.random.Generator
     return contexts
 
 
+def context_rows(ngram: NGramModel, contexts: list[list[int]]) -> np.ndarray:
+    """:return: The n-gram row of every context (its longest suffix seen in the log)"""
+    return np.asarray([ngram.row(context) for context in contexts], dtype=np.int64)
+
+
 def logged_context_rows(model: ClickModel, n_contexts: int, rng: np.random.Generator) -> np.ndarray:
     """:return: The n-gram rows of :func:`logged_contexts`"""
-    return np.asarray([model.ngram.row(context) for context in logged_contexts(model, n_contexts, rng)], dtype=np.int64)
+    return context_rows(model.ngram, logged_contexts(model, n_contexts, rng))
 
 
 def make_response(

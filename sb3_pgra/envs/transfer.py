@@ -21,7 +21,7 @@ from sb3_pgra.diagnostics import as_array, nearest_rows
 from sb3_pgra.envs.click_model import ClickModel
 from sb3_pgra.envs.planning import planned_action_values
 from sb3_pgra.envs.recommender import NGramRecommenderEnv
-from sb3_pgra.envs.responses import ResponseModel, logged_contexts, next_item_probabilities
+from sb3_pgra.envs.responses import ResponseModel, context_rows, logged_contexts, next_item_probabilities
 
 VALUES = ("chance", "reward", "return")
 # Q* to within this of its fixed point is plenty for a ratio of value differences, and takes half the sweeps of 1e-8.
@@ -114,11 +114,11 @@ def neighbour_transfer(
         values = planned_action_values(recommender, contexts, gamma, RETURN_TOLERANCE)
         name = f"Q* (γ {gamma:g})"
     else:
-        context_rows = np.array([model.ngram.row(context) for context in contexts], dtype=np.int64)
+        rows_of_contexts = context_rows(model.ngram, contexts)
         if response is None:
-            values, name = next_item_probabilities(model.ngram, context_rows), "next-click mass"
+            values, name = next_item_probabilities(model.ngram, rows_of_contexts), "next-click mass"
         else:
-            values, name = response.acceptance_table(model.ngram, context_rows), "acceptance"
+            values, name = response.acceptance_table(model.ngram, rows_of_contexts), "acceptance"
         if value == "reward":
             values, name = values * model.rewards, f"{name} × reward"
     best = values.argmax(axis=1)
