@@ -3,14 +3,14 @@ What a Gaussian over the learned table can reach on a recommender (``python -m b
 
 Trains A2C + PG-RA as the benchmark does, then, in the states its deterministic policy visits on
 evaluation episodes, scores every item by its long-run value Q*(s, r) under the env's known user
-model (:func:`sb3_pgra.envs.planning.planned_action_values`), rescaled per state to 0 for a random
+model (:func:`sb3_pgra.envs.planning.planned_action_values`), rescaled per state to 0 for the mean
 item and 1 for the best. PG-RA's policy gradient climbs J(μ) = E Q*(s, f̂(μ + std·ε)), so for each
 std this ascends J in every state separately, with many samples (the score-function gradient with
 a per-state baseline, Adam on a tanh-squashed mean, as the benchmark's policy parameterises it), from the
 policy's own mean, from the rows' centroid and from the best item's row, and reports where it ends:
 the value of the mean's nearest row (how the agent is deployed) and of the Gaussian's samples. If
-the ascent stops short of 1 from the policy's mean or the centroid, J has local optima at that std
-that no amount of RL data removes.
+the ascent stops short of 1 from the policy's mean or the centroid, J has local optima at that std:
+exact per-state gradients stop there, so better gradient estimates alone would too.
 """
 
 from __future__ import annotations
