@@ -125,6 +125,8 @@ def measure(
     env_name: str, seed: int, steps: int, overrides: dict, stds: list[float], ascent_steps: int, episodes: int, out_dir: Path
 ) -> dict:
     """Train one A2C + PG-RA run (TensorBoard logs in ``out_dir``), then measure the policy and the per-state ascent."""
+    if resolve(env_name, "a2c-pgra", overrides).wrapper.get("mapping", "exact") != "exact":
+        raise ValueError("gaussian_reach ascends through the exact nearest row: drop --set wrapper.mapping=approximate.")
     model, config = trained("a2c-pgra", env_name, seed, steps, overrides, out_dir)
     env = gym.make(config.env_id, **config.env_kwargs).unwrapped
     observations, contexts = visited_states(model, env, seed, episodes)

@@ -416,3 +416,11 @@ def test_the_reach_report_has_a_row_per_start_and_std_and_one_for_vanilla():
     assert lines[2] == "| e | 0 | – | vanilla A2C, the states it visits | 0.75 | – | 0.50 |"
     assert lines[3] == "| e | 0 | 0.45 | the trained policy, no ascent | 0.50 | 0.25 | 0.12 |"
     assert lines[-1] == "| e | 0 | 0.5 | best item's row | 0.50 | 0.25 | 0.12 |"
+
+
+def test_the_reach_refuses_the_approximate_mapping_before_training(tmp_path):
+    from benchmarks.gaussian_reach import measure
+
+    with pytest.raises(ValueError, match=r"exact nearest row: drop --set wrapper\.mapping=approximate"):
+        measure("tutorials-choice-norepeat-sigma0", 0, 10, {"wrapper.mapping": "approximate"}, [0.5], 1, 1, tmp_path)
+    assert not (tmp_path / "tb").exists()
