@@ -31,24 +31,31 @@ DOMAINS = ("tutorials", "software")
 PAIRS = (("a2c-pgra", "a2c"), ("ppo-pgra", "ppo"))  # PG-RA learner, its vanilla counterpart
 
 
-def env_names(sigmas: list[float], boost: bool, repeats: str = "choice") -> list[str]:
+def env_names(sigmas: list[float], boost: bool, repeats: str = "choice", dense: bool = False) -> list[str]:
     """
     :param repeats: The choice model's ``repeats`` (``"log"``: the ``-choice-norepeat`` domains)
+    :param dense: Every item rewarded (the ``-dense`` domains), not the paper's 5%
     :return: The benchmark env names of the sweep: each domain with the boost (if asked) and at each σ
     """
     choice = "choice-norepeat" if repeats == "log" else "choice"
+    suffix = "-dense" if dense else ""
     names = []
     for domain in DOMAINS:
-        names += [domain] if boost else []
-        names += [f"{domain}-{choice}-sigma{sigma:g}" for sigma in sigmas]
+        names += [domain + suffix] if boost else []
+        names += [f"{domain}-{choice}-sigma{sigma:g}{suffix}" for sigma in sigmas]
     return names
 
 
 def user_of(env: str) -> str:
-    """:return: ``"boost"``, ``"choice"`` or ``"choice-norepeat"``: the user model of a sweep env name"""
+    """
+    :return: ``"boost"``, ``"choice"`` or ``"choice-norepeat"``, the user model of a sweep env name,
+        with ``", dense"`` where every item is rewarded
+    """
+    kwargs = env_kwargs_for(env)
+    dense = ", dense" if kwargs.get("reward_fraction") == 1.0 else ""
     if "-choice" not in env:
-        return "boost"
-    return "choice-norepeat" if env_kwargs_for(env).get("repeats") == "log" else "choice"
+        return "boost" + dense
+    return ("choice-norepeat" if kwargs.get("repeats") == "log" else "choice") + dense
 
 
 def transfer_of(env: str, out_dir: Path, value: str = "chance") -> float:
@@ -97,13 +104,13 @@ def plot_sweep(table: pd.DataFrame, out_dir: Path) -> Path:
     fig, (by_sigma, by_transfer) = plt.subplots(1, 2, figsize=(11, 4))
     for domain, marker in zip(DOMAINS, ("o", "s")):
         rows = table[table["env"].str.startswith(domain)]
-        boost = rows[rows["user"] == "boost"]
+        boost = rows[rows["user"].str.startswith("boost")]
         for learner, vanilla in PAIRS:
             column = f"{learner} / {vanilla}"
             if column not in rows or rows[column].isna().all():
                 continue
             line = None
-            for user in ("choice", "choice-norepeat"):
+            for user in rows.loc[~rows["user"].str.startswith("boost"), "user"].unique():
                 choice = rows[rows["user"] == user].sort_values("σ")
                 if len(choice):
                     label = f"{domain}, {user}: {column}"
@@ -136,6 +143,7 @@ def main(argv: list[str] | None = None) -> None:
         default="choice",
         help="the choice model's response to recommending what the user just clicked: like any item, or the log's (-norepeat)",
     )
+    parser.add_argument("--dense", action="store_true", help="every item rewarded (the -dense domains), not the paper's 5%%")
     parser.add_argument("--algos", nargs="+", default=["a2c", "a2c-pgra", "ppo", "ppo-pgra", "ddpg-pgra"])
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
     parser.add_argument("--steps", type=int, default=200_000)
@@ -148,7 +156,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if any(not sigma >= 0 for sigma in args.sigmas):
         parser.error(f"--sigmas must be numbers >= 0, got {args.sigmas}")
-    envs = env_names(args.sigmas, not args.no_boost, args.repeats)
+    envs = env_names(args.sigmas, not args.no_boost, args.repeats, args.dense)
     grid = ["--envs", *envs, "--algos", *args.algos, "--seeds", *map(str, args.seeds)]
     grid += ["--steps", str(args.steps), "--eval-freq", str(args.steps // 10), "--eval-episodes", str(args.eval_episodes)]
     grid += ["--workers", str(args.workers), "--output", str(args.output), "--yes"]

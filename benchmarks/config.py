@@ -33,7 +33,9 @@ MAZES = {"maze4": 4, "maze8": 8, "maze12": 12, "maze16": 16, "maze20": 20, "maze
 # recommender's name may end in "-echo": its observation echoes the recommended item's id
 # (NGramRecommenderEnv's echo_recommendation, a Dict observation; e.g. tutorials-choice-sigma0-echo).
 # "-choice-norepeat": a choice-model user whom recommending what they just clicked does not sway
-# (ChoiceResponse's repeats="log"; e.g. tutorials-choice-norepeat-sigma0).
+# (ChoiceResponse's repeats="log"; e.g. tutorials-choice-norepeat-sigma0). A Tutorials or SoftwareTools
+# name may end in "-dense" (before any "-echo"): every item rewarded by the domain's rule, not the paper's
+# 5% (reward_fraction=1; e.g. tutorials-choice-norepeat-sigma0-dense).
 RECOMMENDERS = {
     "tutorials": "Tutorials",
     "software": "SoftwareTools",
@@ -45,6 +47,7 @@ RECOMMENDERS = {
 _SIGMA = re.compile(r"^(?P<base>(tutorials|software)-choice(-norepeat)?)-sigma(?P<sigma>.*)$")
 _NOREPEAT = "-norepeat"
 _ECHO = "-echo"
+_DENSE = "-dense"
 # "moves<n>": a user's own env of n actions, each a fixed random 2-D move (benchmarks.domains).
 _MOVES = re.compile(r"^moves(?P<n>[0-9]+)$")
 # "catalogue<n>": the synthetic catalogue of n items (sb3_pgra/Catalogue-v0), e.g. catalogue1000000;
@@ -94,10 +97,12 @@ class RunConfig:
 
 
 def split_env_name(env: str) -> tuple[str, dict[str, Any]]:
-    """:return: A benchmark env name without its ``-sigma<σ>`` and ``-echo`` suffixes, and the env kwargs they set"""
-    echo = {}
-    if env.endswith(_ECHO) and (env[: -len(_ECHO)] in RECOMMENDERS or _SIGMA.match(env[: -len(_ECHO)])):
-        env, echo = env[: -len(_ECHO)], {"echo_recommendation": True}
+    """:return: A benchmark env name without its ``-sigma<σ>``, ``-dense`` and ``-echo`` suffixes, and the kwargs they set"""
+    suffixes: dict[str, Any] = {}
+    if env.endswith(_ECHO) and _is_recommender(env[: -len(_ECHO)]):
+        env, suffixes = env[: -len(_ECHO)], {"echo_recommendation": True}
+    if env.endswith(_DENSE) and _is_recommender(env[: -len(_DENSE)]):
+        env, suffixes = env[: -len(_DENSE)], {"reward_fraction": 1.0, **suffixes}
     moves = _MOVES.match(env)
     if moves:
         return "moves", {"n_actions": int(moves["n"])}
@@ -112,8 +117,13 @@ def split_env_name(env: str) -> tuple[str, dict[str, Any]]:
             sigma = float("nan")
         if not sigma >= 0:  # NaN too
             raise ValueError(f"{env!r}: the choice domains take -sigma<σ> with a number σ >= 0, e.g. {match['base']}-sigma2.")
-        env, echo = match["base"], {"item_bias_std": sigma, **echo}
-    return env, ({"repeats": "log"} if env.endswith(_NOREPEAT) else {}) | echo
+        env, suffixes = match["base"], {"item_bias_std": sigma, **suffixes}
+    return env, ({"repeats": "log"} if env.endswith(_NOREPEAT) else {}) | suffixes
+
+
+def _is_recommender(env: str) -> bool:
+    """:return: Whether ``env`` names a Tutorials or SoftwareTools domain (its ``-sigma<σ>`` included)"""
+    return env in RECOMMENDERS or _SIGMA.match(env) is not None
 
 
 def env_id_for(env: str) -> str:

@@ -281,8 +281,23 @@ def test_choice_domains_carry_their_sigma_and_share_the_recommender_defaults(tmp
     assert choice_sweep.env_names([0.0], boost=False, repeats="log") == [
         "tutorials-choice-norepeat-sigma0", "software-choice-norepeat-sigma0",
     ]  # fmt: skip
-    users = ("software", "software-choice-sigma2", "tutorials-choice-norepeat-sigma0")
-    assert [choice_sweep.user_of(env) for env in users] == ["boost", "choice", "choice-norepeat"]
+    assert choice_sweep.env_names([0.0], boost=True, repeats="log", dense=True) == [
+        "tutorials-dense", "tutorials-choice-norepeat-sigma0-dense", "software-dense", "software-choice-norepeat-sigma0-dense",
+    ]  # fmt: skip
+    users = ("software", "software-choice-sigma2", "tutorials-choice-norepeat-sigma0", "software-choice-norepeat-sigma0-dense")
+    assert [choice_sweep.user_of(env) for env in users] == ["boost", "choice", "choice-norepeat", "choice-norepeat, dense"]
+    assert choice_sweep.user_of("tutorials-dense") == "boost, dense"
+
+
+def test_dense_names_reward_every_item_and_come_before_the_echo():
+    dense = resolve("tutorials-choice-norepeat-sigma0-dense", "a2c-pgra")
+    assert dense.env_id == "sb3_pgra:sb3_pgra/TutorialsChoice-v0" and dense.normalize_reward and dense.pgra
+    assert dense.env_kwargs == {"repeats": "log", "item_bias_std": 0.0, "reward_fraction": 1.0}
+    both = resolve("software-choice-sigma2-dense-echo", "a2c")
+    assert both.env_kwargs == {"item_bias_std": 2.0, "reward_fraction": 1.0, "echo_recommendation": True}
+    assert resolve("software-dense", "a2c").env_kwargs == {"reward_fraction": 1.0}
+    for other in ("maze4-dense", "catalogue1000-dense"):  # not a Tutorials or SoftwareTools name: no suffix to read
+        assert resolve(other, "a2c").env_id == other
 
 
 def test_the_sweep_table_divides_pgra_by_vanilla_and_reads_the_carry_over(tmp_path):

@@ -243,6 +243,23 @@ def test_registered_domains_are_sized_like_the_papers(env_id, n_items):
     assert gym.make(env_id).unwrapped.model is env.unwrapped.model  # built once per process
 
 
+def test_the_dense_domain_rewards_every_item_by_the_papers_rule_and_keeps_its_user():
+    dense = gym.make("sb3_pgra/TutorialsChoice-v0", repeats="log", reward_fraction=1.0).unwrapped
+    paper = gym.make("sb3_pgra/TutorialsChoice-v0", repeats="log").unwrapped
+    domain = DOMAINS["Tutorials"]
+    depth = synthetic_item_structure(domain.n_items, domain.n_groups, domain.seed)["depth"]
+    expected = 100.0 * depth.loc[dense.model.item_ids].to_numpy() / depth.max()  # every item paid by its depth
+    np.testing.assert_allclose(dense.model.rewards, expected)
+    paid = paper.model.rewards > 0  # the paper's 5% are the deepest, paid alike in both
+    assert paid.sum() == 75 and (dense.model.rewards > 0).sum() == (depth > 0).sum()
+    np.testing.assert_array_equal(dense.model.rewards[paid], paper.model.rewards[paid])
+    assert dense.response is paper.response  # the same calibrated user: only the rewards differ
+    np.testing.assert_array_equal(dense.model.features, paper.model.features)
+    np.testing.assert_array_equal(dense.model.clicks, paper.model.clicks)
+    with pytest.raises(ValueError, match="reward_fraction must be in"):
+        gym.make("sb3_pgra/Tutorials-v0", reward_fraction=0.0)
+
+
 def test_registered_ids_in_vec_envs_and_subprocesses():
     venv = make_vec_env("sb3_pgra:sb3_pgra/Tutorials-v0", n_envs=2, seed=0)
     assert venv.action_space.n == 1498

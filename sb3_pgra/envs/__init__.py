@@ -62,7 +62,9 @@ def register_envs() -> None:
     ``sb3_pgra/SoftwareTools-v0`` (1843 items), and the same with a choice-model user,
     ``sb3_pgra/TutorialsChoice-v0`` and ``sb3_pgra/SoftwareToolsChoice-v0`` (kwarg
     ``item_bias_std``, the per-item bias σ, 0 by default; kwarg ``repeats``, ``"choice"`` by default
-    or ``"log"`` for a user whom recommending what they just clicked does not sway), and the synthetic
+    or ``"log"`` for a user whom recommending what they just clicked does not sway); all four take
+    ``reward_fraction``, the paper's 0.05 by default, up to 1: every item rewarded by the domain's
+    rule, the user and the log unchanged (:func:`~sb3_pgra.envs.click_logs.make_synthetic_recommender`), and the synthetic
     catalogue ``sb3_pgra/Catalogue-v0`` (kwarg ``n_items``, 10^6 by default). Idempotent.
     """
     entry_point = "sb3_pgra.envs.maze:MazeEnv"

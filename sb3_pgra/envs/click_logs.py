@@ -152,19 +152,28 @@ DOMAINS = {
 }
 
 
-def depth_rewards(domain: SyntheticDomain) -> pd.Series:
+def depth_rewards(domain: SyntheticDomain, reward_fraction: float = PAPER_REWARD_FRACTION) -> pd.Series:
     """
     Rewards by difficulty: :func:`~sb3_pgra.envs.click_model.ranked_rewards` of every item's depth
-    in its progression (the paper's 5%, max 100), per raw item id.
+    in its progression (the paper's 5% by default, max 100), per raw item id.
+
+    :param reward_fraction: Fraction of the items rewarded, the deepest
     """
     structure = synthetic_item_structure(domain.n_items, domain.n_groups, domain.seed)
-    values = ranked_rewards(structure["depth"].to_numpy(), PAPER_REWARD_FRACTION, PAPER_MAX_REWARD)
+    values = ranked_rewards(structure["depth"].to_numpy(), reward_fraction, PAPER_MAX_REWARD)
     return pd.Series(values, index=structure.index)
 
 
 @lru_cache(maxsize=8)
-def synthetic_click_model(domain: SyntheticDomain, n: int = 3, feature_dim: int = 16) -> ClickModel:
-    """One :class:`ClickModel` per process and argument set, shared by all envs built from it."""
+def synthetic_click_model(
+    domain: SyntheticDomain, n: int = 3, feature_dim: int = 16, reward_fraction: float = PAPER_REWARD_FRACTION
+) -> ClickModel:
+    """
+    One :class:`ClickModel` per process and argument set, shared by all envs built from it.
+
+    :param reward_fraction: Fraction of the items the domain's reward rule rewards (paper: 5%, since
+        "such data is sparse"; 1: every item, by the same rule)
+    """
     log_kwargs = {key: value for key, value in asdict(domain).items() if key != "rewards"}
     return build_click_model(
         synthetic_click_log(**log_kwargs),
@@ -173,8 +182,8 @@ def synthetic_click_model(domain: SyntheticDomain, n: int = 3, feature_dim: int 
         min_clicks=PAPER_MIN_CLICKS,
         min_context_count=10,  # most 2-item contexts of 60k sessions are seen once or twice
         feature_dim=feature_dim,
-        rewards=depth_rewards(domain) if domain.rewards == "depth" else domain.rewards,
-        reward_fraction=PAPER_REWARD_FRACTION,
+        rewards=depth_rewards(domain, reward_fraction) if domain.rewards == "depth" else domain.rewards,
+        reward_fraction=reward_fraction,
         max_reward=PAPER_MAX_REWARD,
     )
 
@@ -195,6 +204,7 @@ def make_synthetic_recommender(
     response: str = "boost",
     item_bias_std: float = 0.0,
     repeats: str = "choice",
+    reward_fraction: float = PAPER_REWARD_FRACTION,
     **env_kwargs: Any,
 ) -> NGramRecommenderEnv:
     """
@@ -211,11 +221,14 @@ def make_synthetic_recommender(
     :param repeats: The choice model's response to recommending an item of the context: ``"choice"``
         (like any other item, the v0 domains as first committed) or ``"log"`` (only the log's own
         re-click chance; :class:`~sb3_pgra.envs.responses.ChoiceResponse`)
+    :param reward_fraction: Fraction of the items rewarded by the domain's rule: the paper's 5%, or up
+        to 1 (every item, by the same rule). Only the rewards change: the log, the features and the
+        user's response are the paper-fraction domain's
     :param env_kwargs: Passed to :class:`NGramRecommenderEnv`
     """
     if domain not in DOMAINS:
         raise KeyError(f"Unknown domain {domain!r}; choose one of {sorted(DOMAINS)}.")
-    model = synthetic_click_model(DOMAINS[domain], n, feature_dim)
+    model = synthetic_click_model(DOMAINS[domain], n, feature_dim, float(reward_fraction))
     if response == "boost":
         if item_bias_std or repeats != "choice":
             raise ValueError(
