@@ -16,33 +16,38 @@ import gymnasium as gym
 import numpy as np
 
 import sb3_pgra  # noqa: F401 (registers the envs)
-from sb3_pgra.envs import neighbour_transfer
-from sb3_pgra.envs.transfer import VALUES
+from sb3_pgra.envs.transfer import VALUES, context_values, table_carry_over
 
 from .config import env_id_for, env_kwargs_for
 
+NEAREST = 10
 HEADER = (
-    "| env | rows | carry-over of the chance | of chance × reward | of Q* | best item's Q* | its 10 nearest rows' "
+    f"| env | rows | carry-over of the chance | of chance × reward | of Q* | best item's Q* | its {NEAREST} nearest rows' "
     "| a random item's |"
 )
 
 
-def carry_over_row(env: str, rows: str, table: np.ndarray | None, contexts: int, seed: int) -> str:
-    """:return: One markdown row: the three carry-overs of ``env``'s user over ``table`` (``None``: the item features)"""
+def carry_over_rows(
+    env: str, tables: list[tuple[str, np.ndarray | None]], contexts: int, seed: int, k: int = NEAREST
+) -> list[str]:
+    """
+    :param tables: (name, table) pairs; a ``None`` table: the item features
+    :param k: Nearest rows per item
+    :return: One markdown row per table: the three carry-overs of ``env``'s user over it, each value
+        computed once for all the tables (Q* plans)
+    """
     recommender = gym.make(env_id_for(env), **env_kwargs_for(env)).unwrapped
-    transfers = {
-        value: neighbour_transfer(
-            recommender.model, table=table, response=recommender.response, n_contexts=contexts, seed=seed, value=value
-        )
-        for value in VALUES
-    }
-    q = transfers["return"]
-    cells = [f"{transfers[value].carry_over:.2f}" for value in VALUES] + [
-        f"{q.best:.1f}",
-        f"{q.neighbours:.1f}",
-        f"{q.random:.1f}",
-    ]
-    return f"| {env} | {rows} | " + " | ".join(cells) + " |"
+    model, response = recommender.model, recommender.response
+    values = {value: context_values(model, response, n_contexts=contexts, seed=seed, value=value) for value in VALUES}
+    lines = []
+    for name, table in tables:
+        rows = model.features if table is None else table
+        transfers = {value: table_carry_over(values[value], rows, k) for value in VALUES}
+        q = transfers["return"]
+        cells = [f"{transfers[value].carry_over:.2f}" for value in VALUES]
+        cells += [f"{q.best:.1f}", f"{q.neighbours:.1f}", f"{q.random:.1f}"]
+        lines.append(f"| {env} | {name} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def run_tables(runs: list[Path]) -> list[tuple[str, str, np.ndarray]]:
@@ -70,10 +75,11 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     print(HEADER)
     print("|" + "---|" * (HEADER.count("|") - 1))
-    for env in args.envs:
-        print(carry_over_row(env, "item features", None, args.contexts, args.seed), flush=True)
+    tables: dict[str, list[tuple[str, np.ndarray | None]]] = {env: [("item features", None)] for env in args.envs}
     for env, name, table in run_tables(args.runs):
-        print(carry_over_row(env, f"learned ({name})", table, args.contexts, args.seed), flush=True)
+        tables.setdefault(env, []).append((f"learned ({name})", table))
+    for env, env_tables in tables.items():
+        print("\n".join(carry_over_rows(env, env_tables, args.contexts, args.seed)), flush=True)
 
 
 if __name__ == "__main__":

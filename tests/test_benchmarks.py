@@ -12,6 +12,7 @@ from benchmarks.config import resolve
 from benchmarks.runner import build_model, prior_embeddings
 from sb3_pgra import MultiInputPGRAPolicy, PGRATD3Policy, compiled_mapping
 from sb3_pgra.envs.maze import action_displacements, actuator_subsets
+from sb3_pgra.envs.transfer import context_values
 
 
 def test_config_resolves_defaults_and_overrides():
@@ -298,6 +299,43 @@ def test_dense_names_reward_every_item_and_come_before_the_echo():
     assert resolve("software-dense", "a2c").env_kwargs == {"reward_fraction": 1.0}
     for other in ("maze4-dense", "catalogue1000-dense"):  # not a Tutorials or SoftwareTools name: no suffix to read
         assert resolve(other, "a2c").env_id == other
+
+
+def test_carry_over_plans_once_per_env_and_reads_every_table(monkeypatch):
+    import gymnasium as gym
+    import pandas as pd
+
+    from benchmarks import carry_over
+    from sb3_pgra import NGramRecommenderEnv
+    from sb3_pgra.envs import BoostResponse, build_click_model, neighbour_transfer
+
+    log = pd.DataFrame({"session": [0, 0, 1, 1, 2, 2], "item": list("abcdab"), "t": [0, 1] * 3})
+    features = {"a": [0.0], "b": [1.0], "c": [10.0], "d": [11.0]}
+    model = build_click_model(log, order_col="t", n=2, min_clicks=0, features=features, rewards={"b": 10.0})
+    response = BoostResponse(3.0, 0.1)
+    gym.register("sb3_pgra_tests/FourItems-v0", entry_point=lambda: NGramRecommenderEnv(model, response=response))
+    computed = []
+
+    def counted(*args, **kwargs):
+        computed.append(kwargs["value"])
+        return context_values(*args, **kwargs)
+
+    monkeypatch.setattr(carry_over, "context_values", counted)
+    flipped = np.array([[0.0], [5.0], [0.5], [9.0]])  # a-c and b-c nearest, where the features pair a-b and c-d
+    tables = [("item features", None), ("learned", flipped)]
+    lines = carry_over.carry_over_rows("sb3_pgra_tests/FourItems-v0", tables, contexts=500, seed=1, k=1)
+    assert computed == ["chance", "reward", "return"]  # one Q* plan for both tables
+    for line, (name, table) in zip(lines, tables):
+        cells = [cell.strip() for cell in line.strip("|").split("|")]
+        assert cells[:2] == ["sb3_pgra_tests/FourItems-v0", name]
+        alone = {
+            value: neighbour_transfer(model, table, response, k=1, n_contexts=500, seed=1, value=value)
+            for value in ("chance", "reward", "return")
+        }
+        assert cells[2:5] == [f"{each.carry_over:.2f}" for each in alone.values()]
+        q = alone["return"]
+        assert cells[5:] == [f"{q.best:.1f}", f"{q.neighbours:.1f}", f"{q.random:.1f}"]
+    assert lines[0].split("|")[3:6] != lines[1].split("|")[3:6]
 
 
 def test_the_sweep_table_divides_pgra_by_vanilla_and_reads_the_carry_over(tmp_path):

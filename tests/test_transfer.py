@@ -4,10 +4,11 @@ import pandas as pd
 import pytest
 
 from sb3_pgra import NGramRecommenderEnv
-from sb3_pgra.envs import neighbour_transfer
+from sb3_pgra.envs import neighbour_transfer, transfer
 from sb3_pgra.envs.click_model import build_click_model
 from sb3_pgra.envs.planning import planned_action_values
 from sb3_pgra.envs.responses import BoostResponse
+from sb3_pgra.envs.transfer import context_values, table_carry_over
 
 
 class FixedResponse:
@@ -100,6 +101,27 @@ def test_the_choice_model_carries_value_over_and_the_boost_does_not():
     assert carry[0] < 0.1 and carry[1] > 0.7 and 0.1 < carry[2] < carry[1] - 0.3
 
 
-def test_a_table_of_the_wrong_size_is_refused():
+def test_a_table_of_the_wrong_size_is_refused(monkeypatch):
     with pytest.raises(ValueError, match="The table has 3 rows but the log has 4 items"):
         neighbour_transfer(small_model(), table=np.zeros((3, 2)))
+    values = context_values(small_model(), FixedResponse([0.9, 0.6, 0.1, 0.2]))
+    with pytest.raises(ValueError, match="The table has 3 rows but the log has 4 items"):
+        table_carry_over(values, np.zeros((3, 2)))
+
+    def no_planning(*args, **kwargs):
+        raise AssertionError("planned before the table was checked")
+
+    monkeypatch.setattr(transfer, "planned_action_values", no_planning)
+    with pytest.raises(ValueError, match="The table has 3 rows"):  # before the plan, which takes a minute at 1,500 items
+        neighbour_transfer(small_model(), table=np.zeros((3, 2)), response=BoostResponse(3.0, 0.1), value="return")
+
+
+def test_values_computed_once_serve_every_table():
+    model, response = small_model(rewards={"b": 10.0}), BoostResponse(3.0, 0.1)
+    values = context_values(model, response, n_contexts=4000, seed=1, value="return", gamma=0.5)
+    assert values.values.shape == (4000, 4) and values.name == "Q* (γ 0.5)"
+    tables = (model.features, np.array([[0.0], [5.0], [0.5], [9.0]]))  # a-b, c-d; then a-c, b-c
+    carry = [table_carry_over(values, table, k=1) for table in tables]
+    for table, each in zip(tables, carry):
+        assert each == neighbour_transfer(model, table, response, k=1, n_contexts=4000, seed=1, value="return", gamma=0.5)
+    assert carry[0].carry_over != carry[1].carry_over

@@ -60,6 +60,78 @@ class NeighbourTransfer:
         )
 
 
+@dataclass(frozen=True)
+class ContextValues:
+    """
+    The value of recommending every item in contexts drawn from the log (:func:`context_values`),
+    which :func:`table_carry_over` reads over any number of tables.
+
+    :param values: ``(contexts, K)`` the value of every item in every context
+    :param name: What the values are (:class:`NeighbourTransfer`'s ``value``)
+    """
+
+    values: np.ndarray
+    name: str
+
+
+def context_values(
+    model: ClickModel,
+    response: ResponseModel | None = None,
+    n_contexts: int = 1000,
+    seed: int = 0,
+    value: str = "chance",
+    gamma: float = NGramRecommenderEnv.gamma,
+) -> ContextValues:
+    """
+    The values :func:`neighbour_transfer` compares, in contexts drawn as the log's clicks see them;
+    computed once, they serve every table of the same model (``value="return"`` plans, seconds to a
+    minute on the 1,500-item domains).
+
+    :param model: The click model
+    :param response: The user's response to recommendations; ``None``: the log's next-click mass
+    :param n_contexts: Contexts drawn from the log
+    :param seed: Seeds the contexts
+    :param value: ``"chance"``, ``"reward"`` or ``"return"`` (:func:`neighbour_transfer`)
+    :param gamma: Discount of ``value="return"``
+    """
+    if value not in VALUES:
+        raise ValueError(f"value must be one of {VALUES}, got {value!r}.")
+    if value == "return" and response is None:
+        raise ValueError(
+            'value="return" plans under the user\'s response to recommendations: pass response= (e.g. env.response).'
+        )
+    contexts = logged_contexts(model, n_contexts, np.random.default_rng(seed))
+    if value == "return":
+        recommender = NGramRecommenderEnv(model, response=response)
+        return ContextValues(planned_action_values(recommender, contexts, gamma, RETURN_TOLERANCE), f"Q* (γ {gamma:g})")
+    rows_of_contexts = context_rows(model.ngram, contexts)
+    if response is None:
+        values, name = next_item_probabilities(model.ngram, rows_of_contexts), "next-click mass"
+    else:
+        values, name = response.acceptance_table(model.ngram, rows_of_contexts), "acceptance"
+    if value == "reward":
+        values, name = values * model.rewards, f"{name} × reward"
+    return ContextValues(values, name)
+
+
+def table_carry_over(values: ContextValues, table: np.ndarray, k: int = 10) -> NeighbourTransfer:
+    """
+    :param values: The items' values in each context (:func:`context_values`)
+    :param table: ``(K, d)`` rows whose neighbourhoods are measured
+    :param k: Neighbours per item
+    :return: How much of the best item's value its ``k`` nearest rows in ``table`` keep, means over the contexts
+    """
+    n_contexts, n_items = values.values.shape
+    rows = _checked_rows(table, n_items)
+    best = values.values.argmax(axis=1)
+    best_value = float(values.values[np.arange(n_contexts), best].mean())
+    neighbour_value = float(np.take_along_axis(values.values, nearest_rows(rows, k)[best], axis=1).mean())
+    random_value = float(values.values.mean())
+    spread = best_value - random_value
+    carry_over = (neighbour_value - random_value) / spread if spread > 0 else float("nan")
+    return NeighbourTransfer(best_value, neighbour_value, random_value, carry_over, values.name, k, n_contexts)
+
+
 def neighbour_transfer(
     model: ClickModel,
     table: np.ndarray | None = None,
@@ -88,6 +160,9 @@ def neighbour_transfer(
     n-gram model (:func:`~sb3_pgra.envs.planning.planned_action_values`; n ≤ 3). It is the value
     the policy gradient climbs, and the carry-over PG-RA's premise is about.
 
+    It is :func:`table_carry_over` of :func:`context_values`: to measure several tables of one
+    model, compute the values once and call that per table.
+
     :param model: The click model (from :func:`~sb3_pgra.envs.click_model.build_click_model`)
     :param table: ``(K, d)`` rows whose neighbourhoods are measured: a learned table
         (``policy.action_representation.action_embeddings()``) or the item features (``None``)
@@ -98,33 +173,13 @@ def neighbour_transfer(
     :param value: ``"chance"``, ``"reward"`` or ``"return"`` (above)
     :param gamma: Discount of ``value="return"``
     """
-    if value not in VALUES:
-        raise ValueError(f"value must be one of {VALUES}, got {value!r}.")
-    if value == "return" and response is None:
-        raise ValueError(
-            'value="return" plans under the user\'s response to recommendations: pass response= (e.g. env.response).'
-        )
-    rows = np.asarray(model.features if table is None else as_array(table), dtype=np.float64)
-    if rows.shape[0] != model.ngram.n_items:
-        raise ValueError(f"The table has {rows.shape[0]} rows but the log has {model.ngram.n_items} items: one row per item.")
-    neighbours = nearest_rows(rows, k)
-    contexts = logged_contexts(model, n_contexts, np.random.default_rng(seed))
-    if value == "return":
-        recommender = NGramRecommenderEnv(model, response=response)
-        values = planned_action_values(recommender, contexts, gamma, RETURN_TOLERANCE)
-        name = f"Q* (γ {gamma:g})"
-    else:
-        rows_of_contexts = context_rows(model.ngram, contexts)
-        if response is None:
-            values, name = next_item_probabilities(model.ngram, rows_of_contexts), "next-click mass"
-        else:
-            values, name = response.acceptance_table(model.ngram, rows_of_contexts), "acceptance"
-        if value == "reward":
-            values, name = values * model.rewards, f"{name} × reward"
-    best = values.argmax(axis=1)
-    best_value = float(values[np.arange(len(contexts)), best].mean())
-    neighbour_value = float(np.take_along_axis(values, neighbours[best], axis=1).mean())
-    random_value = float(values.mean())
-    spread = best_value - random_value
-    carry_over = (neighbour_value - random_value) / spread if spread > 0 else float("nan")
-    return NeighbourTransfer(best_value, neighbour_value, random_value, carry_over, name, k, len(contexts))
+    rows = _checked_rows(model.features if table is None else table, model.ngram.n_items)  # before planning: fail fast
+    return table_carry_over(context_values(model, response, n_contexts, seed, value, gamma), rows, k)
+
+
+def _checked_rows(table: np.ndarray, n_items: int) -> np.ndarray:
+    """:return: ``table`` as float64 rows, once it is known to hold one row per item"""
+    rows = np.asarray(as_array(table), dtype=np.float64)
+    if rows.shape[0] != n_items:
+        raise ValueError(f"The table has {rows.shape[0]} rows but the log has {n_items} items: one row per item.")
+    return rows
