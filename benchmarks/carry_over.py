@@ -38,7 +38,8 @@ def carry_over_rows(
     """
     recommender = gym.make(env_id_for(env), **env_kwargs_for(env)).unwrapped
     model, response = recommender.model, recommender.response
-    values = {value: context_values(model, response, n_contexts=contexts, seed=seed, value=value) for value in VALUES}
+    settings = dict(n_contexts=contexts, seed=seed, reward=recommender.reward)
+    values = {value: context_values(model, response, value=value, **settings) for value in VALUES}
     lines = []
     for name, table in tables:
         rows = model.features if table is None else table

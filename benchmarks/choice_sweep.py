@@ -29,16 +29,18 @@ from .report import aggregate_table
 
 DOMAINS = ("tutorials", "software")
 PAIRS = (("a2c-pgra", "a2c"), ("ppo-pgra", "ppo"))  # PG-RA learner, its vanilla counterpart
+REWARDS = {"paper": "", "dense": "-dense", "followed": "-followed"}  # --rewards -> the env names' suffix
 
 
-def env_names(sigmas: list[float], boost: bool, repeats: str = "choice", dense: bool = False) -> list[str]:
+def env_names(sigmas: list[float], boost: bool, repeats: str = "choice", rewards: str = "paper") -> list[str]:
     """
     :param repeats: The choice model's ``repeats`` (``"log"``: the ``-choice-norepeat`` domains)
-    :param dense: Every item rewarded (the ``-dense`` domains), not the paper's 5%
+    :param rewards: ``"paper"`` (5% of the items), ``"dense"`` (every item, the ``-dense`` domains) or
+        ``"followed"`` (1 per followed recommendation, the ``-followed`` domains)
     :return: The benchmark env names of the sweep: each domain with the boost (if asked) and at each σ
     """
     choice = "choice-norepeat" if repeats == "log" else "choice"
-    suffix = "-dense" if dense else ""
+    suffix = REWARDS[rewards]
     names = []
     for domain in DOMAINS:
         names += [domain + suffix] if boost else []
@@ -49,13 +51,13 @@ def env_names(sigmas: list[float], boost: bool, repeats: str = "choice", dense: 
 def user_of(env: str) -> str:
     """
     :return: ``"boost"``, ``"choice"`` or ``"choice-norepeat"``, the user model of a sweep env name,
-        with ``", dense"`` where every item is rewarded
+        with ``", dense"`` where every item is rewarded, ``", followed"`` where following is
     """
     kwargs = env_kwargs_for(env)
-    dense = ", dense" if kwargs.get("reward_fraction") == 1.0 else ""
-    if "-choice" not in env:
-        return "boost" + dense
-    return ("choice-norepeat" if kwargs.get("repeats") == "log" else "choice") + dense
+    user = "boost" if "-choice" not in env else "choice-norepeat" if kwargs.get("repeats") == "log" else "choice"
+    if kwargs.get("reward_fraction") == 1.0:
+        return user + ", dense"
+    return user + (", followed" if kwargs.get("reward") == "followed" else "")
 
 
 def transfer_of(env: str, out_dir: Path, value: str = "chance") -> float:
@@ -68,7 +70,7 @@ def transfer_of(env: str, out_dir: Path, value: str = "chance") -> float:
     if path.exists():
         return json.loads(path.read_text())["carry_over"]
     recommender = gym.make(env_id_for(env), **env_kwargs_for(env)).unwrapped
-    transfer = neighbour_transfer(recommender.model, response=recommender.response, value=value)
+    transfer = neighbour_transfer(recommender.model, response=recommender.response, value=value, reward=recommender.reward)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(vars(transfer), indent=2))
     return transfer.carry_over
@@ -143,7 +145,12 @@ def main(argv: list[str] | None = None) -> None:
         default="choice",
         help="the choice model's response to recommending what the user just clicked: like any item, or the log's (-norepeat)",
     )
-    parser.add_argument("--dense", action="store_true", help="every item rewarded (the -dense domains), not the paper's 5%%")
+    parser.add_argument(
+        "--rewards",
+        choices=list(REWARDS),
+        default="paper",
+        help="the paper's 5%% of the items, every item (-dense), or 1 per followed recommendation (-followed)",
+    )
     parser.add_argument("--algos", nargs="+", default=["a2c", "a2c-pgra", "ppo", "ppo-pgra", "ddpg-pgra"])
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
     parser.add_argument("--steps", type=int, default=200_000)
@@ -156,7 +163,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if any(not sigma >= 0 for sigma in args.sigmas):
         parser.error(f"--sigmas must be numbers >= 0, got {args.sigmas}")
-    envs = env_names(args.sigmas, not args.no_boost, args.repeats, args.dense)
+    envs = env_names(args.sigmas, not args.no_boost, args.repeats, args.rewards)
     grid = ["--envs", *envs, "--algos", *args.algos, "--seeds", *map(str, args.seeds)]
     grid += ["--steps", str(args.steps), "--eval-freq", str(args.steps // 10), "--eval-episodes", str(args.eval_episodes)]
     grid += ["--workers", str(args.workers), "--output", str(args.output), "--yes"]

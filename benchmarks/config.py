@@ -35,7 +35,9 @@ MAZES = {"maze4": 4, "maze8": 8, "maze12": 12, "maze16": 16, "maze20": 20, "maze
 # "-choice-norepeat": a choice-model user whom recommending what they just clicked does not sway
 # (ChoiceResponse's repeats="log"; e.g. tutorials-choice-norepeat-sigma0). A Tutorials or SoftwareTools
 # name may end in "-dense" (before any "-echo"): every item rewarded by the domain's rule, not the paper's
-# 5% (reward_fraction=1; e.g. tutorials-choice-norepeat-sigma0-dense).
+# 5% (reward_fraction=1; e.g. tutorials-choice-norepeat-sigma0-dense); or in "-followed" (before any
+# "-echo"): 1 for every followed recommendation, the item rewards unused (NGramRecommenderEnv's
+# reward="followed"; e.g. software-choice-norepeat-sigma0-followed).
 RECOMMENDERS = {
     "tutorials": "Tutorials",
     "software": "SoftwareTools",
@@ -48,6 +50,7 @@ _SIGMA = re.compile(r"^(?P<base>(tutorials|software)-choice(-norepeat)?)-sigma(?
 _NOREPEAT = "-norepeat"
 _ECHO = "-echo"
 _DENSE = "-dense"
+_FOLLOWED = "-followed"
 # "moves<n>": a user's own env of n actions, each a fixed random 2-D move (benchmarks.domains).
 _MOVES = re.compile(r"^moves(?P<n>[0-9]+)$")
 # "catalogue<n>": the synthetic catalogue of n items (sb3_pgra/Catalogue-v0), e.g. catalogue1000000;
@@ -97,11 +100,13 @@ class RunConfig:
 
 
 def split_env_name(env: str) -> tuple[str, dict[str, Any]]:
-    """:return: A benchmark env name without its ``-sigma<σ>``, ``-dense`` and ``-echo`` suffixes, and the kwargs they set"""
+    """:return: A benchmark env name without its ``-sigma<σ>``, reward and ``-echo`` suffixes, and the kwargs they set"""
     suffixes: dict[str, Any] = {}
     if env.endswith(_ECHO) and _is_recommender(env[: -len(_ECHO)]):
         env, suffixes = env[: -len(_ECHO)], {"echo_recommendation": True}
-    if env.endswith(_DENSE) and _is_recommender(env[: -len(_DENSE)]):
+    if env.endswith(_FOLLOWED) and _is_recommender(env[: -len(_FOLLOWED)]):
+        env, suffixes = env[: -len(_FOLLOWED)], {"reward": "followed", **suffixes}
+    elif env.endswith(_DENSE) and _is_recommender(env[: -len(_DENSE)]):
         env, suffixes = env[: -len(_DENSE)], {"reward_fraction": 1.0, **suffixes}
     moves = _MOVES.match(env)
     if moves:

@@ -33,21 +33,23 @@ def most_likely_next(env: NGramRecommenderEnv) -> int:
 
 def one_step_greedy(env: NGramRecommenderEnv) -> int:
     """
-    Recommend the item of the largest reward if followed: acceptance probability × reward. Not the
-    exact one-step rule: the reward of the item clicked when the recommendation is ignored is left
-    out (``"one-step optimum"`` in :func:`planned_policies` is the exact rule).
+    Recommend the item of the largest reward if followed: acceptance probability × (the item's
+    reward + what following pays; under ``reward="followed"``, the most likely followed item). Not
+    the exact one-step rule: the reward of the item clicked when the recommendation is ignored is
+    left out (``"one-step optimum"`` in :func:`planned_policies` is the exact rule).
     """
-    return int(np.argmax(env.acceptance_probabilities() * env.model.rewards))
+    return int(np.argmax(env.acceptance_probabilities() * (env.click_rewards + env.follow_reward)))
 
 
 def one_item_for_everyone(env: NGramRecommenderEnv, seed: int, episodes: int = 20) -> Policy:
     """
-    The best constant recommendation: every rewarded item recommended at every step, on ``episodes``
+    The best constant recommendation: every rewarded item (every item, where following pays)
+    recommended at every step, on ``episodes``
     episodes of their own (not the evaluation's), and the one of the largest mean return kept. Where
     a few items are followed almost anywhere (a choice-model user's large per-item bias), this one
     item earns much of the optimum without reading the state.
     """
-    rewarded = np.flatnonzero(env.model.rewards > 0)
+    rewarded = np.flatnonzero(env.click_rewards + env.follow_reward > 0)
     returns = [
         evaluate_policy_returns(env, lambda e, r=int(r): r, SELECTION_SEED + seed, episodes)["return"] for r in rewarded
     ]

@@ -282,18 +282,25 @@ def test_choice_domains_carry_their_sigma_and_share_the_recommender_defaults(tmp
     assert choice_sweep.env_names([0.0], boost=False, repeats="log") == [
         "tutorials-choice-norepeat-sigma0", "software-choice-norepeat-sigma0",
     ]  # fmt: skip
-    assert choice_sweep.env_names([0.0], boost=True, repeats="log", dense=True) == [
+    assert choice_sweep.env_names([0.0], boost=False, rewards="followed") == [
+        "tutorials-choice-sigma0-followed", "software-choice-sigma0-followed",
+    ]  # fmt: skip
+    assert choice_sweep.env_names([0.0], boost=True, repeats="log", rewards="dense") == [
         "tutorials-dense", "tutorials-choice-norepeat-sigma0-dense", "software-dense", "software-choice-norepeat-sigma0-dense",
     ]  # fmt: skip
     users = ("software", "software-choice-sigma2", "tutorials-choice-norepeat-sigma0", "software-choice-norepeat-sigma0-dense")
     assert [choice_sweep.user_of(env) for env in users] == ["boost", "choice", "choice-norepeat", "choice-norepeat, dense"]
     assert choice_sweep.user_of("tutorials-dense") == "boost, dense"
+    assert choice_sweep.user_of("software-choice-norepeat-sigma2-followed-echo") == "choice-norepeat, followed"
 
 
 def test_dense_names_reward_every_item_and_come_before_the_echo():
     dense = resolve("tutorials-choice-norepeat-sigma0-dense", "a2c-pgra")
     assert dense.env_id == "sb3_pgra:sb3_pgra/TutorialsChoice-v0" and dense.normalize_reward and dense.pgra
     assert dense.env_kwargs == {"repeats": "log", "item_bias_std": 0.0, "reward_fraction": 1.0}
+    followed = resolve("software-choice-norepeat-sigma2-followed-echo", "a2c")
+    assert followed.env_kwargs == {"repeats": "log", "item_bias_std": 2.0, "reward": "followed", "echo_recommendation": True}
+    assert resolve("tutorials-followed", "a2c").env_kwargs == {"reward": "followed"}
     both = resolve("software-choice-sigma2-dense-echo", "a2c")
     assert both.env_kwargs == {"item_bias_std": 2.0, "reward_fraction": 1.0, "echo_recommendation": True}
     assert resolve("software-dense", "a2c").env_kwargs == {"reward_fraction": 1.0}

@@ -64,6 +64,11 @@ def transitions(env: NGramRecommenderEnv, context: tuple[int, ...], action: int)
     return outcomes
 
 
+def paid(env: NGramRecommenderEnv, action: int, x: int) -> float:
+    """The documented reward of a click on ``x`` after recommending ``action`` (an ignored one's click is never ``action``)."""
+    return env.model.rewards[x] if env.reward == "item" else float(x == action)
+
+
 def all_contexts(env: NGramRecommenderEnv) -> list[tuple[int, ...]]:
     ngram = env.model.ngram
     return list(itertools.product(range(ngram.n_items + 1), repeat=ngram.n - 1))
@@ -71,7 +76,7 @@ def all_contexts(env: NGramRecommenderEnv) -> list[tuple[int, ...]]:
 
 def brute_force_value(env: NGramRecommenderEnv, context: tuple[int, ...], steps: int, gamma: float) -> float:
     """Exhaustive expectimax over ``steps`` clicks."""
-    end, rewards = env.model.ngram.end, env.model.rewards
+    end = env.model.ngram.end
 
     @functools.cache
     def value(context: tuple[int, ...], steps: int) -> float:
@@ -79,7 +84,7 @@ def brute_force_value(env: NGramRecommenderEnv, context: tuple[int, ...], steps:
             return 0.0
         return max(
             sum(
-                probability * (0.0 if x == end else rewards[x] + gamma * value((*context[1:], x), steps - 1))
+                probability * (0.0 if x == end else paid(env, action, x) + gamma * value((*context[1:], x), steps - 1))
                 for probability, x in transitions(env, context, action)
             )
             for action in range(env.action_space.n)
@@ -97,7 +102,7 @@ def policy_values(env: NGramRecommenderEnv, policy, gamma: float) -> dict[tuple[
     for context in contexts:
         for probability, x in transitions(env, context, policy(context)):
             if x != env.model.ngram.end:
-                reward[index[context]] += probability * env.model.rewards[x]
+                reward[index[context]] += probability * paid(env, policy(context), x)
                 transition[index[context], index[(*context[1:], x)]] += probability
     values = np.linalg.solve(np.eye(len(contexts)) - gamma * transition, reward)
     return dict(zip(contexts, values))
@@ -129,14 +134,19 @@ def test_hand_computed_horizon_one_and_two():
     assert plan.action([start], 0) == B
 
 
-@pytest.mark.parametrize("response", ["boost", "choice", "choice with item bias", "choice with context bias"])
+@pytest.mark.parametrize(
+    "response", ["boost", "choice", "choice with item bias", "choice with context bias", "boost, followed", "choice, followed"]
+)
 @pytest.mark.parametrize("gamma", [1.0, 0.7])
 def test_horizon_plans_match_brute_force_expectimax(gamma, response):
-    if response == "boost":
-        env = small_n3_env(acceptance_boost=2.0, acceptance_floor=0.1)
+    reward = "followed" if "followed" in response else "item"
+    if response.startswith("boost"):
+        env = small_n3_env(acceptance_boost=2.0, acceptance_floor=0.1, reward=reward)
     else:
         env = choice_env(
-            item_bias_std=1.5 if "bias" in response else 0.0, scope="context" if "context" in response else "item"
+            item_bias_std=1.5 if "bias" in response else 0.0,
+            scope="context" if "context" in response else "item",
+            reward=reward,
         )
     for horizon in range(1, 5):
         plan = plan_recommender(env, gamma=gamma, horizon=horizon)
@@ -146,12 +156,12 @@ def test_horizon_plans_match_brute_force_expectimax(gamma, response):
             assert plan.values[plan.state(list(context))] == pytest.approx(expected, rel=1e-12, abs=1e-12)
 
 
-@pytest.mark.parametrize("response", ["boost", "choice"])
+@pytest.mark.parametrize("response", ["boost", "choice", "choice, followed"])
 def test_planned_policy_reaches_the_planned_return_in_the_env(response):
     if response == "boost":
         env = small_n3_env(acceptance_boost=2.0, acceptance_floor=0.1, max_steps=5)
     else:
-        env = choice_env(1.0, max_steps=5)
+        env = choice_env(1.0, max_steps=5, reward="followed" if "followed" in response else "item")
     plan = plan_recommender(env, gamma=1.0, horizon=env.max_steps)
     policy = PlannedPolicy(plan)
     returns = []
@@ -183,17 +193,21 @@ def test_value_iteration_is_the_limit_of_horizon_plans_and_beats_fixed_policies(
         assert plan.values[plan.state(list(context))] == pytest.approx(value, abs=1e-6)
 
 
-@pytest.mark.parametrize("response", ["boost", "choice with item bias"])
+@pytest.mark.parametrize("response", ["boost", "choice with item bias", "boost, followed"])
 def test_action_values_are_a_lookahead_on_the_planned_values(response):
-    env = small_n3_env(acceptance_boost=2.0, acceptance_floor=0.1) if response == "boost" else choice_env(1.5)
+    reward = "followed" if "followed" in response else "item"
+    if response.startswith("boost"):
+        env = small_n3_env(acceptance_boost=2.0, acceptance_floor=0.1, reward=reward)
+    else:
+        env = choice_env(1.5)
     plan = plan_recommender(env, gamma=0.8)
     contexts = all_contexts(env)
     q = planned_action_values(env, [list(context) for context in contexts], gamma=0.8)
-    end, rewards = env.model.ngram.end, env.model.rewards
+    end = env.model.ngram.end
     for row, context in zip(q, contexts):  # from the documented model, not the library's reduced MDP
         for action in range(env.action_space.n):
             lookahead = sum(
-                probability * (0.0 if x == end else rewards[x] + 0.8 * plan.values[plan.state([*context[1:], x])])
+                probability * (0.0 if x == end else paid(env, action, x) + 0.8 * plan.values[plan.state([*context[1:], x])])
                 for probability, x in transitions(env, context, action)
             )
             assert row[action] == pytest.approx(lookahead, rel=1e-9)
@@ -222,3 +236,10 @@ def test_one_step_greedy_leaves_out_an_ignored_recommendations_click_and_the_one
     env.reset(seed=0)
     assert one_step_greedy(env) == A
     assert planned_policies(env)[0]["one-step optimum"](env) == B
+    # Paid for b alone, greedy recommends b at the start (0.05·3 against a's 1·0); paid 1 per followed
+    # recommendation, the most acceptable item, a (1 against 0.05)
+    only_b = recommender("ab", "a", n=2, rewards={"b": 3.0}, acceptance_boost=1.5, acceptance_floor=0.05)
+    followed = NGramRecommenderEnv(only_b.model, acceptance_boost=1.5, acceptance_floor=0.05, reward="followed")
+    for each in (only_b, followed):
+        each.reset(seed=0)
+    assert (one_step_greedy(only_b), one_step_greedy(followed)) == (B, A)

@@ -292,6 +292,30 @@ def test_envs_built_from_a_logs_env_kwargs_keep_its_settings():
     assert venv.get_attr("acceptance_floor") == [0.1, 0.1] and venv.get_attr("model")[1] is recommender.model
 
 
+def test_a_followed_recommendation_pays_one_and_a_click_alone_nothing():
+    log = synthetic_click_log(60, 500, seed=0)
+    env = NGramRecommenderEnv.from_log(log, order_col="position", min_clicks=5, feature_dim=4, reward="followed",
+                                       rewards="session_end", acceptance_floor=0.0, acceptance_boost=1.0)  # fmt: skip
+    assert env.model.rewards.max() == 100.0 and not env.click_rewards.any() and env.follow_reward == 1.0
+    env.reset(seed=0)
+    paid = {True: [], False: []}
+    for step in range(400):  # with α = 1 and ε = 0 the user follows as often as the log would click the item anyway
+        likely = int(np.argmax(env.next_event_distribution()[:-1]))
+        action = likely if step % 2 else int(env.np_random.integers(env.action_space.n))
+        _, reward, terminated, truncated, info = env.step(action)
+        if info["clicked"] >= 0:  # a click (not the end): paid 1 exactly when it was the recommended item
+            paid[info["accepted"]].append(reward)
+        if terminated or truncated:
+            env.reset()
+    assert set(paid[True]) == {1.0} and set(paid[False]) == {0.0} and min(map(len, paid.values())) >= 20
+    copy = make_vec_env(NGramRecommenderEnv, n_envs=1, seed=0, env_kwargs=env.env_kwargs)
+    assert copy.get_attr("reward") == ["followed"]
+    item = NGramRecommenderEnv(env.model)
+    assert item.follow_reward == 0.0 and item.click_rewards is env.model.rewards
+    with pytest.raises(ValueError, match=r"reward must be one of \('item', 'followed'\), got 'click'"):
+        NGramRecommenderEnv(env.model, reward="click")
+
+
 def test_user_features_are_matched_by_item_id_not_by_row_position():
     table = pd.DataFrame({"f": [30.0, 10.0, 20.0]}, index=["c", "a", "b"])  # not in action order
     model = model_of(clicks("abc", "cab"), features=table)

@@ -74,6 +74,29 @@ def test_long_run_value_by_hand():
     assert transfer.value == "Q* (γ 0.5)"
 
 
+def test_long_run_value_of_followed_recommendations_by_hand():
+    # The log and boost above, 1 per followed recommendation (reward="followed"), γ = 0.5. After b or d the
+    # session ends unless one is followed (p = 0.1): V(b) = V(d) = 0.1·(1 + 0.5·M), M = max V. In a,
+    # recommending b is followed (p = 1): V(a) = 1 + 0.5·V(b), likewise V(c). So V(a) = 1.05 / 0.975 = 1.076923 = M
+    # and V(b) = 0.153846. At the start a and c are followed (p = 1): 1 + 0.5·V(a) = 1.538462; b and d at p = 0.1:
+    # 0.1·(1 + 0.5·V(b)) + 0.9·0.5·(2/3·V(a) + 1/3·V(c)) = 0.592308.
+    model = small_model(rewards={"b": 10.0})  # the item rewards go unpaid
+    response = BoostResponse(3.0, 0.1)
+    env = NGramRecommenderEnv(model, response=response, reward="followed")
+    q = planned_action_values(env, [[model.ngram.end], [0], [1]], gamma=0.5)
+    assert q[0] == pytest.approx([1.538462, 0.592308, 1.538462, 0.592308], abs=1e-6)
+    # In a: b 1.076923; a or c at p = 0.1: 0.1·(1 + 0.5·V(a)) + 0.9·0.5·V(b) = 0.223077; d: 0.1·(1 + 0.5·V(d)) + 0.069231
+    assert q[1] == pytest.approx([0.223077, 1.076923, 0.223077, 0.176923], abs=1e-6)
+    assert q[2] == pytest.approx([0.153846, 0.107692, 0.153846, 0.107692], abs=1e-6)  # in b: 0.1·(1 + 0.5·V(r))
+    # What a followed recommendation pays is its chance: the reward value is acceptance itself
+    fixed = FixedResponse([0.9, 0.6, 0.1, 0.2])
+    paid = neighbour_transfer(model, response=fixed, k=1, value="reward", reward="followed")
+    chance = neighbour_transfer(model, response=fixed, k=1)
+    assert (paid.best, paid.neighbours, paid.random) == pytest.approx((chance.best, chance.neighbours, chance.random))
+    with pytest.raises(ValueError, match=r"reward must be one of \('item', 'followed'\), got 'clicks'"):
+        neighbour_transfer(model, response=fixed, reward="clicks")
+
+
 def test_value_choices_are_checked():
     with pytest.raises(ValueError, match=r"value must be one of \('chance', 'reward', 'return'\), got 'q'"):
         neighbour_transfer(small_model(), value="q")

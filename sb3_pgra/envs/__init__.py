@@ -64,7 +64,8 @@ def register_envs() -> None:
     ``item_bias_std``, the per-item bias σ, 0 by default; kwarg ``repeats``, ``"choice"`` by default
     or ``"log"`` for a user whom recommending what they just clicked does not sway); all four take
     ``reward_fraction``, the paper's 0.05 by default, up to 1: every item rewarded by the domain's
-    rule, the user and the log unchanged (:func:`~sb3_pgra.envs.click_logs.make_synthetic_recommender`), and the synthetic
+    rule, the user and the log unchanged (:func:`~sb3_pgra.envs.click_logs.make_synthetic_recommender`),
+    and ``reward="followed"``: 1 per followed recommendation (:class:`NGramRecommenderEnv`), and the synthetic
     catalogue ``sb3_pgra/Catalogue-v0`` (kwarg ``n_items``, 10^6 by default). Idempotent.
     """
     entry_point = "sb3_pgra.envs.maze:MazeEnv"

@@ -9,7 +9,10 @@ probability ``P(x|c) / (1 - P(r|c))``. Clicking item x pays ``R(x)`` and moves t
 the context ``c[1:] + [x]``; the end event pays 0 and terminates. With
 ``G(c, x) = R(x) + γ·V(c[1:] + [x])`` (0 for the end) and ``B(c) = Σ_x P(x|c)·G(c, x)``::
 
-    Q(c, r) = p_r·G(c, r) + (1 - p_r)·(B(c) - P(r|c)·G(c, r)) / (1 - P(r|c))
+    Q(c, r) = p_r·G(c, r) + (1 - p_r)·(B(c) - P(r|c)·G(c, r)) / (1 - P(r|c)) + p_r·F
+
+where F pays a followed recommendation (the env's ``follow_reward``: 1 under
+``reward="followed"``, where R is 0, else 0).
 
 States, for n ≤ 3: every seen 2-item context (one with its own order-2 row) is a state; an unseen
 one backs off to a row of its last token alone, and its next contexts depend on that token alone,
@@ -35,7 +38,8 @@ VALUE_TOLERANCE = 1e-8  # value iteration stops once no value changes by this mu
 MAX_VALUE_ITERATIONS = 10_000  # ... or after this many sweeps
 CHUNK_STATES = 2048  # states per dense block of Q: a (2048, K) float64 array, ~30 MB for K ≈ 1800
 # The dense acceptance of every (state, item) is kept: n_states × K × 16 bytes, about 216 MB for the
-# SoftwareTools domain (7,335 states × 1,843 items); a sweep then reads it once.
+# SoftwareTools domain (7,335 states × 1,843 items), 8 more where a followed recommendation pays; a
+# sweep then reads it once.
 
 
 @dataclass(frozen=True)
@@ -173,7 +177,7 @@ def _checked_model(
             raise ValueError(f"gamma must be in [0, 1], got {gamma}.")
     if horizon is None and int(max_iterations) < 1:
         raise ValueError(f"max_iterations must be at least 1, got {max_iterations}.")
-    return env, _StateModel.build(ngram, env.response)
+    return env, _StateModel.build(ngram, env.response, keep_acceptance=env.follow_reward != 0)
 
 
 def _solve(
@@ -181,17 +185,17 @@ def _solve(
 ) -> PlanningResult:
     """:func:`plan_recommender` on the reduced MDP already built for ``env``'s model and response."""
     ngram = env.model.ngram
-    rewards = np.asarray(env.model.rewards, dtype=np.float64)
+    rewards, follow = np.asarray(env.click_rewards, dtype=np.float64), env.follow_reward
     values = np.zeros(model.n_states)
     if horizon is not None:
         policy = np.empty((horizon, model.n_states), dtype=np.int32)
         for steps_left in range(1, horizon + 1):
-            values, policy[horizon - steps_left] = model.sweep(values, rewards, gamma)
+            values, policy[horizon - steps_left] = model.sweep(values, rewards, gamma, follow)
         iterations = horizon
     else:
         iterations, change = 0, np.inf
         while change >= tolerance and iterations < max_iterations:
-            new_values, policy = model.sweep(values, rewards, gamma)
+            new_values, policy = model.sweep(values, rewards, gamma, follow)
             change = float(np.max(np.abs(new_values - values)))
             values, iterations = new_values, iterations + 1
         if change >= tolerance:
@@ -221,8 +225,8 @@ def planned_action_values(
     recommender, model = _checked_model(env, gamma, None, MAX_VALUE_ITERATIONS)
     plan = _solve(model, recommender, gamma, None, tolerance, MAX_VALUE_ITERATIONS)
     states = np.array([plan.state(list(context)) for context in contexts], dtype=np.int64)
-    rewards = np.asarray(recommender.model.rewards, dtype=np.float64)
-    return model.action_values(states, *model.gains(plan.values, rewards, gamma))
+    rewards = np.asarray(recommender.click_rewards, dtype=np.float64)
+    return model.action_values(states, *model.gains(plan.values, rewards, gamma), recommender.follow_reward)
 
 
 @dataclass(frozen=True)
@@ -239,6 +243,7 @@ class _StateModel:
     :param entry_probabilities: P(item | state) of every entry
     :param gain_weights: ``(n_states, K)`` ``p - w·P`` (see :meth:`sweep`)
     :param mean_weights: ``(n_states, K)`` ``w = (1-p)/(1-P)``, 0 where P = 1
+    :param acceptance: ``(n_states, K)`` p, kept where a followed recommendation pays; else ``None``
     """
 
     seen_keys: np.ndarray
@@ -249,13 +254,14 @@ class _StateModel:
     entry_probabilities: np.ndarray
     gain_weights: np.ndarray
     mean_weights: np.ndarray
+    acceptance: np.ndarray | None = None
 
     @property
     def n_states(self) -> int:
         return len(self.last_tokens)
 
     @classmethod
-    def build(cls, ngram: NGramModel, response: ResponseModel) -> _StateModel:
+    def build(cls, ngram: NGramModel, response: ResponseModel, keep_acceptance: bool = False) -> _StateModel:
         n_items, base = ngram.n_items, ngram.n_items + 1
         seen_keys = ngram.context_keys[2] if ngram.n == 3 else np.zeros(0, dtype=np.int64)
         n_seen = len(seen_keys)
@@ -274,6 +280,7 @@ class _StateModel:
         is_item = items < n_items
         gain_weights = np.empty((len(rows), n_items))
         mean_weights = np.empty((len(rows), n_items))
+        acceptance = np.empty((len(rows), n_items)) if keep_acceptance else None
         for lo in range(0, len(rows), CHUNK_STATES):
             block = rows[lo : lo + CHUNK_STATES]
             likely = next_item_probabilities(ngram, block)
@@ -281,6 +288,8 @@ class _StateModel:
             ignored = np.divide(1.0 - accept, 1.0 - likely, out=np.zeros_like(accept), where=likely < 1.0)
             mean_weights[lo : lo + len(block)] = ignored
             gain_weights[lo : lo + len(block)] = accept - ignored * likely
+            if acceptance is not None:
+                acceptance[lo : lo + len(block)] = accept
         next_states = np.broadcast_to(n_seen + np.arange(n_items, dtype=np.int64), (base, n_items)).copy()
         first, second = seen_keys // base, seen_keys % base
         is_next = second < n_items  # only (start, start) ends in the start token, and no click leads to it
@@ -294,21 +303,25 @@ class _StateModel:
             entry_probabilities=probabilities[is_item],
             gain_weights=gain_weights,
             mean_weights=mean_weights,
+            acceptance=acceptance,
         )
 
-    def sweep(self, next_values: np.ndarray, rewards: np.ndarray, gamma: float) -> tuple[np.ndarray, np.ndarray]:
+    def sweep(
+        self, next_values: np.ndarray, rewards: np.ndarray, gamma: float, follow: float = 0.0
+    ) -> tuple[np.ndarray, np.ndarray]:
         """
-        One Bellman sweep: ``Q(s, r) = p·G + (1-p)·(B - P·G)/(1-P) = (p - w·P)·G + w·B`` with
-        ``w = (1-p)/(1-P)`` (0 where P = 1, where the response must follow: p = 1).
+        One Bellman sweep: ``Q(s, r) = p·G + (1-p)·(B - P·G)/(1-P) + p·F = (p - w·P)·G + w·B + p·F``
+        with ``w = (1-p)/(1-P)`` (0 where P = 1, where the response must follow: p = 1).
 
         :param next_values: Values of the next states
+        :param follow: F, the reward of a followed recommendation
         :return: ``max_r Q(s, r)`` and its argmax for every state
         """
         values = np.empty(self.n_states)
         policy = np.empty(self.n_states, dtype=np.int32)
         gains, mean_gains = self.gains(next_values, rewards, gamma)
         for lo in range(0, self.n_states, CHUNK_STATES):
-            q = self.action_values(slice(lo, lo + CHUNK_STATES), gains, mean_gains)  # a slice: views, not copies
+            q = self.action_values(slice(lo, lo + CHUNK_STATES), gains, mean_gains, follow)  # a slice: views, not copies
             best = q.argmax(axis=1)
             policy[lo : lo + len(q)] = best
             values[lo : lo + len(q)] = q[np.arange(len(q)), best]
@@ -325,9 +338,15 @@ class _StateModel:
         mean_gains = np.bincount(self.entry_states, self.entry_probabilities * entry_gains, minlength=self.n_states)
         return gains, mean_gains
 
-    def action_values(self, states: np.ndarray | slice, gains: np.ndarray, mean_gains: np.ndarray) -> np.ndarray:
-        """:return: ``(n, K)`` ``Q(s, r) = (p - w·P)·G + w·B`` of the given n states (indices or a slice), a fresh array"""
+    def action_values(
+        self, states: np.ndarray | slice, gains: np.ndarray, mean_gains: np.ndarray, follow: float = 0.0
+    ) -> np.ndarray:
+        """:return: ``(n, K)`` ``Q(s, r) = (p - w·P)·G + w·B + p·F`` of n states (indices or a slice), a fresh array"""
         q = gains[self.last_tokens[states]]
         q *= self.gain_weights[states]
         q += self.mean_weights[states] * mean_gains[states, None]
+        if follow:
+            if self.acceptance is None:
+                raise ValueError("A followed recommendation pays here: build the model with keep_acceptance=True.")
+            q += follow * self.acceptance[states]
         return q

@@ -61,6 +61,8 @@ __all__ = [
 ]
 
 PAPER_GAMMA = 0.9  # Chandak et al. (2019), appendix: γ of the recommender domains
+# What a step pays: the reward of the item clicked next (the paper's), or 1 for a followed recommendation (RecoGym's click).
+REWARDS = ("item", "followed")
 
 
 class NGramRecommenderEnv(gym.Env):
@@ -84,8 +86,10 @@ class NGramRecommenderEnv(gym.Env):
     recommendations close to the context's interest in feature space, plus a per-item bias of
     std σ: smooth in the features at σ = 0 (PG-RA's premise), item-specific as σ grows.
 
-    Reward: the reward of the item the user clicks next (recommended or not); 0 when the session
-    ends. The episode terminates at the end-of-session event and is truncated after
+    Reward (``reward``): ``"item"``, the reward of the item the user clicks next (recommended or
+    not; the paper's); ``"followed"``, 1 when the user clicks the recommended item and 0 otherwise,
+    the item rewards unused (RecoGym's reward, a click on the recommendation; Rohde et al., 2018).
+    Either way 0 when the session ends. The episode terminates at the end-of-session event and is truncated after
     ``max_steps`` clicks. The paper used γ = 0.9 (``gamma``); SB3 takes γ from the algorithm, so
     pass ``gamma=NGramRecommenderEnv.gamma`` to it.
 
@@ -107,6 +111,7 @@ class NGramRecommenderEnv(gym.Env):
         ``ChoiceResponse.calibrate(model, item_bias_std=1.0)``)
     :param echo_recommendation: Observe the last recommended item's id beside the context (a Dict
         observation; see above)
+    :param reward: ``"item"`` or ``"followed"`` (see above)
     """
 
     # gymnasium annotates Env.metadata as an instance variable, though it is a class attribute (ruff's RUF012 wants ClassVar).
@@ -124,10 +129,14 @@ class NGramRecommenderEnv(gym.Env):
         max_steps: int = 50,
         response: ResponseModel | None = None,
         echo_recommendation: bool = False,
+        reward: str = "item",
     ):
         if max_steps < 1:
             raise ValueError(f"max_steps must be at least 1, got {max_steps}.")
+        if reward not in REWARDS:
+            raise ValueError(f"reward must be one of {REWARDS}, got {reward!r}.")
         self.model = model
+        self.reward = reward
         self.acceptance_boost = float(acceptance_boost)
         self.acceptance_floor = float(acceptance_floor)
         boost = BoostResponse(self.acceptance_boost, self.acceptance_floor)  # checks them, whichever model is used
@@ -170,6 +179,7 @@ class NGramRecommenderEnv(gym.Env):
         response: str | ResponseModel = "boost",
         response_kwargs: dict[str, Any] | None = None,
         echo_recommendation: bool = False,
+        reward: str = "item",
         **model_kwargs: Any,
     ) -> NGramRecommenderEnv:
         """
@@ -186,6 +196,7 @@ class NGramRecommenderEnv(gym.Env):
             ``item_bias_std`` (σ), ``random_rate``, ``likely_rate``, ``bias_scope``, ``n_contexts``,
             ``repeats`` and ``seed`` (default: the model's ``seed``)
         :param echo_recommendation: Observe the last recommended item too (see the class)
+        :param reward: ``"item"`` (the clicked item's reward) or ``"followed"`` (1 per followed recommendation; see the class)
         :return: The env; build more like it (for a VecEnv) from its :attr:`env_kwargs`
         """
         if response_kwargs and response != "choice":
@@ -196,7 +207,7 @@ class NGramRecommenderEnv(gym.Env):
         model = build_click_model(log, session_col, item_col, order_col, n, **model_kwargs)
         settings = {"seed": int(model_kwargs.get("seed", 0)), **(response_kwargs or {})}
         chosen = None if response == "boost" else make_response(model, response, **settings)
-        return cls(model, acceptance_boost, acceptance_floor, max_steps, chosen, echo_recommendation)
+        return cls(model, acceptance_boost, acceptance_floor, max_steps, chosen, echo_recommendation, reward)
 
     @property
     def env_kwargs(self) -> dict[str, Any]:
@@ -212,7 +223,18 @@ class NGramRecommenderEnv(gym.Env):
             "max_steps": self.max_steps,
             "response": self.response,
             "echo_recommendation": self.echo_recommendation,
+            "reward": self.reward,
         }
+
+    @property
+    def click_rewards(self) -> np.ndarray:
+        """``(K,)`` what a click on each item pays: the model's rewards under ``reward="item"``, zeros under ``"followed"``"""
+        return self.model.rewards if self.reward == "item" else np.zeros_like(self.model.rewards)
+
+    @property
+    def follow_reward(self) -> float:
+        """What following a recommendation pays on top of the click: 1 under ``reward="followed"``, else 0"""
+        return 1.0 if self.reward == "followed" else 0.0
 
     @property
     def item_ids(self) -> np.ndarray:
@@ -280,7 +302,8 @@ class NGramRecommenderEnv(gym.Env):
         self._context = [*self._context[1:], clicked]
         self._row = self.model.ngram.row(self._context)
         self._steps += 1
-        return self._observation(), float(self.model.rewards[clicked]), False, self._steps >= self.max_steps, info
+        reward = float(self.model.rewards[clicked]) if self.reward == "item" else float(accepted)
+        return self._observation(), reward, False, self._steps >= self.max_steps, info
 
     def _observation(self) -> np.ndarray | dict[str, Any]:
         state = self.model.observations(self._context)

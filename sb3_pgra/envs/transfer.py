@@ -81,6 +81,7 @@ def context_values(
     seed: int = 0,
     value: str = "chance",
     gamma: float = NGramRecommenderEnv.gamma,
+    reward: str = "item",
 ) -> ContextValues:
     """
     The values :func:`neighbour_transfer` compares, in contexts drawn as the log's clicks see them;
@@ -93,6 +94,8 @@ def context_values(
     :param seed: Seeds the contexts
     :param value: ``"chance"``, ``"reward"`` or ``"return"`` (:func:`neighbour_transfer`)
     :param gamma: Discount of ``value="return"``
+    :param reward: What a step pays (:class:`~sb3_pgra.envs.recommender.NGramRecommenderEnv`'s
+        ``reward``): the clicked item's reward, or 1 for a followed recommendation
     """
     if value not in VALUES:
         raise ValueError(f"value must be one of {VALUES}, got {value!r}.")
@@ -100,9 +103,10 @@ def context_values(
         raise ValueError(
             'value="return" plans under the user\'s response to recommendations: pass response= (e.g. env.response).'
         )
+    # The env is built for its reward rule (and the planner's API), before the contexts are drawn: it checks `reward`.
+    recommender = NGramRecommenderEnv(model, response=response, reward=reward)
     contexts = logged_contexts(model, n_contexts, np.random.default_rng(seed))
     if value == "return":
-        recommender = NGramRecommenderEnv(model, response=response)
         return ContextValues(planned_action_values(recommender, contexts, gamma, RETURN_TOLERANCE), f"Q* (γ {gamma:g})")
     rows_of_contexts = context_rows(model.ngram, contexts)
     if response is None:
@@ -110,7 +114,7 @@ def context_values(
     else:
         values, name = response.acceptance_table(model.ngram, rows_of_contexts), "acceptance"
     if value == "reward":
-        values, name = values * model.rewards, f"{name} × reward"
+        values, name = values * (recommender.click_rewards + recommender.follow_reward), f"{name} × reward"
     return ContextValues(values, name)
 
 
@@ -141,6 +145,7 @@ def neighbour_transfer(
     seed: int = 0,
     value: str = "chance",
     gamma: float = NGramRecommenderEnv.gamma,
+    reward: str = "item",
 ) -> NeighbourTransfer:
     """
     In contexts drawn as the log's clicks see them, compare the best item's value with that of its
@@ -154,8 +159,9 @@ def neighbour_transfer(
     clicked, which only logged responses to recommendations (or a simulator's ``response``) reveal.
     With ``response`` the value is its acceptance probability.
 
-    ``value="reward"`` weighs that chance by the item's reward (``model.rewards``): the expected
-    reward of the next click, as far as the recommended item's own click pays. ``value="return"``
+    ``value="reward"`` weighs that chance by the item's reward (``model.rewards``; 1 under
+    ``reward="followed"``): the expected reward of the next click, as far as the recommended
+    item's own click pays. ``value="return"``
     is ``Q*(c, r)``: recommending r, then acting optimally, under ``response`` (needed) and the
     n-gram model (:func:`~sb3_pgra.envs.planning.planned_action_values`; n ≤ 3). It is the value
     the policy gradient climbs, and the carry-over PG-RA's premise is about.
@@ -172,9 +178,10 @@ def neighbour_transfer(
     :param seed: Seeds the contexts
     :param value: ``"chance"``, ``"reward"`` or ``"return"`` (above)
     :param gamma: Discount of ``value="return"``
+    :param reward: What a step pays (:func:`context_values`)
     """
     rows = _checked_rows(model.features if table is None else table, model.ngram.n_items)  # before planning: fail fast
-    return table_carry_over(context_values(model, response, n_contexts, seed, value, gamma), rows, k)
+    return table_carry_over(context_values(model, response, n_contexts, seed, value, gamma, reward), rows, k)
 
 
 def _checked_rows(table: np.ndarray, n_items: int) -> np.ndarray:
