@@ -105,23 +105,24 @@ def plot_sweep(table: pd.DataFrame, out_dir: Path) -> Path:
     """
     fig, (by_sigma, by_transfer) = plt.subplots(1, 2, figsize=(11, 4))
     for domain, marker in zip(DOMAINS, ("o", "s")):
-        rows = table[table["env"].str.startswith(domain)]
-        boost = rows[rows["user"].str.startswith("boost")]
+        domain_rows = table[table["env"].str.startswith(domain)]
         for learner, vanilla in PAIRS:
             column = f"{learner} / {vanilla}"
-            if column not in rows or rows[column].isna().all():
+            if column not in domain_rows or domain_rows[column].isna().all():
                 continue
-            line = None
-            for user in rows.loc[~rows["user"].str.startswith("boost"), "user"].unique():
-                choice = rows[rows["user"] == user].sort_values("σ")
-                if len(choice):
+            rewards = domain_rows["user"].str.partition(",")[2]  # "", " dense" or " followed": one boost level each
+            for reward in rewards.unique():
+                rows = domain_rows[rewards == reward]
+                boost, line = rows[rows["user"].str.startswith("boost")], None
+                for user in rows.loc[~rows["user"].str.startswith("boost"), "user"].unique():
+                    choice = rows[rows["user"] == user].sort_values("σ")
                     label = f"{domain}, {user}: {column}"
                     line = by_sigma.plot(choice["σ"], choice[column], marker=marker, label=label)[0]
                     x = choice["carry-over of Q*"]
                     by_transfer.scatter(x, choice[column], marker=marker, color=line.get_color())
-            if len(boost) and np.isfinite(boost[column]).all():
-                color = None if line is None else line.get_color()
-                by_sigma.axhline(float(boost[column].iloc[0]), color=color, linestyle=":", linewidth=1)
+                if len(boost) and np.isfinite(boost[column]).all():
+                    color = None if line is None else line.get_color()
+                    by_sigma.axhline(float(boost[column].iloc[0]), color=color, linestyle=":", linewidth=1)
     for ax in (by_sigma, by_transfer):
         ax.axhline(1.0, color="k", linewidth=0.8)
         ax.set_ylabel("IQM return, PG-RA / vanilla")

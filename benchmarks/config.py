@@ -102,7 +102,7 @@ class RunConfig:
 def split_env_name(env: str) -> tuple[str, dict[str, Any]]:
     """:return: A benchmark env name without its ``-sigma<σ>``, reward and ``-echo`` suffixes, and the kwargs they set"""
     suffixes: dict[str, Any] = {}
-    if env.endswith(_ECHO) and _is_recommender(env[: -len(_ECHO)]):
+    if env.endswith(_ECHO) and _is_recommender(env[: -len(_ECHO)].removesuffix(_FOLLOWED).removesuffix(_DENSE)):
         env, suffixes = env[: -len(_ECHO)], {"echo_recommendation": True}
     if env.endswith(_FOLLOWED) and _is_recommender(env[: -len(_FOLLOWED)]):
         env, suffixes = env[: -len(_FOLLOWED)], {"reward": "followed", **suffixes}
@@ -147,7 +147,7 @@ def env_id_for(env: str) -> str:
 
 
 def env_kwargs_for(env: str) -> dict[str, Any]:
-    """:return: The env constructor's keyword arguments that a benchmark env name sets (``-sigma<σ>``)"""
+    """:return: The env constructor's keyword arguments that a benchmark env name sets (``-sigma<σ>``, ``-dense``...)"""
     return split_env_name(env)[1]
 
 

@@ -21,7 +21,8 @@ from .runner import evaluation_seed
 Policy = Callable[[NGramRecommenderEnv], int]
 # Past this many items only the references that cost O(K) a step are run: the planner keeps a dense
 # (states, K) acceptance (10^12 entries for the 10^6-item catalogue), and "one item for everyone"
-# plays 20 episodes per rewarded item (50,000 of them there).
+# plays 20 episodes per rewarded item (50,000 of them there; every item where every item pays, as under
+# reward="followed": 1,498 and 1,843 on the synthetic domains, minutes a seed).
 LARGEST_PLANNED_CATALOGUE = 20_000
 SELECTION_SEED = 10_000  # offsets the episodes a reference policy is chosen on from the evaluation's
 

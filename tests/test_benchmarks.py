@@ -304,6 +304,10 @@ def test_dense_names_reward_every_item_and_come_before_the_echo():
     both = resolve("software-choice-sigma2-dense-echo", "a2c")
     assert both.env_kwargs == {"item_bias_std": 2.0, "reward_fraction": 1.0, "echo_recommendation": True}
     assert resolve("software-dense", "a2c").env_kwargs == {"reward_fraction": 1.0}
+    assert resolve("tutorials-dense-echo", "a2c").env_kwargs == {"reward_fraction": 1.0, "echo_recommendation": True}
+    assert resolve("software-choice-norepeat-followed-echo", "a2c").env_kwargs == {
+        "repeats": "log", "reward": "followed", "echo_recommendation": True,
+    }  # fmt: skip
     for other in ("maze4-dense", "catalogue1000-dense"):  # not a Tutorials or SoftwareTools name: no suffix to read
         assert resolve(other, "a2c").env_id == other
 

@@ -172,7 +172,7 @@ def synthetic_click_model(
     One :class:`ClickModel` per process and argument set, shared by all envs built from it.
 
     :param reward_fraction: Fraction of the items the domain's reward rule rewards (paper: 5%, since
-        "such data is sparse"; 1: every item, by the same rule)
+        "such data is sparse"; 1: every item paid by its score, an item of score 0 nothing)
     """
     log_kwargs = {key: value for key, value in asdict(domain).items() if key != "rewards"}
     return build_click_model(
@@ -193,7 +193,7 @@ def synthetic_choice_response(
     domain: SyntheticDomain, n: int, feature_dim: int, item_bias_std: float, repeats: str = "choice"
 ) -> ChoiceResponse:
     """One calibrated :class:`~sb3_pgra.envs.responses.ChoiceResponse` per process and argument set (a few seconds each)."""
-    model = synthetic_click_model(domain, n, feature_dim)
+    model = synthetic_click_model(domain, n, feature_dim, PAPER_REWARD_FRACTION)  # the key make_synthetic_recommender uses
     return ChoiceResponse.calibrate(model, item_bias_std=item_bias_std, seed=domain.seed, repeats=repeats)
 
 
@@ -222,9 +222,9 @@ def make_synthetic_recommender(
         (like any other item, the v0 domains as first committed) or ``"log"`` (only the log's own
         re-click chance; :class:`~sb3_pgra.envs.responses.ChoiceResponse`)
     :param reward_fraction: Fraction of the items rewarded by the domain's rule: the paper's 5%, or up
-        to 1 (every item, by the same rule). Only the rewards change: the log, the features and the
-        user's response are the paper-fraction domain's
-    :param env_kwargs: Passed to :class:`NGramRecommenderEnv`
+        to 1 (every item paid by its score under the rule; Tutorials' depth-0 items pay 0). Only the
+        rewards change: the log, the features and the user's response are the paper-fraction domain's
+    :param env_kwargs: Passed to :class:`NGramRecommenderEnv` (e.g. ``reward="followed"``)
     """
     if domain not in DOMAINS:
         raise KeyError(f"Unknown domain {domain!r}; choose one of {sorted(DOMAINS)}.")
