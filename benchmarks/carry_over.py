@@ -16,7 +16,7 @@ import gymnasium as gym
 import numpy as np
 
 import sb3_pgra  # noqa: F401 (registers the envs)
-from sb3_pgra.envs.transfer import VALUES, context_values, table_carry_over
+from sb3_pgra.envs.transfer import VALUES, checked_rows, context_values, table_carry_over
 
 from .config import env_id_for, env_kwargs_for
 
@@ -38,6 +38,9 @@ def carry_over_rows(
     """
     recommender = gym.make(env_id_for(env), **env_kwargs_for(env)).unwrapped
     model, response = recommender.model, recommender.response
+    for _, table in tables:  # a wrong-sized table fails before Q* plans, not after
+        if table is not None:
+            checked_rows(table, model.ngram.n_items)
     settings = dict(n_contexts=contexts, seed=seed, reward=recommender.reward)
     values = {value: context_values(model, response, value=value, **settings) for value in VALUES}
     lines = []

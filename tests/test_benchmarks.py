@@ -347,6 +347,10 @@ def test_carry_over_plans_once_per_env_and_reads_every_table(monkeypatch):
         q = alone["return"]
         assert cells[5:] == [f"{q.best:.1f}", f"{q.neighbours:.1f}", f"{q.random:.1f}"]
     assert lines[0].split("|")[3:6] != lines[1].split("|")[3:6]
+    computed.clear()
+    with pytest.raises(ValueError, match="3 rows but the log has 4 items"):
+        carry_over.carry_over_rows("sb3_pgra_tests/FourItems-v0", [("short", flipped[:3])], contexts=500, seed=1)
+    assert computed == []  # refused before any value was computed
 
 
 def test_the_sweep_table_divides_pgra_by_vanilla_and_reads_the_carry_over(tmp_path):

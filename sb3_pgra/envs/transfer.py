@@ -126,7 +126,7 @@ def table_carry_over(values: ContextValues, table: np.ndarray, k: int = 10) -> N
     :return: How much of the best item's value its ``k`` nearest rows in ``table`` keep, means over the contexts
     """
     n_contexts, n_items = values.values.shape
-    rows = _checked_rows(table, n_items)
+    rows = checked_rows(table, n_items)
     best = values.values.argmax(axis=1)
     best_value = float(values.values[np.arange(n_contexts), best].mean())
     neighbour_value = float(np.take_along_axis(values.values, nearest_rows(rows, k)[best], axis=1).mean())
@@ -180,11 +180,11 @@ def neighbour_transfer(
     :param gamma: Discount of ``value="return"``
     :param reward: What a step pays (:func:`context_values`)
     """
-    rows = _checked_rows(model.features if table is None else table, model.ngram.n_items)  # before planning: fail fast
+    rows = checked_rows(model.features if table is None else table, model.ngram.n_items)  # before planning: fail fast
     return table_carry_over(context_values(model, response, n_contexts, seed, value, gamma, reward), rows, k)
 
 
-def _checked_rows(table: np.ndarray, n_items: int) -> np.ndarray:
+def checked_rows(table: np.ndarray, n_items: int) -> np.ndarray:
     """:return: ``table`` as float64 rows, once it is known to hold one row per item"""
     rows = np.asarray(as_array(table), dtype=np.float64)
     if rows.shape[0] != n_items:
