@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import gymnasium as gym
@@ -60,16 +61,28 @@ def scaled_values(q: np.ndarray) -> th.Tensor:
     return th.as_tensor((q - low) / np.maximum(high - low, 1e-12), dtype=th.float32)
 
 
-def ascend(representation, values: th.Tensor, start: th.Tensor, std: float, steps: int, samples: int) -> th.Tensor:
-    """:return: The squashed means after ``steps`` of Adam on J, from the pre-tanh ``start`` of every state"""
+def ascend(
+    to_items: Callable[[th.Tensor], th.Tensor],
+    values: th.Tensor,
+    start: th.Tensor,
+    std: float,
+    steps: int,
+    samples: int,
+    lr: float = 0.05,
+) -> th.Tensor:
+    """
+    :param to_items: Maps ``(m, d)`` embeddings to their items (the nearest rows)
+    :param samples: Samples per state and step
+    :return: The squashed means after ``steps`` of Adam on J, from the pre-tanh ``start`` of every state
+    """
     pre = start.clone().requires_grad_(True)
-    optimiser = th.optim.Adam([pre], lr=0.05)
+    optimiser = th.optim.Adam([pre], lr=lr)
     n, d = start.shape
     for _ in range(steps):
         mean = th.tanh(pre)
         noise = th.randn(n, samples, d)
         with th.no_grad():
-            actions = representation.map_to_actions((mean.detach()[:, None] + std * noise).reshape(-1, d)).reshape(n, samples)
+            actions = to_items((mean.detach()[:, None] + std * noise).reshape(-1, d)).reshape(n, samples)
             sampled = values.gather(1, actions)
             gradient = ((sampled - sampled.mean(1, keepdim=True))[..., None] * noise).mean(1) / std
         optimiser.zero_grad()
@@ -148,7 +161,9 @@ def measure(
     result["policy"] = reach(representation, values, mean, own_std, best)
     result["ascent"] = {
         f"{std:g}": {
-            name: reach(representation, values, ascend(representation, values, start, std, ascent_steps, 256), std, best)
+            name: reach(
+                representation, values, ascend(representation.map_to_actions, values, start, std, ascent_steps, 256), std, best
+            )
             for name, start in starts.items()
         }
         for std in stds

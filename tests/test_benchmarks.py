@@ -466,7 +466,7 @@ def test_the_per_state_ascent_climbs_the_gaussian_objective_to_a_better_row():
     start = th.full((2, 1), 0.05)
     best = th.tensor([2, 0])
     assert reach(table, values, th.tanh(start), 0.3, best)["maps to the best item"] == 0.0
-    climbed = ascend(table, values, start, std=0.3, steps=100, samples=64)
+    climbed = ascend(table.map_to_actions, values, start, std=0.3, steps=100, samples=64)
     assert reach(table, values, climbed, 0.3, best) == pytest.approx(
         {"deployed value": 1.0, "sampled value": 1.0, "maps to the best item": 1.0}, abs=0.15
     )
@@ -492,3 +492,50 @@ def test_the_reach_refuses_the_approximate_mapping_before_training(tmp_path):
     with pytest.raises(ValueError, match=r"exact nearest row: drop --set wrapper\.mapping=approximate"):
         measure("tutorials-choice-norepeat-sigma0", 0, 10, {"wrapper.mapping": "approximate"}, [0.5], 1, 1, tmp_path)
     assert not (tmp_path / "tb").exists()
+
+
+def test_the_softmax_bandit_finds_each_contexts_best_item():
+    import torch as th
+
+    from benchmarks.bandit_budget import ascend_softmax
+    from benchmarks.gaussian_reach import scaled_values
+
+    values = scaled_values(np.array([[0.0, 0.2, 1.0, 0.1], [1.0, 0.0, 0.3, 0.2]]))
+    th.manual_seed(0)
+    logits = ascend_softmax(values, steps=100, samples=8, lr=0.1)
+    assert logits.argmax(1).tolist() == [2, 0]
+    assert (th.softmax(logits, 1) * values).sum(1).min() > 0.9
+
+
+def test_at_a_small_budget_the_gaussian_shares_what_one_sample_teaches_with_its_neighbours():
+    import torch as th
+
+    from benchmarks.bandit_budget import best_of
+
+    # 60 items on a line, worth more the further right: a sample of one item tells the Gaussian about its neighbours,
+    # the softmax about that item alone.
+    rows = th.linspace(-1, 1, 60)[:, None]
+    values = th.linspace(-1, 1, 60).expand(3, -1).clone()
+    gaussian = best_of("gaussian", values, rows, std=0.5, budget=64, batch=8, lrs=[0.1, 0.3], seed=0)
+    softmax = best_of("softmax", values, rows, std=0.5, budget=64, batch=8, lrs=[0.1, 0.3], seed=0)
+    assert gaussian["expected value"] > 0.6 > softmax["expected value"]
+    assert gaussian["deployed value"] > 0.9
+
+
+def test_the_bandit_picks_the_best_rate_and_refuses_a_budget_of_partial_batches():
+    import torch as th
+
+    from benchmarks.bandit_budget import best_of, learned, report
+
+    rows = th.linspace(-1, 1, 5)[:, None]
+    values = th.tensor([[0.0, 0.1, 0.2, 0.5, 1.0]])  # the start, the centroid, is the middle row
+    best = best_of("gaussian", values, rows, std=0.5, budget=32, batch=8, lrs=[0.001, 0.3], seed=1)
+    th.manual_seed(1)
+    slow = learned("gaussian", values, rows, std=0.5, budget=32, batch=8, lr=0.001)
+    assert best["lr"] == 0.3 and best["expected value"] >= slow["expected value"]
+    with pytest.raises(ValueError, match="budget 30 is not a whole number of batches of 8"):
+        best_of("softmax", values, rows, std=0.5, budget=30, batch=8, lrs=[0.1], seed=0)
+    record = {"env": "e", "table": "t", "budget": 1024}
+    record |= {f"{learner} {key}": 0.5 for learner in ("softmax", "gaussian") for key in ("deployed value", "expected value")}
+    record |= {"softmax lr": 0.3, "gaussian lr": 0.1}
+    assert report([record]).splitlines()[-1] == "| e | t | 1,024 | 0.50 | 0.50 (0.3) | 0.50 | 0.50 (0.1) |"
