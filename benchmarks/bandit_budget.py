@@ -148,7 +148,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--runs", nargs="*", type=Path, default=[], help="run folders whose learned tables to measure too")
     parser.add_argument("--budgets", nargs="+", type=int, default=[64, 256, 1024, 4096], help="samples per context")
     parser.add_argument("--batch", type=int, default=8, help="samples per context and step")
-    parser.add_argument("--lrs", nargs="+", type=float, default=[0.01, 0.03, 0.1, 0.3, 1.0, 3.0], help="Adam's rates, for both")
+    parser.add_argument("--lrs", nargs="+", type=float, default=[0.01, 0.03, 0.1, 0.3, 1.0, 3.0], help="Adam's rates")
     parser.add_argument("--std", type=float, default=0.5, help="the Gaussian's std (the benchmark's initial std)")
     parser.add_argument("--contexts", type=int, default=200, help="contexts drawn from the log")
     parser.add_argument("--seed", type=int, default=0)
