@@ -154,6 +154,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--output", type=Path, default=Path("benchmark-results/bandit_budget"))
     args = parser.parse_args(argv)
+    partial = [budget for budget in args.budgets if budget % args.batch]
+    if partial:  # before Q* plans (minutes), not after
+        parser.error(f"--budgets {partial} are not whole numbers of batches of --batch {args.batch}: pick multiples of it.")
     args.output.mkdir(parents=True, exist_ok=True)
     th.set_num_threads(1)
     tables: dict[str, list[tuple[str, np.ndarray]]] = {env: [] for env in args.envs}

@@ -539,3 +539,12 @@ def test_the_bandit_picks_the_best_rate_and_refuses_a_budget_of_partial_batches(
     record |= {f"{learner} {key}": 0.5 for learner in ("softmax", "gaussian") for key in ("deployed value", "expected value")}
     record |= {"softmax lr": 0.3, "gaussian lr": 0.1}
     assert report([record]).splitlines()[-1] == "| e | t | 1,024 | 0.50 | 0.50 (0.3) | 0.50 | 0.50 (0.1) |"
+
+
+def test_the_bandit_command_refuses_partial_batches_before_it_plans(tmp_path, capsys):
+    from benchmarks.bandit_budget import main
+
+    with pytest.raises(SystemExit):
+        main(["--budgets", "64", "30", "--batch", "8", "--output", str(tmp_path / "out")])
+    assert "--budgets [30] are not whole numbers of batches of --batch 8" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
