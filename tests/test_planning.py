@@ -7,7 +7,7 @@ import pytest
 
 from sb3_pgra import NGramRecommenderEnv
 from sb3_pgra.envs.click_model import build_click_model
-from sb3_pgra.envs.planning import PlannedPolicy, plan_recommender, planned_action_values
+from sb3_pgra.envs.planning import PlannedPolicy, plan_recommender, planned_action_values, planned_outcome_values
 from sb3_pgra.envs.responses import ChoiceResponse, context_interests
 
 A, B, C = 0, 1, 2  # action ids of the items "a" < "b" < "c"
@@ -193,26 +193,44 @@ def test_value_iteration_is_the_limit_of_horizon_plans_and_beats_fixed_policies(
         assert plan.values[plan.state(list(context))] == pytest.approx(value, abs=1e-6)
 
 
-@pytest.mark.parametrize("response", ["boost", "choice with item bias", "boost, followed"])
-def test_action_values_are_a_lookahead_on_the_planned_values(response):
-    reward = "followed" if "followed" in response else "item"
+LOOKAHEAD_RESPONSES = ["boost", "choice with item bias", "boost, followed"]
+
+
+def lookahead_env(response: str) -> NGramRecommenderEnv:
+    """The small n = 3 env under one of ``LOOKAHEAD_RESPONSES``"""
     if response.startswith("boost"):
-        env = small_n3_env(acceptance_boost=2.0, acceptance_floor=0.1, reward=reward)
-    else:
-        env = choice_env(1.5)
+        reward = "followed" if "followed" in response else "item"
+        return small_n3_env(acceptance_boost=2.0, acceptance_floor=0.1, reward=reward)
+    return choice_env(1.5)
+
+
+@pytest.mark.parametrize("response", LOOKAHEAD_RESPONSES)
+def test_action_values_and_their_two_outcomes_are_lookaheads_on_the_planned_values(response):
+    env = lookahead_env(response)
     plan = plan_recommender(env, gamma=0.8)
-    contexts = all_contexts(env)
-    q = planned_action_values(env, [list(context) for context in contexts], gamma=0.8)
+    contexts = [list(context) for context in all_contexts(env)]
+    q = planned_action_values(env, contexts, gamma=0.8)
+    outcomes = planned_outcome_values(env, contexts, gamma=0.8)
     end = env.model.ngram.end
-    for row, context in zip(q, contexts):  # from the documented model, not the library's reduced MDP
+
+    def after(context: list[int], action: int, x: int) -> float:
+        return 0.0 if x == end else paid(env, action, x) + 0.8 * plan.values[plan.state([*context[1:], x])]
+
+    for i, context in enumerate(contexts):  # from the documented model, not the library's reduced MDP
+        p_next = env.model.ngram.distribution(context)
         for action in range(env.action_space.n):
-            lookahead = sum(
-                probability * (0.0 if x == end else paid(env, action, x) + 0.8 * plan.values[plan.state([*context[1:], x])])
-                for probability, x in transitions(env, context, action)
-            )
-            assert row[action] == pytest.approx(lookahead, rel=1e-9)
-        assert row.max() == pytest.approx(plan.values[plan.state(list(context))], rel=1e-7)
-        assert row.argmax() == plan.action(list(context))
+            lookahead = sum(p * after(context, action, x) for p, x in transitions(env, tuple(context), action))
+            assert q[i, action] == pytest.approx(lookahead, rel=1e-9)
+            # Split by the response: followed, or ignored (the organic click is then not the recommended item)
+            assert outcomes.acceptance[i, action] == pytest.approx(documented_acceptance(env, tuple(context), action))
+            assert outcomes.followed[i, action] == pytest.approx(after(context, action, action), rel=1e-9)
+            organic = [(p_next[x], after(context, action, x)) for x in range(end + 1) if x != action and p_next[x] > 0]
+            expected = sum(p * value for p, value in organic) / (1.0 - p_next[action]) if p_next[action] < 1 else 0.0
+            assert outcomes.ignored[i, action] == pytest.approx(expected, rel=1e-9, abs=1e-12)
+        assert q[i].max() == pytest.approx(plan.values[plan.state(context)], rel=1e-7)
+        assert q[i].argmax() == plan.action(context)
+    mean = outcomes.acceptance * outcomes.followed + (1 - outcomes.acceptance) * outcomes.ignored
+    assert mean == pytest.approx(q, rel=1e-9)
 
 
 def test_rejects_unsupported_orders_and_arguments():

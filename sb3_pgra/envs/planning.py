@@ -31,7 +31,7 @@ import numpy as np
 
 from sb3_pgra.envs.ngrams import NGramModel, _ranges
 from sb3_pgra.envs.recommender import NGramRecommenderEnv
-from sb3_pgra.envs.responses import ResponseModel, next_item_probabilities
+from sb3_pgra.envs.responses import ResponseModel, context_rows, next_item_probabilities
 
 MAX_PLANNING_ORDER = 3
 VALUE_TOLERANCE = 1e-8  # value iteration stops once no value changes by this much ...
@@ -222,11 +222,61 @@ def planned_action_values(
     :param tolerance: Value iteration's stopping threshold (:func:`plan_recommender`)
     :return: ``(len(contexts), K)`` action values
     """
+    recommender, model, states, gains, mean_gains = _planned_gains(env, contexts, gamma, tolerance)
+    return model.action_values(states, gains, mean_gains, recommender.follow_reward)
+
+
+@dataclass(frozen=True)
+class OutcomeValues:
+    """
+    :func:`planned_action_values` split by the user's response to each recommendation:
+    ``Q*(c, r) = acceptance·followed + (1 - acceptance)·ignored``.
+
+    :param followed: ``(n, K)`` the value if r is followed: its reward, any reward of a followed
+        recommendation, and γ·V* of the context that ends with r
+    :param ignored: ``(n, K)`` the value if r is ignored: the organic click's expected reward and
+        γ·V* after it, the log's next click given that it is not r (0 where the log's next click is
+        always r: the user must follow then)
+    :param acceptance: ``(n, K)`` the chance that r is followed
+    """
+
+    followed: np.ndarray
+    ignored: np.ndarray
+    acceptance: np.ndarray
+
+
+def planned_outcome_values(
+    env: gym.Env, contexts: list[list[int]], gamma: float = 0.9, tolerance: float = VALUE_TOLERANCE
+) -> OutcomeValues:
+    """
+    What a recommendation is worth in each of the user's two responses, under the env's known user
+    model: a sample of one is what a learner's single step sees (with the optimal continuation), and
+    their mean under the acceptance is :func:`planned_action_values`.
+
+    :param env: The env (wrappers are looked through)
+    :param contexts: Contexts, each the last n-1 tokens oldest first (token K: the start padding)
+    :param gamma: Discount, below 1
+    :param tolerance: Value iteration's stopping threshold (:func:`plan_recommender`)
+    """
+    recommender, model, states, gains, mean_gains = _planned_gains(env, contexts, gamma, tolerance)
+    ngram = recommender.model.ngram
+    rows = context_rows(ngram, [list(context) for context in contexts])
+    acceptance = recommender.response.acceptance_table(ngram, rows)
+    likely = next_item_probabilities(ngram, rows)
+    gain = gains[model.last_tokens[states]]
+    organic = np.divide(mean_gains[states, None] - likely * gain, 1.0 - likely, out=np.zeros_like(gain), where=likely < 1.0)
+    return OutcomeValues(gain + recommender.follow_reward, organic, acceptance)
+
+
+def _planned_gains(
+    env: gym.Env, contexts: list[list[int]], gamma: float, tolerance: float
+) -> tuple[NGramRecommenderEnv, _StateModel, np.ndarray, np.ndarray, np.ndarray]:
+    """:return: The recommender, its reduced MDP, the contexts' states and the plan's G and B (:meth:`_StateModel.gains`)"""
     recommender, model = _checked_model(env, gamma, None, MAX_VALUE_ITERATIONS)
     plan = _solve(model, recommender, gamma, None, tolerance, MAX_VALUE_ITERATIONS)
     states = np.array([plan.state(list(context)) for context in contexts], dtype=np.int64)
     rewards = np.asarray(recommender.click_rewards, dtype=np.float64)
-    return model.action_values(states, *model.gains(plan.values, rewards, gamma), recommender.follow_reward)
+    return recommender, model, states, *model.gains(plan.values, rewards, gamma)
 
 
 @dataclass(frozen=True)
