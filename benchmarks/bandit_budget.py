@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import gymnasium as gym
@@ -25,6 +26,8 @@ import numpy as np
 import torch as th
 
 import sb3_pgra  # noqa: F401 (registers the envs)
+from sb3_pgra import NGramRecommenderEnv
+from sb3_pgra.envs.click_model import ClickModel
 from sb3_pgra.envs.transfer import checked_rows, context_values
 
 from .carry_over import run_tables
@@ -94,15 +97,26 @@ def box_rows(features: np.ndarray) -> np.ndarray:
     return features / np.abs(features).max()
 
 
+def bandit_recommender(env: str) -> NGramRecommenderEnv:
+    """:return: The benchmark's recommender env of that name, unwrapped"""
+    return gym.make(env_id_for(env), **env_kwargs_for(env)).unwrapped
+
+
+def bandit_tables(model: ClickModel, tables: list[tuple[str, np.ndarray]]) -> list[tuple[str, np.ndarray]]:
+    """:return: The item features scaled into the box, then ``tables``; a wrong-sized table fails here, before Q* plans"""
+    tables = [("item features, scaled into the box", box_rows(model.features)), *tables]
+    for _, table in tables:
+        checked_rows(table, model.ngram.n_items)
+    return tables
+
+
 def measure_env(
     env: str, tables: list[tuple[str, np.ndarray]], args: argparse.Namespace
 ) -> list[dict[str, float | str | int]]:
     """:return: One record per table and budget: both learners' best values"""
-    recommender = gym.make(env_id_for(env), **env_kwargs_for(env)).unwrapped
+    recommender = bandit_recommender(env)
     model = recommender.model
-    tables = [("item features, scaled into the box", box_rows(model.features)), *tables]
-    for _, table in tables:  # a wrong-sized table fails before Q* plans
-        checked_rows(table, model.ngram.n_items)
+    tables = bandit_tables(model, tables)
     q = context_values(
         model, recommender.response, n_contexts=args.contexts, seed=args.seed, value="return", reward=recommender.reward
     )
@@ -138,35 +152,50 @@ def report(records: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m benchmarks.bandit_budget", description=__doc__)
+def add_bandit_arguments(parser: argparse.ArgumentParser, lrs: list[float], output: Path) -> None:
+    """Adds the options every bandit command shares: envs, learned tables, Adam's rates, the std, the seed and the output"""
     parser.add_argument(
         "--envs",
         nargs="*",
         default=["tutorials-choice-norepeat-sigma0-followed", "software-choice-norepeat-sigma0-followed"],
     )
     parser.add_argument("--runs", nargs="*", type=Path, default=[], help="run folders whose learned tables to measure too")
+    parser.add_argument("--lrs", nargs="+", type=float, default=lrs, help="Adam's rates")
+    parser.add_argument("--std", type=float, default=0.5, help="the Gaussian's std (the benchmark's initial std)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--output", type=Path, default=output)
+
+
+def tables_by_env(args: argparse.Namespace) -> dict[str, list[tuple[str, np.ndarray]]]:
+    """:return: Per env of ``--envs`` and of the ``--runs``, the runs' learned tables"""
+    tables: dict[str, list[tuple[str, np.ndarray]]] = {env: [] for env in args.envs}
+    for env, name, table in run_tables(args.runs):
+        tables.setdefault(env, []).append((f"learned ({name})", table))
+    return tables
+
+
+def run_bandit(args: argparse.Namespace, measure: Callable, report: Callable[[list[dict]], str], name: str) -> None:
+    """Measures every env's tables with ``measure(env, tables, args)``, writes ``name``.json and .md into ``--output``"""
+    args.output.mkdir(parents=True, exist_ok=True)
+    th.set_num_threads(1)
+    records = [record for env, tables in tables_by_env(args).items() for record in measure(env, tables, args)]
+    (args.output / f"{name}.json").write_text(json.dumps(records, indent=2))
+    table = report(records)
+    (args.output / f"{name}.md").write_text(table + "\n")
+    print(table)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.bandit_budget", description=__doc__)
+    add_bandit_arguments(parser, lrs=[0.01, 0.03, 0.1, 0.3, 1.0, 3.0], output=Path("benchmark-results/bandit_budget"))
     parser.add_argument("--budgets", nargs="+", type=int, default=[64, 256, 1024, 4096], help="samples per context")
     parser.add_argument("--batch", type=int, default=8, help="samples per context and step")
-    parser.add_argument("--lrs", nargs="+", type=float, default=[0.01, 0.03, 0.1, 0.3, 1.0, 3.0], help="Adam's rates")
-    parser.add_argument("--std", type=float, default=0.5, help="the Gaussian's std (the benchmark's initial std)")
     parser.add_argument("--contexts", type=int, default=200, help="contexts drawn from the log")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--output", type=Path, default=Path("benchmark-results/bandit_budget"))
     args = parser.parse_args(argv)
     partial = [budget for budget in args.budgets if budget % args.batch]
     if partial:  # before Q* plans (minutes), not after
         parser.error(f"--budgets {partial} are not whole numbers of batches of --batch {args.batch}: pick multiples of it.")
-    args.output.mkdir(parents=True, exist_ok=True)
-    th.set_num_threads(1)
-    tables: dict[str, list[tuple[str, np.ndarray]]] = {env: [] for env in args.envs}
-    for env, name, table in run_tables(args.runs):
-        tables.setdefault(env, []).append((f"learned ({name})", table))
-    records = [record for env, env_tables in tables.items() for record in measure_env(env, env_tables, args)]
-    (args.output / "bandit_budget.json").write_text(json.dumps(records, indent=2))
-    table = report(records)
-    (args.output / "bandit_budget.md").write_text(table + "\n")
-    print(table)
+    run_bandit(args, measure_env, report, "bandit_budget")
 
 
 if __name__ == "__main__":

@@ -55,13 +55,17 @@ def carry_over_rows(
 
 
 def run_tables(runs: list[Path]) -> list[tuple[str, str, np.ndarray]]:
-    """:return: (env, run name, table) of every run folder holding a ``table.npy``"""
+    """
+    :return: (env, name, table) of every run folder holding a ``table.npy``; the name is the folder's,
+        or its path as given where two folders share a name (runs of one grid under two outputs)
+    """
+    names = [run.name for run in runs]
     tables = []
     for run in runs:
         path = run / "table.npy"
         if path.exists():
             env = json.loads((run / "result.json").read_text())["env"]
-            tables.append((env, run.name, np.load(path)))
+            tables.append((env, run.name if names.count(run.name) == 1 else str(run), np.load(path)))
     return tables
 
 

@@ -55,9 +55,13 @@ def visited_states(model, env: NGramRecommenderEnv, seed: int, episodes: int) ->
     return np.stack(observations), contexts
 
 
-def scaled_values(q: np.ndarray) -> th.Tensor:
-    """:return: Q* per state rescaled to 0 for the mean item and 1 for the best"""
-    low, high = q.mean(axis=1, keepdims=True), q.max(axis=1, keepdims=True)
+def scaled_values(q: np.ndarray, by: np.ndarray | None = None) -> th.Tensor:
+    """
+    :param by: Q* whose scale to apply (default ``q``): values of the same states on Q*'s scale
+    :return: ``q`` per state rescaled to 0 for the mean item's Q* and 1 for the best's
+    """
+    by = q if by is None else by
+    low, high = by.mean(axis=1, keepdims=True), by.max(axis=1, keepdims=True)
     return th.as_tensor((q - low) / np.maximum(high - low, 1e-12), dtype=th.float32)
 
 

@@ -548,3 +548,146 @@ def test_the_bandit_command_refuses_partial_batches_before_it_plans(tmp_path, ca
         main(["--budgets", "64", "30", "--batch", "8", "--output", str(tmp_path / "out")])
     assert "--budgets [30] are not whole numbers of batches of --batch 8" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+def test_the_network_bandits_pool_pays_each_logged_context_with_its_scaled_q_and_names_the_logs_mode():
+    import pandas as pd
+
+    from benchmarks.network_bandit import context_pool
+    from sb3_pgra import NGramRecommenderEnv
+    from sb3_pgra.envs import BoostResponse, build_click_model
+
+    log = pd.DataFrame({"session": [0, 0, 1, 1, 2, 2], "item": list("abcdab"), "t": [0, 1] * 3})
+    features = {"a": [0.0], "b": [1.0], "c": [10.0], "d": [11.0]}
+    model = build_click_model(log, order_col="t", n=2, min_clicks=0, features=features)
+    env = NGramRecommenderEnv(model, response=BoostResponse(3.0, 0.1), reward="followed")
+    pool = context_pool(env, 60, seed=0)
+    assert pool.values.shape == (60, 4) and pool.observations.shape == (60, 1)
+    assert np.allclose(pool.values.max(1).values, 1.0) and np.allclose(pool.values.mean(1), 0.0, atol=1e-6)
+    item = {raw: index for index, raw in enumerate(model.item_ids)}
+    start = model.ngram.n_items
+    follows = {(start,): item["a"], (item["a"],): item["b"], (item["c"],): item["d"]}  # the log: ab, cd, ab
+    drawn = set(pool.keys)
+    assert {(start,), (item["a"],), (item["c"],)} <= drawn
+    for key, modal, observation in zip(pool.keys, pool.modal.tolist(), pool.observations[:, 0].tolist()):
+        assert modal == follows[key]
+        assert observation == (0.0 if key == (start,) else features[model.item_ids[key[0]]][0])
+        assert key[0] in (start, item["a"], item["c"])  # contexts as the log's clicks see them
+
+
+def synthetic_pool(n: int, seed: int):
+    """Contexts x on [-1, 1], items on a line: each context's best item is the row nearest to it."""
+    import torch as th
+
+    from benchmarks.gaussian_reach import scaled_values
+    from benchmarks.network_bandit import ContextPool
+
+    rows = th.linspace(-1, 1, 9)[:, None]
+    x = th.rand(n, 1, generator=th.Generator().manual_seed(seed)) * 2 - 1
+    q = -((x - rows.T) ** 2).numpy()
+    values = scaled_values(q)
+    acceptance = th.full(values.shape, 0.5)  # a fair coin between Q* + 1 and Q* - 1
+    followed, ignored = scaled_values(q + 1, by=q), scaled_values(q - 1, by=q)
+    return ContextPool(x, values, values.argmax(1), [(i,) for i in range(n)], followed, ignored, acceptance), rows
+
+
+@pytest.mark.parametrize("learner", ["softmax", "gaussian"])
+@pytest.mark.parametrize(
+    ("training", "payment"), [("policy gradient", "exact"), ("policy gradient", "sampled"), ("supervised", "exact")]
+)
+def test_both_heads_learn_each_contexts_best_item_and_carry_it_to_held_out_contexts(learner, training, payment):
+    import argparse
+
+    from benchmarks.network_bandit import scored, trained_network
+
+    pool, rows = synthetic_pool(256, seed=0)
+    held_out, _ = synthetic_pool(128, seed=1)
+    args = argparse.Namespace(seed=0, batch=32, samples=8, std=0.3, payment=payment)
+    untrained = trained_network(learner, training, pool, rows, args, steps=0, lr=1e-2)
+    network = trained_network(learner, training, pool, rows, args, steps=300, lr=1e-2)
+    before = scored(learner, untrained, held_out, rows, args.std)
+    after = scored(learner, network, held_out, rows, args.std)
+    assert before["deployed"] < 0.7 < 0.9 < after["deployed"]  # a flipped advantage or a lost gradient stays below
+    assert after["expected"] > before["expected"] + 0.2
+
+
+def test_the_network_bandit_reports_train_and_held_out_and_refuses_partial_steps(tmp_path, capsys):
+    from benchmarks.network_bandit import LEARNERS, TRAININGS, main, report
+
+    record = {"env": "e", "table": "t", "payment": "exact", "budget": 4096, "modal train": 0.9, "modal held out": 0.8}
+    for learner in LEARNERS:
+        for training in TRAININGS:
+            name = f"{learner} {training}"
+            record |= {f"{name} train": 0.5, f"{name} held out": 0.5, f"{name} lr": 1e-3}
+    assert report([record]).splitlines()[-1] == "| e | t | exact | 4,096 | 0.90 / 0.80 |" + " 0.50 / 0.50 (0.001) |" * 4
+    with pytest.raises(SystemExit):
+        main(["--budgets", "4096", "1000", "--output", str(tmp_path / "out")])
+    assert "--budgets [1000] are not whole numbers of steps of --batch × --samples = 256" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_sampled_payment_is_one_of_the_two_responses_and_q_star_on_average():
+    import torch as th
+
+    pool, _ = synthetic_pool(4, seed=0)
+    actions = th.tensor([[0, 8]] * 4).repeat_interleave(2000, dim=1)
+    th.manual_seed(0)
+    paid = pool.paid(actions, "sampled")
+    assert th.equal(pool.paid(actions, "exact"), pool.values.gather(1, actions))
+    followed, ignored = pool.followed.gather(1, actions), pool.ignored.gather(1, actions)
+    assert bool(((paid == followed) | (paid == ignored)).all()) and 0.45 < float((paid == followed).float().mean()) < 0.55
+    assert th.allclose(paid.mean(1), pool.values.gather(1, actions).mean(1), atol=0.1)
+
+
+def test_the_network_bandit_command_measures_every_table_beside_one_softmax_and_writes_its_report(tmp_path):
+    import json
+
+    import gymnasium as gym
+    import pandas as pd
+
+    from benchmarks.network_bandit import main
+    from sb3_pgra import NGramRecommenderEnv
+    from sb3_pgra.envs import BoostResponse, build_click_model
+
+    log = pd.DataFrame({"session": np.repeat(np.arange(6), 2), "item": list("abcdabcdabab"), "t": [0, 1] * 6})
+    features = {"a": [0.0], "b": [1.0], "c": [10.0], "d": [11.0]}
+    model = build_click_model(log, order_col="t", n=2, min_clicks=0, features=features)
+    response = BoostResponse(3.0, 0.1)
+    env_id = "sb3_pgra_tests/FourItemsFollowed-v0"
+    gym.register(env_id, entry_point=lambda: NGramRecommenderEnv(model, response=response, reward="followed"))
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "result.json").write_text(json.dumps({"env": env_id}))
+    np.save(run / "table.npy", np.array([[-1.0], [-0.9], [0.9], [1.0]]))
+    out = tmp_path / "out"
+    argv = ["--envs", "--runs", str(run), "--contexts", "64", "--held-out", "32", "--budgets", "256", "512"]
+    main([*argv, "--batch", "8", "--samples", "4", "--lrs", "0.01", "--payment", "sampled", "--output", str(out)])
+    records = json.loads((out / "network_bandit.json").read_text())
+    assert [(r["table"], r["budget"]) for r in records] == [
+        ("item features, scaled into the box", 256),
+        ("item features, scaled into the box", 512),
+        ("learned (run)", 256),
+        ("learned (run)", 512),
+    ]
+    by_budget = {r["budget"]: r for r in records[:2]}
+    for record in records[2:]:  # the softmax reads no table: the same runs beside each
+        assert all(record[key] == by_budget[record["budget"]][key] for key in record if key.startswith("softmax"))
+        assert record["payment"] == "sampled" and record["modal train"] > 0.9  # a 2-gram log: its mode is Q*'s best
+    lines = (out / "network_bandit.md").read_text().splitlines()
+    assert len(lines) == 2 + len(records) and lines[-1].startswith(f"| {env_id} | learned (run) | sampled | 512 |")
+
+
+def test_learned_tables_are_named_by_their_run_folder_and_by_its_path_where_two_share_a_name(tmp_path):
+    import json
+
+    from benchmarks.carry_over import run_tables
+
+    runs = [tmp_path / "free" / "runs" / "env__a2c-pgra__seed0", tmp_path / "features" / "runs" / "env__a2c-pgra__seed0"]
+    runs.append(tmp_path / "free" / "runs" / "env__a2c-pgra__seed1")
+    for i, run in enumerate(runs):
+        run.mkdir(parents=True)
+        (run / "result.json").write_text(json.dumps({"env": "env"}))
+        np.save(run / "table.npy", np.full((2, 1), float(i)))
+    names = [name for _, name, _ in run_tables(runs)]
+    assert names == [str(runs[0]), str(runs[1]), "env__a2c-pgra__seed1"]
+    assert [float(table[0, 0]) for _, _, table in run_tables(runs)] == [0.0, 1.0, 2.0]

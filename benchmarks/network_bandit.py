@@ -1,0 +1,255 @@
+"""
+Across contexts, through one network (``python -m benchmarks.network_bandit``): does a Gaussian over
+a table generalise from the contexts it sampled to others as well as a softmax over the items does?
+
+:mod:`benchmarks.bandit_budget` gave every context its own parameters. Here both policies are the
+benchmark's network of the context's observation (SB3's 64 × 64 tanh MLP, its orthogonal
+initialisation), so that what one context's samples teach reaches other contexts only through shared
+weights, as in A2C: a softmax head over the items (vanilla A2C), or a tanh-squashed mean in the
+table's box with a fixed std, mapped to the nearest row (PG-RA). Contexts are drawn from the log and
+paid exactly Q*(c, r) under the env's known user model, rescaled per context to 0 for the mean item
+and 1 for the best: no value is estimated and no credit is assigned over time. Each step draws a
+batch of training contexts and a few samples in each, with the same estimator (a per-context mean
+baseline) and optimiser (Adam, at the best of the same rates by the training contexts' expected
+value) for both. With ``--payment sampled`` a sample pays one response of the user drawn from the
+env's model, followed or ignored, valued under the optimal continuation: Q* in expectation, with the
+noise of a learner's single step but no error of a critic. The deployed policy (the softmax's mode;
+the mean's nearest row) is scored on the training contexts and on a held-out draw from the log.
+
+Each parameterisation also has a supervised twin at the same steps: cross-entropy on each context's
+best item, or the mean regressed onto the best item's row. With exact labels and no sampling
+noise, it bounds what that head can represent through this network; the gap between a twin and
+its policy gradient is what the sampled gradient costs.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.policies import ActorCriticPolicy
+from stable_baselines3.common.torch_layers import create_mlp
+from torch import nn
+
+import sb3_pgra  # noqa: F401 (registers the envs)
+from sb3_pgra import NGramRecommenderEnv
+from sb3_pgra.envs.planning import planned_outcome_values
+from sb3_pgra.envs.responses import context_rows, logged_contexts, next_item_probabilities
+from sb3_pgra.envs.transfer import RETURN_TOLERANCE
+
+from .bandit_budget import EXPECTED_SAMPLES, add_bandit_arguments, bandit_recommender, bandit_tables, nearest, run_bandit
+from .gaussian_reach import scaled_values
+
+LEARNERS = ("softmax", "gaussian")
+TRAININGS = ("policy gradient", "supervised")
+NET_ARCH = (64, 64)  # SB3's ActorCriticPolicy default, the benchmark's on the recommenders
+
+
+@dataclass
+class ContextPool:
+    """Contexts drawn from the log: their observations, scaled Q* and the log's most likely next item"""
+
+    observations: th.Tensor  # (n, observation size)
+    values: th.Tensor  # (n, K) scaled Q*
+    modal: th.Tensor  # (n,)
+    keys: list[tuple[int, ...]]  # the contexts' tokens, to tell held-out contexts never trained on
+    followed: th.Tensor  # (n, K) a followed recommendation's value, on Q*'s scale (planned_outcome_values)
+    ignored: th.Tensor  # (n, K) an ignored one's
+    acceptance: th.Tensor  # (n, K)
+
+    def take(self, index: th.Tensor | slice) -> ContextPool:
+        """:return: The contexts ``index`` picks (a slice or a tensor of indices)"""
+        keys = self.keys[index] if isinstance(index, slice) else [self.keys[i] for i in index.tolist()]
+        tensors = (self.observations, self.values, self.modal)
+        outcomes = (self.followed, self.ignored, self.acceptance)
+        return ContextPool(*(tensor[index] for tensor in tensors), keys, *(tensor[index] for tensor in outcomes))
+
+    def paid(self, actions: th.Tensor, payment: str) -> th.Tensor:
+        """
+        :param actions: ``(n, samples)`` items recommended in these contexts
+        :param payment: ``"exact"``: Q*; ``"sampled"``: one response of the user drawn, its value under the
+            optimal continuation (Q* in expectation, as a learner's single step sees it)
+        """
+        if payment == "exact":
+            return self.values.gather(1, actions)
+        followed = th.rand(actions.shape) < self.acceptance.gather(1, actions)
+        return th.where(followed, self.followed.gather(1, actions), self.ignored.gather(1, actions))
+
+
+def context_pool(recommender: NGramRecommenderEnv, n_contexts: int, seed: int) -> ContextPool:
+    """:return: ``n_contexts`` contexts drawn from the log (with replacement, as the log's clicks see them), paid Q*"""
+    model = recommender.model
+    contexts = logged_contexts(model, n_contexts, np.random.default_rng(seed))
+    outcomes = planned_outcome_values(recommender, contexts, recommender.gamma, RETURN_TOLERANCE)
+    q = outcomes.acceptance * outcomes.followed + (1.0 - outcomes.acceptance) * outcomes.ignored
+    modal = next_item_probabilities(model.ngram, context_rows(model.ngram, contexts)).argmax(axis=1)
+    observations = th.as_tensor(model.observations(np.asarray(contexts)), dtype=th.float32)
+    keys = [tuple(context) for context in contexts]
+    followed, ignored = scaled_values(outcomes.followed, by=q), scaled_values(outcomes.ignored, by=q)
+    acceptance = th.as_tensor(outcomes.acceptance, dtype=th.float32)
+    return ContextPool(observations, scaled_values(q), th.as_tensor(modal), keys, followed, ignored, acceptance)
+
+
+def policy_network(observation_size: int, outputs: int) -> nn.Sequential:
+    """:return: SB3's actor network and action head: tanh MLP, orthogonal weights (gain √2, 0.01 on the head)"""
+    network = nn.Sequential(*create_mlp(observation_size, outputs, list(NET_ARCH), activation_fn=nn.Tanh))
+    layers = [module for module in network if isinstance(module, nn.Linear)]
+    for layer in layers[:-1]:
+        ActorCriticPolicy.init_weights(layer, gain=np.sqrt(2))
+    ActorCriticPolicy.init_weights(layers[-1], gain=0.01)
+    return network
+
+
+def loss_of(
+    learner: str, training: str, head: th.Tensor, batch: ContextPool, rows: th.Tensor | None, args: argparse.Namespace
+) -> th.Tensor:
+    """
+    :param rows: The table the Gaussian's mean maps through (``None`` for the softmax, which reads none)
+    :return: One step's loss on a batch of contexts' head outputs (logits, or the pre-tanh means)
+    """
+    best, samples, std = batch.values.argmax(1), args.samples, args.std
+    if learner == "softmax":
+        if training == "supervised":
+            return nn.functional.cross_entropy(head, best)
+        distribution = th.distributions.Categorical(logits=head)
+        actions = distribution.sample((samples,)).T  # (contexts, samples)
+        log_prob = distribution.log_prob(actions.T).T
+    else:
+        mean = th.tanh(head)
+        if training == "supervised":
+            return ((mean - rows[best]) ** 2).sum(1).mean()
+        embeddings = mean.detach()[:, None] + std * th.randn(*mean.shape[:1], samples, mean.shape[1])
+        actions = nearest(rows)(embeddings.reshape(-1, rows.shape[1])).reshape(-1, samples)
+        log_prob = th.distributions.Normal(mean[:, None], std).log_prob(embeddings).sum(-1)
+    sampled = batch.paid(actions, args.payment)
+    advantage = sampled - sampled.mean(1, keepdim=True)
+    return -(advantage * log_prob).mean()
+
+
+def trained_network(
+    learner: str, training: str, pool: ContextPool, rows: th.Tensor | None, args: argparse.Namespace, steps: int, lr: float
+) -> nn.Sequential:
+    """:return: The network after ``steps`` of Adam, each on ``args.batch`` contexts drawn from ``pool``"""
+    th.manual_seed(args.seed)
+    network = policy_network(pool.observations.shape[1], pool.values.shape[1] if learner == "softmax" else rows.shape[1])
+    optimiser = th.optim.Adam(network.parameters(), lr=lr)
+    for _ in range(steps):
+        batch = pool.take(th.randint(len(pool.keys), (args.batch,)))
+        loss = loss_of(learner, training, network(batch.observations), batch, rows, args)
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+    return network
+
+
+@th.no_grad()
+def scored(learner: str, network: nn.Sequential, pool: ContextPool, rows: th.Tensor | None, std: float) -> dict[str, float]:
+    """:return: The deployed item's value (the mode; the mean's nearest row) and the policy's expected value over ``pool``"""
+    head = network(pool.observations)
+    if learner == "softmax":
+        deployed = head.argmax(1)
+        expected = (th.softmax(head, 1) * pool.values).sum(1)
+    else:
+        mean = th.tanh(head)
+        n, d = mean.shape
+        to_items = nearest(rows)
+        deployed = to_items(mean)
+        samples = to_items((mean[:, None] + std * th.randn(n, EXPECTED_SAMPLES, d)).reshape(-1, d)).reshape(n, -1)
+        expected = pool.values.gather(1, samples).mean(1)
+    return {"deployed": float(pool.values.gather(1, deployed[:, None]).mean()), "expected": float(expected.mean())}
+
+
+def best_network(
+    learner: str,
+    training: str,
+    pools: tuple[ContextPool, ContextPool],
+    rows: th.Tensor | None,
+    args: argparse.Namespace,
+    budget: int,
+) -> dict[str, float]:
+    """:return: Training and held-out scores at the rate whose training contexts' expected value is highest, and that rate"""
+    steps = budget // (args.batch * args.samples)
+    training_pool, held_out = pools
+    runs = []
+    for lr in args.lrs:
+        network = trained_network(learner, training, training_pool, rows, args, steps, lr)
+        on_training = scored(learner, network, training_pool, rows, args.std)
+        on_held_out = scored(learner, network, held_out, rows, args.std)
+        train, held = on_training["deployed"], on_held_out["deployed"]
+        runs.append({"train": train, "held out": held, "expected": on_training["expected"], "lr": lr})
+    return max(runs, key=lambda run: run["expected"])
+
+
+def modal_value(pool: ContextPool) -> float:
+    """:return: The value of recommending the log's most likely next item, the log-only reference"""
+    return float(pool.values.gather(1, pool.modal[:, None]).mean())
+
+
+def measure_env(env: str, tables: list[tuple[str, np.ndarray]], args: argparse.Namespace) -> list[dict]:
+    """:return: One record per table and budget: every learner's and training's scores, beside the log's reference"""
+    recommender = bandit_recommender(env)
+    tables = bandit_tables(recommender.model, tables)
+    pool = context_pool(recommender, args.contexts + args.held_out, args.seed)
+    pools = pool.take(slice(0, args.contexts)), pool.take(slice(args.contexts, args.contexts + args.held_out))
+    seen = set(pools[0].keys)
+    unseen = sum(key not in seen for key in pools[1].keys) / max(len(pools[1].keys), 1)
+    references = {"modal train": modal_value(pools[0]), "modal held out": modal_value(pools[1]), "held out unseen": unseen}
+    records = []
+    softmax = {  # the softmax reads no table: trained once per budget, reported beside every table
+        (budget, training): best_network("softmax", training, pools, None, args, budget)
+        for budget in args.budgets
+        for training in TRAININGS
+    }
+    for name, table in tables:
+        rows = th.as_tensor(table, dtype=th.float32)
+        for budget in args.budgets:
+            record: dict = {"env": env, "table": name, "budget": budget, "payment": args.payment, **references}
+            for training in TRAININGS:
+                gaussian = best_network("gaussian", training, pools, rows, args, budget)
+                for learner, best in (("softmax", softmax[budget, training]), ("gaussian", gaussian)):
+                    record.update({f"{learner} {training} {key}": value for key, value in best.items()})
+            records.append(record)
+            print(report([record]).splitlines()[-1], flush=True)
+    return records
+
+
+def report(records: list[dict]) -> str:
+    """:return: A markdown table: per env, table and budget, each learner's deployed value on training / held-out contexts"""
+    header = ["env", "table", "payment", "samples", "log's most likely next item"]
+    header += [f"{learner} {training}" for learner in LEARNERS for training in TRAININGS]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for record in records:
+        cells = [record["env"], record["table"], record["payment"], f"{record['budget']:,}"]
+        cells.append(f"{record['modal train']:.2f} / {record['modal held out']:.2f}")
+        for learner in LEARNERS:
+            for training in TRAININGS:
+                key = f"{learner} {training}"
+                cells.append(f"{record[f'{key} train']:.2f} / {record[f'{key} held out']:.2f} ({record[f'{key} lr']:g})")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.network_bandit", description=__doc__)
+    add_bandit_arguments(parser, lrs=[1e-3, 3e-3, 1e-2, 3e-2], output=Path("benchmark-results/network_bandit"))
+    parser.add_argument("--budgets", nargs="+", type=int, default=[32768, 131072, 524288], help="samples in all")
+    parser.add_argument("--batch", type=int, default=32, help="contexts per step")
+    parser.add_argument("--samples", type=int, default=8, help="samples per context and step")
+    parser.add_argument("--contexts", type=int, default=4096, help="training contexts drawn from the log")
+    parser.add_argument("--held-out", type=int, default=1024, help="held-out contexts drawn from the log")
+    parser.add_argument(
+        "--payment", choices=["exact", "sampled"], default="exact", help="Q*, or one response of the user drawn per sample"
+    )
+    args = parser.parse_args(argv)
+    per_step = args.batch * args.samples
+    partial = [budget for budget in args.budgets if budget % per_step]
+    if partial:  # before Q* plans (a minute), not after
+        parser.error(f"--budgets {partial} are not whole numbers of steps of --batch × --samples = {per_step}.")
+    run_bandit(args, measure_env, report, "network_bandit")
+
+
+if __name__ == "__main__":
+    main()
