@@ -107,15 +107,18 @@ static inline void score_block(const float* matrix, long ld, long blocks, long b
 // AVX2 and older (16 registers, too few for a group's SCORE_ROWS query rows, which then spill to the stack
 // and cost a load per multiply-add): vectors run along the actions instead, 8 per register, in tiles of
 // TILE_QUERIES queries x TILE_VECTORS vectors. Per row of the matrix a tile loads its vectors and
-// broadcasts its queries' entries, and its sums stay in registers. 8 queries x 1 vector: each loaded
-// vector feeds 8 multiply-adds whose broadcast entries the compiler folds in as memory operands, the
-// tile shape measured fastest on Zen 3 (1.3-1.5x the 2 x 4 tile through the mapping; benchmarks/RESULTS.md,
-// "The exact mapping on an AVX2 machine, near its floor").
+// broadcasts its queries' entries, and its sums stay in registers. 4 queries x 2 vectors, each entry broadcast
+// from the queries as it is used: 6 loads for 8 multiply-adds. Left to itself, GCC hoists the broadcasts out of
+// the action loop (they do not change along it), spills them to the stack, and every multiply-add loads its
+// broadcast again: 9 full-width loads for 8 multiply-adds, which bound Zen 1's two 128-bit load ports. Measured
+// on Zen 1 (benchmarks/RESULTS.md, "The exact mapping on a Zen 1 machine with 8 MiB of L3"): 1.07x the
+// 8 x 1 tile with folded broadcasts, which was 1.3-1.5x the 2 x 4 tile on Zen 3 ("The exact mapping on an AVX2
+// machine, near its floor").
 typedef float octet __attribute__((vector_size(32)));
 typedef float octet_u __attribute__((vector_size(32), aligned(4)));  // an unaligned load
 typedef int octet_flags __attribute__((vector_size(32)));
 typedef unsigned char octet_bytes __attribute__((vector_size(8), aligned(1)));
-static const int TILE_QUERIES = 8, TILE_VECTORS = 1, TILE_ACTIONS = 8 * TILE_VECTORS;
+static const int TILE_QUERIES = 4, TILE_VECTORS = 2, TILE_ACTIONS = 8 * TILE_VECTORS;
 
 static inline octet load8(const float* at) { return *(const octet_u*)at; }
 
@@ -150,8 +153,10 @@ static inline void score_block(const float* matrix, long ld, long blocks, long b
       for (; j + TILE_ACTIONS <= block; j += TILE_ACTIONS) {
         octet s[TILE_QUERIES][TILE_VECTORS];
         const float* column = first + j;
+        const float* entries = q;
+        asm volatile("" : "+r"(entries));  // opaque to the compiler: the broadcasts stay in the loop (above)
         for (int i = 0; i < TILE_QUERIES; i++) {
-          octet entry = octet{} + q[i];
+          octet entry = entries[i] - octet{};  // x - 0 is x (0 + x is not, for x = -0), so no addition is left
           for (int v = 0; v < TILE_VECTORS; v++) s[i][v] = octet{} + load8(column + 8 * v) * entry;
         }
 #pragma GCC unroll 64
@@ -160,7 +165,7 @@ static inline void score_block(const float* matrix, long ld, long blocks, long b
           octet m[TILE_VECTORS];
           for (int v = 0; v < TILE_VECTORS; v++) m[v] = load8(column + 8 * v);
           for (int i = 0; i < TILE_QUERIES; i++) {
-            octet entry = octet{} + q[k * LANES + i];
+            octet entry = entries[k * LANES + i] - octet{};
             for (int v = 0; v < TILE_VECTORS; v++) s[i][v] += m[v] * entry;
           }
         }
