@@ -13,8 +13,11 @@ batch of training contexts and a few samples in each, with the same estimator (a
 baseline) and optimiser (Adam, at the best of the same rates by the training contexts' expected
 value) for both. With ``--payment sampled`` a sample pays one response of the user drawn from the
 env's model, followed or ignored, valued under the optimal continuation: Q* in expectation, with the
-noise of a learner's single step but no error of a critic. The deployed policy (the softmax's mode;
-the mean's nearest row) is scored on the training contexts and on a held-out draw from the log.
+noise of a learner's single step but no error of a critic. With ``--baseline critic`` the baseline is
+a value network of the context instead (SB3's separate 64 × 64 critic, trained beside the policy on
+the squared error to what each sample was paid, weighted 0.5 as A2C's ``vf_coef``), so that one
+sample per context learns, as A2C sees each state once. The deployed policy (the softmax's mode; the
+mean's nearest row) is scored on the training contexts and on a held-out draw from the log.
 
 Each parameterisation also has a supervised twin at the same steps: cross-entropy on each context's
 best item, or the mean regressed onto the best item's row. With exact labels and no sampling
@@ -46,6 +49,8 @@ from .gaussian_reach import scaled_values
 LEARNERS = ("softmax", "gaussian")
 TRAININGS = ("policy gradient", "supervised")
 NET_ARCH = (64, 64)  # SB3's ActorCriticPolicy default, the benchmark's on the recommenders
+BASELINES = ("context-mean", "critic")
+VALUE_COEF = 0.5  # A2C's vf_coef
 
 
 @dataclass
@@ -93,22 +98,34 @@ def context_pool(recommender: NGramRecommenderEnv, n_contexts: int, seed: int) -
     return ContextPool(observations, scaled_values(q), th.as_tensor(modal), keys, followed, ignored, acceptance)
 
 
-def policy_network(observation_size: int, outputs: int) -> nn.Sequential:
-    """:return: SB3's actor network and action head: tanh MLP, orthogonal weights (gain √2, 0.01 on the head)"""
+def policy_network(observation_size: int, outputs: int, head_gain: float = 0.01) -> nn.Sequential:
+    """
+    :param head_gain: The last layer's orthogonal gain: SB3's 0.01 for an action head, 1 for the value head
+    :return: SB3's actor (or critic) network and its head: tanh MLP, orthogonal weights (gain √2)
+    """
     network = nn.Sequential(*create_mlp(observation_size, outputs, list(NET_ARCH), activation_fn=nn.Tanh))
     layers = [module for module in network if isinstance(module, nn.Linear)]
     for layer in layers[:-1]:
         ActorCriticPolicy.init_weights(layer, gain=np.sqrt(2))
-    ActorCriticPolicy.init_weights(layers[-1], gain=0.01)
+    ActorCriticPolicy.init_weights(layers[-1], gain=head_gain)
     return network
 
 
 def loss_of(
-    learner: str, training: str, head: th.Tensor, batch: ContextPool, rows: th.Tensor | None, args: argparse.Namespace
+    learner: str,
+    training: str,
+    head: th.Tensor,
+    batch: ContextPool,
+    rows: th.Tensor | None,
+    args: argparse.Namespace,
+    critic: th.Tensor | None = None,
 ) -> th.Tensor:
     """
     :param rows: The table the Gaussian's mean maps through (``None`` for the softmax, which reads none)
-    :return: One step's loss on a batch of contexts' head outputs (logits, or the pre-tanh means)
+    :param critic: ``(contexts,)`` the value network's predictions, the baseline (``None``: each context's
+        mean of its samples)
+    :return: One step's loss on a batch of contexts' head outputs (logits, or the pre-tanh means), with the
+        critic's squared error where there is one
     """
     best, samples, std = batch.values.argmax(1), args.samples, args.std
     if learner == "softmax":
@@ -125,20 +142,27 @@ def loss_of(
         actions = nearest(rows)(embeddings.reshape(-1, rows.shape[1])).reshape(-1, samples)
         log_prob = th.distributions.Normal(mean[:, None], std).log_prob(embeddings).sum(-1)
     sampled = batch.paid(actions, args.payment)
-    advantage = sampled - sampled.mean(1, keepdim=True)
-    return -(advantage * log_prob).mean()
+    if critic is None:
+        return -((sampled - sampled.mean(1, keepdim=True)) * log_prob).mean()
+    advantage = sampled - critic.detach()[:, None]
+    return -(advantage * log_prob).mean() + VALUE_COEF * ((sampled - critic[:, None]) ** 2).mean()
 
 
 def trained_network(
     learner: str, training: str, pool: ContextPool, rows: th.Tensor | None, args: argparse.Namespace, steps: int, lr: float
 ) -> nn.Sequential:
-    """:return: The network after ``steps`` of Adam, each on ``args.batch`` contexts drawn from ``pool``"""
+    """:return: The policy network after ``steps`` of Adam, each on ``args.batch`` contexts drawn from ``pool``"""
     th.manual_seed(args.seed)
     network = policy_network(pool.observations.shape[1], pool.values.shape[1] if learner == "softmax" else rows.shape[1])
-    optimiser = th.optim.Adam(network.parameters(), lr=lr)
+    critic = None
+    if training == "policy gradient" and args.baseline == "critic":
+        critic = policy_network(pool.observations.shape[1], 1, head_gain=1.0)
+    parameters = [*network.parameters(), *(critic.parameters() if critic is not None else ())]
+    optimiser = th.optim.Adam(parameters, lr=lr)
     for _ in range(steps):
         batch = pool.take(th.randint(len(pool.keys), (args.batch,)))
-        loss = loss_of(learner, training, network(batch.observations), batch, rows, args)
+        predicted = None if critic is None else critic(batch.observations)[:, 0]
+        loss = loss_of(learner, training, network(batch.observations), batch, rows, args, predicted)
         optimiser.zero_grad()
         loss.backward()
         optimiser.step()
@@ -206,7 +230,8 @@ def measure_env(env: str, tables: list[tuple[str, np.ndarray]], args: argparse.N
     for name, table in tables:
         rows = th.as_tensor(table, dtype=th.float32)
         for budget in args.budgets:
-            record: dict = {"env": env, "table": name, "budget": budget, "payment": args.payment, **references}
+            record: dict = {"env": env, "table": name, "budget": budget, "payment": args.payment, "baseline": args.baseline}
+            record |= {"samples per context": args.samples, **references}
             for training in TRAININGS:
                 gaussian = best_network("gaussian", training, pools, rows, args, budget)
                 for learner, best in (("softmax", softmax[budget, training]), ("gaussian", gaussian)):
@@ -218,11 +243,12 @@ def measure_env(env: str, tables: list[tuple[str, np.ndarray]], args: argparse.N
 
 def report(records: list[dict]) -> str:
     """:return: A markdown table: per env, table and budget, each learner's deployed value on training / held-out contexts"""
-    header = ["env", "table", "payment", "samples", "log's most likely next item"]
+    header = ["env", "table", "payment", "baseline (samples per context)", "samples", "log's most likely next item"]
     header += [f"{learner} {training}" for learner in LEARNERS for training in TRAININGS]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for record in records:
-        cells = [record["env"], record["table"], record["payment"], f"{record['budget']:,}"]
+        cells = [record["env"], record["table"], record["payment"], f"{record['baseline']} ({record['samples per context']})"]
+        cells.append(f"{record['budget']:,}")
         cells.append(f"{record['modal train']:.2f} / {record['modal held out']:.2f}")
         for learner in LEARNERS:
             for training in TRAININGS:
@@ -243,7 +269,15 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--payment", choices=["exact", "sampled"], default="exact", help="Q*, or one response of the user drawn per sample"
     )
+    parser.add_argument(
+        "--baseline", choices=BASELINES, default="context-mean", help="each context's mean of its samples, or a value network"
+    )
     args = parser.parse_args(argv)
+    if args.baseline == "context-mean" and args.samples < 2:  # one sample's mean is itself: every advantage 0
+        parser.error(
+            f"--baseline context-mean with --samples {args.samples} learns nothing: a context's mean of one sample is that"
+            " sample, so every advantage is 0. Use --samples 2 or more, or --baseline critic."
+        )
     per_step = args.batch * args.samples
     partial = [budget for budget in args.budgets if budget % per_step]
     if partial:  # before Q* plans (a minute), not after

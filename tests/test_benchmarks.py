@@ -593,16 +593,24 @@ def synthetic_pool(n: int, seed: int):
 
 @pytest.mark.parametrize("learner", ["softmax", "gaussian"])
 @pytest.mark.parametrize(
-    ("training", "payment"), [("policy gradient", "exact"), ("policy gradient", "sampled"), ("supervised", "exact")]
+    ("training", "payment", "baseline", "samples"),
+    [
+        ("policy gradient", "exact", "context-mean", 8),
+        ("policy gradient", "sampled", "context-mean", 8),
+        ("policy gradient", "sampled", "critic", 1),
+        ("supervised", "exact", "context-mean", 8),
+    ],
 )
-def test_both_heads_learn_each_contexts_best_item_and_carry_it_to_held_out_contexts(learner, training, payment):
+def test_both_heads_learn_each_contexts_best_item_and_carry_it_to_held_out_contexts(
+    learner, training, payment, baseline, samples
+):
     import argparse
 
     from benchmarks.network_bandit import scored, trained_network
 
     pool, rows = synthetic_pool(256, seed=0)
     held_out, _ = synthetic_pool(128, seed=1)
-    args = argparse.Namespace(seed=0, batch=32, samples=8, std=0.3, payment=payment)
+    args = argparse.Namespace(seed=0, batch=256 // samples, samples=samples, std=0.3, payment=payment, baseline=baseline)
     untrained = trained_network(learner, training, pool, rows, args, steps=0, lr=1e-2)
     network = trained_network(learner, training, pool, rows, args, steps=300, lr=1e-2)
     before = scored(learner, untrained, held_out, rows, args.std)
@@ -614,15 +622,20 @@ def test_both_heads_learn_each_contexts_best_item_and_carry_it_to_held_out_conte
 def test_the_network_bandit_reports_train_and_held_out_and_refuses_partial_steps(tmp_path, capsys):
     from benchmarks.network_bandit import LEARNERS, TRAININGS, main, report
 
-    record = {"env": "e", "table": "t", "payment": "exact", "budget": 4096, "modal train": 0.9, "modal held out": 0.8}
+    record = {"env": "e", "table": "t", "payment": "exact", "baseline": "critic", "samples per context": 1, "budget": 4096}
+    record |= {"modal train": 0.9, "modal held out": 0.8}
     for learner in LEARNERS:
         for training in TRAININGS:
             name = f"{learner} {training}"
             record |= {f"{name} train": 0.5, f"{name} held out": 0.5, f"{name} lr": 1e-3}
-    assert report([record]).splitlines()[-1] == "| e | t | exact | 4,096 | 0.90 / 0.80 |" + " 0.50 / 0.50 (0.001) |" * 4
+    expected = "| e | t | exact | critic (1) | 4,096 | 0.90 / 0.80 |" + " 0.50 / 0.50 (0.001) |" * 4
+    assert report([record]).splitlines()[-1] == expected
     with pytest.raises(SystemExit):
         main(["--budgets", "4096", "1000", "--output", str(tmp_path / "out")])
     assert "--budgets [1000] are not whole numbers of steps of --batch × --samples = 256" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["--samples", "1", "--output", str(tmp_path / "out")])
+    assert "a context's mean of one sample is that sample" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
 
 
@@ -674,7 +687,9 @@ def test_the_network_bandit_command_measures_every_table_beside_one_softmax_and_
         assert all(record[key] == by_budget[record["budget"]][key] for key in record if key.startswith("softmax"))
         assert record["payment"] == "sampled" and record["modal train"] > 0.9  # a 2-gram log: its mode is Q*'s best
     lines = (out / "network_bandit.md").read_text().splitlines()
-    assert len(lines) == 2 + len(records) and lines[-1].startswith(f"| {env_id} | learned (run) | sampled | 512 |")
+    assert len(lines) == 2 + len(records) and lines[-1].startswith(
+        f"| {env_id} | learned (run) | sampled | context-mean (4) | 512 |"
+    )
 
 
 def test_learned_tables_are_named_by_their_run_folder_and_by_its_path_where_two_share_a_name(tmp_path):
