@@ -17,7 +17,9 @@ noise of a learner's single step but no error of a critic. With ``--baseline cri
 a value network of the context instead (SB3's separate 64 × 64 critic, trained beside the policy on
 the squared error to what each sample was paid, weighted 0.5 as A2C's ``vf_coef``), so that one
 sample per context learns, as A2C sees each state once. The deployed policy (the softmax's mode; the
-mean's nearest row) is scored on the training contexts and on a held-out draw from the log.
+mean's nearest row) is scored on the training contexts and on a held-out draw from the log. With
+``--optimiser a2c`` both learn with A2C's own optimiser instead of Adam: SB3's RMSprop (alpha 0.99,
+eps 1e-5) and the whole gradient clipped to norm 0.5.
 
 Each parameterisation also has a supervised twin at the same steps: cross-entropy on each context's
 best item, or the mean regressed onto the best item's row. With exact labels and no sampling
@@ -51,6 +53,8 @@ TRAININGS = ("policy gradient", "supervised")
 NET_ARCH = (64, 64)  # SB3's ActorCriticPolicy default, the benchmark's on the recommenders
 BASELINES = ("context-mean", "critic")
 VALUE_COEF = 0.5  # A2C's vf_coef
+OPTIMISERS = ("adam", "a2c")
+A2C_MAX_GRAD_NORM = 0.5  # A2C's max_grad_norm
 
 
 @dataclass
@@ -151,20 +155,25 @@ def loss_of(
 def trained_network(
     learner: str, training: str, pool: ContextPool, rows: th.Tensor | None, args: argparse.Namespace, steps: int, lr: float
 ) -> nn.Sequential:
-    """:return: The policy network after ``steps`` of Adam, each on ``args.batch`` contexts drawn from ``pool``"""
+    """:return: The policy network after ``steps`` of ``args.optimiser``, each on ``args.batch`` contexts from ``pool``"""
     th.manual_seed(args.seed)
     network = policy_network(pool.observations.shape[1], pool.values.shape[1] if learner == "softmax" else rows.shape[1])
     critic = None
     if training == "policy gradient" and args.baseline == "critic":
         critic = policy_network(pool.observations.shape[1], 1, head_gain=1.0)
     parameters = [*network.parameters(), *(critic.parameters() if critic is not None else ())]
-    optimiser = th.optim.Adam(parameters, lr=lr)
+    if args.optimiser == "a2c":  # A2C's defaults: RMSprop(alpha=0.99, eps=1e-5), as SB3's A2C builds it
+        optimiser: th.optim.Optimizer = th.optim.RMSprop(parameters, lr=lr, alpha=0.99, eps=1e-5, weight_decay=0)
+    else:
+        optimiser = th.optim.Adam(parameters, lr=lr)
     for _ in range(steps):
         batch = pool.take(th.randint(len(pool.keys), (args.batch,)))
         predicted = None if critic is None else critic(batch.observations)[:, 0]
         loss = loss_of(learner, training, network(batch.observations), batch, rows, args, predicted)
         optimiser.zero_grad()
         loss.backward()
+        if args.optimiser == "a2c":
+            nn.utils.clip_grad_norm_(parameters, A2C_MAX_GRAD_NORM)
         optimiser.step()
     return network
 
@@ -231,6 +240,7 @@ def measure_env(env: str, tables: list[tuple[str, np.ndarray]], args: argparse.N
         rows = th.as_tensor(table, dtype=th.float32)
         for budget in args.budgets:
             record: dict = {"env": env, "table": name, "budget": budget, "payment": args.payment, "baseline": args.baseline}
+            record["optimiser"] = args.optimiser
             record |= {"samples per context": args.samples, **references}
             for training in TRAININGS:
                 gaussian = best_network("gaussian", training, pools, rows, args, budget)
@@ -243,11 +253,16 @@ def measure_env(env: str, tables: list[tuple[str, np.ndarray]], args: argparse.N
 
 def report(records: list[dict]) -> str:
     """:return: A markdown table: per env, table and budget, each learner's deployed value on training / held-out contexts"""
-    header = ["env", "table", "payment", "baseline (samples per context)", "samples", "log's most likely next item"]
+    header = ["env", "table", "payment", "baseline (samples per context), optimiser", "samples", "log's most likely next item"]
     header += [f"{learner} {training}" for learner in LEARNERS for training in TRAININGS]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for record in records:
-        cells = [record["env"], record["table"], record["payment"], f"{record['baseline']} ({record['samples per context']})"]
+        cells = [
+            record["env"],
+            record["table"],
+            record["payment"],
+            f"{record['baseline']} ({record['samples per context']}), {record['optimiser']}",
+        ]
         cells.append(f"{record['budget']:,}")
         cells.append(f"{record['modal train']:.2f} / {record['modal held out']:.2f}")
         for learner in LEARNERS:
@@ -268,6 +283,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--held-out", type=int, default=1024, help="held-out contexts drawn from the log")
     parser.add_argument(
         "--payment", choices=["exact", "sampled"], default="exact", help="Q*, or one response of the user drawn per sample"
+    )
+    parser.add_argument(
+        "--optimiser", choices=OPTIMISERS, default="adam", help="Adam, or A2C's RMSprop with its gradient clipped to norm 0.5"
     )
     parser.add_argument(
         "--baseline", choices=BASELINES, default="context-mean", help="each context's mean of its samples, or a value network"

@@ -593,16 +593,17 @@ def synthetic_pool(n: int, seed: int):
 
 @pytest.mark.parametrize("learner", ["softmax", "gaussian"])
 @pytest.mark.parametrize(
-    ("training", "payment", "baseline", "samples"),
+    ("training", "payment", "baseline", "samples", "optimiser"),
     [
-        ("policy gradient", "exact", "context-mean", 8),
-        ("policy gradient", "sampled", "context-mean", 8),
-        ("policy gradient", "sampled", "critic", 1),
-        ("supervised", "exact", "context-mean", 8),
+        ("policy gradient", "exact", "context-mean", 8, "adam"),
+        ("policy gradient", "sampled", "context-mean", 8, "adam"),
+        ("policy gradient", "sampled", "critic", 1, "adam"),
+        ("policy gradient", "sampled", "critic", 1, "a2c"),
+        ("supervised", "exact", "context-mean", 8, "adam"),
     ],
 )
 def test_both_heads_learn_each_contexts_best_item_and_carry_it_to_held_out_contexts(
-    learner, training, payment, baseline, samples
+    learner, training, payment, baseline, samples, optimiser
 ):
     import argparse
 
@@ -611,8 +612,10 @@ def test_both_heads_learn_each_contexts_best_item_and_carry_it_to_held_out_conte
     pool, rows = synthetic_pool(256, seed=0)
     held_out, _ = synthetic_pool(128, seed=1)
     args = argparse.Namespace(seed=0, batch=256 // samples, samples=samples, std=0.3, payment=payment, baseline=baseline)
-    untrained = trained_network(learner, training, pool, rows, args, steps=0, lr=1e-2)
-    network = trained_network(learner, training, pool, rows, args, steps=300, lr=1e-2)
+    args.optimiser = optimiser
+    lr = 3e-3 if optimiser == "a2c" else 1e-2  # RMSprop's steps at 1e-2 overshoot the softmax here (0.87 deployed)
+    untrained = trained_network(learner, training, pool, rows, args, steps=0, lr=lr)
+    network = trained_network(learner, training, pool, rows, args, steps=300, lr=lr)
     before = scored(learner, untrained, held_out, rows, args.std)
     after = scored(learner, network, held_out, rows, args.std)
     assert before["deployed"] < 0.7 < 0.9 < after["deployed"]  # a flipped advantage or a lost gradient stays below
@@ -623,12 +626,12 @@ def test_the_network_bandit_reports_train_and_held_out_and_refuses_partial_steps
     from benchmarks.network_bandit import LEARNERS, TRAININGS, main, report
 
     record = {"env": "e", "table": "t", "payment": "exact", "baseline": "critic", "samples per context": 1, "budget": 4096}
-    record |= {"modal train": 0.9, "modal held out": 0.8}
+    record |= {"optimiser": "a2c", "modal train": 0.9, "modal held out": 0.8}
     for learner in LEARNERS:
         for training in TRAININGS:
             name = f"{learner} {training}"
             record |= {f"{name} train": 0.5, f"{name} held out": 0.5, f"{name} lr": 1e-3}
-    expected = "| e | t | exact | critic (1) | 4,096 | 0.90 / 0.80 |" + " 0.50 / 0.50 (0.001) |" * 4
+    expected = "| e | t | exact | critic (1), a2c | 4,096 | 0.90 / 0.80 |" + " 0.50 / 0.50 (0.001) |" * 4
     assert report([record]).splitlines()[-1] == expected
     with pytest.raises(SystemExit):
         main(["--budgets", "4096", "1000", "--output", str(tmp_path / "out")])
@@ -688,7 +691,7 @@ def test_the_network_bandit_command_measures_every_table_beside_one_softmax_and_
         assert record["payment"] == "sampled" and record["modal train"] > 0.9  # a 2-gram log: its mode is Q*'s best
     lines = (out / "network_bandit.md").read_text().splitlines()
     assert len(lines) == 2 + len(records) and lines[-1].startswith(
-        f"| {env_id} | learned (run) | sampled | context-mean (4) | 512 |"
+        f"| {env_id} | learned (run) | sampled | context-mean (4), adam | 512 |"
     )
 
 
