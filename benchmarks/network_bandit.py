@@ -13,7 +13,9 @@ batch of training contexts and a few samples in each, with the same estimator (a
 baseline) and optimiser (Adam, at the best of the same rates by the training contexts' expected
 value) for both. With ``--payment sampled`` a sample pays one response of the user drawn from the
 env's model, followed or ignored, valued under the optimal continuation: Q* in expectation, with the
-noise of a learner's single step but no error of a critic. With ``--baseline critic`` the baseline is
+noise of a learner's single step but no error of a critic. With ``--payment reward`` (the ``-followed``
+domains only) a sample pays the step's own reward instead, 1 if the drawn response follows the
+recommendation and 0 if not, unscaled: what A2C sees at γ = 0. With ``--baseline critic`` the baseline is
 a value network of the context instead (SB3's separate 64 × 64 critic, trained beside the policy on
 the squared error to what each sample was paid, weighted 0.5 as A2C's ``vf_coef``), so that one
 sample per context learns, as A2C sees each state once. The deployed policy (the softmax's mode; the
@@ -80,11 +82,14 @@ class ContextPool:
         """
         :param actions: ``(n, samples)`` items recommended in these contexts
         :param payment: ``"exact"``: Q*; ``"sampled"``: one response of the user drawn, its value under the
-            optimal continuation (Q* in expectation, as a learner's single step sees it)
+            optimal continuation (Q* in expectation, as a learner's single step sees it); ``"reward"``: that
+            response's own reward under ``reward="followed"`` (1 if followed, else 0)
         """
         if payment == "exact":
             return self.values.gather(1, actions)
         followed = th.rand(actions.shape) < self.acceptance.gather(1, actions)
+        if payment == "reward":
+            return followed.float()
         return th.where(followed, self.followed.gather(1, actions), self.ignored.gather(1, actions))
 
 
@@ -224,6 +229,11 @@ def modal_value(pool: ContextPool) -> float:
 def measure_env(env: str, tables: list[tuple[str, np.ndarray]], args: argparse.Namespace) -> list[dict]:
     """:return: One record per table and budget: every learner's and training's scores, beside the log's reference"""
     recommender = bandit_recommender(env)
+    if args.payment == "reward" and recommender.reward != "followed":  # before Q* plans
+        raise SystemExit(
+            f"--payment reward pays 1 for a followed recommendation and 0 otherwise, the reward of the -followed domains;"
+            f" {env} pays reward={recommender.reward!r}. Use --payment sampled there."
+        )
     tables = bandit_tables(recommender.model, tables)
     pool = context_pool(recommender, args.contexts + args.held_out, args.seed)
     pools = pool.take(slice(0, args.contexts)), pool.take(slice(args.contexts, args.contexts + args.held_out))
@@ -282,7 +292,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--contexts", type=int, default=4096, help="training contexts drawn from the log")
     parser.add_argument("--held-out", type=int, default=1024, help="held-out contexts drawn from the log")
     parser.add_argument(
-        "--payment", choices=["exact", "sampled"], default="exact", help="Q*, or one response of the user drawn per sample"
+        "--payment",
+        choices=["exact", "sampled", "reward"],
+        default="exact",
+        help="Q*; one response of the user drawn per sample, valued by Q*; or that response's own reward (-followed only)",
     )
     parser.add_argument(
         "--optimiser", choices=OPTIMISERS, default="adam", help="Adam, or A2C's RMSprop with its gradient clipped to norm 0.5"

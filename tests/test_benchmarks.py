@@ -653,6 +653,9 @@ def test_a_sampled_payment_is_one_of_the_two_responses_and_q_star_on_average():
     followed, ignored = pool.followed.gather(1, actions), pool.ignored.gather(1, actions)
     assert bool(((paid == followed) | (paid == ignored)).all()) and 0.45 < float((paid == followed).float().mean()) < 0.55
     assert th.allclose(paid.mean(1), pool.values.gather(1, actions).mean(1), atol=0.1)
+    th.manual_seed(0)
+    reward = pool.paid(actions, "reward")  # the step's own reward: 1 where that same draw followed
+    assert th.equal(reward, (paid == followed).float())
 
 
 def test_the_network_bandit_command_measures_every_table_beside_one_softmax_and_writes_its_report(tmp_path):
@@ -693,6 +696,21 @@ def test_the_network_bandit_command_measures_every_table_beside_one_softmax_and_
     assert len(lines) == 2 + len(records) and lines[-1].startswith(
         f"| {env_id} | learned (run) | sampled | context-mean (4), adam | 512 |"
     )
+
+
+def test_the_network_bandit_refuses_to_pay_the_step_reward_on_a_domain_that_pays_items(tmp_path):
+    import gymnasium as gym
+    import pandas as pd
+
+    from benchmarks.network_bandit import main
+    from sb3_pgra import NGramRecommenderEnv
+    from sb3_pgra.envs import build_click_model
+
+    log = pd.DataFrame({"session": np.repeat(np.arange(4), 2), "item": list("abbaabba"), "t": [0, 1] * 4})
+    model = build_click_model(log, order_col="t", n=2, min_clicks=0)
+    gym.register("sb3_pgra_tests/TwoItemsPaid-v0", entry_point=lambda: NGramRecommenderEnv(model, reward="item"))
+    with pytest.raises(SystemExit, match=r"reward='item'\. Use --payment sampled there"):
+        main(["--envs", "sb3_pgra_tests/TwoItemsPaid-v0", "--payment", "reward", "--output", str(tmp_path / "out")])
 
 
 def test_learned_tables_are_named_by_their_run_folder_and_by_its_path_where_two_share_a_name(tmp_path):
