@@ -47,7 +47,15 @@ from sb3_pgra.envs.planning import planned_outcome_values
 from sb3_pgra.envs.responses import context_rows, logged_contexts, next_item_probabilities
 from sb3_pgra.envs.transfer import RETURN_TOLERANCE
 
-from .bandit_budget import EXPECTED_SAMPLES, add_bandit_arguments, bandit_recommender, bandit_tables, nearest, run_bandit
+from .bandit_budget import (
+    EXPECTED_SAMPLES,
+    add_bandit_arguments,
+    bandit_recommender,
+    bandit_tables,
+    nearest,
+    run_bandit,
+    tables_by_env,
+)
 from .gaussian_reach import scaled_values
 
 LEARNERS = ("softmax", "gaussian")
@@ -229,17 +237,18 @@ def modal_value(pool: ContextPool) -> float:
 def measure_env(env: str, tables: list[tuple[str, np.ndarray]], args: argparse.Namespace) -> list[dict]:
     """:return: One record per table and budget: every learner's and training's scores, beside the log's reference"""
     recommender = bandit_recommender(env)
-    if args.payment == "reward" and recommender.reward != "followed":  # before Q* plans
-        raise SystemExit(
-            f"--payment reward pays 1 for a followed recommendation and 0 otherwise, the reward of the -followed domains;"
-            f" {env} pays reward={recommender.reward!r}. Use --payment sampled there."
-        )
     tables = bandit_tables(recommender.model, tables)
     pool = context_pool(recommender, args.contexts + args.held_out, args.seed)
     pools = pool.take(slice(0, args.contexts)), pool.take(slice(args.contexts, args.contexts + args.held_out))
     seen = set(pools[0].keys)
     unseen = sum(key not in seen for key in pools[1].keys) / max(len(pools[1].keys), 1)
     references = {"modal train": modal_value(pools[0]), "modal held out": modal_value(pools[1]), "held out unseen": unseen}
+    settings = {
+        "payment": args.payment,
+        "baseline": args.baseline,
+        "optimiser": args.optimiser,
+        "samples per context": args.samples,
+    }
     records = []
     softmax = {  # the softmax reads no table: trained once per budget, reported beside every table
         (budget, training): best_network("softmax", training, pools, None, args, budget)
@@ -249,9 +258,7 @@ def measure_env(env: str, tables: list[tuple[str, np.ndarray]], args: argparse.N
     for name, table in tables:
         rows = th.as_tensor(table, dtype=th.float32)
         for budget in args.budgets:
-            record: dict = {"env": env, "table": name, "budget": budget, "payment": args.payment, "baseline": args.baseline}
-            record["optimiser"] = args.optimiser
-            record |= {"samples per context": args.samples, **references}
+            record: dict = {"env": env, "table": name, "budget": budget, **settings, **references}
             for training in TRAININGS:
                 gaussian = best_network("gaussian", training, pools, rows, args, budget)
                 for learner, best in (("softmax", softmax[budget, training]), ("gaussian", gaussian)):
@@ -313,6 +320,16 @@ def main(argv: list[str] | None = None) -> None:
     partial = [budget for budget in args.budgets if budget % per_step]
     if partial:  # before Q* plans (a minute), not after
         parser.error(f"--budgets {partial} are not whole numbers of steps of --batch × --samples = {per_step}.")
+    if args.payment == "reward":  # every env before any Q* plans, not one after another's results
+        paid_otherwise = {
+            env: reward for env in tables_by_env(args) if (reward := bandit_recommender(env).reward) != "followed"
+        }
+        if paid_otherwise:
+            parser.error(
+                "--payment reward pays 1 for a followed recommendation and 0 otherwise, the reward of the -followed domains;"
+                f" {', '.join(f'{env} pays reward={reward!r}' for env, reward in paid_otherwise.items())}."
+                " Use --payment sampled there."
+            )
     run_bandit(args, measure_env, report, "network_bandit")
 
 

@@ -698,7 +698,7 @@ def test_the_network_bandit_command_measures_every_table_beside_one_softmax_and_
     )
 
 
-def test_the_network_bandit_refuses_to_pay_the_step_reward_on_a_domain_that_pays_items(tmp_path):
+def test_the_network_bandit_refuses_to_pay_the_step_reward_on_a_domain_that_pays_items(tmp_path, capsys):
     import gymnasium as gym
     import pandas as pd
 
@@ -709,8 +709,10 @@ def test_the_network_bandit_refuses_to_pay_the_step_reward_on_a_domain_that_pays
     log = pd.DataFrame({"session": np.repeat(np.arange(4), 2), "item": list("abbaabba"), "t": [0, 1] * 4})
     model = build_click_model(log, order_col="t", n=2, min_clicks=0)
     gym.register("sb3_pgra_tests/TwoItemsPaid-v0", entry_point=lambda: NGramRecommenderEnv(model, reward="item"))
-    with pytest.raises(SystemExit, match=r"reward='item'\. Use --payment sampled there"):
+    with pytest.raises(SystemExit):
         main(["--envs", "sb3_pgra_tests/TwoItemsPaid-v0", "--payment", "reward", "--output", str(tmp_path / "out")])
+    assert "sb3_pgra_tests/TwoItemsPaid-v0 pays reward='item'. Use --payment sampled there" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
 
 
 def test_learned_tables_are_named_by_their_run_folder_and_by_its_path_where_two_share_a_name(tmp_path):

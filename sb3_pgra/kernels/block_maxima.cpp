@@ -110,7 +110,8 @@ static inline void score_block(const float* matrix, long ld, long blocks, long b
 // broadcasts its queries' entries, and its sums stay in registers. 4 queries x 2 vectors, each entry broadcast
 // from the queries as it is used: 6 loads for 8 multiply-adds. Left to itself, GCC hoists the broadcasts out of
 // the action loop (they do not change along it), spills them to the stack, and every multiply-add loads its
-// broadcast again: 9 full-width loads for 8 multiply-adds, which bound Zen 1's two 128-bit load ports. Measured
+// broadcast again (the 8 x 1 tile: 9 full-width loads for 8 multiply-adds, bound by Zen 1's two 128-bit load
+// ports). Measured
 // on Zen 1 (benchmarks/RESULTS.md, "The exact mapping on a Zen 1 machine with 8 MiB of L3"): 1.06-1.10x the
 // 8 x 1 tile with folded broadcasts, which was 1.3-1.5x the 2 x 4 tile on Zen 3 ("The exact mapping on an AVX2
 // machine, near its floor").
