@@ -49,7 +49,7 @@ def visited_states(model, env: NGramRecommenderEnv, seed: int, episodes: int) ->
         done = False
         while not done:
             observations.append(obs)
-            contexts.append(list(env._context))
+            contexts.append(list(env.context))
             obs, _, terminated, truncated, _ = env.step(int(deployed_actions(model, obs[None])[0]))
             done = terminated or truncated
     return np.stack(observations), contexts

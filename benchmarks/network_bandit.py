@@ -19,7 +19,9 @@ recommendation and 0 if not, unscaled: what A2C sees at γ = 0. With ``--baselin
 a value network of the context instead (SB3's separate 64 × 64 critic, trained beside the policy on
 the squared error to what each sample was paid, weighted 0.5 as A2C's ``vf_coef``), so that one
 sample per context learns, as A2C sees each state once. The deployed policy (the softmax's mode; the
-mean's nearest row) is scored on the training contexts and on a held-out draw from the log. With
+mean's nearest row) is scored on the training contexts and on a held-out draw from the log, and played
+in the env itself on the benchmark evaluation's episodes (``--episodes``), where the states are the
+ones the policy's own recommendations lead to, not the log's. With
 ``--optimiser a2c`` both learn with A2C's own optimiser instead of Adam: SB3's RMSprop (alpha 0.99,
 eps 1e-5) and the whole gradient clipped to norm 0.5.
 
@@ -57,6 +59,7 @@ from .bandit_budget import (
     tables_by_env,
 )
 from .gaussian_reach import scaled_values
+from .references import evaluate_policy_returns, most_likely_next
 
 LEARNERS = ("softmax", "gaussian")
 TRAININGS = ("policy gradient", "supervised")
@@ -191,21 +194,59 @@ def trained_network(
     return network
 
 
+def deployed_items(learner: str, head: th.Tensor, rows: th.Tensor | None) -> th.Tensor:
+    """:return: ``(n,)`` the items a batch of head outputs deploys: the softmax's mode, or the tanh mean's nearest row"""
+    return head.argmax(1) if learner == "softmax" else nearest(rows)(th.tanh(head))
+
+
 @th.no_grad()
 def scored(learner: str, network: nn.Sequential, pool: ContextPool, rows: th.Tensor | None, std: float) -> dict[str, float]:
     """:return: The deployed item's value (the mode; the mean's nearest row) and the policy's expected value over ``pool``"""
     head = network(pool.observations)
+    deployed = deployed_items(learner, head, rows)
     if learner == "softmax":
-        deployed = head.argmax(1)
         expected = (th.softmax(head, 1) * pool.values).sum(1)
     else:
         mean = th.tanh(head)
         n, d = mean.shape
-        to_items = nearest(rows)
-        deployed = to_items(mean)
-        samples = to_items((mean[:, None] + std * th.randn(n, EXPECTED_SAMPLES, d)).reshape(-1, d)).reshape(n, -1)
+        samples = nearest(rows)((mean[:, None] + std * th.randn(n, EXPECTED_SAMPLES, d)).reshape(-1, d)).reshape(n, -1)
         expected = pool.values.gather(1, samples).mean(1)
     return {"deployed": float(pool.values.gather(1, deployed[:, None]).mean()), "expected": float(expected.mean())}
+
+
+@th.no_grad()
+def played_in_env(
+    learner: str,
+    network: nn.Module,
+    rows: th.Tensor | None,
+    recommender: NGramRecommenderEnv,
+    seen: set[tuple[int, ...]],
+    seed: int,
+    episodes: int,
+) -> dict[str, float]:
+    """
+    :param seen: The training contexts
+    :return: The deployed policy played in the env on the benchmark evaluation's episodes of ``seed``: its mean
+        ``env return``; ``env followed``, the share of its recommendations followed; ``env best acceptance``, the
+        mean over the states it visits of the largest chance any item is followed there; ``env unseen``, the share
+        of those states that are not among ``seen``
+    """
+    visited, best = [], []
+
+    def policy(env: NGramRecommenderEnv) -> int:
+        visited.append(env.context)
+        best.append(float(env.acceptance_probabilities().max()))
+        observation = th.as_tensor(env.model.observations(np.asarray(env.context)), dtype=th.float32)
+        return int(deployed_items(learner, network(observation[None]), rows)[0])
+
+    played = evaluate_policy_returns(recommender, policy, seed, episodes)
+    unseen = sum(context not in seen for context in visited) / len(visited)
+    return {
+        "env return": played["return"],
+        "env followed": played["followed"],
+        "env best acceptance": float(np.mean(best)),
+        "env unseen": unseen,
+    }
 
 
 def best_network(
@@ -215,18 +256,27 @@ def best_network(
     rows: th.Tensor | None,
     args: argparse.Namespace,
     budget: int,
+    recommender: NGramRecommenderEnv | None = None,
 ) -> dict[str, float]:
-    """:return: Training and held-out scores at the rate whose training contexts' expected value is highest, and that rate"""
+    """
+    :param recommender: The env the chosen network plays ``args.episodes`` in (:func:`played_in_env`); ``None``: none
+    :return: Training and held-out scores at the rate whose training contexts' expected value is highest, and that rate
+    """
     steps = budget // (args.batch * args.samples)
     training_pool, held_out = pools
-    runs = []
+    runs, networks = [], []
     for lr in args.lrs:
         network = trained_network(learner, training, training_pool, rows, args, steps, lr)
         on_training = scored(learner, network, training_pool, rows, args.std)
         on_held_out = scored(learner, network, held_out, rows, args.std)
         train, held = on_training["deployed"], on_held_out["deployed"]
         runs.append({"train": train, "held out": held, "expected": on_training["expected"], "lr": lr})
-    return max(runs, key=lambda run: run["expected"])
+        networks.append(network)
+    chosen = max(range(len(runs)), key=lambda index: runs[index]["expected"])
+    if recommender is None or not args.episodes:
+        return runs[chosen]
+    seen = set(training_pool.keys)
+    return runs[chosen] | played_in_env(learner, networks[chosen], rows, recommender, seen, args.seed, args.episodes)
 
 
 def modal_value(pool: ContextPool) -> float:
@@ -243,6 +293,9 @@ def measure_env(env: str, tables: list[tuple[str, np.ndarray]], args: argparse.N
     seen = set(pools[0].keys)
     unseen = sum(key not in seen for key in pools[1].keys) / max(len(pools[1].keys), 1)
     references = {"modal train": modal_value(pools[0]), "modal held out": modal_value(pools[1]), "held out unseen": unseen}
+    if args.episodes:  # the log's most likely next item, played on the same episodes as the learners
+        played = evaluate_policy_returns(recommender, most_likely_next, args.seed, args.episodes)
+        references["modal env return"] = played["return"]
     settings = {
         "payment": args.payment,
         "baseline": args.baseline,
@@ -251,7 +304,7 @@ def measure_env(env: str, tables: list[tuple[str, np.ndarray]], args: argparse.N
     }
     records = []
     softmax = {  # the softmax reads no table: trained once per budget, reported beside every table
-        (budget, training): best_network("softmax", training, pools, None, args, budget)
+        (budget, training): best_network("softmax", training, pools, None, args, budget, recommender)
         for budget in args.budgets
         for training in TRAININGS
     }
@@ -260,7 +313,7 @@ def measure_env(env: str, tables: list[tuple[str, np.ndarray]], args: argparse.N
         for budget in args.budgets:
             record: dict = {"env": env, "table": name, "budget": budget, **settings, **references}
             for training in TRAININGS:
-                gaussian = best_network("gaussian", training, pools, rows, args, budget)
+                gaussian = best_network("gaussian", training, pools, rows, args, budget, recommender)
                 for learner, best in (("softmax", softmax[budget, training]), ("gaussian", gaussian)):
                     record.update({f"{learner} {training} {key}": value for key, value in best.items()})
             records.append(record)
@@ -269,8 +322,12 @@ def measure_env(env: str, tables: list[tuple[str, np.ndarray]], args: argparse.N
 
 
 def report(records: list[dict]) -> str:
-    """:return: A markdown table: per env, table and budget, each learner's deployed value on training / held-out contexts"""
+    """
+    :return: A markdown table: per env, table and budget, each learner's deployed value on training / held-out contexts
+        (its rate), and where it was played in the env, its return there
+    """
     header = ["env", "table", "payment", "baseline (samples per context), optimiser", "samples", "log's most likely next item"]
+    # each cell: deployed value on training / held-out contexts, then "; env R" where the policy was played in the env
     header += [f"{learner} {training}" for learner in LEARNERS for training in TRAININGS]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for record in records:
@@ -281,13 +338,19 @@ def report(records: list[dict]) -> str:
             f"{record['baseline']} ({record['samples per context']}), {record['optimiser']}",
         ]
         cells.append(f"{record['budget']:,}")
-        cells.append(f"{record['modal train']:.2f} / {record['modal held out']:.2f}")
+        cells.append(f"{record['modal train']:.2f} / {record['modal held out']:.2f}" + in_env(record, "modal"))
         for learner in LEARNERS:
             for training in TRAININGS:
                 key = f"{learner} {training}"
-                cells.append(f"{record[f'{key} train']:.2f} / {record[f'{key} held out']:.2f} ({record[f'{key} lr']:g})")
+                cell = f"{record[f'{key} train']:.2f} / {record[f'{key} held out']:.2f} ({record[f'{key} lr']:g})"
+                cells.append(cell + in_env(record, key))
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def in_env(record: dict, key: str) -> str:
+    """:return: ``"; env R"``, the return of ``key``'s policy played in the env, or nothing where it was not played"""
+    return f"; env {record[f'{key} env return']:.2f}" if f"{key} env return" in record else ""
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -298,6 +361,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--samples", type=int, default=8, help="samples per context and step")
     parser.add_argument("--contexts", type=int, default=4096, help="training contexts drawn from the log")
     parser.add_argument("--held-out", type=int, default=1024, help="held-out contexts drawn from the log")
+    parser.add_argument(
+        "--episodes", type=int, default=100, help="evaluation episodes each chosen policy plays in the env (0: none)"
+    )
     parser.add_argument(
         "--payment",
         choices=["exact", "sampled", "reward"],

@@ -73,7 +73,7 @@ def planned_policies(env: NGramRecommenderEnv) -> tuple[dict[str, Policy], float
     policies = {
         "planning optimum": PlannedPolicy(horizon_plan),
         "planning optimum (γ-discounted)": PlannedPolicy(discounted_plan),
-        "one-step optimum": lambda e: one_step_plan.action(e._context, 0),
+        "one-step optimum": lambda e: one_step_plan.action(list(e.context), 0),
     }
     return policies, horizon_plan.start_value
 

@@ -237,6 +237,11 @@ class NGramRecommenderEnv(gym.Env):
         return 1.0 if self.reward == "followed" else 0.0
 
     @property
+    def context(self) -> tuple[int, ...]:
+        """The last n-1 tokens, oldest first (the start token pads a fresh session): what the user model conditions on"""
+        return tuple(self._context)
+
+    @property
     def item_ids(self) -> np.ndarray:
         """Raw item id of every action id."""
         return self.model.item_ids
