@@ -118,12 +118,15 @@ def context_pool(recommender: NGramRecommenderEnv, n_contexts: int, seed: int) -
     return ContextPool(observations, scaled_values(q), th.as_tensor(modal), keys, followed, ignored, acceptance)
 
 
-def policy_network(observation_size: int, outputs: int, head_gain: float = 0.01) -> nn.Sequential:
+def policy_network(
+    observation_size: int, outputs: int, head_gain: float = 0.01, net_arch: tuple[int, ...] = NET_ARCH
+) -> nn.Sequential:
     """
     :param head_gain: The last layer's orthogonal gain: SB3's 0.01 for an action head, 1 for the value head
+    :param net_arch: The hidden layers' widths
     :return: SB3's actor (or critic) network and its head: tanh MLP, orthogonal weights (gain √2)
     """
-    network = nn.Sequential(*create_mlp(observation_size, outputs, list(NET_ARCH), activation_fn=nn.Tanh))
+    network = nn.Sequential(*create_mlp(observation_size, outputs, list(net_arch), activation_fn=nn.Tanh))
     layers = [module for module in network if isinstance(module, nn.Linear)]
     for layer in layers[:-1]:
         ActorCriticPolicy.init_weights(layer, gain=np.sqrt(2))
@@ -173,10 +176,11 @@ def trained_network(
 ) -> nn.Sequential:
     """:return: The policy network after ``steps`` of ``args.optimiser``, each on ``args.batch`` contexts from ``pool``"""
     th.manual_seed(args.seed)
-    network = policy_network(pool.observations.shape[1], pool.values.shape[1] if learner == "softmax" else rows.shape[1])
+    outputs = pool.values.shape[1] if learner == "softmax" else rows.shape[1]
+    network = policy_network(pool.observations.shape[1], outputs, net_arch=tuple(args.net_arch))
     critic = None
     if training == "policy gradient" and args.baseline == "critic":
-        critic = policy_network(pool.observations.shape[1], 1, head_gain=1.0)
+        critic = policy_network(pool.observations.shape[1], 1, head_gain=1.0, net_arch=tuple(args.net_arch))
     parameters = [*network.parameters(), *(critic.parameters() if critic is not None else ())]
     if args.optimiser == "a2c":  # A2C's defaults: RMSprop(alpha=0.99, eps=1e-5), as SB3's A2C builds it
         optimiser: th.optim.Optimizer = th.optim.RMSprop(parameters, lr=lr, alpha=0.99, eps=1e-5, weight_decay=0)
@@ -297,6 +301,7 @@ def measure_env(env: str, tables: list[tuple[str, np.ndarray]], args: argparse.N
         played = evaluate_policy_returns(recommender, most_likely_next, args.seed, args.episodes)
         references["modal env return"] = played["return"]
     settings = {
+        "net arch": list(args.net_arch),
         "payment": args.payment,
         "baseline": args.baseline,
         "optimiser": args.optimiser,
@@ -326,7 +331,8 @@ def report(records: list[dict]) -> str:
     :return: A markdown table: per env, table and budget, each learner's deployed value on training / held-out contexts
         (its rate), and where it was played in the env, its return there
     """
-    header = ["env", "table", "payment", "baseline (samples per context), optimiser", "samples", "log's most likely next item"]
+    header = ["env", "table", "payment", "baseline (samples per context), optimiser, network", "samples"]
+    header.append("log's most likely next item")
     # each cell: deployed value on training / held-out contexts, then "; env R" where the policy was played in the env
     header += [f"{learner} {training}" for learner in LEARNERS for training in TRAININGS]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
@@ -335,7 +341,8 @@ def report(records: list[dict]) -> str:
             record["env"],
             record["table"],
             record["payment"],
-            f"{record['baseline']} ({record['samples per context']}), {record['optimiser']}",
+            f"{record['baseline']} ({record['samples per context']}), {record['optimiser']}, "
+            + "×".join(map(str, record["net arch"])),
         ]
         cells.append(f"{record['budget']:,}")
         cells.append(f"{record['modal train']:.2f} / {record['modal held out']:.2f}" + in_env(record, "modal"))
@@ -361,6 +368,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--samples", type=int, default=8, help="samples per context and step")
     parser.add_argument("--contexts", type=int, default=4096, help="training contexts drawn from the log")
     parser.add_argument("--held-out", type=int, default=1024, help="held-out contexts drawn from the log")
+    parser.add_argument(
+        "--net-arch", nargs="+", type=int, default=list(NET_ARCH), help="the policy's (and critic's) hidden widths"
+    )
     parser.add_argument(
         "--episodes", type=int, default=100, help="evaluation episodes each chosen policy plays in the env (0: none)"
     )

@@ -612,7 +612,7 @@ def test_both_heads_learn_each_contexts_best_item_and_carry_it_to_held_out_conte
     pool, rows = synthetic_pool(256, seed=0)
     held_out, _ = synthetic_pool(128, seed=1)
     args = argparse.Namespace(seed=0, batch=256 // samples, samples=samples, std=0.3, payment=payment, baseline=baseline)
-    args.optimiser = optimiser
+    args.optimiser, args.net_arch = optimiser, [64, 64]
     lr = 3e-3 if optimiser == "a2c" else 1e-2  # RMSprop's steps at 1e-2 overshoot the softmax here (0.87 deployed)
     untrained = trained_network(learner, training, pool, rows, args, steps=0, lr=lr)
     network = trained_network(learner, training, pool, rows, args, steps=300, lr=lr)
@@ -626,12 +626,12 @@ def test_the_network_bandit_reports_train_and_held_out_and_refuses_partial_steps
     from benchmarks.network_bandit import LEARNERS, TRAININGS, main, report
 
     record = {"env": "e", "table": "t", "payment": "exact", "baseline": "critic", "samples per context": 1, "budget": 4096}
-    record |= {"optimiser": "a2c", "modal train": 0.9, "modal held out": 0.8}
+    record |= {"optimiser": "a2c", "net arch": [64, 64], "modal train": 0.9, "modal held out": 0.8}
     for learner in LEARNERS:
         for training in TRAININGS:
             name = f"{learner} {training}"
             record |= {f"{name} train": 0.5, f"{name} held out": 0.5, f"{name} lr": 1e-3}
-    expected = "| e | t | exact | critic (1), a2c | 4,096 | 0.90 / 0.80 |" + " 0.50 / 0.50 (0.001) |" * 4
+    expected = "| e | t | exact | critic (1), a2c, 64×64 | 4,096 | 0.90 / 0.80 |" + " 0.50 / 0.50 (0.001) |" * 4
     assert report([record]).splitlines()[-1] == expected
     with pytest.raises(SystemExit):
         main(["--budgets", "4096", "1000", "--output", str(tmp_path / "out")])
@@ -664,7 +664,7 @@ def test_the_network_bandit_command_measures_every_table_beside_one_softmax_and_
     import gymnasium as gym
     import pandas as pd
 
-    from benchmarks.network_bandit import main
+    from benchmarks.network_bandit import LEARNERS, TRAININGS, main
     from sb3_pgra import NGramRecommenderEnv
     from sb3_pgra.envs import BoostResponse, build_click_model
 
@@ -679,9 +679,29 @@ def test_the_network_bandit_command_measures_every_table_beside_one_softmax_and_
     (run / "result.json").write_text(json.dumps({"env": env_id}))
     np.save(run / "table.npy", np.array([[-1.0], [-0.9], [0.9], [1.0]]))
     out = tmp_path / "out"
-    argv = ["--envs", "--runs", str(run), "--contexts", "64", "--held-out", "32", "--budgets", "256", "512"]
-    main([*argv, "--batch", "8", "--samples", "4", "--lrs", "0.01", "--payment", "sampled", "--output", str(out)])
+    argv = ["--envs", "--runs", str(run), "--contexts", "64", "--held-out", "32", "--budgets", "256", "512", "--episodes", "9"]
+    main(
+        [
+            *argv,
+            "--batch",
+            "8",
+            "--samples",
+            "4",
+            "--lrs",
+            "0.01",
+            "--payment",
+            "sampled",
+            "--net-arch",
+            "32",
+            "32",
+            "--output",
+            str(out),
+        ]
+    )
     records = json.loads((out / "network_bandit.json").read_text())
+    for record in records:  # every chosen policy played in the env, beside the log's mode on the same episodes
+        assert record["modal env return"] > 0 and 0 < record["gaussian policy gradient env followed"] <= 1
+        assert all(0 <= record[f"{learner} {training} env unseen"] < 1 for learner in LEARNERS for training in TRAININGS)
     assert [(r["table"], r["budget"]) for r in records] == [
         ("item features, scaled into the box", 256),
         ("item features, scaled into the box", 512),
@@ -694,8 +714,45 @@ def test_the_network_bandit_command_measures_every_table_beside_one_softmax_and_
         assert record["payment"] == "sampled" and record["modal train"] > 0.9  # a 2-gram log: its mode is Q*'s best
     lines = (out / "network_bandit.md").read_text().splitlines()
     assert len(lines) == 2 + len(records) and lines[-1].startswith(
-        f"| {env_id} | learned (run) | sampled | context-mean (4), adam | 512 |"
+        f"| {env_id} | learned (run) | sampled | context-mean (4), adam, 32×32 | 512 |"
     )
+    assert lines[-1].count("; env ") == 5  # the log's mode and each of the four policies
+
+
+@pytest.mark.parametrize("learner", ["softmax", "gaussian"])
+def test_a_policy_played_in_the_env_scores_its_own_episodes_and_counts_the_states_training_never_saw(learner):
+    import pandas as pd
+    import torch as th
+
+    from benchmarks.network_bandit import played_in_env
+    from benchmarks.references import evaluate_policy_returns
+    from benchmarks.runner import evaluation_seed
+    from sb3_pgra import NGramRecommenderEnv
+    from sb3_pgra.envs import BoostResponse, build_click_model
+
+    log = pd.DataFrame({"session": np.repeat(np.arange(6), 2), "item": list("abcdabcdabab"), "t": [0, 1] * 6})
+    model = build_click_model(log, order_col="t", n=2, min_clicks=0, features={k: [float(i)] for i, k in enumerate("abcd")})
+    env = NGramRecommenderEnv(model, response=BoostResponse(3.0, 0.1), reward="followed")
+    rows = th.tensor([[-1.0], [-0.3], [0.3], [1.0]])
+    network = th.nn.Linear(1, 4 if learner == "softmax" else 1)  # reads nothing: one item in every state
+    with th.no_grad():
+        network.weight.zero_()
+        network.bias.copy_(th.tensor([0.0, 5.0, 0.0, 0.0]) if learner == "softmax" else th.tensor([-0.2]))
+    item = 1  # b: the softmax's largest logit; tanh(-0.2) = -0.197, nearest to row 1
+    start = (model.ngram.n_items,)
+    played = played_in_env(learner, network, rows, env, seen={start}, seed=3, episodes=40)
+    alone = evaluate_policy_returns(env, lambda e: item, seed=3, episodes=40)
+    assert played["env return"] == alone["return"] and played["env followed"] == alone["followed"]
+    assert played["env unseen"] == pytest.approx(1 - 1 / alone["length"])  # every episode's first state is the start
+    best = []
+    for episode in range(40):  # the visited states' best acceptance, by hand
+        env.reset(seed=evaluation_seed(3, episode))
+        done = False
+        while not done:
+            best.append(env.acceptance_probabilities().max())
+            _, _, terminated, truncated, _ = env.step(item)
+            done = terminated or truncated
+    assert played["env best acceptance"] == pytest.approx(np.mean(best))
 
 
 def test_the_network_bandit_refuses_to_pay_the_step_reward_on_a_domain_that_pays_items(tmp_path, capsys):
