@@ -205,7 +205,10 @@ def deployed_items(learner: str, head: th.Tensor, rows: th.Tensor | None) -> th.
 
 @th.no_grad()
 def scored(learner: str, network: nn.Sequential, pool: ContextPool, rows: th.Tensor | None, std: float) -> dict[str, float]:
-    """:return: The deployed item's value (the mode; the mean's nearest row) and the policy's expected value over ``pool``"""
+    """
+    :return: The deployed item's value (the mode; the mean's nearest row), the chance it is followed (``acceptance``)
+        and the policy's expected value, each averaged over ``pool``
+    """
     head = network(pool.observations)
     deployed = deployed_items(learner, head, rows)
     if learner == "softmax":
@@ -215,7 +218,8 @@ def scored(learner: str, network: nn.Sequential, pool: ContextPool, rows: th.Ten
         n, d = mean.shape
         samples = nearest(rows)((mean[:, None] + std * th.randn(n, EXPECTED_SAMPLES, d)).reshape(-1, d)).reshape(n, -1)
         expected = pool.values.gather(1, samples).mean(1)
-    return {"deployed": float(pool.values.gather(1, deployed[:, None]).mean()), "expected": float(expected.mean())}
+    value, acceptance = (float(table.gather(1, deployed[:, None]).mean()) for table in (pool.values, pool.acceptance))
+    return {"deployed": value, "acceptance": acceptance, "expected": float(expected.mean())}
 
 
 @th.no_grad()
@@ -274,7 +278,8 @@ def best_network(
         on_training = scored(learner, network, training_pool, rows, args.std)
         on_held_out = scored(learner, network, held_out, rows, args.std)
         train, held = on_training["deployed"], on_held_out["deployed"]
-        runs.append({"train": train, "held out": held, "expected": on_training["expected"], "lr": lr})
+        run = {"train": train, "held out": held, "held out acceptance": on_held_out["acceptance"], "lr": lr}
+        runs.append(run | {"expected": on_training["expected"]})
         networks.append(network)
     chosen = max(range(len(runs)), key=lambda index: runs[index]["expected"])
     if recommender is None or not args.episodes:

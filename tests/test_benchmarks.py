@@ -616,9 +616,11 @@ def test_both_heads_learn_each_contexts_best_item_and_carry_it_to_held_out_conte
     lr = 3e-3 if optimiser == "a2c" else 1e-2  # RMSprop's steps at 1e-2 overshoot the softmax here (0.87 deployed)
     untrained = trained_network(learner, training, pool, rows, args, steps=0, lr=lr)
     network = trained_network(learner, training, pool, rows, args, steps=300, lr=lr)
+    held_out.acceptance = held_out.values.clamp(min=0)  # the best item followed for sure, the worse half never
     before = scored(learner, untrained, held_out, rows, args.std)
     after = scored(learner, network, held_out, rows, args.std)
     assert before["deployed"] < 0.7 < 0.9 < after["deployed"]  # a flipped advantage or a lost gradient stays below
+    assert before["acceptance"] < 0.7 < 0.9 < after["acceptance"]  # read at the deployed items
     assert after["expected"] > before["expected"] + 0.2
 
 
@@ -700,6 +702,7 @@ def test_the_network_bandit_command_measures_every_table_beside_one_softmax_and_
     )
     records = json.loads((out / "network_bandit.json").read_text())
     for record in records:  # every chosen policy played in the env, beside the log's mode on the same episodes
+        assert 0 < record["softmax supervised held out acceptance"] <= 1
         assert record["modal env return"] > 0 and 0 < record["gaussian policy gradient env followed"] <= 1
         assert all(0 <= record[f"{learner} {training} env unseen"] < 1 for learner in LEARNERS for training in TRAININGS)
     assert [(r["table"], r["budget"]) for r in records] == [
