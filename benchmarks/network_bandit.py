@@ -68,6 +68,7 @@ BASELINES = ("context-mean", "critic")
 VALUE_COEF = 0.5  # A2C's vf_coef
 OPTIMISERS = ("adam", "a2c")
 A2C_MAX_GRAD_NORM = 0.5  # A2C's max_grad_norm
+RANKS = (1, 2, 5, 10, 20, 50)  # how far down each context's items a near miss still pays, on the held-out contexts
 
 
 @dataclass
@@ -288,6 +289,17 @@ def best_network(
     return runs[chosen] | played_in_env(learner, networks[chosen], rows, recommender, seen, args.seed, args.episodes)
 
 
+def ranked_items(pool: ContextPool, ranks: tuple[int, ...] = RANKS) -> dict[str, float]:
+    """:return: For each ``k`` of ``ranks``, the mean scaled Q* of the contexts' ``k``-th best items and their acceptance"""
+    order = pool.values.argsort(1, descending=True)
+    ranked = {}
+    for rank in ranks:
+        items = order[:, rank - 1 : rank]
+        ranked[f"rank {rank} value"] = float(pool.values.gather(1, items).mean())
+        ranked[f"rank {rank} acceptance"] = float(pool.acceptance.gather(1, items).mean())
+    return ranked
+
+
 def modal_value(pool: ContextPool) -> float:
     """:return: The value of recommending the log's most likely next item, the log-only reference"""
     return float(pool.values.gather(1, pool.modal[:, None]).mean())
@@ -302,6 +314,7 @@ def measure_env(env: str, tables: list[tuple[str, np.ndarray]], args: argparse.N
     seen = set(pools[0].keys)
     unseen = sum(key not in seen for key in pools[1].keys) / max(len(pools[1].keys), 1)
     references = {"modal train": modal_value(pools[0]), "modal held out": modal_value(pools[1]), "held out unseen": unseen}
+    references |= {f"held out {key}": value for key, value in ranked_items(pools[1]).items()}
     if args.episodes:  # the log's most likely next item, played on the same episodes as the learners
         played = evaluate_policy_returns(recommender, most_likely_next, args.seed, args.episodes)
         references["modal env return"] = played["return"]

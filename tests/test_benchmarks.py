@@ -644,6 +644,20 @@ def test_the_network_bandit_reports_train_and_held_out_and_refuses_partial_steps
     assert not (tmp_path / "out").exists()
 
 
+def test_ranked_items_read_each_contexts_kth_best_value_and_its_acceptance():
+    import torch as th
+
+    from benchmarks.network_bandit import ranked_items
+
+    pool, _ = synthetic_pool(64, seed=0)
+    pool.acceptance = th.arange(9.0).repeat(64, 1) / 8  # item i followed with chance i / 8
+    ranked = ranked_items(pool, ranks=(1, 9))
+    assert ranked["rank 1 value"] == pytest.approx(1.0) and ranked["rank 9 value"] < 0
+    best, worst = pool.values.argmax(1), pool.values.argmin(1)
+    assert ranked["rank 1 acceptance"] == pytest.approx(float(best.float().mean() / 8))
+    assert ranked["rank 9 acceptance"] == pytest.approx(float(worst.float().mean() / 8))
+
+
 def test_a_sampled_payment_is_one_of_the_two_responses_and_q_star_on_average():
     import torch as th
 
