@@ -3,8 +3,8 @@ Across contexts, through one network (``python -m benchmarks.network_bandit``): 
 a table generalise from the contexts it sampled to others as well as a softmax over the items does?
 
 :mod:`benchmarks.bandit_budget` gave every context its own parameters. Here both policies are the
-benchmark's network of the context's observation (SB3's 64 × 64 tanh MLP, its orthogonal
-initialisation), so that what one context's samples teach reaches other contexts only through shared
+benchmark's network of the context's observation (SB3's 64 × 64 tanh MLP, or ``--net-arch``'s widths;
+its orthogonal initialisation), so that what one context's samples teach reaches other contexts only through shared
 weights, as in A2C: a softmax head over the items (vanilla A2C), or a tanh-squashed mean in the
 table's box with a fixed std, mapped to the nearest row (PG-RA). Contexts are drawn from the log and
 paid exactly Q*(c, r) under the env's known user model, rescaled per context to 0 for the mean item
