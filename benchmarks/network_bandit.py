@@ -3,8 +3,8 @@ Across contexts, through one network (``python -m benchmarks.network_bandit``): 
 a table generalise from the contexts it sampled to others as well as a softmax over the items does?
 
 :mod:`benchmarks.bandit_budget` gave every context its own parameters. Here both policies are the
-benchmark's network of the context's observation (SB3's 64 × 64 tanh MLP, or ``--net-arch``'s widths;
-its orthogonal initialisation), so that what one context's samples teach reaches other contexts only through shared
+benchmark's network of the context's observation (SB3's 64 × 64 tanh MLP, or ``--net-arch``'s
+widths; its orthogonal initialisation), so that what one context's samples teach reaches other contexts only through shared
 weights, as in A2C: a softmax head over the items (vanilla A2C), or a tanh-squashed mean in the
 table's box with a fixed std, mapped to the nearest row (PG-RA). Contexts are drawn from the log and
 paid exactly Q*(c, r) under the env's known user model, rescaled per context to 0 for the mean item
@@ -16,12 +16,13 @@ env's model, followed or ignored, valued under the optimal continuation: Q* in e
 noise of a learner's single step but no error of a critic. With ``--payment reward`` (the ``-followed``
 domains only) a sample pays the step's own reward instead, 1 if the drawn response follows the
 recommendation and 0 if not, unscaled: what A2C sees at γ = 0. With ``--baseline critic`` the baseline is
-a value network of the context instead (SB3's separate 64 × 64 critic, trained beside the policy on
+a value network of the context instead (SB3's separate critic, of the policy's widths, trained beside the policy on
 the squared error to what each sample was paid, weighted 0.5 as A2C's ``vf_coef``), so that one
 sample per context learns, as A2C sees each state once. The deployed policy (the softmax's mode; the
 mean's nearest row) is scored on the training contexts and on a held-out draw from the log, and played
-in the env itself on the benchmark evaluation's episodes (``--episodes``), where the states are the
-ones the policy's own recommendations lead to, not the log's. With
+in the env itself on the first ``--episodes`` of the benchmark evaluation's episodes of ``--seed``
+(those of RL runs with ``--eval-episodes`` as many), where the states are the ones the policy's own
+recommendations lead to, not the log's. With
 ``--optimiser a2c`` both learn with A2C's own optimiser instead of Adam: SB3's RMSprop (alpha 0.99,
 eps 1e-5) and the whole gradient clipped to norm 0.5.
 
@@ -269,7 +270,9 @@ def best_network(
 ) -> dict[str, float]:
     """
     :param recommender: The env the chosen network plays ``args.episodes`` in (:func:`played_in_env`); ``None``: none
-    :return: Training and held-out scores at the rate whose training contexts' expected value is highest, and that rate
+    :return: At the rate whose training contexts' expected value is highest: the deployed value on the training and
+        held-out contexts, the held-out deployed item's acceptance, that rate and expected value, and where it was
+        played, :func:`played_in_env`'s ``env ...`` keys
     """
     steps = budget // (args.batch * args.samples)
     training_pool, held_out = pools
@@ -290,10 +293,13 @@ def best_network(
 
 
 def ranked_items(pool: ContextPool, ranks: tuple[int, ...] = RANKS) -> dict[str, float]:
-    """:return: For each ``k`` of ``ranks``, the mean scaled Q* of the contexts' ``k``-th best items and their acceptance"""
+    """
+    :return: For each ``k`` of ``ranks`` up to the number of items, the mean scaled Q* of the contexts' ``k``-th best
+        items and their acceptance
+    """
     order = pool.values.argsort(1, descending=True)
     ranked = {}
-    for rank in ranks:
+    for rank in (rank for rank in ranks if rank <= pool.values.shape[1]):
         items = order[:, rank - 1 : rank]
         ranked[f"rank {rank} value"] = float(pool.values.gather(1, items).mean())
         ranked[f"rank {rank} acceptance"] = float(pool.acceptance.gather(1, items).mean())
@@ -349,10 +355,9 @@ def report(records: list[dict]) -> str:
     :return: A markdown table: per env, table and budget, each learner's deployed value on training / held-out contexts
         (its rate), and where it was played in the env, its return there
     """
+    # each learner's cell: deployed value on training / held-out contexts, then "; env R" where it was played in the env
     header = ["env", "table", "payment", "baseline (samples per context), optimiser, network", "samples"]
-    header.append("log's most likely next item")
-    # each cell: deployed value on training / held-out contexts, then "; env R" where the policy was played in the env
-    header += [f"{learner} {training}" for learner in LEARNERS for training in TRAININGS]
+    header += ["log's most likely next item", *(f"{learner} {training}" for learner in LEARNERS for training in TRAININGS)]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for record in records:
         cells = [
@@ -390,7 +395,7 @@ def main(argv: list[str] | None = None) -> None:
         "--net-arch", nargs="+", type=int, default=list(NET_ARCH), help="the policy's (and critic's) hidden widths"
     )
     parser.add_argument(
-        "--episodes", type=int, default=100, help="evaluation episodes each chosen policy plays in the env (0: none)"
+        "--episodes", type=int, default=100, help="the evaluation's episodes each chosen policy plays in the env (0: none)"
     )
     parser.add_argument(
         "--payment",
@@ -405,6 +410,8 @@ def main(argv: list[str] | None = None) -> None:
         "--baseline", choices=BASELINES, default="context-mean", help="each context's mean of its samples, or a value network"
     )
     args = parser.parse_args(argv)
+    if args.episodes < 0:
+        parser.error(f"--episodes {args.episodes}: the episodes to play in the env, 0 or more (0 plays none).")
     if args.baseline == "context-mean" and args.samples < 2:  # one sample's mean is itself: every advantage 0
         parser.error(
             f"--baseline context-mean with --samples {args.samples} learns nothing: a context's mean of one sample is that"

@@ -616,11 +616,13 @@ def test_both_heads_learn_each_contexts_best_item_and_carry_it_to_held_out_conte
     lr = 3e-3 if optimiser == "a2c" else 1e-2  # RMSprop's steps at 1e-2 overshoot the softmax here (0.87 deployed)
     untrained = trained_network(learner, training, pool, rows, args, steps=0, lr=lr)
     network = trained_network(learner, training, pool, rows, args, steps=300, lr=lr)
-    held_out.acceptance = held_out.values.clamp(min=0)  # the best item followed for sure, the worse half never
+    held_out.acceptance = 1 - held_out.values  # a table that disagrees with the values: the best item least followed
     before = scored(learner, untrained, held_out, rows, args.std)
     after = scored(learner, network, held_out, rows, args.std)
     assert before["deployed"] < 0.7 < 0.9 < after["deployed"]  # a flipped advantage or a lost gradient stays below
-    assert before["acceptance"] < 0.7 < 0.9 < after["acceptance"]  # read at the deployed items
+    assert (
+        after["acceptance"] == pytest.approx(1 - after["deployed"], abs=1e-5) and before["acceptance"] > 0.3
+    )  # at the deployed items
     assert after["expected"] > before["expected"] + 0.2
 
 
@@ -641,6 +643,9 @@ def test_the_network_bandit_reports_train_and_held_out_and_refuses_partial_steps
     with pytest.raises(SystemExit):
         main(["--samples", "1", "--output", str(tmp_path / "out")])
     assert "a context's mean of one sample is that sample" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["--episodes", "-1", "--output", str(tmp_path / "out")])
+    assert "--episodes -1: the episodes to play in the env, 0 or more" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
 
 
@@ -751,14 +756,19 @@ def test_a_policy_played_in_the_env_scores_its_own_episodes_and_counts_the_state
     model = build_click_model(log, order_col="t", n=2, min_clicks=0, features={k: [float(i)] for i, k in enumerate("abcd")})
     env = NGramRecommenderEnv(model, response=BoostResponse(3.0, 0.1), reward="followed")
     rows = th.tensor([[-1.0], [-0.3], [0.3], [1.0]])
-    network = th.nn.Linear(1, 4 if learner == "softmax" else 1)  # reads nothing: one item in every state
-    with th.no_grad():
-        network.weight.zero_()
+    network = th.nn.Linear(1, 4 if learner == "softmax" else 1)  # reads the last click's feature x (0 at the start)
+    with (
+        th.no_grad()
+    ):  # x = 0: b (logits 0, 5, 0, 0; tanh(-0.2) nearest row 1); x >= 1: c (10x > 5; tanh(0.3x - 0.2) near row 2)
+        network.weight.copy_(th.tensor([[0.0], [0.0], [10.0], [0.0]]) if learner == "softmax" else th.tensor([[0.3]]))
         network.bias.copy_(th.tensor([0.0, 5.0, 0.0, 0.0]) if learner == "softmax" else th.tensor([-0.2]))
-    item = 1  # b: the softmax's largest logit; tanh(-0.2) = -0.197, nearest to row 1
     start = (model.ngram.n_items,)
+
+    def rule(e) -> int:  # the same policy, read off the context by hand: b after the start or a, else c
+        return 1 if e.context[-1] in (start[0], 0) else 2
+
     played = played_in_env(learner, network, rows, env, seen={start}, seed=3, episodes=40)
-    alone = evaluate_policy_returns(env, lambda e: item, seed=3, episodes=40)
+    alone = evaluate_policy_returns(env, rule, seed=3, episodes=40)
     assert played["env return"] == alone["return"] and played["env followed"] == alone["followed"]
     assert played["env unseen"] == pytest.approx(1 - 1 / alone["length"])  # every episode's first state is the start
     best = []
@@ -767,7 +777,7 @@ def test_a_policy_played_in_the_env_scores_its_own_episodes_and_counts_the_state
         done = False
         while not done:
             best.append(env.acceptance_probabilities().max())
-            _, _, terminated, truncated, _ = env.step(item)
+            _, _, terminated, truncated, _ = env.step(rule(env))
             done = terminated or truncated
     assert played["env best acceptance"] == pytest.approx(np.mean(best))
 
