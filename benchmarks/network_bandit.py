@@ -4,27 +4,27 @@ a table generalise from the contexts it sampled to others as well as a softmax o
 
 :mod:`benchmarks.bandit_budget` gave every context its own parameters. Here both policies are the
 benchmark's network of the context's observation (SB3's 64 × 64 tanh MLP, or ``--net-arch``'s
-widths; its orthogonal initialisation), so that what one context's samples teach reaches other contexts only through shared
-weights, as in A2C: a softmax head over the items (vanilla A2C), or a tanh-squashed mean in the
-table's box with a fixed std, mapped to the nearest row (PG-RA). Contexts are drawn from the log and
-paid exactly Q*(c, r) under the env's known user model, rescaled per context to 0 for the mean item
-and 1 for the best: no value is estimated and no credit is assigned over time. Each step draws a
-batch of training contexts and a few samples in each, with the same estimator (a per-context mean
-baseline) and optimiser (Adam, at the best of the same rates by the training contexts' expected
-value) for both. With ``--payment sampled`` a sample pays one response of the user drawn from the
-env's model, followed or ignored, valued under the optimal continuation: Q* in expectation, with the
-noise of a learner's single step but no error of a critic. With ``--payment reward`` (the ``-followed``
-domains only) a sample pays the step's own reward instead, 1 if the drawn response follows the
-recommendation and 0 if not, unscaled: what A2C sees at γ = 0. With ``--baseline critic`` the baseline is
-a value network of the context instead (SB3's separate critic, of the policy's widths, trained beside the policy on
-the squared error to what each sample was paid, weighted 0.5 as A2C's ``vf_coef``), so that one
-sample per context learns, as A2C sees each state once. The deployed policy (the softmax's mode; the
-mean's nearest row) is scored on the training contexts and on a held-out draw from the log, and played
-in the env itself on the first ``--episodes`` of the benchmark evaluation's episodes of ``--seed``
-(those of RL runs with ``--eval-episodes`` as many), where the states are the ones the policy's own
-recommendations lead to, not the log's. With
-``--optimiser a2c`` both learn with A2C's own optimiser instead of Adam: SB3's RMSprop (alpha 0.99,
-eps 1e-5) and the whole gradient clipped to norm 0.5.
+widths; its orthogonal initialisation), so that what one context's samples teach reaches other
+contexts only through shared weights, as in A2C: a softmax head over the items (vanilla A2C), or a
+tanh-squashed mean in the table's box with a fixed std, mapped to the nearest row (PG-RA). Contexts
+are drawn from the log and paid exactly Q*(c, r) under the env's known user model, rescaled per
+context to 0 for the mean item and 1 for the best: no value is estimated and no credit is assigned
+over time. Each step draws a batch of training contexts and a few samples in each, with the same
+estimator (a per-context mean baseline) and optimiser (Adam, at the best of the same rates by the
+training contexts' expected value) for both. With ``--payment sampled`` a sample pays one response
+of the user drawn from the env's model, followed or ignored, valued under the optimal continuation:
+Q* in expectation, with the noise of a learner's single step but no error of a critic. With
+``--payment reward`` (the ``-followed`` domains only) a sample pays the step's own reward instead, 1
+if the drawn response follows the recommendation and 0 if not, unscaled: what A2C sees at γ = 0.
+With ``--baseline critic`` the baseline is a value network of the context instead (SB3's separate
+critic, of the policy's widths, trained beside the policy on the squared error to what each sample
+was paid, weighted 0.5 as A2C's ``vf_coef``), so that one sample per context learns, as A2C sees
+each state once. The deployed policy (the softmax's mode; the mean's nearest row) is scored on the
+training contexts and on a held-out draw from the log, and played in the env itself on the first
+``--episodes`` of the benchmark evaluation's episodes of ``--seed`` (those of RL runs with
+``--eval-episodes`` as many), where the states are the ones the policy's own recommendations lead
+to, not the log's. With ``--optimiser a2c`` both learn with A2C's own optimiser instead of Adam:
+SB3's RMSprop (alpha 0.99, eps 1e-5) and the whole gradient clipped to norm 0.5.
 
 Each parameterisation also has a supervised twin at the same steps: cross-entropy on each context's
 best item, or the mean regressed onto the best item's row. With exact labels and no sampling

@@ -620,9 +620,8 @@ def test_both_heads_learn_each_contexts_best_item_and_carry_it_to_held_out_conte
     before = scored(learner, untrained, held_out, rows, args.std)
     after = scored(learner, network, held_out, rows, args.std)
     assert before["deployed"] < 0.7 < 0.9 < after["deployed"]  # a flipped advantage or a lost gradient stays below
-    assert (
-        after["acceptance"] == pytest.approx(1 - after["deployed"], abs=1e-5) and before["acceptance"] > 0.3
-    )  # at the deployed items
+    assert after["acceptance"] == pytest.approx(1 - after["deployed"], abs=1e-5)  # read at the deployed items
+    assert before["acceptance"] > 0.3
     assert after["expected"] > before["expected"] + 0.2
 
 
