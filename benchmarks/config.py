@@ -78,6 +78,10 @@ class RunConfig:
     behaviour_cloning: int = 0  # logged transitions the policy is warm-started on (BehaviourCloningCallback); 0: none
     behaviour_cloning_targets: str = "logged"  # BehaviourCloningCallback's targets: "logged" or "mode"
     behaviour_cloning_epochs: int = 10
+    # DAgger after the fit on the log, labelled by the log's own mode in each visited state (the
+    # recommenders' most_likely_next_item): rounds (0: none) and env steps per round
+    behaviour_cloning_dagger_rounds: int = 0
+    behaviour_cloning_dagger_steps: int = 4096
 
     @property
     def uses_pgra(self) -> bool:
@@ -188,14 +192,16 @@ def resolve(env: str, algorithm: str, overrides: dict[str, Any] | None = None, p
         "behaviour_cloning": family.get("behaviour_cloning", 0),
         "behaviour_cloning_targets": family.get("behaviour_cloning_targets", "logged"),
         "behaviour_cloning_epochs": family.get("behaviour_cloning_epochs", 10),
+        "behaviour_cloning_dagger_rounds": family.get("behaviour_cloning_dagger_rounds", 0),
+        "behaviour_cloning_dagger_steps": family.get("behaviour_cloning_dagger_steps", 4096),
     }
     for dotted, value in (overrides or {}).items():
         head, _, tail = dotted.partition(".")
         if head not in merged or (tail and not isinstance(merged[head], dict)) or "." in tail:
             raise ValueError(
                 f"Unknown setting {dotted!r}: use n_envs, features, embedding_dim, action_noise_std, normalize_reward, "
-                "behaviour_cloning, behaviour_cloning_targets, behaviour_cloning_epochs "
-                "or hyperparams./policy_kwargs./pgra./wrapper./env_kwargs."
+                "behaviour_cloning, behaviour_cloning_targets, behaviour_cloning_epochs, behaviour_cloning_dagger_rounds, "
+                "behaviour_cloning_dagger_steps or hyperparams./policy_kwargs./pgra./wrapper./env_kwargs."
             )
         if tail:
             merged[head][tail] = value

@@ -29,7 +29,7 @@ SELECTION_SEED = 10_000  # offsets the episodes a reference policy is chosen on 
 
 def most_likely_next(env: NGramRecommenderEnv) -> int:
     """Recommend the item the user is most likely to click next anyway."""
-    return int(np.argmax(env.next_event_distribution()[: env.action_space.n]))
+    return env.most_likely_next_item()
 
 
 def one_step_greedy(env: NGramRecommenderEnv) -> int:

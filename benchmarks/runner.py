@@ -202,7 +202,9 @@ def build_model(
     if config.behaviour_cloning:  # after the PG-RA callback: a PG-RA policy is cloned onto the fitted table
         logged = venv.env_method("logged_transitions", config.behaviour_cloning, seed, indices=[0])[0]
         targets, epochs = config.behaviour_cloning_targets, config.behaviour_cloning_epochs
-        cloning.append(BehaviourCloningCallback(logged, targets=targets, epochs=epochs, seed=seed))
+        dagger = dict(dagger_rounds=config.behaviour_cloning_dagger_rounds, dagger_steps=config.behaviour_cloning_dagger_steps)
+        expert = "most_likely_next_item" if config.behaviour_cloning_dagger_rounds else None  # the log's mode
+        cloning.append(BehaviourCloningCallback(logged, targets=targets, epochs=epochs, seed=seed, expert=expert, **dagger))
     if not config.uses_embeddings:
         return algorithm("MultiInputPolicy" if dict_observations else "MlpPolicy", venv, **common), cloning
     if config.fixed_embeddings == "prior":
@@ -252,7 +254,9 @@ def run_one(
     th.set_num_threads(1)  # one core per worker
     start = time.perf_counter()
     model, callbacks = build_model(config, seed, run_dir / "tb")
-    curve = EvaluationCurve(config.env_id, eval_freq, eval_episodes, run_dir / "eval.csv", seed, config.env_kwargs)
+    # A warm-started run's first row is the warm start's own return, before any RL step.
+    warm = bool(config.behaviour_cloning)
+    curve = EvaluationCurve(config.env_id, eval_freq, eval_episodes, run_dir / "eval.csv", seed, config.env_kwargs, warm)
     watchers: list[BaseCallback] = [curve]
     if status is not None:
         name = f"{config.env} {config.algorithm} s{seed}"

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import math
 import warnings
+from collections.abc import Callable
 
 import numpy as np
 import torch as th
@@ -10,8 +12,12 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.type_aliases import PyTorchObs
 from stable_baselines3.common.utils import obs_as_tensor
+from stable_baselines3.common.vec_env import VecEnv
 
+from sb3_pgra.callbacks import restart_episodes
 from sb3_pgra.transitions import Transitions
+
+Expert = Callable[[VecEnv], np.ndarray]
 
 
 class BehaviourCloningCallback(BaseCallback):
@@ -30,8 +36,20 @@ class BehaviourCloningCallback(BaseCallback):
     are (a features extractor the two heads share moves with the policy), and the policy's own
     optimiser is not stepped.
 
+    With an ``expert``, DAgger (Ross et al., 2011) follows the fit on the log: the policy's
+    deterministic choice is played in the training envs, every state it visits is labelled with the
+    expert's action there, and the policy is fitted again on the log's targets and every labelled
+    state so far, ``dagger_rounds`` times. A clone of the log alone is fitted on the log's states,
+    but deployed in the states its own choices lead to (on the recommenders, 51-77% of them never
+    in the log: RESULTS, "The bandit's policies played in the env"). These steps are not RL's: they
+    do not count in ``num_timesteps``, no reward is read, and RL starts from a fresh reset. (The
+    ``imitation`` library's DAgger fits the log-likelihood, the std included; a PG-RA mean needs its
+    regression onto the rows, the std left to RL.)
+
     Logs ``pgra/cloning_loss`` (the last epoch's mean) and ``pgra/cloning_agreement`` (the share of
-    logged states whose logged action the policy's deterministic choice now is) at the step it ran at.
+    logged states whose logged action the policy's deterministic choice now is) at the step it ran at;
+    with DAgger, ``pgra/dagger_agreement`` (the share of the last round's visited states where the
+    policy, before that round's fit, chose the expert's action) and ``pgra/dagger_env_steps``.
 
     :param transitions: Logged (s, a, s') transitions in the policy's observation encoding (the
         env's own; under ``VecNormalize(norm_obs=True)``, normalise them first) and action ids (e.g.
@@ -43,6 +61,13 @@ class BehaviourCloningCallback(BaseCallback):
     :param batch_size: Minibatch size
     :param learning_rate: Adam's learning rate
     :param seed: Seed of the minibatch order
+    :param expert: DAgger's labeller: the name of a method of the env that returns the expert's
+        action in the env's current state, called on every env through ``env_method`` (e.g.
+        ``"most_likely_next_item"`` of :class:`~sb3_pgra.envs.NGramRecommenderEnv`: the log's own
+        most frequent next click in that context, no reward read), or a callable that takes the
+        training VecEnv and returns one action per env. ``None``: the log only
+    :param dagger_rounds: Rounds of DAgger after the fit on the log (with an ``expert`` only)
+    :param dagger_steps: Env steps per round, over all the training envs
     :param verbose: 1: a line when it is done
     """
 
@@ -54,6 +79,9 @@ class BehaviourCloningCallback(BaseCallback):
         batch_size: int = 256,
         learning_rate: float = 1e-3,
         seed: int = 0,
+        expert: str | Expert | None = None,
+        dagger_rounds: int = 0,
+        dagger_steps: int = 4096,
         verbose: int = 0,
     ):
         super().__init__(verbose)
@@ -65,12 +93,22 @@ class BehaviourCloningCallback(BaseCallback):
             raise ValueError("targets='mode' compares flat observations: Dict observations need targets='logged'.")
         if epochs < 1 or batch_size < 1:
             raise ValueError(f"epochs and batch_size must be at least 1, got {epochs} and {batch_size}.")
+        if dagger_rounds < 0 or dagger_steps < 1:
+            raise ValueError(f"dagger_rounds must be at least 0 and dagger_steps 1, got {dagger_rounds} and {dagger_steps}.")
+        if dagger_rounds > 0 and expert is None:
+            raise ValueError("DAgger needs an expert to label the visited states: pass expert= (an env method or a callable).")
+        if dagger_rounds > 0 and isinstance(transitions.observations, dict):
+            raise ValueError("DAgger stacks flat observations: Dict observations need dagger_rounds=0.")
         self.transitions = transitions
         self.targets = targets
         self.epochs = epochs
         self.batch_size = batch_size
         self.learning_rate = learning_rate
         self.seed = seed
+        self.expert = expert
+        self.dagger_rounds = dagger_rounds
+        self.dagger_steps = dagger_steps
+        self.dagger_agreements: list[float] = []
         self.done = False
         self.stats: dict[str, float] = {}
 
@@ -96,17 +134,60 @@ class BehaviourCloningCallback(BaseCallback):
             observations = obs_as_tensor(states, policy.device)
             actions = th.as_tensor(modes, dtype=th.long, device=policy.device)
         loss = clone_policy(policy, observations, actions, self.epochs, self.batch_size, self.learning_rate, self.seed)
+        for round_ in range(self.dagger_rounds):
+            visited, labels = self._visit(policy.device)
+            self.dagger_agreements.append(agreement_with(policy, visited, labels))
+            observations, actions = th.cat([observations, visited]), th.cat([actions, labels])
+            loss = clone_policy(
+                policy, observations, actions, self.epochs, self.batch_size, self.learning_rate, self.seed + 1 + round_
+            )
         # on the log itself, whatever the targets
         self.stats = {"loss": loss, "agreement": agreement_with(policy, logged_obs, logged_actions)}
+        if self.dagger_rounds:
+            self.stats.update(dagger_agreement=self.dagger_agreements[-1], dagger_env_steps=float(self._steps_taken))
+            restart_episodes(self.model)
         for key, value in self.stats.items():
             self.logger.record(f"pgra/cloning_{key}", value)
         if self.verbose >= 1:
             print(f"Behaviour cloning: {len(actions):,} targets ({self.targets}), {self.epochs} epochs, "
                   f"the logged action chosen in {self.stats['agreement']:.1%} of the logged states")  # fmt: skip
+            if self.dagger_rounds:
+                steps = self._steps_per_env * self.training_env.num_envs
+                print(f"DAgger: {self.dagger_rounds} rounds of {steps:,} steps, the expert's action "
+                      f"chosen in {self.stats['dagger_agreement']:.1%} of the last round's states")  # fmt: skip
         self.done = True
 
     def _on_step(self) -> bool:
         return True
+
+    @property
+    def _steps_taken(self) -> int:
+        return self.dagger_rounds * self._steps_per_env * self.training_env.num_envs
+
+    @property
+    def _steps_per_env(self) -> int:
+        return math.ceil(self.dagger_steps / self.training_env.num_envs)
+
+    def _expert_actions(self, env: VecEnv) -> np.ndarray:
+        labels = env.env_method(self.expert) if isinstance(self.expert, str) else self.expert(env)
+        labels = np.asarray(labels).reshape(-1)
+        if labels.shape != (env.num_envs,):
+            raise ValueError(f"The expert gave {labels.size} actions for {env.num_envs} envs: it must give one per env.")
+        return labels
+
+    def _visit(self, device: th.device) -> tuple[th.Tensor, th.Tensor]:
+        """:return: The states the policy's deterministic choice visits in the training envs, the expert's action in each"""
+        env = self.model.get_env()
+        assert env is not None  # learn() has an env
+        states, labels = [], []
+        obs = env.reset()
+        for _ in range(self._steps_per_env):
+            states.append(np.asarray(obs))
+            labels.append(self._expert_actions(env))
+            actions, _ = self.model.predict(obs, deterministic=True)
+            obs, _, _, _ = env.step(actions)
+        observations = np.concatenate(states).astype(np.float32)
+        return obs_as_tensor(observations, device), th.as_tensor(np.concatenate(labels), dtype=th.long, device=device)
 
 
 def _rows(observations: PyTorchObs, rows: th.Tensor) -> PyTorchObs:

@@ -7,6 +7,7 @@ from contextlib import AbstractContextManager
 from typing import Any, Literal, cast
 
 import numpy as np
+from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from stable_baselines3.common.vec_env import VecEnv, unwrap_vec_wrapper
@@ -446,15 +447,7 @@ class ActionRepresentationCallback(BaseCallback):
         return prepare_first_fit(self.trainer, data, self.wrapper.informative_key, self.seed or 0)
 
     def _restart_episodes(self) -> None:
-        # The random phase stepped the envs: start RL from a fresh reset, through every wrapper.
-        env = self.model.env
-        assert env is not None  # the initial phase just stepped it
-        # SB3 types _last_obs without VecEnvObs's tuple observations, and ignores this same assignment itself.
-        self.model._last_obs = env.reset()  # type: ignore[assignment]
-        self.model._last_episode_starts = np.ones((env.num_envs,), dtype=bool)
-        vec_normalize = getattr(self.model, "_vec_normalize_env", None)
-        if vec_normalize is not None and hasattr(self.model, "_last_original_obs"):
-            self.model._last_original_obs = vec_normalize.get_original_obs()
+        restart_episodes(self.model)  # the random phase stepped the envs
 
     # --- updates ---------------------------------------------------------------------------------
     def _set_recording(self) -> None:
@@ -465,3 +458,19 @@ class ActionRepresentationCallback(BaseCallback):
     def _log_table_picture(self) -> None:
         assert self.wrapper is not None
         log_table_picture(self.logger, self.representation, self.wrapper.venv, self.projector, self.n_updates)
+
+
+def restart_episodes(model: BaseAlgorithm) -> None:
+    """
+    Start RL from a fresh reset of ``model``'s envs, through every wrapper, after something other
+    than the algorithm stepped them (the initial phase's random steps, DAgger's rounds).
+    """
+    env = model.env
+    if env is None:
+        raise ValueError("The model has no env to restart: pass one to its constructor or set_env().")
+    # SB3 types _last_obs without VecEnvObs's tuple observations, and ignores this same assignment itself.
+    model._last_obs = env.reset()  # type: ignore[assignment]
+    model._last_episode_starts = np.ones((env.num_envs,), dtype=bool)
+    vec_normalize = getattr(model, "_vec_normalize_env", None)
+    if vec_normalize is not None and hasattr(model, "_last_original_obs"):
+        model._last_original_obs = vec_normalize.get_original_obs()

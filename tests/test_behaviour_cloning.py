@@ -1,13 +1,16 @@
 """The warm start from logged behaviour: vanilla and PG-RA policies take the logged action, nothing else moves."""
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
 from conftest import maze_venv
+from gymnasium import spaces
 from stable_baselines3 import A2C
+from stable_baselines3.common.env_util import make_vec_env
 
 from sb3_pgra import BehaviourCloningCallback, PGRAPolicy, VecActionEmbedding
-from sb3_pgra.transitions import collect_random_transitions
+from sb3_pgra.transitions import Transitions, collect_random_transitions
 
 
 def logged_rule(n: int = 2000) -> "object":
@@ -73,3 +76,96 @@ def test_modal_targets_put_a_pgra_mean_on_the_states_mode_where_logged_actions_v
         model.learn(0, callback=BehaviourCloningCallback(data, targets=targets, epochs=200, learning_rate=3e-3))
         chosen[targets] = model.policy.predict_discrete(data.observations[::3])
     assert np.mean(chosen["mode"] == 2) > 0.9 and np.mean(chosen["logged"] == 5) > 0.9
+
+
+class ChainEnv(gym.Env):
+    """One-hot positions 0-5 from 0; action a moves to position a. The expert steps on: p -> p + 1."""
+
+    def __init__(self):
+        self.action_space = spaces.Discrete(6)
+        self.observation_space = spaces.Box(0.0, 1.0, shape=(6,), dtype=np.float32)
+        self.position, self.t = 0, 0
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.position, self.t = 0, 0
+        return np.eye(6, dtype=np.float32)[0], {}
+
+    def step(self, action):
+        self.position, self.t = int(action), self.t + 1
+        return np.eye(6, dtype=np.float32)[self.position], 0.0, False, self.t >= 5, {}
+
+    def expert_action(self) -> int:
+        return (self.position + 1) % 6
+
+
+def chain_log() -> Transitions:
+    """The log saw position 0 only, where it stepped on to 1."""
+    start = np.tile(np.eye(6, dtype=np.float32)[0], (64, 1))
+    return Transitions(start, np.ones(64, dtype=np.int64), np.tile(np.eye(6, dtype=np.float32)[1], (64, 1)))
+
+
+def chain_path(model: A2C) -> list[int]:
+    """:return: The positions the deterministic policy visits from a fresh episode, as deployed"""
+    env, path = ChainEnv(), []
+    obs, _ = env.reset()
+    for _ in range(5):
+        choose = getattr(model.policy, "predict_discrete", None)
+        action = int(choose(obs)) if choose else int(model.predict(obs, deterministic=True)[0])
+        obs = env.step(action)[0]
+        path.append(env.position)
+    return path
+
+
+@pytest.mark.parametrize("pgra", [False, True])
+def test_dagger_labels_the_states_the_policy_visits_and_the_log_never_had(pgra):
+    paths, clonings = {}, {}
+    for rounds in (0, 6):
+        venv = make_vec_env(ChainEnv, n_envs=2, seed=0)
+        if pgra:
+            rows = np.random.default_rng(1).uniform(-1, 1, (6, 2)).astype(np.float32)
+            model = A2C(PGRAPolicy, VecActionEmbedding(venv, initial_embeddings=rows), n_steps=4, seed=0)
+        else:
+            model = A2C("MlpPolicy", venv, n_steps=4, seed=0)
+        expert = "expert_action" if rounds else None
+        clonings[rounds] = BehaviourCloningCallback(
+            chain_log(), epochs=100, learning_rate=3e-3, expert=expert, dagger_rounds=rounds, dagger_steps=12
+        )
+        model.learn(0, callback=clonings[rounds])
+        paths[rounds] = chain_path(model)
+        assert model.num_timesteps == 0  # DAgger's steps are not RL's
+    assert paths[6] == [1, 2, 3, 4, 5]  # the expert's path, though the log saw its first step only
+    assert paths[0] != [1, 2, 3, 4, 5] and paths[0][0] == 1  # the log's own state is cloned either way
+    dagger = clonings[6]
+    # each round's agreement is the policy's before that round's fit: it grows as the visited states do
+    assert dagger.dagger_agreements[0] <= 0.5  # the log's state is 2 of the 6 visited in round 0
+    assert dagger.dagger_agreements[-1] == 1.0
+    assert dagger.stats["dagger_agreement"] == 1.0 and dagger.stats["dagger_env_steps"] == 6 * 12
+    assert "dagger_agreement" not in clonings[0].stats
+
+
+def test_dagger_restarts_the_episodes_for_rl_and_takes_a_callable_expert():
+    venv = make_vec_env(ChainEnv, n_envs=2, seed=0)
+    model = A2C("MlpPolicy", venv, n_steps=4, seed=0)
+    seen = []
+
+    def expert(env):
+        seen.append(np.array(env.get_attr("position")))
+        return seen[-1] + 1
+
+    cloning = BehaviourCloningCallback(chain_log(), epochs=5, expert=expert, dagger_rounds=2, dagger_steps=5)
+    model.learn(0, callback=cloning)
+    assert len(seen) == 2 * 3  # 5 steps over 2 envs: 3 a round, each labelling both envs
+    np.testing.assert_array_equal(model._last_obs, np.tile(np.eye(6)[0], (2, 1)))  # RL starts from a reset
+    assert cloning.stats["dagger_env_steps"] == 2 * 3 * 2
+
+
+def test_dagger_refuses_bad_input():
+    with pytest.raises(ValueError, match="DAgger needs an expert"):
+        BehaviourCloningCallback(chain_log(), dagger_rounds=1)
+    with pytest.raises(ValueError, match="dagger_rounds must be at least 0"):
+        BehaviourCloningCallback(chain_log(), expert="expert_action", dagger_rounds=-1)
+    model = A2C("MlpPolicy", make_vec_env(ChainEnv, n_envs=2, seed=0), n_steps=4, seed=0)
+    cloning = BehaviourCloningCallback(chain_log(), epochs=1, expert=lambda env: np.zeros(3), dagger_rounds=1)
+    with pytest.raises(ValueError, match="The expert gave 3 actions for 2 envs"):
+        model.learn(0, callback=cloning)

@@ -9,8 +9,8 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 from benchmarks import choice_sweep, cli, speed
 from benchmarks.config import resolve
-from benchmarks.runner import build_model, prior_embeddings
-from sb3_pgra import MultiInputPGRAPolicy, PGRATD3Policy, compiled_mapping
+from benchmarks.runner import build_model, prior_embeddings, run_one
+from sb3_pgra import BehaviourCloningCallback, MultiInputPGRAPolicy, PGRATD3Policy, compiled_mapping
 from sb3_pgra.envs.maze import action_displacements, actuator_subsets
 from sb3_pgra.envs.transfer import context_values
 
@@ -812,3 +812,18 @@ def test_learned_tables_are_named_by_their_run_folder_and_by_its_path_where_two_
     names = [name for _, name, _ in run_tables(runs)]
     assert names == [str(runs[0]), str(runs[1]), "env__a2c-pgra__seed1"]
     assert [float(table[0, 0]) for _, _, table in run_tables(runs)] == [0.0, 1.0, 2.0]
+
+
+def test_a_dagger_warm_start_is_labelled_by_the_logs_mode_and_evaluated_before_rl(tmp_path):
+    overrides = {"behaviour_cloning": 200, "behaviour_cloning_dagger_rounds": 2, "behaviour_cloning_dagger_steps": 16}
+    config = resolve("tutorials-choice-norepeat-sigma0-followed", "a2c", overrides)
+    _, callbacks = build_model(config, seed=0, tensorboard_dir=tmp_path)
+    (cloning,) = callbacks
+    assert isinstance(cloning, BehaviourCloningCallback) and cloning.expert == "most_likely_next_item"
+    assert (cloning.dagger_rounds, cloning.dagger_steps) == (2, 16)
+    result = run_one(config, seed=0, total_steps=40, eval_freq=40, eval_episodes=2, out_dir=tmp_path)
+    curve = pd.read_csv(next(tmp_path.glob("runs/*/eval.csv")))
+    assert list(curve["timesteps"]) == [0, 40]  # the warm start's own return first
+    assert result["behaviour_cloning"]["dagger_env_steps"] == 2 * 16
+    with pytest.raises(ValueError, match="Unknown setting 'behaviour_cloning_dagger'"):
+        resolve("tutorials", "a2c", {"behaviour_cloning_dagger": 1})

@@ -278,6 +278,14 @@ class NGramRecommenderEnv(gym.Env):
         """:return: P̂(· | current context) from the log, ``(K + 1,)``, the end of the session last."""
         return self.model.ngram.distribution(self._context)
 
+    def most_likely_next_item(self) -> int:
+        """
+        :return: The item the log makes most likely next in the current context (its mode, read off
+            the click log alone: no reward, no response model); a DAgger expert for
+            :class:`~sb3_pgra.BehaviourCloningCallback` (``expert="most_likely_next_item"``)
+        """
+        return int(np.argmax(self.next_event_distribution()[: self.action_space.n]))
+
     def acceptance_probability(self, action: int) -> float:
         """:return: The chance that the user clicks ``action`` if it is recommended now."""
         return self.response.acceptance(self.model.ngram, self._row, int(action))
