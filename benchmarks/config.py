@@ -82,6 +82,7 @@ class RunConfig:
     # recommenders' most_likely_next_item): rounds (0: none) and env steps per round
     behaviour_cloning_dagger_rounds: int = 0
     behaviour_cloning_dagger_steps: int = 4096
+    behaviour_cloning_critic_warmup: int = 0  # RL's first steps train the value head only (critic_warmup_steps)
 
     @property
     def uses_pgra(self) -> bool:
@@ -194,6 +195,7 @@ def resolve(env: str, algorithm: str, overrides: dict[str, Any] | None = None, p
         "behaviour_cloning_epochs": family.get("behaviour_cloning_epochs", 10),
         "behaviour_cloning_dagger_rounds": family.get("behaviour_cloning_dagger_rounds", 0),
         "behaviour_cloning_dagger_steps": family.get("behaviour_cloning_dagger_steps", 4096),
+        "behaviour_cloning_critic_warmup": family.get("behaviour_cloning_critic_warmup", 0),
     }
     for dotted, value in (overrides or {}).items():
         head, _, tail = dotted.partition(".")
@@ -201,7 +203,8 @@ def resolve(env: str, algorithm: str, overrides: dict[str, Any] | None = None, p
             raise ValueError(
                 f"Unknown setting {dotted!r}: use n_envs, features, embedding_dim, action_noise_std, normalize_reward, "
                 "behaviour_cloning, behaviour_cloning_targets, behaviour_cloning_epochs, behaviour_cloning_dagger_rounds, "
-                "behaviour_cloning_dagger_steps or hyperparams./policy_kwargs./pgra./wrapper./env_kwargs."
+                "behaviour_cloning_dagger_steps, behaviour_cloning_critic_warmup "
+                "or hyperparams./policy_kwargs./pgra./wrapper./env_kwargs."
             )
         if tail:
             merged[head][tail] = value

@@ -204,7 +204,12 @@ def build_model(
         targets, epochs = config.behaviour_cloning_targets, config.behaviour_cloning_epochs
         dagger = dict(dagger_rounds=config.behaviour_cloning_dagger_rounds, dagger_steps=config.behaviour_cloning_dagger_steps)
         expert = "most_likely_next_item" if config.behaviour_cloning_dagger_rounds else None  # the log's mode
-        cloning.append(BehaviourCloningCallback(logged, targets=targets, epochs=epochs, seed=seed, expert=expert, **dagger))
+        warmup = config.behaviour_cloning_critic_warmup
+        cloning.append(
+            BehaviourCloningCallback(
+                logged, targets=targets, epochs=epochs, seed=seed, expert=expert, critic_warmup_steps=warmup, **dagger
+            )
+        )
     if not config.uses_embeddings:
         return algorithm("MultiInputPolicy" if dict_observations else "MlpPolicy", venv, **common), cloning
     if config.fixed_embeddings == "prior":

@@ -46,6 +46,10 @@ class BehaviourCloningCallback(BaseCallback):
     ``imitation`` library's DAgger fits the log-likelihood, the std included; a PG-RA mean needs its
     regression onto the rows, the std left to RL.)
 
+    With ``critic_warmup_steps``, RL's first updates fit the value head alone, the policy left as
+    cloned: until then the critic is untrained, and its advantages move the policy off its clone
+    (measured on the recommenders: RESULTS, "DAgger from the log's mode").
+
     Logs ``pgra/cloning_loss`` (the last epoch's mean) and ``pgra/cloning_agreement`` (the share of
     logged states whose logged action the policy's deterministic choice now is) at the step it ran at;
     with DAgger, ``pgra/dagger_agreement`` (the share of the last round's visited states where the
@@ -68,6 +72,9 @@ class BehaviourCloningCallback(BaseCallback):
         training VecEnv and returns one action per env. ``None``: the log only
     :param dagger_rounds: Rounds of DAgger after the fit on the log (with an ``expert`` only)
     :param dagger_steps: Env steps per round, over all the training envs
+    :param critic_warmup_steps: RL steps (these count in ``num_timesteps``) whose updates train the
+        value head only: every other parameter of the policy but a PG-RA table's is frozen until a
+        rollout ends past them. 0: none
     :param verbose: 1: a line when it is done
     """
 
@@ -82,6 +89,7 @@ class BehaviourCloningCallback(BaseCallback):
         expert: str | Expert | None = None,
         dagger_rounds: int = 0,
         dagger_steps: int = 4096,
+        critic_warmup_steps: int = 0,
         verbose: int = 0,
     ):
         super().__init__(verbose)
@@ -95,6 +103,8 @@ class BehaviourCloningCallback(BaseCallback):
             raise ValueError(f"epochs and batch_size must be at least 1, got {epochs} and {batch_size}.")
         if dagger_rounds < 0 or dagger_steps < 1:
             raise ValueError(f"dagger_rounds must be at least 0 and dagger_steps 1, got {dagger_rounds} and {dagger_steps}.")
+        if critic_warmup_steps < 0:
+            raise ValueError(f"critic_warmup_steps must be at least 0, got {critic_warmup_steps}.")
         if dagger_rounds > 0 and expert is None:
             raise ValueError("DAgger needs an expert to label the visited states: pass expert= (an env method or a callable).")
         if dagger_rounds > 0 and isinstance(transitions.observations, dict):
@@ -109,6 +119,9 @@ class BehaviourCloningCallback(BaseCallback):
         self.dagger_rounds = dagger_rounds
         self.dagger_steps = dagger_steps
         self.dagger_agreements: list[float] = []
+        self.critic_warmup_steps = critic_warmup_steps
+        self._frozen: list[th.nn.Parameter] = []
+        self._warmup_end = 0
         self.done = False
         self.stats: dict[str, float] = {}
 
@@ -155,7 +168,19 @@ class BehaviourCloningCallback(BaseCallback):
                 steps = self._steps_per_env * self.training_env.num_envs
                 print(f"DAgger: {self.dagger_rounds} rounds of {steps:,} steps, the expert's action "
                       f"chosen in {self.stats['dagger_agreement']:.1%} of the last round's states")  # fmt: skip
+        if self.critic_warmup_steps:
+            self._frozen = [param for param in actor_parameters(policy) if param.requires_grad]
+            for param in self._frozen:
+                param.requires_grad_(False)
+            self._warmup_end = self.num_timesteps + self.critic_warmup_steps
         self.done = True
+
+    def _on_rollout_end(self) -> None:
+        # before the update on this rollout: past the warm-up, the policy trains too
+        if self._frozen and self.num_timesteps > self._warmup_end:
+            for param in self._frozen:
+                param.requires_grad_(True)
+            self._frozen = []
 
     def _on_step(self) -> bool:
         return True
@@ -188,6 +213,19 @@ class BehaviourCloningCallback(BaseCallback):
             obs, _, _, _ = env.step(actions)
         observations = np.concatenate(states).astype(np.float32)
         return obs_as_tensor(observations, device), th.as_tensor(np.concatenate(labels), dtype=th.long, device=device)
+
+
+def actor_parameters(policy: ActorCriticPolicy) -> list[th.nn.Parameter]:
+    """
+    :return: The policy's parameters but the value head's own (its layers, and its features
+        extractor if not shared) and a PG-RA table's
+    """
+    critic = [policy.mlp_extractor.value_net, policy.value_net]
+    if not policy.share_features_extractor:
+        critic.append(policy.vf_features_extractor)
+    table = getattr(policy, "action_representation", None)
+    kept = {id(param) for module in [*critic, *([table] if table is not None else [])] for param in module.parameters()}
+    return [param for param in policy.parameters() if id(param) not in kept]
 
 
 def _rows(observations: PyTorchObs, rows: th.Tensor) -> PyTorchObs:

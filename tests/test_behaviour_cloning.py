@@ -169,3 +169,28 @@ def test_dagger_refuses_bad_input():
     cloning = BehaviourCloningCallback(chain_log(), epochs=1, expert=lambda env: np.zeros(3), dagger_rounds=1)
     with pytest.raises(ValueError, match="The expert gave 3 actions for 2 envs"):
         model.learn(0, callback=cloning)
+
+
+@pytest.mark.parametrize("pgra", [False, True])
+def test_the_critic_warm_up_trains_the_value_head_alone_then_the_policy_too(pgra):
+    venv = make_vec_env(ChainEnv, n_envs=2, seed=0)
+    if pgra:
+        rows = np.random.default_rng(1).uniform(-1, 1, (6, 2)).astype(np.float32)
+        model = A2C(PGRAPolicy, VecActionEmbedding(venv, initial_embeddings=rows), n_steps=4, seed=0)
+    else:
+        model = A2C("MlpPolicy", venv, n_steps=4, seed=0)
+    policy = model.policy
+    actor = {name for name, param in policy.named_parameters() if param.requires_grad}
+    not_actor = ("value_net", "mlp_extractor.value_net", "action_representation")  # the table: its own trainer's
+    actor = {name for name in actor if not name.startswith(not_actor)}
+    cloning = BehaviourCloningCallback(chain_log(), epochs=5, critic_warmup_steps=16)
+    model.learn(0, callback=cloning)
+    cloned = {name: param.detach().clone() for name, param in policy.named_parameters()}
+    value = {name for name in cloned if name.startswith(("value_net", "mlp_extractor.value_net"))}
+    model.learn(16, callback=cloning, reset_num_timesteps=False)  # two updates, on rollouts within the warm-up
+    moved = {name for name, param in policy.named_parameters() if not th.equal(param, cloned[name])}
+    assert moved == value  # the value head alone
+    model.learn(16, callback=cloning, reset_num_timesteps=False)  # past it
+    moved = {name for name, param in policy.named_parameters() if not th.equal(param, cloned[name])}
+    assert actor and actor <= moved
+    assert all(param.requires_grad for name, param in policy.named_parameters() if name in actor)
