@@ -201,15 +201,17 @@ def build_model(
     cloning: list[BaseCallback] = []
     if config.behaviour_cloning:  # after the PG-RA callback: a PG-RA policy is cloned onto the fitted table
         logged = venv.env_method("logged_transitions", config.behaviour_cloning, seed, indices=[0])[0]
-        targets, epochs = config.behaviour_cloning_targets, config.behaviour_cloning_epochs
-        dagger = dict(dagger_rounds=config.behaviour_cloning_dagger_rounds, dagger_steps=config.behaviour_cloning_dagger_steps)
-        expert = "most_likely_next_item" if config.behaviour_cloning_dagger_rounds else None  # the log's mode
-        warmup = config.behaviour_cloning_critic_warmup
-        cloning.append(
-            BehaviourCloningCallback(
-                logged, targets=targets, epochs=epochs, seed=seed, expert=expert, critic_warmup_steps=warmup, **dagger
-            )
+        settings = dict(
+            targets=config.behaviour_cloning_targets,
+            epochs=config.behaviour_cloning_epochs,
+            seed=seed,
+            expert="most_likely_next_item" if config.behaviour_cloning_dagger_rounds else None,  # the log's mode
+            dagger_rounds=config.behaviour_cloning_dagger_rounds,
+            dagger_steps=config.behaviour_cloning_dagger_steps,
+            critic_warmup_steps=config.behaviour_cloning_critic_warmup,
+            cloning_during_rl=config.behaviour_cloning_during_rl,
         )
+        cloning.append(BehaviourCloningCallback(logged, **settings))
     if not config.uses_embeddings:
         return algorithm("MultiInputPolicy" if dict_observations else "MlpPolicy", venv, **common), cloning
     if config.fixed_embeddings == "prior":

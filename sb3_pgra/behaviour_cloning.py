@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Callable
+from typing import cast
 
 import numpy as np
 import torch as th
@@ -50,6 +51,10 @@ class BehaviourCloningCallback(BaseCallback):
     cloned: until then the critic is untrained, and its advantages move the policy off its clone
     (measured on the recommenders: RESULTS, "DAgger from the log's mode").
 
+    With ``cloning_during_rl``, RL's updates alternate with cloning steps on every target (the log's
+    and DAgger's), as DAPG (Rajeswaran et al., 2018) adds the cloning loss to the policy gradient:
+    the clone stays an anchor, not only a start.
+
     Logs ``pgra/cloning_loss`` (the last epoch's mean) and ``pgra/cloning_agreement`` (the share of
     logged states whose logged action the policy's deterministic choice now is) at the step it ran at;
     with DAgger, ``pgra/dagger_agreement`` (the share of the last round's visited states where the
@@ -75,6 +80,8 @@ class BehaviourCloningCallback(BaseCallback):
     :param critic_warmup_steps: RL steps (these count in ``num_timesteps``) whose updates train the
         value head only: every other parameter of the policy but a PG-RA table's is frozen until a
         rollout ends past them. 0: none
+    :param cloning_during_rl: Cloning minibatches after each rollout, before RL's update on it
+        (none during the critic's warm-up); 0: the warm start only
     :param verbose: 1: a line when it is done
     """
 
@@ -90,6 +97,7 @@ class BehaviourCloningCallback(BaseCallback):
         dagger_rounds: int = 0,
         dagger_steps: int = 4096,
         critic_warmup_steps: int = 0,
+        cloning_during_rl: int = 0,
         verbose: int = 0,
     ):
         super().__init__(verbose)
@@ -103,8 +111,11 @@ class BehaviourCloningCallback(BaseCallback):
             raise ValueError(f"epochs and batch_size must be at least 1, got {epochs} and {batch_size}.")
         if dagger_rounds < 0 or dagger_steps < 1:
             raise ValueError(f"dagger_rounds must be at least 0 and dagger_steps 1, got {dagger_rounds} and {dagger_steps}.")
-        if critic_warmup_steps < 0:
-            raise ValueError(f"critic_warmup_steps must be at least 0, got {critic_warmup_steps}.")
+        if critic_warmup_steps < 0 or cloning_during_rl < 0:
+            raise ValueError(
+                "critic_warmup_steps and cloning_during_rl must be at least 0, "
+                f"got {critic_warmup_steps} and {cloning_during_rl}."
+            )
         if dagger_rounds > 0 and expert is None:
             raise ValueError("DAgger needs an expert to label the visited states: pass expert= (an env method or a callable).")
         if dagger_rounds > 0 and isinstance(transitions.observations, dict):
@@ -122,6 +133,8 @@ class BehaviourCloningCallback(BaseCallback):
         self.critic_warmup_steps = critic_warmup_steps
         self._frozen: list[th.nn.Parameter] = []
         self._warmup_end = 0
+        self.cloning_during_rl = cloning_during_rl
+        self._cloner: PolicyCloner | None = None
         self.done = False
         self.stats: dict[str, float] = {}
 
@@ -150,7 +163,8 @@ class BehaviourCloningCallback(BaseCallback):
         for round_ in range(self.dagger_rounds):
             visited, labels = self._visit(policy.device)
             self.dagger_agreements.append(agreement_with(policy, visited, labels))
-            observations, actions = th.cat([observations, visited]), th.cat([actions, labels])
+            # DAgger refuses Dict observations: these are tensors
+            observations, actions = th.cat([cast(th.Tensor, observations), visited]), th.cat([actions, labels])
             loss = clone_policy(
                 policy, observations, actions, self.epochs, self.batch_size, self.learning_rate, self.seed + 1 + round_
             )
@@ -168,6 +182,8 @@ class BehaviourCloningCallback(BaseCallback):
                 steps = self._steps_per_env * self.training_env.num_envs
                 print(f"DAgger: {self.dagger_rounds} rounds of {steps:,} steps, the expert's action "
                       f"chosen in {self.stats['dagger_agreement']:.1%} of the last round's states")  # fmt: skip
+        if self.cloning_during_rl:
+            self._cloner = PolicyCloner(policy, observations, actions, self.batch_size, self.learning_rate, self.seed)
         if self.critic_warmup_steps:
             self._frozen = [param for param in actor_parameters(policy) if param.requires_grad]
             for param in self._frozen:
@@ -181,6 +197,8 @@ class BehaviourCloningCallback(BaseCallback):
             for param in self._frozen:
                 param.requires_grad_(True)
             self._frozen = []
+        if self._cloner is not None and not self._frozen:
+            self.logger.record("pgra/cloning_during_rl_loss", self._cloner.step(self.cloning_during_rl))
 
     def _on_step(self) -> bool:
         return True
@@ -194,6 +212,7 @@ class BehaviourCloningCallback(BaseCallback):
         return math.ceil(self.dagger_steps / self.training_env.num_envs)
 
     def _expert_actions(self, env: VecEnv) -> np.ndarray:
+        assert self.expert is not None  # DAgger has one
         labels = env.env_method(self.expert) if isinstance(self.expert, str) else self.expert(env)
         labels = np.asarray(labels).reshape(-1)
         if labels.shape != (env.num_envs,):
@@ -205,14 +224,14 @@ class BehaviourCloningCallback(BaseCallback):
         env = self.model.get_env()
         assert env is not None  # learn() has an env
         states, labels = [], []
-        obs = env.reset()
+        obs = cast(np.ndarray, env.reset())  # flat: DAgger refuses Dict observations
         for _ in range(self._steps_per_env):
             states.append(np.asarray(obs))
             labels.append(self._expert_actions(env))
             actions, _ = self.model.predict(obs, deterministic=True)
-            obs, _, _, _ = env.step(actions)
-        observations = np.concatenate(states).astype(np.float32)
-        return obs_as_tensor(observations, device), th.as_tensor(np.concatenate(labels), dtype=th.long, device=device)
+            obs = cast(np.ndarray, env.step(actions)[0])
+        observations = th.as_tensor(np.concatenate(states).astype(np.float32), device=device)
+        return observations, th.as_tensor(np.concatenate(labels), dtype=th.long, device=device)
 
 
 def actor_parameters(policy: ActorCriticPolicy) -> list[th.nn.Parameter]:
@@ -234,6 +253,71 @@ def _rows(observations: PyTorchObs, rows: th.Tensor) -> PyTorchObs:
     return observations[rows]
 
 
+class PolicyCloner:
+    """
+    Minibatch steps of behaviour cloning of ``actions`` in ``observations`` (tensors on the policy's
+    device), with an Adam of its own over the policy's parameters but a PG-RA table's:
+    cross-entropy for a softmax, the Gaussian mean's squared distance to the action's row (the
+    table's rows as they are at each step) for a PG-RA policy. No gradient is left behind.
+
+    :param policy: The policy to fit
+    :param observations: The states
+    :param actions: The action id to take in each
+    :param batch_size: Minibatch size
+    :param learning_rate: Adam's learning rate
+    :param seed: Seed of the minibatch order
+    """
+
+    def __init__(
+        self,
+        policy: ActorCriticPolicy,
+        observations: PyTorchObs,
+        actions: th.Tensor,
+        batch_size: int = 256,
+        learning_rate: float = 1e-3,
+        seed: int = 0,
+    ):
+        self.policy, self.observations, self.actions, self.batch_size = policy, observations, actions, batch_size
+        self.table = getattr(policy, "action_representation", None)
+        frozen = set() if self.table is None else {id(param) for param in self.table.parameters()}
+        parameters = [param for param in policy.parameters() if param.requires_grad and id(param) not in frozen]
+        self.optimizer = th.optim.Adam(parameters, lr=learning_rate)
+        self.generator = th.Generator().manual_seed(seed)
+
+    def loss(self, observations: PyTorchObs, targets: th.Tensor) -> th.Tensor:
+        """:return: The cloning loss of a minibatch"""
+        distribution = self.policy.get_distribution(observations)
+        if self.table is None:
+            return -distribution.log_prob(targets).mean()
+        with th.no_grad():
+            rows = self.table.action_embeddings()
+        return ((distribution.mode() - rows[targets]) ** 2).sum(dim=1).mean()
+
+    def fit(self, epochs: int) -> float:
+        """:return: The last epoch's mean loss, after ``epochs`` passes over the targets"""
+        losses: list[float] = []
+        for _ in range(epochs):
+            order = th.randperm(len(self.actions), generator=self.generator)
+            losses = self._steps(th.split(order, self.batch_size))
+        return float(np.mean(losses))
+
+    def step(self, minibatches: int) -> float:
+        """:return: The mean loss of ``minibatches`` minibatches drawn at random from the targets"""
+        draws = th.randint(len(self.actions), (minibatches, self.batch_size), generator=self.generator)
+        return float(np.mean(self._steps(list(draws))))
+
+    def _steps(self, batches: list[th.Tensor] | tuple[th.Tensor, ...]) -> list[float]:
+        losses = []
+        for rows in batches:
+            loss = self.loss(_rows(self.observations, rows), self.actions[rows])
+            self.optimizer.zero_grad()
+            loss.backward()
+            self.optimizer.step()
+            losses.append(loss.item())
+        self.policy.zero_grad()  # leave no gradient for the next RL update
+        return losses
+
+
 def clone_policy(
     policy: ActorCriticPolicy,
     observations: PyTorchObs,
@@ -244,38 +328,12 @@ def clone_policy(
     seed: int = 0,
 ) -> float:
     """
-    Behaviour cloning of ``actions`` in ``observations`` (tensors on the policy's device), with a
-    fresh Adam over the policy's parameters but a PG-RA table's: cross-entropy for a softmax, the
-    Gaussian mean's squared distance to the action's row for a PG-RA policy. No gradient is left behind.
+    Behaviour cloning of ``actions`` in ``observations`` for ``epochs`` passes, with a fresh
+    :class:`PolicyCloner`.
 
     :return: The last epoch's mean loss
     """
-    table = getattr(policy, "action_representation", None)
-    if table is None:
-
-        def loss_of(obs: PyTorchObs, targets: th.Tensor) -> th.Tensor:
-            return -policy.get_distribution(obs).log_prob(targets).mean()
-    else:
-        rows = table.action_embeddings().detach()
-
-        def loss_of(obs: PyTorchObs, targets: th.Tensor) -> th.Tensor:
-            return ((policy.get_distribution(obs).mode() - rows[targets]) ** 2).sum(dim=1).mean()
-
-    frozen = set() if table is None else {id(param) for param in table.parameters()}
-    parameters = [param for param in policy.parameters() if param.requires_grad and id(param) not in frozen]
-    optimizer = th.optim.Adam(parameters, lr=learning_rate)
-    generator = th.Generator().manual_seed(seed)
-    losses: list[float] = []
-    for _ in range(epochs):
-        losses = []
-        for rows_ in th.split(th.randperm(len(actions), generator=generator), batch_size):
-            loss = loss_of(_rows(observations, rows_), actions[rows_])
-            optimizer.zero_grad()
-            loss.backward()
-            optimizer.step()
-            losses.append(loss.item())
-    policy.zero_grad()  # leave no gradient for the first RL update
-    return float(np.mean(losses))
+    return PolicyCloner(policy, observations, actions, batch_size, learning_rate, seed).fit(epochs)
 
 
 def agreement_with(policy: ActorCriticPolicy, observations: PyTorchObs, actions: th.Tensor) -> float:

@@ -105,6 +105,15 @@ def chain_log() -> Transitions:
     return Transitions(start, np.ones(64, dtype=np.int64), np.tile(np.eye(6, dtype=np.float32)[1], (64, 1)))
 
 
+def chain_model(pgra: bool = False) -> A2C:
+    """:return: A2C on two chains, through a fixed random table of 2-D rows with ``pgra``"""
+    venv = make_vec_env(ChainEnv, n_envs=2, seed=0)
+    if not pgra:
+        return A2C("MlpPolicy", venv, n_steps=4, seed=0)
+    rows = np.random.default_rng(1).uniform(-1, 1, (6, 2)).astype(np.float32)
+    return A2C(PGRAPolicy, VecActionEmbedding(venv, initial_embeddings=rows), n_steps=4, seed=0)
+
+
 def chain_path(model: A2C) -> list[int]:
     """:return: The positions the deterministic policy visits from a fresh episode, as deployed"""
     env, path = ChainEnv(), []
@@ -121,12 +130,7 @@ def chain_path(model: A2C) -> list[int]:
 def test_dagger_labels_the_states_the_policy_visits_and_the_log_never_had(pgra):
     paths, clonings = {}, {}
     for rounds in (0, 6):
-        venv = make_vec_env(ChainEnv, n_envs=2, seed=0)
-        if pgra:
-            rows = np.random.default_rng(1).uniform(-1, 1, (6, 2)).astype(np.float32)
-            model = A2C(PGRAPolicy, VecActionEmbedding(venv, initial_embeddings=rows), n_steps=4, seed=0)
-        else:
-            model = A2C("MlpPolicy", venv, n_steps=4, seed=0)
+        model = chain_model(pgra)
         expert = "expert_action" if rounds else None
         clonings[rounds] = BehaviourCloningCallback(
             chain_log(), epochs=100, learning_rate=3e-3, expert=expert, dagger_rounds=rounds, dagger_steps=12
@@ -145,8 +149,7 @@ def test_dagger_labels_the_states_the_policy_visits_and_the_log_never_had(pgra):
 
 
 def test_dagger_restarts_the_episodes_for_rl_and_takes_a_callable_expert():
-    venv = make_vec_env(ChainEnv, n_envs=2, seed=0)
-    model = A2C("MlpPolicy", venv, n_steps=4, seed=0)
+    model = chain_model()
     seen = []
 
     def expert(env):
@@ -165,7 +168,7 @@ def test_dagger_refuses_bad_input():
         BehaviourCloningCallback(chain_log(), dagger_rounds=1)
     with pytest.raises(ValueError, match="dagger_rounds must be at least 0"):
         BehaviourCloningCallback(chain_log(), expert="expert_action", dagger_rounds=-1)
-    model = A2C("MlpPolicy", make_vec_env(ChainEnv, n_envs=2, seed=0), n_steps=4, seed=0)
+    model = chain_model()
     cloning = BehaviourCloningCallback(chain_log(), epochs=1, expert=lambda env: np.zeros(3), dagger_rounds=1)
     with pytest.raises(ValueError, match="The expert gave 3 actions for 2 envs"):
         model.learn(0, callback=cloning)
@@ -173,12 +176,7 @@ def test_dagger_refuses_bad_input():
 
 @pytest.mark.parametrize("pgra", [False, True])
 def test_the_critic_warm_up_trains_the_value_head_alone_then_the_policy_too(pgra):
-    venv = make_vec_env(ChainEnv, n_envs=2, seed=0)
-    if pgra:
-        rows = np.random.default_rng(1).uniform(-1, 1, (6, 2)).astype(np.float32)
-        model = A2C(PGRAPolicy, VecActionEmbedding(venv, initial_embeddings=rows), n_steps=4, seed=0)
-    else:
-        model = A2C("MlpPolicy", venv, n_steps=4, seed=0)
+    model = chain_model(pgra)
     policy = model.policy
     actor = {name for name, param in policy.named_parameters() if param.requires_grad}
     not_actor = ("value_net", "mlp_extractor.value_net", "action_representation")  # the table: its own trainer's
@@ -194,3 +192,21 @@ def test_the_critic_warm_up_trains_the_value_head_alone_then_the_policy_too(pgra
     moved = {name for name, param in policy.named_parameters() if not th.equal(param, cloned[name])}
     assert actor and actor <= moved
     assert all(param.requires_grad for name, param in policy.named_parameters() if name in actor)
+
+
+def test_cloning_during_rl_goes_on_fitting_the_targets_between_updates_but_not_in_the_warm_up():
+    def log_action_probability(**kwargs) -> tuple[float, float]:
+        """:return: The chance of the log's action in the log's state after the warm start, and after 5 updates"""
+        model = chain_model()
+        cloning = BehaviourCloningCallback(chain_log(), epochs=1, learning_rate=3e-3, **kwargs)
+        chances = []
+        for steps in (0, 40):
+            model.learn(steps, callback=cloning, reset_num_timesteps=False)
+            with th.no_grad():
+                chances.append(float(model.policy.get_distribution(th.eye(6)[:1]).distribution.probs[0, 1]))
+        return chances[0], chances[1]
+
+    warm, plain = log_action_probability()
+    assert warm < 0.25 and plain < 0.25  # one minibatch of warm start barely moves it, nor does RL
+    assert log_action_probability(cloning_during_rl=40)[1] > 0.9
+    assert log_action_probability(cloning_during_rl=40, critic_warmup_steps=40) == (warm, warm)  # no cloning in it

@@ -816,12 +816,13 @@ def test_learned_tables_are_named_by_their_run_folder_and_by_its_path_where_two_
 
 def test_a_dagger_warm_start_is_labelled_by_the_logs_mode_and_evaluated_before_rl(tmp_path):
     overrides = {"behaviour_cloning": 200, "behaviour_cloning_dagger_rounds": 2, "behaviour_cloning_dagger_steps": 16}
-    overrides["behaviour_cloning_critic_warmup"] = 24
+    overrides.update(behaviour_cloning_critic_warmup=24, behaviour_cloning_during_rl=3)
     config = resolve("tutorials-choice-norepeat-sigma0-followed", "a2c", overrides)
     _, callbacks = build_model(config, seed=0, tensorboard_dir=tmp_path)
     (cloning,) = callbacks
     assert isinstance(cloning, BehaviourCloningCallback) and cloning.expert == "most_likely_next_item"
-    assert (cloning.dagger_rounds, cloning.dagger_steps, cloning.critic_warmup_steps) == (2, 16, 24)
+    assert (cloning.dagger_rounds, cloning.dagger_steps) == (2, 16)
+    assert (cloning.critic_warmup_steps, cloning.cloning_during_rl) == (24, 3)
     result = run_one(config, seed=0, total_steps=40, eval_freq=40, eval_episodes=2, out_dir=tmp_path)
     curve = pd.read_csv(next(tmp_path.glob("runs/*/eval.csv")))
     assert list(curve["timesteps"]) == [0, 40]  # the warm start's own return first

@@ -284,7 +284,7 @@ class NGramRecommenderEnv(gym.Env):
             the click log alone: no reward, no response model); a DAgger expert for
             :class:`~sb3_pgra.BehaviourCloningCallback` (``expert="most_likely_next_item"``)
         """
-        return int(np.argmax(self.next_event_distribution()[: self.action_space.n]))
+        return int(np.argmax(self.next_event_distribution()[:-1]))  # the end of the session last
 
     def acceptance_probability(self, action: int) -> float:
         """:return: The chance that the user clicks ``action`` if it is recommended now."""
