@@ -84,6 +84,7 @@ class RunConfig:
     behaviour_cloning_dagger_steps: int = 4096
     behaviour_cloning_critic_warmup: int = 0  # RL's first steps train the value head only (critic_warmup_steps)
     behaviour_cloning_during_rl: int = 0  # cloning minibatches after each rollout (cloning_during_rl)
+    eval_sampled: bool = False  # each evaluation also plays the policy's samples (eval.csv's mean_return_sampled)
 
     @property
     def uses_pgra(self) -> bool:
@@ -198,6 +199,7 @@ def resolve(env: str, algorithm: str, overrides: dict[str, Any] | None = None, p
         "behaviour_cloning_dagger_steps": family.get("behaviour_cloning_dagger_steps", 4096),
         "behaviour_cloning_critic_warmup": family.get("behaviour_cloning_critic_warmup", 0),
         "behaviour_cloning_during_rl": family.get("behaviour_cloning_during_rl", 0),
+        "eval_sampled": family.get("eval_sampled", False),
     }
     for dotted, value in (overrides or {}).items():
         head, _, tail = dotted.partition(".")
@@ -205,7 +207,7 @@ def resolve(env: str, algorithm: str, overrides: dict[str, Any] | None = None, p
             raise ValueError(
                 f"Unknown setting {dotted!r}: use n_envs, features, embedding_dim, action_noise_std, normalize_reward, "
                 "behaviour_cloning, behaviour_cloning_targets, behaviour_cloning_epochs, behaviour_cloning_dagger_rounds, "
-                "behaviour_cloning_dagger_steps, behaviour_cloning_critic_warmup, behaviour_cloning_during_rl "
+                "behaviour_cloning_dagger_steps, behaviour_cloning_critic_warmup, behaviour_cloning_during_rl, eval_sampled "
                 "or hyperparams./policy_kwargs./pgra./wrapper./env_kwargs."
             )
         if tail:

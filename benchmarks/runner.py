@@ -43,6 +43,7 @@ from .progress import RunProgress
 
 ALGORITHM_CLASSES: dict[str, type[BaseAlgorithm]] = {"a2c": A2C, "ppo": PPO, "trpo": TRPO, "ddpg": DDPG, "td3": TD3}
 EVAL_FIELDS = ("timesteps", "success_rate", "mean_return", "wall_time_s")
+SAMPLED_FIELD = "mean_return_sampled"  # with ``eval_sampled``: the return of the policy's own samples
 
 
 def run_name(env: str, algorithm: str, seed: int) -> str:
@@ -71,6 +72,9 @@ class EvaluationCurve(BaseCallback):
     :param env_kwargs: Keyword arguments of the env's constructor (``gym.make``'s)
     :param evaluate_at_start: Also evaluate when ``learn()`` starts (after the PG-RA callback's
         initial phase, if it comes first in the callback list)
+    :param sampled: Also play the same episodes with actions sampled from the policy (PG-RA: the
+        Gaussian's sample through the table), into ``mean_return_sampled``; torch's random state is
+        restored afterwards, so training goes on exactly as without it
     """
 
     def __init__(
@@ -82,8 +86,10 @@ class EvaluationCurve(BaseCallback):
         seed: int,
         env_kwargs: dict | None = None,
         evaluate_at_start: bool = False,
+        sampled: bool = False,
     ):
         super().__init__()
+        self.sampled = sampled
         self.evaluate_at_start = evaluate_at_start
         self.eval_env = gym.make(env_id, **(env_kwargs or {}))
         self.eval_freq = eval_freq
@@ -103,25 +109,30 @@ class EvaluationCurve(BaseCallback):
             f"success {row['success_rate']:.2f}" if not np.isnan(row["success_rate"]) else f"return {row['mean_return']:.1f}"
         )
 
-    def act(self, obs: np.ndarray) -> int:
+    def act(self, obs: np.ndarray, deterministic: bool = True) -> int:
         """:return: The deployed agent's discrete action for one observation."""
         policy = self.model.policy
         if hasattr(policy, "predict_discrete"):  # through the training wrapper's mapping, exact or approximate
             index = getattr(self.model.get_env(), "approximate_index", None)
-            return int(policy.predict_discrete(obs, deterministic=True, index=index))
-        return int(self.model.predict(obs, deterministic=True)[0])
+            return int(policy.predict_discrete(obs, deterministic=deterministic, index=index))
+        return int(self.model.predict(obs, deterministic=deterministic)[0])
 
-    def evaluate(self) -> dict[str, float]:
+    def play(self, deterministic: bool = True) -> tuple[list[float], list[Any]]:
+        """:return: Each evaluation episode's return and its last ``info["is_success"]`` (``None`` if missing)"""
         successes, returns = [], []
         for episode in range(self.n_episodes):
             obs, _ = self.eval_env.reset(seed=evaluation_seed(self.seed, episode))
             total, done, info = 0.0, False, {}
             while not done:
-                obs, reward, terminated, truncated, info = self.eval_env.step(self.act(obs))
+                obs, reward, terminated, truncated, info = self.eval_env.step(self.act(obs, deterministic))
                 total += float(reward)
                 done = terminated or truncated
             successes.append(info.get("is_success"))
             returns.append(total)
+        return returns, successes
+
+    def evaluate(self) -> dict[str, float]:
+        returns, successes = self.play()
         reported = [float(success) for success in successes if success is not None]
         row = {
             "timesteps": float(self.num_timesteps),
@@ -130,11 +141,16 @@ class EvaluationCurve(BaseCallback):
             "mean_return": float(np.mean(returns)),
             "wall_time_s": time.perf_counter() - self._start,
         }
+        if self.sampled:
+            state = th.random.get_rng_state()
+            row[SAMPLED_FIELD] = float(np.mean(self.play(deterministic=False)[0]))
+            th.random.set_rng_state(state)
+            self.logger.record("eval/mean_return_sampled", row[SAMPLED_FIELD])
         self.rows.append(row)
         self.logger.record("eval/success_rate", row["success_rate"])
         self.logger.record("eval/mean_return", row["mean_return"])
         with open(self.csv_path, "w", newline="") as file:
-            writer = csv.DictWriter(file, fieldnames=EVAL_FIELDS)
+            writer = csv.DictWriter(file, fieldnames=(*EVAL_FIELDS, SAMPLED_FIELD) if self.sampled else EVAL_FIELDS)
             writer.writeheader()
             writer.writerows(self.rows)
         return row
@@ -263,7 +279,9 @@ def run_one(
     model, callbacks = build_model(config, seed, run_dir / "tb")
     # A warm-started run's first row is the warm start's own return, before any RL step.
     warm = bool(config.behaviour_cloning)
-    curve = EvaluationCurve(config.env_id, eval_freq, eval_episodes, run_dir / "eval.csv", seed, config.env_kwargs, warm)
+    curve = EvaluationCurve(
+        config.env_id, eval_freq, eval_episodes, run_dir / "eval.csv", seed, config.env_kwargs, warm, config.eval_sampled
+    )
     watchers: list[BaseCallback] = [curve]
     if status is not None:
         name = f"{config.env} {config.algorithm} s{seed}"

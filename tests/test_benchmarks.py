@@ -829,3 +829,16 @@ def test_a_dagger_warm_start_is_labelled_by_the_logs_mode_and_evaluated_before_r
     assert result["behaviour_cloning"]["dagger_env_steps"] == 2 * 16
     with pytest.raises(ValueError, match="Unknown setting 'behaviour_cloning_dagger'"):
         resolve("tutorials", "a2c", {"behaviour_cloning_dagger": 1})
+
+
+@pytest.mark.parametrize("algorithm", ["a2c", "a2c-pgra"])
+def test_a_sampled_evaluation_adds_its_column_and_leaves_training_as_it_was(algorithm, tmp_path):
+    curves = {}
+    for sampled in (False, True):
+        overrides = {"eval_sampled": sampled, "pgra.logged_transitions": 2000}
+        config = resolve("tutorials-choice-norepeat-sigma0-followed", algorithm, overrides)
+        run_one(config, seed=0, total_steps=160, eval_freq=80, eval_episodes=12, out_dir=tmp_path / str(sampled))
+        curves[sampled] = pd.read_csv(next((tmp_path / str(sampled)).glob("runs/*/eval.csv")))
+    assert "mean_return_sampled" not in curves[False] and curves[True]["mean_return_sampled"].notna().all()
+    pd.testing.assert_series_equal(curves[True]["mean_return"], curves[False]["mean_return"])  # training unchanged
+    assert (curves[True]["mean_return_sampled"] != curves[True]["mean_return"]).any()  # samples, not the mode
