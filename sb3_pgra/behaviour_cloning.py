@@ -32,10 +32,10 @@ class BehaviourCloningCallback(BaseCallback):
     deterministic PG-RA policy then took the logged action in 4-6% of the logged states, a softmax
     in 13-31%, with logged or modal targets alike; a cross-entropy through the table's own softmax
     did no better. Cloning closer (256 x 256 networks, 160 epochs: agreement 2-3x) halved both
-    learners' returns after RL ("A closer warm start"): a loose warm start served RL best. The same log warm-starts
-    vanilla and PG-RA alike. The table, the std and the value head's own layers are left as they
-    are (a features extractor the two heads share moves with the policy), and the policy's own
-    optimiser is not stepped.
+    learners' returns after RL ("A closer warm start"), and RL's updates undo a close clone unless
+    cloning goes on between them (below). The same log warm-starts vanilla and PG-RA alike. The
+    table, the std and the value head's own layers are left as they are (a features extractor the
+    two heads share moves with the policy), and the policy's own optimiser is not stepped.
 
     With an ``expert``, DAgger (Ross et al., 2011) follows the fit on the log: the policy's
     deterministic choice is played in the training envs, every state it visits is labelled with the
@@ -48,12 +48,17 @@ class BehaviourCloningCallback(BaseCallback):
     regression onto the rows, the std left to RL.)
 
     With ``critic_warmup_steps``, RL's first updates fit the value head alone, the policy left as
-    cloned: until then the critic is untrained, and its advantages move the policy off its clone
-    (measured on the recommenders: RESULTS, "DAgger from the log's mode").
+    cloned: the critic is untrained until then, and its advantages could move the policy off its
+    clone. Measured on the recommenders (RESULTS §56, seed 0), that did not keep the clone: after
+    25k steps of the value head alone, the policy fell off its clone as soon as it trained too.
 
     With ``cloning_during_rl``, RL's updates alternate with cloning steps on every target (the log's
     and DAgger's), as DAPG (Rajeswaran et al., 2018) adds the cloning loss to the policy gradient:
-    the clone stays an anchor, not only a start.
+    the clone stays an anchor, not only a start. Measured on the recommenders (RESULTS §56,
+    `-followed`, 3 seeds, 100k steps after 4 rounds of DAgger on the log's mode): vanilla A2C's
+    clone returned 0.85-0.99 of that mode on Tutorials before RL. Without cloning steps, RL lost a
+    third of it within 25k steps. With one cloning minibatch per update, it ended at 0.92-0.99 of
+    one-step greedy.
 
     Logs ``pgra/cloning_loss`` (the last epoch's mean) and ``pgra/cloning_agreement`` (the share of
     logged states whose logged action the policy's deterministic choice now is) at the step it ran at;
