@@ -62,8 +62,10 @@ class BehaviourCloningCallback(BaseCallback):
 
     Logs ``pgra/cloning_loss`` (the last epoch's mean) and ``pgra/cloning_agreement`` (the share of
     logged states whose logged action the policy's deterministic choice now is) at the step it ran at;
-    with DAgger, ``pgra/dagger_agreement`` (the share of the last round's visited states where the
-    policy, before that round's fit, chose the expert's action) and ``pgra/dagger_env_steps``.
+    with DAgger, ``pgra/cloning_dagger_agreement`` (the share of the last round's visited states
+    where the policy, before that round's fit, chose the expert's action) and
+    ``pgra/cloning_dagger_env_steps``; with ``cloning_during_rl``, ``pgra/cloning_during_rl_loss``
+    after each rollout.
 
     :param transitions: Logged (s, a, s') transitions in the policy's observation encoding (the
         env's own; under ``VecNormalize(norm_obs=True)``, normalise them first) and action ids (e.g.
