@@ -58,7 +58,7 @@ class BehaviourCloningCallback(BaseCallback):
     `-followed`, 3 seeds, 100k steps after 4 rounds of DAgger on the log's mode): vanilla A2C's
     clone returned 0.85-0.99 of that mode on Tutorials before RL. Without cloning steps, RL lost a
     third of it within 25k steps. With one cloning minibatch per update, it ended at 0.92-0.99 of
-    one-step greedy.
+    one-step greedy, and as high with RL's learning rate at 0: the cloning steps earned it.
 
     Logs ``pgra/cloning_loss`` (the last epoch's mean) and ``pgra/cloning_agreement`` (the share of
     logged states whose logged action the policy's deterministic choice now is) at the step it ran at;
