@@ -189,7 +189,7 @@ class BehaviourCloningCallback(BaseCallback):
                 steps = self._steps_per_env * self.training_env.num_envs
                 print(f"DAgger: {self.dagger_rounds} rounds of {steps:,} steps, the expert's action "
                       f"chosen in {self.stats['dagger_agreement']:.1%} of the last round's states")  # fmt: skip
-        if self.cloning_during_rl:
+        if self.cloning_during_rl:  # before the warm-up freezes the actor: its Adam keeps every parameter
             self._cloner = PolicyCloner(policy, observations, actions, self.batch_size, self.learning_rate, self.seed)
         if self.critic_warmup_steps:
             self._frozen = [param for param in actor_parameters(policy) if param.requires_grad]
@@ -264,8 +264,9 @@ class PolicyCloner:
     """
     Minibatch steps of behaviour cloning of ``actions`` in ``observations`` (tensors on the policy's
     device), with an Adam of its own over the policy's parameters but a PG-RA table's:
-    cross-entropy for a softmax, the Gaussian mean's squared distance to the action's row (the
-    table's rows as they are at each step) for a PG-RA policy. No gradient is left behind.
+    cross-entropy for a softmax, the Gaussian mean's squared distance to the action's row for a
+    PG-RA policy (the rows read once per epoch or :meth:`step`, as the table is then: it moves between
+    RL's updates, not within them). No gradient is left behind.
 
     :param policy: The policy to fit
     :param observations: The states
@@ -291,13 +292,10 @@ class PolicyCloner:
         self.optimizer = th.optim.Adam(parameters, lr=learning_rate)
         self.generator = th.Generator().manual_seed(seed)
 
-    def loss(self, observations: PyTorchObs, targets: th.Tensor) -> th.Tensor:
-        """:return: The cloning loss of a minibatch"""
+    def _loss(self, observations: PyTorchObs, targets: th.Tensor, rows: th.Tensor | None) -> th.Tensor:
         distribution = self.policy.get_distribution(observations)
-        if self.table is None:
+        if rows is None:
             return -distribution.log_prob(targets).mean()
-        with th.no_grad():
-            rows = self.table.action_embeddings()
         return ((distribution.mode() - rows[targets]) ** 2).sum(dim=1).mean()
 
     def fit(self, epochs: int) -> float:
@@ -314,9 +312,11 @@ class PolicyCloner:
         return float(np.mean(self._steps(list(draws))))
 
     def _steps(self, batches: list[th.Tensor] | tuple[th.Tensor, ...]) -> list[float]:
+        with th.no_grad():  # all K rows once, not per minibatch (rows from features recompute them)
+            table_rows = None if self.table is None else self.table.action_embeddings()
         losses = []
         for rows in batches:
-            loss = self.loss(_rows(self.observations, rows), self.actions[rows])
+            loss = self._loss(_rows(self.observations, rows), self.actions[rows], table_rows)
             self.optimizer.zero_grad()
             loss.backward()
             self.optimizer.step()
