@@ -349,8 +349,8 @@ def agreement_with(policy: ActorCriticPolicy, observations: PyTorchObs, actions:
     with th.no_grad():
         chosen = []
         for rows in th.split(th.arange(len(actions)), 4096):
-            mode = policy.get_distribution(_rows(observations, rows)).mode()
-            chosen.append(mode if table is None else table.map_to_actions(mode))
+            choice = policy._predict(_rows(observations, rows), deterministic=True)  # a PG-RA mode_samples' too
+            chosen.append(choice if table is None else table.map_to_actions(choice))
     return float((th.cat(chosen).flatten() == actions).float().mean())
 
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import warnings
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 import torch as th
@@ -11,6 +11,7 @@ from gymnasium import spaces
 from stable_baselines3.common.distributions import Distribution
 from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.torch_layers import CombinedExtractor
+from stable_baselines3.common.type_aliases import PyTorchObs
 
 from sb3_pgra.action_representation import ActionRepresentation
 from sb3_pgra.embedding_space import EmbeddingSpace, name_table
@@ -109,6 +110,39 @@ class DiscreteDeploymentMixin:
         return actions if embeddings.ndim == 2 else actions[0]
 
 
+def overall_mode(
+    mean: th.Tensor,
+    std: th.Tensor,
+    table: ActionRepresentation,
+    draws: th.Tensor,
+    action_masks: th.Tensor | np.ndarray | None = None,
+    index: ApproximateIndex | None = None,
+) -> th.Tensor:
+    """
+    π_o's most probable action in each state, estimated by Monte Carlo: ``mean + std * draw`` for
+    each of ``draws`` mapped through the table, and the most frequent action kept (the smallest id
+    on ties). The same draws for every state and call make it a deterministic function of the
+    Gaussian.
+
+    :param mean: The Gaussians' means, ``(batch, d)``
+    :param std: Their standard deviations, ``(batch, d)`` or ``(d,)``
+    :param table: The table f̂ to map through
+    :param draws: Standard-normal draws, ``(n, d)``
+    :param action_masks: Optional ``(batch, n_actions)`` booleans, true for the valid actions: the
+        mode among the valid ones
+    :param index: An approximate index to map through; ``None``: the exact mapping
+    :return: Long tensor of shape ``(batch,)``
+    """
+    batch, n = len(mean), len(draws)
+    samples = (mean.unsqueeze(1) + std.expand_as(mean).unsqueeze(1) * draws).reshape(batch * n, -1)
+    masks = None if action_masks is None else np.repeat(np.asarray(action_masks, dtype=bool).reshape(batch, -1), n, axis=0)
+    actions = table.map_to_actions(samples, masks, index).reshape(batch, n)
+    counts = (actions.unsqueeze(2) == actions.unsqueeze(1)).sum(dim=2)
+    # the largest count first, then the smallest id: one integer key per draw
+    key = counts * (table.n_actions + 1) - actions
+    return actions.gather(1, key.argmax(dim=1, keepdim=True)).squeeze(1)
+
+
 class EmbeddingActorCriticPolicy(DiscreteDeploymentMixin, ActorCriticPolicy):
     """
     The internal policy π_i of PG-RA for A2C/PPO: a diagonal Gaussian over embeddings in ``R^d``,
@@ -122,6 +156,13 @@ class EmbeddingActorCriticPolicy(DiscreteDeploymentMixin, ActorCriticPolicy):
         (samples stay unbounded), so the mean cannot drift far outside the table. Off by default:
         on the Maze the optimal actions are edge rows, which a squashed mean reaches only by
         saturating ``tanh`` and shrinking the std (measured: A2C then collapsed late in training).
+    :param mode_samples: The deterministic action (``predict(deterministic=True)``, evaluation,
+        ``predict_discrete``): 0, the row nearest the Gaussian's mean (the paper's); ``n > 0``,
+        π_o's most probable action, estimated from ``n`` fixed draws of the Gaussian
+        (:func:`overall_mode`), and ``predict`` returns that action's row. A mean regressed onto
+        many rows can fall in a cell the Gaussian's mass mostly misses (RESULTS, "PG-RA deployed
+        by its overall policy's mode"). Costs ``n`` mappings per state; the training's samples are
+        unchanged. Settable after loading: ``model.policy.mode_samples = 64``
     """
 
     def __init__(
@@ -132,21 +173,58 @@ class EmbeddingActorCriticPolicy(DiscreteDeploymentMixin, ActorCriticPolicy):
         *args: Any,
         learn_std: bool = True,
         squash_mean: bool = False,
+        mode_samples: int = 0,
         **kwargs: Any,
     ):
         check_embedding_space(action_space, type(self).__name__)
         if kwargs.get("use_sde", False):
             raise ValueError("gSDE (use_sde=True) is not supported in the embedding space: PG-RA's π_i is a plain Gaussian.")
+        if isinstance(mode_samples, bool) or not isinstance(mode_samples, int) or mode_samples < 0:
+            raise ValueError(f"mode_samples must be an int of at least 0 (0: the mean's nearest row), got {mode_samples!r}.")
         self.learn_std = learn_std
         self.squash_mean = squash_mean
+        self.mode_samples = mode_samples
         super().__init__(observation_space, action_space, lr_schedule, *args, **kwargs)
         self.log_std.requires_grad_(learn_std)
         attach_action_representation(self, action_space)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
-        data.update(learn_std=self.learn_std, squash_mean=self.squash_mean)
+        data.update(learn_std=self.learn_std, squash_mean=self.squash_mean, mode_samples=self.mode_samples)
         return data
+
+    def _mode_draws(self) -> th.Tensor:
+        """The standard-normal draws of :func:`overall_mode`, the same on every call (a seed of their own)."""
+        dim = self.action_representation.embedding_dim
+        generator = th.Generator().manual_seed(0)
+        return th.randn(self.mode_samples, dim, generator=generator).to(self.device)
+
+    def _overall_mode(
+        self, observation: PyTorchObs, action_masks: np.ndarray | None = None, index: ApproximateIndex | None = None
+    ) -> th.Tensor:
+        gaussian = cast(th.distributions.Normal, self.get_distribution(observation).distribution)
+        table, draws = self.action_representation, self._mode_draws()
+        return overall_mode(gaussian.mean, gaussian.stddev, table, draws, action_masks, index)
+
+    def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
+        if not (deterministic and self.mode_samples):
+            return super()._predict(observation, deterministic)
+        return self.action_representation.rows(self._overall_mode(observation)).detach()
+
+    def predict_discrete(
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        deterministic: bool = True,
+        action_masks: np.ndarray | None = None,
+        index: ApproximateIndex | None = None,
+    ) -> np.ndarray:
+        if not (deterministic and self.mode_samples):
+            return super().predict_discrete(observation, deterministic, action_masks, index)
+        self.set_training_mode(False)
+        obs_tensor, vectorized = self.obs_to_tensor(observation)
+        with th.no_grad():
+            actions = self._overall_mode(obs_tensor, action_masks, index).cpu().numpy()
+        return actions if vectorized else actions[0]
 
     def _get_action_dist_from_latent(self, latent_pi: th.Tensor) -> Distribution:
         mean = self.action_net(latent_pi)

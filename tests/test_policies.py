@@ -4,7 +4,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
-from conftest import maze_venv
+from conftest import CounterEnv, maze_venv
 from gymnasium import spaces
 from sb3_contrib import TRPO
 from stable_baselines3 import A2C, DDPG, PPO, TD3
@@ -184,3 +184,49 @@ def test_the_std_learns_from_the_rl_loss():
         warnings.simplefilter("ignore", UnfittedTableWarning)
         fixed.learn(64)
     assert th.equal(fixed.policy.log_std.detach(), th.zeros(2))
+
+
+def one_dimensional_policy(mode_samples: int, mean: float, std: float) -> EmbeddingActorCriticPolicy:
+    """A PG-RA policy over four rows at -1/3, 0, 1/3 and 1 whose Gaussian is ``N(mean, std²)`` in every state."""
+    rows = np.array([[-1 / 3], [0.0], [1 / 3], [0.999]], dtype=np.float32)
+    env = VecActionEmbedding(DummyVecEnv([lambda: CounterEnv(n_actions=4)]), embedding_dim=1, initial_embeddings=rows)
+    policy = A2C(PGRAPolicy, env, seed=0, policy_kwargs=dict(mode_samples=mode_samples)).policy
+    with th.no_grad():
+        policy.action_net.weight.zero_()
+        policy.action_net.bias.fill_(mean)
+        policy.log_std.fill_(float(np.log(std)))
+    return policy
+
+
+def test_the_overall_mode_is_where_the_gaussians_mass_falls_not_the_means_nearest_row():
+    # N(0.567, 1/3²): the mean's nearest row is 1/3 (action 2), whose cell (1/6, 2/3) holds 50% of the
+    # mass; action 3's (2/3, inf) holds 38%. Masking action 2 splits its cell: action 3's (1/2, inf)
+    # then holds 58%, action 1's (-1/6, 1/2) 41%: so the masked mode is action 3, not the nearest valid
+    # row to action 2's (action 1).
+    obs = np.zeros((3, 2), dtype=np.float32)
+    mean_only, mode = one_dimensional_policy(0, 0.567, 1 / 3), one_dimensional_policy(2_000, 0.567, 1 / 3)
+    np.testing.assert_array_equal(mean_only.predict_discrete(obs), [2, 2, 2])
+    masks = np.array([True, True, False, True])
+    np.testing.assert_array_equal(mean_only.predict_discrete(obs, action_masks=np.tile(masks, (3, 1))), [3, 3, 3])
+    rng_state = th.get_rng_state()
+    np.testing.assert_array_equal(mode.predict_discrete(obs), [2, 2, 2])
+    np.testing.assert_array_equal(mode.predict_discrete(obs, action_masks=np.tile(masks, (3, 1))), [3, 3, 3])
+    # N(0.1, 0.6²): the mean's nearest row is 0 (action 1), whose cell (-1/6, 1/6) holds 22% of the mass;
+    # action 0's (-inf, -1/6) holds 33%, action 2's 28%, action 3's 17%.
+    wide_mean, wide_mode = one_dimensional_policy(0, 0.1, 0.6), one_dimensional_policy(2_000, 0.1, 0.6)
+    assert wide_mean.predict_discrete(obs[0]) == 1 and wide_mode.predict_discrete(obs[0]) == 0
+    assert th.equal(th.get_rng_state(), rng_state)  # fixed draws of its own: the training's RNG is untouched
+    # predict (the training wrapper's path) returns the mode's row, which the wrapper maps back to it
+    embeddings, _ = wide_mode.predict(obs, deterministic=True)
+    np.testing.assert_allclose(embeddings, np.full((3, 1), -1 / 3), rtol=1e-5)
+    np.testing.assert_array_equal(wide_mode.predict_discrete(obs), wide_mode.predict_discrete(obs))
+
+
+def test_mode_samples_is_checked_and_survives_save_and_load(tmp_path):
+    env = VecActionEmbedding(maze_venv(4), embedding_dim=2)
+    for bad in (-1, 2.5, True):
+        with pytest.raises(ValueError, match="mode_samples must be an int of at least 0"):
+            A2C(PGRAPolicy, env, policy_kwargs=dict(mode_samples=bad))
+    model = A2C(PGRAPolicy, env, seed=0, policy_kwargs=dict(mode_samples=32))
+    model.save(tmp_path / "model.zip")
+    assert A2C.load(tmp_path / "model.zip").policy.mode_samples == 32
