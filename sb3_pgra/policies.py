@@ -136,11 +136,14 @@ def overall_mode(
     batch, n = len(mean), len(draws)
     samples = (mean.unsqueeze(1) + std.expand_as(mean).unsqueeze(1) * draws).reshape(batch * n, -1)
     masks = None if action_masks is None else np.repeat(np.asarray(action_masks, dtype=bool).reshape(batch, -1), n, axis=0)
-    actions = table.map_to_actions(samples, masks, index).reshape(batch, n)
-    counts = (actions.unsqueeze(2) == actions.unsqueeze(1)).sum(dim=2)
-    # the largest count first, then the smallest id: one integer key per draw
-    key = counts * (table.n_actions + 1) - actions
-    return actions.gather(1, key.argmax(dim=1, keepdim=True)).squeeze(1)
+    actions = table.map_to_actions(samples, masks, index).reshape(batch, n).sort(dim=1).values
+    # Runs of equal ids in each sorted row: the first longest is the mode, the smallest id on ties.
+    starts = th.ones_like(actions, dtype=th.bool)
+    starts[:, 1:] = actions[:, 1:] != actions[:, :-1]
+    run = starts.cumsum(dim=1) - 1
+    lengths = th.zeros_like(actions).scatter_add_(1, run, th.ones_like(actions))
+    longest = lengths.argmax(dim=1, keepdim=True)  # the first maximum: runs are in ascending id order
+    return actions.gather(1, th.searchsorted(run, longest)).squeeze(1)
 
 
 class EmbeddingActorCriticPolicy(DiscreteDeploymentMixin, ActorCriticPolicy):

@@ -12,6 +12,7 @@ from stable_baselines3.common.noise import NormalActionNoise
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 from sb3_pgra import (
+    ActionRepresentation,
     ActionRepresentationCallback,
     EmbeddingActorCriticPolicy,
     MultiInputPGRAPolicy,
@@ -20,6 +21,7 @@ from sb3_pgra import (
     UnfittedTableWarning,
     VecActionEmbedding,
 )
+from sb3_pgra.policies import overall_mode
 
 
 @pytest.mark.parametrize("algo", [A2C, PPO, TRPO])  # TRPO: sb3-contrib's, unchanged
@@ -230,3 +232,20 @@ def test_mode_samples_is_checked_and_survives_save_and_load(tmp_path):
     model = A2C(PGRAPolicy, env, seed=0, policy_kwargs=dict(mode_samples=32))
     model.save(tmp_path / "model.zip")
     assert A2C.load(tmp_path / "model.zip").policy.mode_samples == 32
+
+
+def test_the_overall_mode_counts_each_states_draws_and_breaks_ties_to_the_smallest_id():
+    # Six rows at -1, -0.6, ..., 1 in 1-D; each draw, placed on a row (mean 0, std 1), maps to that row.
+    positions = np.linspace(-1.0, 1.0, 6, dtype=np.float32)
+    table = ActionRepresentation(spaces.Box(0, 1, (2,)), 6, 1, initial_embeddings=positions[:, None])
+    rng = np.random.default_rng(0)
+    for _ in range(100):
+        ids = rng.integers(6, size=rng.integers(1, 40))
+        draws = th.as_tensor(positions[ids][:, None])
+        values, counts = np.unique(ids, return_counts=True)
+        expected = values[counts == counts.max()].min()
+        assert overall_mode(th.zeros(1, 1), th.ones(1), table, draws).item() == expected
+    # A batch: each state's own Gaussian (here its mean moves the draws by one row's spacing per state)
+    means = th.tensor([[0.0], [0.4], [-0.4]])
+    draws = th.tensor([[-0.6], [-0.2], [-0.2], [0.6]])  # rows 1, 2, 2, 4 at mean 0
+    np.testing.assert_array_equal(overall_mode(means, th.ones(1), table, draws).numpy(), [2, 3, 1])
