@@ -85,6 +85,7 @@ class RunConfig:
     behaviour_cloning_critic_warmup: int = 0  # RL's first steps train the value head only (critic_warmup_steps)
     behaviour_cloning_during_rl: int = 0  # cloning minibatches after each rollout (cloning_during_rl)
     eval_sampled: bool = False  # each evaluation also plays the policy's samples (eval.csv's mean_return_sampled)
+    eval_mode_samples: int = 0  # PG-RA: each evaluation also plays π_o's mode from n draws (eval.csv's mean_return_mode)
 
     @property
     def uses_pgra(self) -> bool:
@@ -200,16 +201,14 @@ def resolve(env: str, algorithm: str, overrides: dict[str, Any] | None = None, p
         "behaviour_cloning_critic_warmup": family.get("behaviour_cloning_critic_warmup", 0),
         "behaviour_cloning_during_rl": family.get("behaviour_cloning_during_rl", 0),
         "eval_sampled": family.get("eval_sampled", False),
+        "eval_mode_samples": family.get("eval_mode_samples", 0),
     }
     for dotted, value in (overrides or {}).items():
         head, _, tail = dotted.partition(".")
         if head not in merged or (tail and not isinstance(merged[head], dict)) or "." in tail:
-            raise ValueError(
-                f"Unknown setting {dotted!r}: use n_envs, features, embedding_dim, action_noise_std, normalize_reward, "
-                "behaviour_cloning, behaviour_cloning_targets, behaviour_cloning_epochs, behaviour_cloning_dagger_rounds, "
-                "behaviour_cloning_dagger_steps, behaviour_cloning_critic_warmup, behaviour_cloning_during_rl, eval_sampled "
-                "or hyperparams./policy_kwargs./pgra./wrapper./env_kwargs."
-            )
+            plain = ", ".join(key for key, known in merged.items() if not isinstance(known, dict))
+            nested = "/".join(f"{key}." for key, known in merged.items() if isinstance(known, dict))
+            raise ValueError(f"Unknown setting {dotted!r}: use {plain} or {nested}")
         if tail:
             merged[head][tail] = value
         else:

@@ -44,6 +44,7 @@ from .progress import RunProgress
 ALGORITHM_CLASSES: dict[str, type[BaseAlgorithm]] = {"a2c": A2C, "ppo": PPO, "trpo": TRPO, "ddpg": DDPG, "td3": TD3}
 EVAL_FIELDS = ("timesteps", "success_rate", "mean_return", "wall_time_s")
 SAMPLED_FIELD = "mean_return_sampled"  # with ``eval_sampled``: the return of the policy's own samples
+MODE_FIELD = "mean_return_mode"  # with ``eval_mode_samples``: a PG-RA policy deployed by π_o's mode
 
 
 def run_name(env: str, algorithm: str, seed: int) -> str:
@@ -75,6 +76,10 @@ class EvaluationCurve(BaseCallback):
     :param sampled: Also play the same episodes with actions sampled from the policy (PG-RA: the
         Gaussian's sample through the table), into ``mean_return_sampled``; torch's random state is
         restored afterwards, so training goes on exactly as without it
+    :param mode_samples: With a PG-RA policy and ``n > 0``, also play the same episodes deployed by
+        π_o's most probable action (the policy's ``mode_samples`` set to ``n`` for them, then put
+        back), into ``mean_return_mode``; its draws are its own, so training goes on exactly as
+        without it
     """
 
     def __init__(
@@ -87,9 +92,11 @@ class EvaluationCurve(BaseCallback):
         env_kwargs: dict | None = None,
         evaluate_at_start: bool = False,
         sampled: bool = False,
+        mode_samples: int = 0,
     ):
         super().__init__()
         self.sampled = sampled
+        self.mode_samples = mode_samples
         self.evaluate_at_start = evaluate_at_start
         self.eval_env = gym.make(env_id, **(env_kwargs or {}))
         self.eval_freq = eval_freq
@@ -146,14 +153,25 @@ class EvaluationCurve(BaseCallback):
             row[SAMPLED_FIELD] = float(np.mean(self.play(deterministic=False)[0]))
             th.random.set_rng_state(state)
             self.logger.record("eval/mean_return_sampled", row[SAMPLED_FIELD])
+        if self._plays_mode:
+            policy = self.model.policy
+            deployed, policy.mode_samples = policy.mode_samples, self.mode_samples
+            row[MODE_FIELD] = float(np.mean(self.play()[0]))
+            policy.mode_samples = deployed
+            self.logger.record("eval/mean_return_mode", row[MODE_FIELD])
         self.rows.append(row)
         self.logger.record("eval/success_rate", row["success_rate"])
         self.logger.record("eval/mean_return", row["mean_return"])
         with open(self.csv_path, "w", newline="") as file:
-            writer = csv.DictWriter(file, fieldnames=(*EVAL_FIELDS, SAMPLED_FIELD) if self.sampled else EVAL_FIELDS)
+            extra = [key for key in (SAMPLED_FIELD, MODE_FIELD) if key in row]
+            writer = csv.DictWriter(file, fieldnames=[*EVAL_FIELDS, *extra])
             writer.writeheader()
             writer.writerows(self.rows)
         return row
+
+    @property
+    def _plays_mode(self) -> bool:
+        return self.mode_samples > 0 and hasattr(self.model.policy, "mode_samples")
 
     def _on_training_start(self) -> None:
         self._next = self.num_timesteps + self.eval_freq  # a learn() that goes on from an earlier one's steps
@@ -280,7 +298,15 @@ def run_one(
     # A warm-started run's first row is the warm start's own return, before any RL step.
     warm = bool(config.behaviour_cloning)
     curve = EvaluationCurve(
-        config.env_id, eval_freq, eval_episodes, run_dir / "eval.csv", seed, config.env_kwargs, warm, config.eval_sampled
+        config.env_id,
+        eval_freq,
+        eval_episodes,
+        run_dir / "eval.csv",
+        seed,
+        config.env_kwargs,
+        warm,
+        config.eval_sampled,
+        config.eval_mode_samples,
     )
     watchers: list[BaseCallback] = [curve]
     if status is not None:

@@ -110,6 +110,9 @@ class DiscreteDeploymentMixin:
         return actions if embeddings.ndim == 2 else actions[0]
 
 
+MODE_QUERIES = 65_536  # queries per mapping call in overall_mode: 0.5 GB of scores at 2,000 rows
+
+
 def overall_mode(
     mean: th.Tensor,
     std: th.Tensor,
@@ -134,8 +137,29 @@ def overall_mode(
     :return: Long tensor of shape ``(batch,)``
     """
     batch, n = len(mean), len(draws)
-    samples = (mean.unsqueeze(1) + std.expand_as(mean).unsqueeze(1) * draws).reshape(batch * n, -1)
-    masks = None if action_masks is None else np.repeat(np.asarray(action_masks, dtype=bool).reshape(batch, -1), n, axis=0)
+    std = std.expand_as(mean)
+    valid = None if action_masks is None else np.asarray(action_masks, dtype=bool).reshape(batch, -1)
+    step = max(1, MODE_QUERIES // n)  # the mapping scores each block's queries against every row at once
+    return th.cat(
+        [
+            _mode_of_draws(mean[start : start + step], std[start : start + step], table, draws, valid, start, index)
+            for start in range(0, batch, step)
+        ]
+    )
+
+
+def _mode_of_draws(
+    mean: th.Tensor,
+    std: th.Tensor,
+    table: ActionRepresentation,
+    draws: th.Tensor,
+    valid: np.ndarray | None,
+    start: int,
+    index: ApproximateIndex | None,
+) -> th.Tensor:
+    batch, n = len(mean), len(draws)
+    samples = (mean.unsqueeze(1) + std.unsqueeze(1) * draws).reshape(batch * n, -1)
+    masks = None if valid is None else np.repeat(valid[start : start + batch], n, axis=0)
     actions = table.map_to_actions(samples, masks, index).reshape(batch, n).sort(dim=1).values
     # Runs of equal ids in each sorted row: the first longest is the mode, the smallest id on ties.
     starts = th.ones_like(actions, dtype=th.bool)

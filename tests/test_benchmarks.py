@@ -842,3 +842,21 @@ def test_a_sampled_evaluation_adds_its_column_and_leaves_training_as_it_was(algo
     assert "mean_return_sampled" not in curves[False] and curves[True]["mean_return_sampled"].notna().all()
     pd.testing.assert_series_equal(curves[True]["mean_return"], curves[False]["mean_return"])  # training unchanged
     assert (curves[True]["mean_return_sampled"] != curves[True]["mean_return"]).any()  # samples, not the mode
+
+
+@pytest.mark.parametrize("algorithm", ["a2c", "a2c-pgra"])
+def test_an_evaluation_by_the_overall_mode_adds_its_column_for_pgra_and_leaves_training_as_it_was(algorithm, tmp_path):
+    curves, results = {}, {}
+    for mode_samples in (0, 64):
+        overrides = {"eval_mode_samples": mode_samples, "pgra.logged_transitions": 2000}
+        config = resolve("tutorials-choice-norepeat-sigma0-followed", algorithm, overrides)
+        out = tmp_path / str(mode_samples)
+        results[mode_samples] = run_one(config, seed=0, total_steps=160, eval_freq=80, eval_episodes=12, out_dir=out)
+        curves[mode_samples] = pd.read_csv(next(out.glob("runs/*/eval.csv")))
+    pd.testing.assert_series_equal(curves[64]["mean_return"], curves[0]["mean_return"])  # training unchanged
+    assert "mean_return_mode" not in curves[0]
+    if algorithm == "a2c":  # a softmax's deterministic action is its mode already: no column
+        assert "mean_return_mode" not in curves[64]
+    else:
+        assert curves[64]["mean_return_mode"].notna().all() and len(curves[64]) == 2
+        assert (curves[64]["mean_return_mode"] != curves[64]["mean_return"]).any()  # the mode, not the mean's row

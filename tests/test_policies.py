@@ -20,6 +20,7 @@ from sb3_pgra import (
     PGRATD3Policy,
     UnfittedTableWarning,
     VecActionEmbedding,
+    policies,
 )
 from sb3_pgra.policies import overall_mode
 
@@ -234,7 +235,7 @@ def test_mode_samples_is_checked_and_survives_save_and_load(tmp_path):
     assert A2C.load(tmp_path / "model.zip").policy.mode_samples == 32
 
 
-def test_the_overall_mode_counts_each_states_draws_and_breaks_ties_to_the_smallest_id():
+def test_the_overall_mode_counts_each_states_draws_and_breaks_ties_to_the_smallest_id(monkeypatch):
     # Six rows at -1, -0.6, ..., 1 in 1-D; each draw, placed on a row (mean 0, std 1), maps to that row.
     positions = np.linspace(-1.0, 1.0, 6, dtype=np.float32)
     table = ActionRepresentation(spaces.Box(0, 1, (2,)), 6, 1, initial_embeddings=positions[:, None])
@@ -249,3 +250,9 @@ def test_the_overall_mode_counts_each_states_draws_and_breaks_ties_to_the_smalle
     means = th.tensor([[0.0], [0.4], [-0.4]])
     draws = th.tensor([[-0.6], [-0.2], [-0.2], [0.6]])  # rows 1, 2, 2, 4 at mean 0
     np.testing.assert_array_equal(overall_mode(means, th.ones(1), table, draws).numpy(), [2, 3, 1])
+    # Each state's own masks, also when the states are mapped a block at a time
+    masks = np.ones((3, 6), dtype=bool)
+    masks[1, 2:4], masks[2, 1:3] = False, False  # state 1: draws on rows 1, 4, 4, 5; state 2: rows 0, 0, 0, 3
+    for queries in (64, 4):  # one block; a block per state
+        monkeypatch.setattr(policies, "MODE_QUERIES", queries)
+        np.testing.assert_array_equal(overall_mode(means, th.ones(1), table, draws, masks).numpy(), [2, 4, 0])
