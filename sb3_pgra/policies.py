@@ -96,7 +96,8 @@ class DiscreteDeploymentMixin:
 
         :param observation: One observation or a batch (as the policy saw them in training: apply
             ``VecNormalize.normalize_obs`` first if the model was trained under ``VecNormalize``)
-        :param deterministic: Use the policy's mode (a Gaussian's mean) instead of a sample
+        :param deterministic: Use the policy's deterministic action (a Gaussian's mean; π_o's most
+            probable action with ``mode_samples``) instead of a sample
         :param action_masks: Optional booleans, true for the valid actions: ``(n_actions,)`` for one
             observation, ``(batch, n_actions)`` for a batch (sb3-contrib's convention); the nearest
             valid row is taken
@@ -186,10 +187,11 @@ class EmbeddingActorCriticPolicy(DiscreteDeploymentMixin, ActorCriticPolicy):
     :param mode_samples: The deterministic action (``predict(deterministic=True)``, evaluation,
         ``predict_discrete``): 0, the row nearest the Gaussian's mean (the paper's); ``n > 0``,
         π_o's most probable action, estimated from ``n`` fixed draws of the Gaussian
-        (:func:`overall_mode`), and ``predict`` returns that action's row. A mean regressed onto
-        many rows can fall in a cell the Gaussian's mass mostly misses (RESULTS, "PG-RA deployed
-        by its overall policy's mode"). Costs ``n`` mappings per state; the training's samples are
-        unchanged. Settable after loading: ``model.policy.mode_samples = 64``
+        (:func:`overall_mode`), and ``predict`` returns that action's row: the Gaussian's mass can
+        fall mostly outside the mean's own cell. Measured on the recommenders (RESULTS §57, 128
+        draws), it returned 1.0-1.26x the mean's nearest row, and the policy's samples 1.5-2x.
+        Costs ``n`` mappings per state; the training's samples are unchanged. Settable after
+        loading: ``model.policy.mode_samples = 64``
     """
 
     def __init__(
