@@ -14,8 +14,10 @@ import pandas as pd
 from rliable import library as rly
 from rliable import metrics
 
-from .runner import run_name
+from .runner import MODE_FIELD, SAMPLED_FIELD, run_name
 
+# The evaluations' other plays (eval_sampled, eval_mode_samples): the aggregate table's column for each.
+EXTRA_FINALS = {"IQM sampled": f"final_{SAMPLED_FIELD}", "IQM mode": f"final_{MODE_FIELD}"}
 REFERENCE_PREFIX = "ref: "  # results of reference policies (benchmarks.references), not of learners
 # Drawn as horizontal lines on the learning curves.
 CURVE_REFERENCES = ("ref: uniformly random", "ref: one-step greedy", "ref: planning optimum")
@@ -34,6 +36,15 @@ def _save(fig: plt.Figure, path: Path) -> Path:
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+def with_extra_finals(out_dir: Path, result: dict) -> dict:
+    """:return: ``result`` with its last evaluation's sampled and mode returns, where its curve has them"""
+    if is_reference(result):
+        return result
+    last = pd.read_csv(_run_dir(out_dir, result) / "eval.csv").iloc[-1]
+    fields = (SAMPLED_FIELD, MODE_FIELD)
+    return {**result, **{f"final_{field}": float(last[field]) for field in fields if field in last}}
 
 
 def score_metric(runs: list[dict]) -> str:
@@ -148,9 +159,18 @@ def aggregate_table(results: list[dict], reps: int = 2000) -> pd.DataFrame:
                 ),
                 "logged transitions": int(np.median([phase.get("given_transitions", 0) for phase in phases])),
                 "wall time s (median)": float(np.median([run.get("wall_time_s", np.nan) for run in runs])),
+                **{
+                    column: _iqm([run.get(key, np.nan) for run in runs])
+                    for column, key in EXTRA_FINALS.items()
+                    if any(key in result for result in results)
+                },
             }
         )
     return pd.DataFrame(rows)
+
+
+def _iqm(scores: list[float]) -> float:
+    return float(metrics.aggregate_iqm(np.array(scores)[:, None])) if np.isfinite(scores).all() else float("nan")
 
 
 def runs_table(out_dir: Path, results: list[dict], threshold: float = 0.8) -> pd.DataFrame:
@@ -185,6 +205,7 @@ def runs_table(out_dir: Path, results: list[dict], threshold: float = 0.8) -> pd
 def write_report(out_dir: Path, results: list[dict]) -> Path:
     """Write ``results.csv``, ``results.md`` and the figures; :return: the Markdown path."""
     out_dir = Path(out_dir)
+    results = [with_extra_finals(out_dir, result) for result in results]
     table = aggregate_table(results)
     table.to_csv(out_dir / "results.csv", index=False)
     figures = plot_learning_curves(out_dir, results) + plot_embeddings(out_dir, results)
@@ -193,7 +214,13 @@ def write_report(out_dir: Path, results: list[dict]) -> Path:
         "",
         "Final deterministic evaluation: success rate (return for envs without a success signal); "
         "IQM and 95% stratified-bootstrap CI over seeds (rliable). Rows `ref: ...` are reference "
-        "policies that read the env's model, played on the same evaluation episodes.",
+        "policies that read the env's model, played on the same evaluation episodes."
+        + (
+            " `IQM sampled`: the same episodes played with the policy's own samples; `IQM mode`: a PG-RA policy "
+            "deployed by π_o's most probable action (`eval_sampled`, `eval_mode_samples`; empty where a run has none)."
+            if any(column in table for column in EXTRA_FINALS)
+            else ""
+        ),
         "",
         table.to_markdown(index=False, floatfmt=".2f"),
         "",

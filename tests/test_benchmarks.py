@@ -9,6 +9,7 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 from benchmarks import choice_sweep, cli, speed
 from benchmarks.config import resolve
+from benchmarks.report import write_report
 from benchmarks.runner import build_model, prior_embeddings, run_one
 from sb3_pgra import BehaviourCloningCallback, MultiInputPGRAPolicy, PGRATD3Policy, compiled_mapping
 from sb3_pgra.envs.maze import action_displacements, actuator_subsets
@@ -177,6 +178,28 @@ def test_the_table_reports_the_interquartile_mean_of_the_final_scores():
     assert row["IQM"] == pytest.approx(0.55) and row["median"] == pytest.approx(0.55)
     low, high = (float(bound) for bound in row["95% CI"].strip("[]").split(","))
     assert low < 0.55 < high and row["final return (mean)"] == pytest.approx(35.0) and row["seeds"] == 8
+
+
+def test_the_table_adds_the_sampled_and_mode_plays_iqm_where_the_curves_have_them(tmp_path):
+    from benchmarks.report import aggregate_table, with_extra_finals
+    from benchmarks.runner import run_name
+
+    sampled = [0.0, 0.1, 0.5, 0.9, 1.0, 1.0, 0.2, 0.6]  # IQM 0.55, as above
+    results = []
+    for seed, value in enumerate(sampled):
+        result = {"env": "tutorials", "algorithm": "a2c-pgra", "seed": seed, "final_success_rate": float("nan"),
+                  "final_mean_return": 1.0, "timesteps": 100}  # fmt: skip
+        run_dir = tmp_path / "runs" / run_name("tutorials", "a2c-pgra", seed)
+        run_dir.mkdir(parents=True)
+        curve = {"timesteps": [50, 100], "mean_return": [0.0, 1.0], "mean_return_sampled": [9.0, value]}
+        if seed:  # one run without the mode's play: no IQM of it
+            curve["mean_return_mode"] = [9.0, 2.0]
+        pd.DataFrame(curve).to_csv(run_dir / "eval.csv", index=False)
+        results.append(with_extra_finals(tmp_path, result))
+    row = aggregate_table(results, reps=200).iloc[0]
+    assert row["IQM sampled"] == pytest.approx(0.55) and np.isnan(row["IQM mode"])
+    plain = [{key: value for key, value in result.items() if not key.startswith("final_mean_return_")} for result in results]
+    assert "IQM sampled" not in aggregate_table(plain, reps=200)  # runs without those plays: no such columns
 
 
 def test_a_named_env_attribute_gives_the_rows_their_features(tmp_path):
@@ -860,3 +883,6 @@ def test_an_evaluation_by_the_overall_mode_adds_its_column_for_pgra_and_leaves_t
     else:
         assert curves[64]["mean_return_mode"].notna().all() and len(curves[64]) == 2
         assert (curves[64]["mean_return_mode"] != curves[64]["mean_return"]).any()  # the mode, not the mean's row
+        write_report(tmp_path / "64", [results[64]])
+        table = pd.read_csv(tmp_path / "64" / "results.csv")
+        assert table["IQM mode"].iloc[0] == pytest.approx(curves[64]["mean_return_mode"].iloc[-1])
