@@ -78,11 +78,14 @@ def test_truncates_at_max_steps_and_observes_the_last_items_features():
     obs, _ = env.reset(seed=0)
     np.testing.assert_array_equal(obs, np.zeros(4))  # start padding
     for t in range(3):
+        assert env.episode_step == t
         obs, _, terminated, truncated, info = env.step(A)
         assert not terminated and truncated == (t == 2)
-    last_two = [features.iloc[item].to_numpy() for item in env._context]
+    last_two = [features.iloc[item].to_numpy() for item in env.context]
     np.testing.assert_array_equal(obs, np.concatenate(last_two))
-    assert info["clicked"] == env._context[-1]
+    assert info["clicked"] == env.context[-1]
+    env.reset()
+    assert env.episode_step == 0
 
 
 def test_followed_recommendations_reach_unseen_contexts_which_back_off():

@@ -124,8 +124,8 @@ class PlannedPolicy:
         self.plan = plan
 
     def __call__(self, env: gym.Env) -> int:
-        env = cast(NGramRecommenderEnv, env.unwrapped)  # the plan's env (or one with its _context and _steps)
-        return self.plan.action(env._context, env._steps)
+        env = cast(NGramRecommenderEnv, env.unwrapped)  # the plan's env (or one with its context and episode_step)
+        return self.plan.action(list(env.context), env.episode_step)
 
 
 def plan_recommender(

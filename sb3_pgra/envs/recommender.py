@@ -242,6 +242,11 @@ class NGramRecommenderEnv(gym.Env):
         return tuple(self._context)
 
     @property
+    def episode_step(self) -> int:
+        """Clicks already done in this episode: the step a horizon plan (``plan_recommender``) acts at"""
+        return self._steps
+
+    @property
     def item_ids(self) -> np.ndarray:
         """Raw item id of every action id."""
         return self.model.item_ids
