@@ -10,24 +10,29 @@ from typing import cast
 import numpy as np
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.policies import ActorCriticPolicy
+from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
 from stable_baselines3.common.type_aliases import PyTorchObs
 from stable_baselines3.common.utils import obs_as_tensor
 from stable_baselines3.common.vec_env import VecEnv
+from stable_baselines3.td3.policies import TD3Policy
 
 from sb3_pgra.callbacks import restart_episodes
+from sb3_pgra.td3_policies import action_scale
 from sb3_pgra.transitions import Transitions
 
 Expert = Callable[[VecEnv], np.ndarray]
+ClonablePolicy = ActorCriticPolicy | TD3Policy
 
 
 class BehaviourCloningCallback(BaseCallback):
     """
-    Fit an actor-critic policy (A2C, PPO, TRPO) to logged behaviour when training starts, once:
-    the logged action becomes the policy's most likely one in the logged state. A PG-RA policy's
-    Gaussian mean is regressed onto the logged action's row of the table (so put this callback
-    after :class:`~sb3_pgra.ActionRepresentationCallback`, whose initial phase fits the table
-    first); a discrete policy's softmax is fitted by cross-entropy. Measured on the recommenders'
+    Fit an actor-critic policy (A2C, PPO, TRPO) or a DPG-RA actor (DDPG, TD3 with
+    :class:`~sb3_pgra.PGRATD3Policy`) to logged behaviour when training starts, once: the logged
+    action becomes the policy's deterministic choice in the logged state. A PG-RA policy's
+    Gaussian mean, or a DPG-RA actor's output, is regressed onto the logged action's row of the
+    table (so put this callback after :class:`~sb3_pgra.ActionRepresentationCallback`, whose
+    initial phase fits the table first); a discrete policy's softmax is fitted by cross-entropy.
+    A DPG-RA actor's target starts as its clone, and its critic is left to RL. Measured on the recommenders'
     click logs (RESULTS, "A warm start from the click log": 1,498 and 1,844 rows in 16-D, about 26k distinct states), the
     deterministic PG-RA policy then took the logged action in 4-6% of the logged states, a softmax
     in 13-31%, with logged or modal targets alike; a cross-entropy through the table's own softmax
@@ -85,10 +90,11 @@ class BehaviourCloningCallback(BaseCallback):
     :param dagger_rounds: Rounds of DAgger after the fit on the log (with an ``expert`` only)
     :param dagger_steps: Env steps per round, over all the training envs
     :param critic_warmup_steps: RL steps (these count in ``num_timesteps``) whose updates train the
-        value head only: every other parameter of the policy but a PG-RA table's is frozen until a
-        rollout ends past them. 0: none
-    :param cloning_during_rl: Cloning minibatches after each rollout, before RL's update on it
-        (none during the critic's warm-up); 0: the warm start only
+        value head only: every other parameter of the policy but a PG-RA table's (a DPG-RA policy's
+        actor) is frozen until a rollout ends past them. 0: none
+    :param cloning_during_rl: Cloning minibatches after each rollout (an off-policy algorithm's:
+        each ``train_freq`` collection), before RL's update on it (none during the critic's
+        warm-up); 0: the warm start only
     :param verbose: 1: a line when it is done
     """
 
@@ -149,10 +155,12 @@ class BehaviourCloningCallback(BaseCallback):
         if self.done:  # a later learn() goes on from the policy as RL left it
             return
         policy = self.model.policy
-        if not isinstance(policy, ActorCriticPolicy):
-            name = type(policy).__name__
-            raise TypeError(f"BehaviourCloningCallback fits actor-critic policies (A2C, PPO, TRPO), got {name}.")
         table = getattr(policy, "action_representation", None)
+        if not isinstance(policy, ActorCriticPolicy) and not (isinstance(policy, TD3Policy) and table is not None):
+            raise TypeError(
+                "BehaviourCloningCallback fits actor-critic policies (A2C, PPO, TRPO) and DPG-RA's (DDPG, TD3 with "
+                f"PGRATD3Policy), got {type(policy).__name__}."
+            )
         if table is not None and not bool(table.fitted) and getattr(table, "random_table", True):
             warnings.warn(
                 "BehaviourCloningCallback fits a PG-RA policy onto a table that was never fitted: put it after "
@@ -175,6 +183,8 @@ class BehaviourCloningCallback(BaseCallback):
             loss = clone_policy(
                 policy, observations, actions, self.epochs, self.batch_size, self.learning_rate, self.seed + 1 + round_
             )
+        if isinstance(policy, TD3Policy):  # its target actor starts as the clone, as SB3 starts it as the actor
+            policy.actor_target.load_state_dict(policy.actor.state_dict())
         # on the log itself, whatever the targets
         self.stats = {"loss": loss, "agreement": agreement_with(policy, logged_obs, logged_actions)}
         if self.dagger_rounds:
@@ -241,11 +251,13 @@ class BehaviourCloningCallback(BaseCallback):
         return observations, th.as_tensor(np.concatenate(labels), dtype=th.long, device=device)
 
 
-def actor_parameters(policy: ActorCriticPolicy) -> list[th.nn.Parameter]:
+def actor_parameters(policy: ClonablePolicy) -> list[th.nn.Parameter]:
     """
     :return: The policy's parameters but the value head's own (its layers, and its features
-        extractor if not shared) and a PG-RA table's
+        extractor if not shared) and a PG-RA table's; a DPG-RA policy's actor's (not its target's)
     """
+    if isinstance(policy, TD3Policy):
+        return list(policy.actor.parameters())
     critic = [policy.mlp_extractor.value_net, policy.value_net]
     if not policy.share_features_extractor:
         critic.append(policy.vf_features_extractor)
@@ -263,10 +275,11 @@ def _rows(observations: PyTorchObs, rows: th.Tensor) -> PyTorchObs:
 class PolicyCloner:
     """
     Minibatch steps of behaviour cloning of ``actions`` in ``observations`` (tensors on the policy's
-    device), with an Adam of its own over the policy's parameters but a PG-RA table's:
-    cross-entropy for a softmax, the Gaussian mean's squared distance to the action's row for a
-    PG-RA policy (the rows read once per epoch or :meth:`step`, as the table is then: it moves between
-    RL's updates, not within them). No gradient is left behind.
+    device), with an Adam of its own over the policy's parameters but a PG-RA table's (a DPG-RA
+    policy's: its actor's): cross-entropy for a softmax, the squared distance to the action's row
+    of a PG-RA policy's Gaussian mean or a DPG-RA actor's output (the rows read once per epoch or
+    :meth:`step`, as the table is then: it moves between RL's updates, not within them). No
+    gradient is left behind.
 
     :param policy: The policy to fit
     :param observations: The states
@@ -278,7 +291,7 @@ class PolicyCloner:
 
     def __init__(
         self,
-        policy: ActorCriticPolicy,
+        policy: ClonablePolicy,
         observations: PyTorchObs,
         actions: th.Tensor,
         batch_size: int = 256,
@@ -288,11 +301,16 @@ class PolicyCloner:
         self.policy, self.observations, self.actions, self.batch_size = policy, observations, actions, batch_size
         self.table = getattr(policy, "action_representation", None)
         frozen = set() if self.table is None else {id(param) for param in self.table.parameters()}
-        parameters = [param for param in policy.parameters() if param.requires_grad and id(param) not in frozen]
+        fitted = policy.actor if isinstance(policy, TD3Policy) else policy  # DPG-RA: the critic is RL's alone
+        parameters = [param for param in fitted.parameters() if param.requires_grad and id(param) not in frozen]
         self.optimizer = th.optim.Adam(parameters, lr=learning_rate)
         self.generator = th.Generator().manual_seed(seed)
 
     def _loss(self, observations: PyTorchObs, targets: th.Tensor, rows: th.Tensor | None) -> th.Tensor:
+        if isinstance(self.policy, TD3Policy):  # its tanh actor spans the symmetric action box, scaled to [-1, 1]
+            assert rows is not None  # DPG-RA's policies hold a table
+            scaled = rows[targets] / action_scale(self.policy, rows)
+            return ((self.policy.actor(observations) - scaled) ** 2).sum(dim=1).mean()
         distribution = self.policy.get_distribution(observations)
         if rows is None:
             return -distribution.log_prob(targets).mean()
@@ -326,7 +344,7 @@ class PolicyCloner:
 
 
 def clone_policy(
-    policy: ActorCriticPolicy,
+    policy: ClonablePolicy,
     observations: PyTorchObs,
     actions: th.Tensor,
     epochs: int,
@@ -343,15 +361,22 @@ def clone_policy(
     return PolicyCloner(policy, observations, actions, batch_size, learning_rate, seed).fit(epochs)
 
 
-def agreement_with(policy: ActorCriticPolicy, observations: PyTorchObs, actions: th.Tensor) -> float:
-    """:return: The share of ``observations`` where the policy's deterministic choice (through a PG-RA table) is ``actions``"""
-    table = getattr(policy, "action_representation", None)
+def agreement_with(policy: BasePolicy, observations: PyTorchObs, actions: th.Tensor) -> float:
+    """:return: The share of ``observations`` where the policy's deterministic choice is ``actions``"""
     with th.no_grad():
-        chosen = []
-        for rows in th.split(th.arange(len(actions)), 4096):
-            choice = policy._predict(_rows(observations, rows), deterministic=True)  # a PG-RA mode_samples' too
-            chosen.append(choice if table is None else table.map_to_actions(choice))
-    return float((th.cat(chosen).flatten() == actions).float().mean())
+        chosen = [deterministic_actions(policy, _rows(observations, rows)) for rows in th.split(th.arange(len(actions)), 4096)]
+    return float((th.cat(chosen) == actions).float().mean())
+
+
+def deterministic_actions(policy: BasePolicy, observations: PyTorchObs) -> th.Tensor:
+    """:return: The policy's deterministic action ids in ``observations``, through a PG-RA table (as deployed)"""
+    choice = policy._predict(observations, deterministic=True)  # a PG-RA policy's mode_samples, a DPG-RA's k-NN too
+    table = getattr(policy, "action_representation", None)
+    if table is None:
+        return choice.flatten()
+    if policy.squash_output:  # a tanh actor's [-1, 1], scaled to the symmetric action box
+        choice = choice * action_scale(policy, choice)
+    return table.map_to_actions(choice)
 
 
 def modal_actions(observations: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

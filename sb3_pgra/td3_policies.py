@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import warnings
-from typing import Any
+from typing import Any, cast
 
 import torch as th
 from gymnasium import spaces
+from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import PyTorchObs
 from stable_baselines3.td3.policies import TD3Policy
 
@@ -81,7 +82,7 @@ class EmbeddingTD3Policy(DiscreteDeploymentMixin, TD3Policy):
         :return: Of the ``knn_k`` rows nearest to the proposal, the one the critic's first
             Q-network values most, in the same scaled range
         """
-        scale = th.as_tensor(self.action_space.high, dtype=proposal.dtype, device=proposal.device)
+        scale = action_scale(self, proposal)
         candidates = self.action_representation.nearest_actions(proposal * scale, self.knn_k)  # (batch, k)
         rows = self.action_representation.action_embeddings().detach()[candidates] / scale  # (batch, k, d)
         batch, k, dim = rows.shape
@@ -89,6 +90,11 @@ class EmbeddingTD3Policy(DiscreteDeploymentMixin, TD3Policy):
         # SB3 annotates q1_forward's obs as a Tensor, but it takes Dict observations too (through extract_features).
         values = self.critic.q1_forward(repeated, rows.reshape(batch * k, dim)).reshape(batch, k)  # type: ignore[arg-type]
         return rows[th.arange(batch, device=rows.device), values.argmax(dim=1)]
+
+
+def action_scale(policy: BasePolicy, like: th.Tensor) -> th.Tensor:
+    """:return: The half-width of the policy's symmetric action box, which a tanh actor's ``[-1, 1]`` is scaled to"""
+    return th.as_tensor(cast(spaces.Box, policy.action_space).high, dtype=like.dtype, device=like.device)
 
 
 class MultiInputEmbeddingTD3Policy(DictObservationsMixin, EmbeddingTD3Policy):

@@ -6,10 +6,10 @@ import pytest
 import torch as th
 from conftest import maze_venv
 from gymnasium import spaces
-from stable_baselines3 import A2C
+from stable_baselines3 import A2C, DDPG
 from stable_baselines3.common.env_util import make_vec_env
 
-from sb3_pgra import BehaviourCloningCallback, PGRAPolicy, VecActionEmbedding
+from sb3_pgra import BehaviourCloningCallback, PGRAPolicy, PGRATD3Policy, VecActionEmbedding
 from sb3_pgra.transitions import Transitions, collect_random_transitions
 
 
@@ -105,12 +105,18 @@ def chain_log() -> Transitions:
     return Transitions(start, np.ones(64, dtype=np.int64), np.tile(np.eye(6, dtype=np.float32)[1], (64, 1)))
 
 
-def chain_model(pgra: bool = False) -> A2C:
-    """:return: A2C on two chains, through a fixed random table of 2-D rows with ``pgra``"""
+def chain_model(pgra: bool | str = False) -> A2C | DDPG:
+    """
+    :return: A2C on two chains, through a fixed random table of 2-D rows with ``pgra``; DDPG + PG-RA
+        (DPG-RA) with ``pgra="dpg"``, training from its first step
+    """
     venv = make_vec_env(ChainEnv, n_envs=2, seed=0)
     if not pgra:
         return A2C("MlpPolicy", venv, n_steps=4, seed=0)
     rows = np.random.default_rng(1).uniform(-1, 1, (6, 2)).astype(np.float32)
+    if pgra == "dpg":
+        env = VecActionEmbedding(venv, initial_embeddings=rows, action_bound=1.0)
+        return DDPG(PGRATD3Policy, env, learning_starts=0, batch_size=8, seed=0)
     return A2C(PGRAPolicy, VecActionEmbedding(venv, initial_embeddings=rows), n_steps=4, seed=0)
 
 
@@ -126,7 +132,7 @@ def chain_path(model: A2C) -> list[int]:
     return path
 
 
-@pytest.mark.parametrize("pgra", [False, True])
+@pytest.mark.parametrize("pgra", [False, True, "dpg"])
 def test_dagger_labels_the_states_the_policy_visits_and_the_log_never_had(pgra):
     paths, clonings = {}, {}
     for rounds in (0, 6):
@@ -210,3 +216,20 @@ def test_cloning_during_rl_goes_on_fitting_the_targets_between_updates_but_not_i
     assert warm < 0.25 and plain < 0.25  # one minibatch of warm start barely moves it, nor does RL
     assert log_action_probability(cloning_during_rl=40)[1] > 0.9
     assert log_action_probability(cloning_during_rl=40, critic_warmup_steps=40) == (warm, warm)  # no cloning in it
+
+
+def test_a_dpg_ra_actor_is_cloned_its_target_copied_and_its_critic_warms_up_alone():
+    model = chain_model("dpg")
+    policy = model.policy
+    critic_before = [param.detach().clone() for param in policy.critic.parameters()]
+    cloning = BehaviourCloningCallback(chain_log(), epochs=100, learning_rate=3e-3, critic_warmup_steps=8)
+    model.learn(0, callback=cloning)
+    assert chain_path(model)[0] == 1 and cloning.stats["agreement"] == 1.0  # the log's action, through the table
+    assert all(th.equal(a, b) for a, b in zip(policy.actor.parameters(), policy.actor_target.parameters()))
+    assert all(th.equal(a, b) for a, b in zip(critic_before, policy.critic.parameters()))  # RL's alone
+    actor = [param.detach().clone() for param in policy.actor.parameters()]
+    model.learn(8, callback=cloning, reset_num_timesteps=False)  # 4 updates within the warm-up
+    assert all(th.equal(a, b) for a, b in zip(actor, policy.actor.parameters()))
+    assert not all(th.equal(a, b) for a, b in zip(critic_before, policy.critic.parameters()))
+    model.learn(8, callback=cloning, reset_num_timesteps=False)  # past it
+    assert not all(th.equal(a, b) for a, b in zip(actor, policy.actor.parameters()))
