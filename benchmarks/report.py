@@ -17,7 +17,7 @@ from rliable import metrics
 from .runner import MODE_FIELD, SAMPLED_FIELD, run_name
 
 # The evaluations' other plays (eval_sampled, eval_mode_samples): the aggregate table's column for each.
-EXTRA_FINALS = {"IQM sampled": f"final_{SAMPLED_FIELD}", "IQM mode": f"final_{MODE_FIELD}"}
+EXTRA_FINALS = {"IQM return, sampled": f"final_{SAMPLED_FIELD}", "IQM return, mode": f"final_{MODE_FIELD}"}
 REFERENCE_PREFIX = "ref: "  # results of reference policies (benchmarks.references), not of learners
 # Drawn as horizontal lines on the learning curves.
 CURVE_REFERENCES = ("ref: uniformly random", "ref: one-step greedy", "ref: planning optimum")
@@ -216,8 +216,9 @@ def write_report(out_dir: Path, results: list[dict]) -> Path:
         "IQM and 95% stratified-bootstrap CI over seeds (rliable). Rows `ref: ...` are reference "
         "policies that read the env's model, played on the same evaluation episodes."
         + (
-            " `IQM sampled`: the same episodes played with the policy's own samples; `IQM mode`: a PG-RA policy "
-            "deployed by π_o's most probable action (`eval_sampled`, `eval_mode_samples`; empty where a run has none)."
+            " `IQM return, sampled`: the same episodes' return played with the policy's own samples; `IQM return, "
+            "mode`: a PG-RA policy deployed by π_o's most probable action (`eval_sampled`, `eval_mode_samples`; "
+            "empty where a run has none)."
             if any(column in table for column in EXTRA_FINALS)
             else ""
         ),

@@ -95,6 +95,8 @@ class EvaluationCurve(BaseCallback):
         mode_samples: int = 0,
     ):
         super().__init__()
+        if isinstance(mode_samples, bool) or not isinstance(mode_samples, int) or mode_samples < 0:
+            raise ValueError(f"eval_mode_samples must be an int of at least 0, got {mode_samples!r}.")
         self.sampled = sampled
         self.mode_samples = mode_samples
         self.evaluate_at_start = evaluate_at_start
@@ -150,14 +152,18 @@ class EvaluationCurve(BaseCallback):
         }
         if self.sampled:
             state = th.random.get_rng_state()
-            row[SAMPLED_FIELD] = float(np.mean(self.play(deterministic=False)[0]))
-            th.random.set_rng_state(state)
+            try:
+                row[SAMPLED_FIELD] = float(np.mean(self.play(deterministic=False)[0]))
+            finally:
+                th.random.set_rng_state(state)
             self.logger.record("eval/mean_return_sampled", row[SAMPLED_FIELD])
         if self._plays_mode:
             policy = self.model.policy
             deployed, policy.mode_samples = policy.mode_samples, self.mode_samples
-            row[MODE_FIELD] = float(np.mean(self.play()[0]))
-            policy.mode_samples = deployed
+            try:
+                row[MODE_FIELD] = float(np.mean(self.play()[0]))
+            finally:
+                policy.mode_samples = deployed
             self.logger.record("eval/mean_return_mode", row[MODE_FIELD])
         self.rows.append(row)
         self.logger.record("eval/success_rate", row["success_rate"])

@@ -32,7 +32,9 @@ class BehaviourCloningCallback(BaseCallback):
     Gaussian mean, or a DPG-RA actor's output, is regressed onto the logged action's row of the
     table (so put this callback after :class:`~sb3_pgra.ActionRepresentationCallback`, whose
     initial phase fits the table first); a discrete policy's softmax is fitted by cross-entropy.
-    A DPG-RA actor's target starts as its clone, and its critic is left to RL. Measured on the recommenders'
+    A DPG-RA actor's target starts as its clone, and its critic is left to RL. DDPG and TD3 act
+    uniformly at random until ``learning_starts``: the clone acts from then on (set it low to
+    collect with the clone from the start). Measured on the recommenders'
     click logs (RESULTS, "A warm start from the click log": 1,498 and 1,844 rows in 16-D, about 26k distinct states), the
     deterministic PG-RA policy then took the logged action in 4-6% of the logged states, a softmax
     in 13-31%, with logged or modal targets alike; a cross-entropy through the table's own softmax
@@ -91,7 +93,8 @@ class BehaviourCloningCallback(BaseCallback):
     :param dagger_steps: Env steps per round, over all the training envs
     :param critic_warmup_steps: RL steps (these count in ``num_timesteps``) whose updates train the
         value head only: every other parameter of the policy but a PG-RA table's (a DPG-RA policy's
-        actor) is frozen until a rollout ends past them. 0: none
+        actor) is frozen until a rollout ends past them (counted from ``learning_starts`` for DDPG
+        and TD3, whose first update comes then). 0: none
     :param cloning_during_rl: Cloning minibatches after each rollout (an off-policy algorithm's:
         each ``train_freq`` collection), before RL's update on it (none during the critic's
         warm-up); 0: the warm start only
@@ -205,7 +208,9 @@ class BehaviourCloningCallback(BaseCallback):
             self._frozen = [param for param in actor_parameters(policy) if param.requires_grad]
             for param in self._frozen:
                 param.requires_grad_(False)
-            self._warmup_end = self.num_timesteps + self.critic_warmup_steps
+            # an off-policy algorithm acts uniformly and trains nothing until learning_starts
+            first_update = max(self.num_timesteps, getattr(self.model, "learning_starts", 0))
+            self._warmup_end = first_update + self.critic_warmup_steps
         self.done = True
 
     def _on_rollout_end(self) -> None:

@@ -112,6 +112,7 @@ class DiscreteDeploymentMixin:
 
 
 MODE_QUERIES = 65_536  # queries per mapping call in overall_mode: 0.5 GB of scores at 2,000 rows
+MODE_MASK_BYTES = 2**27  # and at most 128 MiB of their masks' flags
 
 
 def overall_mode(
@@ -119,7 +120,7 @@ def overall_mode(
     std: th.Tensor,
     table: ActionRepresentation,
     draws: th.Tensor,
-    action_masks: th.Tensor | np.ndarray | None = None,
+    action_masks: np.ndarray | None = None,
     index: ApproximateIndex | None = None,
 ) -> th.Tensor:
     """
@@ -141,6 +142,8 @@ def overall_mode(
     std = std.expand_as(mean)
     valid = None if action_masks is None else np.asarray(action_masks, dtype=bool).reshape(batch, -1)
     step = max(1, MODE_QUERIES // n)  # the mapping scores each block's queries against every row at once
+    if valid is not None:  # and each query carries its state's flags: (step * n, n_actions) booleans
+        step = max(1, min(step, MODE_MASK_BYTES // (n * valid.shape[1])))
     return th.cat(
         [
             _mode_of_draws(mean[start : start + step], std[start : start + step], table, draws, valid, start, index)
@@ -190,8 +193,11 @@ class EmbeddingActorCriticPolicy(DiscreteDeploymentMixin, ActorCriticPolicy):
         (:func:`overall_mode`), and ``predict`` returns that action's row: the Gaussian's mass can
         fall mostly outside the mean's own cell. Measured on the recommenders (RESULTS §57, 128
         draws), it returned 1.0-1.26x the mean's nearest row, and the policy's samples 1.5-2x.
-        Costs ``n`` mappings per state; the training's samples are unchanged. Settable after
-        loading: ``model.policy.mode_samples = 64``
+        Costs ``n`` mappings per state; the training's samples are unchanged. With action masks,
+        ``predict_discrete(obs, action_masks=...)`` finds the mode among the valid actions, whereas
+        ``predict``'s row (the unmasked mode's) is mapped to the valid row nearest it. Settable on
+        a loaded policy for deployment (``model.policy.mode_samples = 64``); ``model.save()`` keeps
+        the value its ``policy_kwargs`` gave
     """
 
     def __init__(

@@ -105,18 +105,18 @@ def chain_log() -> Transitions:
     return Transitions(start, np.ones(64, dtype=np.int64), np.tile(np.eye(6, dtype=np.float32)[1], (64, 1)))
 
 
-def chain_model(pgra: bool | str = False) -> A2C | DDPG:
+def chain_model(pgra: bool | str = False, action_bound: float = 1.0, **dpg_kwargs) -> A2C | DDPG:
     """
     :return: A2C on two chains, through a fixed random table of 2-D rows with ``pgra``; DDPG + PG-RA
-        (DPG-RA) with ``pgra="dpg"``, training from its first step
+        (DPG-RA) with ``pgra="dpg"``, training from its first step unless ``dpg_kwargs`` say otherwise
     """
     venv = make_vec_env(ChainEnv, n_envs=2, seed=0)
     if not pgra:
         return A2C("MlpPolicy", venv, n_steps=4, seed=0)
     rows = np.random.default_rng(1).uniform(-1, 1, (6, 2)).astype(np.float32)
     if pgra == "dpg":
-        env = VecActionEmbedding(venv, initial_embeddings=rows, action_bound=1.0)
-        return DDPG(PGRATD3Policy, env, learning_starts=0, batch_size=8, seed=0)
+        env = VecActionEmbedding(venv, initial_embeddings=rows, action_bound=action_bound)
+        return DDPG(PGRATD3Policy, env, seed=0, **{"learning_starts": 0, "batch_size": 8, **dpg_kwargs})
     return A2C(PGRAPolicy, VecActionEmbedding(venv, initial_embeddings=rows), n_steps=4, seed=0)
 
 
@@ -218,8 +218,8 @@ def test_cloning_during_rl_goes_on_fitting_the_targets_between_updates_but_not_i
     assert log_action_probability(cloning_during_rl=40, critic_warmup_steps=40) == (warm, warm)  # no cloning in it
 
 
-def test_a_dpg_ra_actor_is_cloned_its_target_copied_and_its_critic_warms_up_alone():
-    model = chain_model("dpg")
+def test_a_dpg_ra_actor_is_cloned_its_target_copied_and_its_critic_warms_up_alone_from_learning_starts():
+    model = chain_model("dpg", learning_starts=6)
     policy = model.policy
     critic_before = [param.detach().clone() for param in policy.critic.parameters()]
     cloning = BehaviourCloningCallback(chain_log(), epochs=100, learning_rate=3e-3, critic_warmup_steps=8)
@@ -228,8 +228,26 @@ def test_a_dpg_ra_actor_is_cloned_its_target_copied_and_its_critic_warms_up_alon
     assert all(th.equal(a, b) for a, b in zip(policy.actor.parameters(), policy.actor_target.parameters()))
     assert all(th.equal(a, b) for a, b in zip(critic_before, policy.critic.parameters()))  # RL's alone
     actor = [param.detach().clone() for param in policy.actor.parameters()]
-    model.learn(8, callback=cloning, reset_num_timesteps=False)  # 4 updates within the warm-up
+    model.learn(6, callback=cloning, reset_num_timesteps=False)  # uniform actions, no update: learning_starts
+    model.learn(8, callback=cloning, reset_num_timesteps=False)  # 4 updates within the warm-up that follows
     assert all(th.equal(a, b) for a, b in zip(actor, policy.actor.parameters()))
     assert not all(th.equal(a, b) for a, b in zip(critic_before, policy.critic.parameters()))
     model.learn(8, callback=cloning, reset_num_timesteps=False)  # past it
     assert not all(th.equal(a, b) for a, b in zip(actor, policy.actor.parameters()))
+
+
+@pytest.mark.filterwarnings("ignore:EmbeddingTD3Policy rescales its tanh actor")  # a box of ±2 on purpose
+def test_a_dpg_ra_clone_is_deployed_through_the_action_boxs_scale_and_the_critics_refinement():
+    from sb3_pgra.behaviour_cloning import deterministic_actions
+
+    for knn_k in (1, 3):
+        model = chain_model("dpg", action_bound=2.0, policy_kwargs=dict(knn_k=knn_k))
+        cloning = BehaviourCloningCallback(chain_log(), epochs=100, learning_rate=3e-3, expert="expert_action",
+                                           dagger_rounds=6, dagger_steps=12)  # fmt: skip
+        model.learn(0, callback=cloning)
+        # what the agreement counts is what deployment does: through the box's scale and the critic's pick
+        with th.no_grad():
+            counted = deterministic_actions(model.policy, th.eye(6)).numpy()
+        np.testing.assert_array_equal(counted, model.policy.predict_discrete(np.eye(6, dtype=np.float32)))
+        if knn_k == 1:  # the actor's own choice: the expert's path (with k = 3 the untrained critic picks)
+            assert chain_path(model) == [1, 2, 3, 4, 5] and cloning.stats["agreement"] == 1.0

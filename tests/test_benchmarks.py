@@ -197,9 +197,9 @@ def test_the_table_adds_the_sampled_and_mode_plays_iqm_where_the_curves_have_the
         pd.DataFrame(curve).to_csv(run_dir / "eval.csv", index=False)
         results.append(with_extra_finals(tmp_path, result))
     row = aggregate_table(results, reps=200).iloc[0]
-    assert row["IQM sampled"] == pytest.approx(0.55) and np.isnan(row["IQM mode"])
+    assert row["IQM return, sampled"] == pytest.approx(0.55) and np.isnan(row["IQM return, mode"])
     plain = [{key: value for key, value in result.items() if not key.startswith("final_mean_return_")} for result in results]
-    assert "IQM sampled" not in aggregate_table(plain, reps=200)  # runs without those plays: no such columns
+    assert "IQM return, sampled" not in aggregate_table(plain, reps=200)  # runs without those plays: no such columns
 
 
 def test_a_named_env_attribute_gives_the_rows_their_features(tmp_path):
@@ -885,4 +885,4 @@ def test_an_evaluation_by_the_overall_mode_adds_its_column_for_pgra_and_leaves_t
         assert (curves[64]["mean_return_mode"] != curves[64]["mean_return"]).any()  # the mode, not the mean's row
         write_report(tmp_path / "64", [results[64]])
         table = pd.read_csv(tmp_path / "64" / "results.csv")
-        assert table["IQM mode"].iloc[0] == pytest.approx(curves[64]["mean_return_mode"].iloc[-1])
+        assert table["IQM return, mode"].iloc[0] == pytest.approx(curves[64]["mean_return_mode"].iloc[-1])

@@ -253,6 +253,7 @@ def test_the_overall_mode_counts_each_states_draws_and_breaks_ties_to_the_smalle
     # Each state's own masks, also when the states are mapped a block at a time
     masks = np.ones((3, 6), dtype=bool)
     masks[1, 2:4], masks[2, 1:3] = False, False  # state 1: draws on rows 1, 4, 4, 5; state 2: rows 0, 0, 0, 3
-    for queries in (64, 4):  # one block; a block per state
+    for queries, mask_bytes in ((64, 2**27), (4, 2**27), (64, 4 * 6)):  # one block; a block per state, by either cap
         monkeypatch.setattr(policies, "MODE_QUERIES", queries)
+        monkeypatch.setattr(policies, "MODE_MASK_BYTES", mask_bytes)
         np.testing.assert_array_equal(overall_mode(means, th.ones(1), table, draws, masks).numpy(), [2, 4, 0])
