@@ -105,10 +105,26 @@ class DiscreteDeploymentMixin:
             ``approximate_index``), to deploy the map the agent trained through; ``None``: the exact mapping
         :return: An action id (for one observation) or an array of ids (for a batch)
         """
+        chosen = self._deterministic_ids(observation, action_masks, index) if deterministic else None
+        if chosen is not None:
+            return chosen
         embeddings, _ = self.predict(observation, deterministic=deterministic)
         batch = embeddings.reshape(-1, self.action_representation.embedding_dim)
         actions = self.action_representation.map_to_actions(batch, action_masks, index).cpu().numpy()
         return actions if embeddings.ndim == 2 else actions[0]
+
+    def _deterministic_ids(
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        action_masks: np.ndarray | None,
+        index: ApproximateIndex | None,
+    ) -> np.ndarray | None:
+        """
+        The deterministic action ids of a policy that chooses them among the actions (π_o's mode),
+        not as the valid row nearest one embedding; ``None`` (here): the deterministic embedding's
+        nearest row.
+        """
+        return None
 
 
 MODE_QUERIES = 65_536  # queries per mapping call in overall_mode: 0.5 GB of scores at 2,000 rows
@@ -219,6 +235,7 @@ class EmbeddingActorCriticPolicy(DiscreteDeploymentMixin, ActorCriticPolicy):
         self.learn_std = learn_std
         self.squash_mean = squash_mean
         self.mode_samples = mode_samples
+        self._cached_mode_draws: th.Tensor | None = None
         super().__init__(observation_space, action_space, lr_schedule, *args, **kwargs)
         self.log_std.requires_grad_(learn_std)
         attach_action_representation(self, action_space)
@@ -230,9 +247,12 @@ class EmbeddingActorCriticPolicy(DiscreteDeploymentMixin, ActorCriticPolicy):
 
     def _mode_draws(self) -> th.Tensor:
         """The standard-normal draws of :func:`overall_mode`, the same on every call (a seed of their own)."""
-        dim = self.action_representation.embedding_dim
-        generator = th.Generator().manual_seed(0)
-        return th.randn(self.mode_samples, dim, generator=generator).to(self.device)
+        shape = (self.mode_samples, self.action_representation.embedding_dim)
+        cached = self._cached_mode_draws
+        if cached is None or cached.shape != shape or cached.device != self.device:
+            generator = th.Generator().manual_seed(0)
+            self._cached_mode_draws = cached = th.randn(*shape, generator=generator).to(self.device)
+        return cached
 
     def _overall_mode(
         self, observation: PyTorchObs, action_masks: np.ndarray | None = None, index: ApproximateIndex | None = None
@@ -246,15 +266,14 @@ class EmbeddingActorCriticPolicy(DiscreteDeploymentMixin, ActorCriticPolicy):
             return super()._predict(observation, deterministic)
         return self.action_representation.rows(self._overall_mode(observation)).detach()
 
-    def predict_discrete(
+    def _deterministic_ids(
         self,
         observation: np.ndarray | dict[str, np.ndarray],
-        deterministic: bool = True,
-        action_masks: np.ndarray | None = None,
-        index: ApproximateIndex | None = None,
-    ) -> np.ndarray:
-        if not (deterministic and self.mode_samples):
-            return super().predict_discrete(observation, deterministic, action_masks, index)
+        action_masks: np.ndarray | None,
+        index: ApproximateIndex | None,
+    ) -> np.ndarray | None:
+        if not self.mode_samples:
+            return None
         self.set_training_mode(False)
         obs_tensor, vectorized = self.obs_to_tensor(observation)
         with th.no_grad():

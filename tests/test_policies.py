@@ -223,6 +223,11 @@ def test_the_overall_mode_is_where_the_gaussians_mass_falls_not_the_means_neares
     embeddings, _ = wide_mode.predict(obs, deterministic=True)
     np.testing.assert_allclose(embeddings, np.full((3, 1), -1 / 3), rtol=1e-5)
     np.testing.assert_array_equal(wide_mode.predict_discrete(obs), wide_mode.predict_discrete(obs))
+    # A value set on a loaded policy takes effect: one draw is that draw's nearest row, not the cached 2,000's mode
+    wide_mode.mode_samples = 1
+    draw = 0.1 + 0.6 * th.randn(1, generator=th.Generator().manual_seed(0)).item()
+    nearest = int(np.argmin(np.abs(np.array([-1 / 3, 0.0, 1 / 3, 0.999]) - draw)))
+    assert wide_mode.predict_discrete(obs[0]) == nearest
 
 
 def test_mode_samples_is_checked_and_survives_save_and_load(tmp_path):
