@@ -4,10 +4,11 @@ import os
 import numpy as np
 import pandas as pd
 import pytest
+import torch as th
 from stable_baselines3 import DDPG, TD3
 from stable_baselines3.common.vec_env import VecNormalize
 
-from benchmarks import choice_sweep, cli, speed
+from benchmarks import choice_sweep, cli, clone_capacity, speed
 from benchmarks.config import resolve
 from benchmarks.report import write_report
 from benchmarks.runner import build_model, prior_embeddings, run_one
@@ -473,7 +474,6 @@ def test_the_catalogue_cost_rows_name_their_size_and_memory_from_a_process_of_th
 
 
 def test_the_per_state_ascent_climbs_the_gaussian_objective_to_a_better_row():
-    import torch as th
     from gymnasium import spaces
 
     from benchmarks.gaussian_reach import ascend, reach, scaled_values
@@ -518,7 +518,6 @@ def test_the_reach_refuses_the_approximate_mapping_before_training(tmp_path):
 
 
 def test_the_softmax_bandit_finds_each_contexts_best_item():
-    import torch as th
 
     from benchmarks.bandit_budget import ascend_softmax
     from benchmarks.gaussian_reach import scaled_values
@@ -531,7 +530,6 @@ def test_the_softmax_bandit_finds_each_contexts_best_item():
 
 
 def test_at_a_small_budget_the_gaussian_shares_what_one_sample_teaches_with_its_neighbours():
-    import torch as th
 
     from benchmarks.bandit_budget import best_of
 
@@ -546,7 +544,6 @@ def test_at_a_small_budget_the_gaussian_shares_what_one_sample_teaches_with_its_
 
 
 def test_the_bandit_picks_the_best_rate_and_refuses_a_budget_of_partial_batches():
-    import torch as th
 
     from benchmarks.bandit_budget import best_of, learned, report
 
@@ -600,7 +597,6 @@ def test_the_network_bandits_pool_pays_each_logged_context_with_its_scaled_q_and
 
 def synthetic_pool(n: int, seed: int):
     """Contexts x on [-1, 1], items on a line: each context's best item is the row nearest to it."""
-    import torch as th
 
     from benchmarks.gaussian_reach import scaled_values
     from benchmarks.network_bandit import ContextPool
@@ -672,7 +668,6 @@ def test_the_network_bandit_reports_train_and_held_out_and_refuses_partial_steps
 
 
 def test_ranked_items_read_each_contexts_kth_best_value_and_its_acceptance():
-    import torch as th
 
     from benchmarks.network_bandit import ranked_items
 
@@ -686,7 +681,6 @@ def test_ranked_items_read_each_contexts_kth_best_value_and_its_acceptance():
 
 
 def test_a_sampled_payment_is_one_of_the_two_responses_and_q_star_on_average():
-    import torch as th
 
     pool, _ = synthetic_pool(4, seed=0)
     actions = th.tensor([[0, 8]] * 4).repeat_interleave(2000, dim=1)
@@ -766,7 +760,6 @@ def test_the_network_bandit_command_measures_every_table_beside_one_softmax_and_
 @pytest.mark.parametrize("learner", ["softmax", "gaussian"])
 def test_a_policy_played_in_the_env_scores_its_own_episodes_and_counts_the_states_training_never_saw(learner):
     import pandas as pd
-    import torch as th
 
     from benchmarks.network_bandit import played_in_env
     from benchmarks.references import evaluate_policy_returns
@@ -886,3 +879,26 @@ def test_an_evaluation_by_the_overall_mode_adds_its_column_for_pgra_and_leaves_t
         write_report(tmp_path / "64", [results[64]])
         table = pd.read_csv(tmp_path / "64" / "results.csv")
         assert table["IQM return, mode"].iloc[0] == pytest.approx(curves[64]["mean_return_mode"].iloc[-1])
+
+
+def test_a_clone_heads_agreement_is_its_argmax_on_its_targets():
+    # 20 one-hot states, each its own target: a full-rank softmax memorises them, a rank-1 bottleneck does not
+    states, modes = np.eye(20, dtype=np.float32), np.random.default_rng(0).permutation(20).astype(np.int64)
+    full = clone_capacity.head_clone(states, modes, 20, rank=20, distance=False, epochs=300, seed=0)
+    assert full["agreement"] == 1.0 and full["loss"] < 0.05
+    assert clone_capacity.head_clone(states, modes, 20, rank=1, distance=False, epochs=300, seed=0)["agreement"] < 0.5
+    rows = clone_capacity.CloneHead(20, 20, rank=2, distance=True)
+    logits = rows(th.as_tensor(states))
+    mean, table = th.tanh(rows.mean(rows.body(th.as_tensor(states)))), th.tanh(rows.raw_rows)
+    th.testing.assert_close(logits, -(th.cdist(mean, table) ** 2), atol=1e-5, rtol=1e-5)
+
+
+def test_the_clone_capacity_ladder_fits_every_head_on_the_logs_modal_targets(tmp_path):
+    clone_capacity.main(["--logged", "2000", "--epochs", "1", "--dims", "2", "--output", str(tmp_path)])
+    records = json.loads((tmp_path / "clone_capacity.json").read_text())
+    assert [record["head"] for record in records] == [
+        "softmax", "softmax, rank d", "distance to free rows, d", "PG-RA: mean regressed onto the fitted table"
+    ]  # fmt: skip
+    assert len({record["states"] for record in records}) == 1 and 1000 < records[0]["states"] <= 2000
+    assert all(0.0 <= record["agreement"] <= 1.0 and record["loss"] > 0 for record in records)
+    assert "| PG-RA: mean regressed onto the fitted table | 2 |" in (tmp_path / "clone_capacity.md").read_text()
