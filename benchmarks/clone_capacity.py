@@ -51,7 +51,7 @@ class StopAtStart(BaseCallback):
 def callback_clone(env: str, algorithm: str, seed: int, logged: int, epochs: int, embedding_dim: int) -> dict:
     """
     :return: The benchmark's ``algorithm`` cloned by its own ``BehaviourCloningCallback`` (after the
-        initial phase, for PG-RA): its loss and agreement with the modal targets
+        initial phase, for PG-RA): its loss, agreement with the modal targets and their number of states
     """
     overrides = {
         "behaviour_cloning": logged,
@@ -68,7 +68,7 @@ def callback_clone(env: str, algorithm: str, seed: int, logged: int, epochs: int
     states, modes = modal_targets(cast(np.ndarray, cloning.transitions.observations), cloning.transitions.actions)
     policy = model.policy
     agreement = agreement_with(policy, th.as_tensor(states, device=policy.device), th.as_tensor(modes, device=policy.device))
-    return {"loss": cloning.stats["loss"], "agreement": agreement}
+    return {"loss": cloning.stats["loss"], "agreement": agreement, "states": len(modes)}
 
 
 def modal_targets(observations: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -137,11 +137,12 @@ def ladder(env: str, seed: int, logged: int, epochs: int, dims: list[int]) -> li
     n_actions = int(cast(spaces.Discrete, unwrapped.action_space).n)
     for d in dims:
         for distance, name in ((False, "softmax, rank d"), (True, "distance to free rows, d")):
-            records.append({"head": name, "d": d, **head_clone(states, modes, n_actions, d, distance, epochs, seed)})
+            fitted = head_clone(states, modes, n_actions, d, distance, epochs, seed)
+            records.append({"head": name, "d": d, "states": len(modes), **fitted})
         records.append({"head": "PG-RA: mean regressed onto the fitted table", "d": d,
                         **callback_clone(env, "a2c-pgra", seed, logged, epochs, d)})  # fmt: skip
     for record in records:
-        record.update(env=env, seed=seed, epochs=epochs, states=len(modes))
+        record.update(env=env, seed=seed, epochs=epochs)
     return records
 
 
