@@ -5,7 +5,8 @@ heads from vanilla's softmax to PG-RA's Gaussian mean regressed onto the fitted 
 is fitted as ``BehaviourCloningCallback(targets="mode")`` fits: the log's most frequent click in
 each distinct logged state, a 64 x 64 tanh network, Adam at 1e-3, minibatches of 256.
 
-- ``softmax``: the benchmark's ``a2c`` policy, through the callback itself;
+- ``softmax``: the benchmark's ``a2c`` policy, through the callback itself, and ``softmax, by
+  hand``: the same network built here (the control of the hand-built heads below);
 - ``softmax, rank d``: the same body, its logits through a ``d``-unit linear layer (vanilla's head
   with PG-RA's bottleneck);
 - ``distance to free rows, d``: logits ``-||tanh(mu) - tanh(w_a)||^2``, the rows fitted with the
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from functools import partial
 from pathlib import Path
 from tempfile import TemporaryDirectory
 from typing import cast
@@ -28,11 +30,11 @@ import torch as th
 import torch.nn.functional as F
 from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.policies import BasePolicy
 from torch import nn
 
 import sb3_pgra  # noqa: F401 (registers the envs)
 from sb3_pgra.behaviour_cloning import BehaviourCloningCallback, agreement_with, modal_actions
-from sb3_pgra.envs import NGramRecommenderEnv
 
 from .config import env_id_for, env_kwargs_for, resolve
 from .runner import build_model
@@ -42,16 +44,22 @@ BATCH, LEARNING_RATE = 256, 1e-3  # BehaviourCloningCallback's defaults
 
 
 class StopAtStart(BaseCallback):
-    """Ends ``learn`` at its first env step, after the callbacks before it ran their training start: no RL update."""
+    """
+    Ends ``learn`` at its first env step (one step of each env), after the callbacks before it ran
+    their training start: no RL update.
+    """
 
     def _on_step(self) -> bool:
         return False
 
 
-def callback_clone(env: str, algorithm: str, seed: int, logged: int, epochs: int, embedding_dim: int) -> dict:
+def callback_clone(
+    env: str, algorithm: str, seed: int, logged: int, epochs: int, embedding_dim: int
+) -> tuple[dict, np.ndarray, np.ndarray]:
     """
     :return: The benchmark's ``algorithm`` cloned by its own ``BehaviourCloningCallback`` (after the
-        initial phase, for PG-RA): its loss, agreement with the modal targets and their number of states
+        initial phase, for PG-RA): its loss, agreement with the modal targets, their number of
+        states and the RL updates before the measure (none); and the targets' states and ids
     """
     overrides = {
         "behaviour_cloning": logged,
@@ -64,11 +72,13 @@ def callback_clone(env: str, algorithm: str, seed: int, logged: int, epochs: int
     with TemporaryDirectory() as tensorboard:
         model, callbacks = build_model(config, seed, Path(tensorboard))
         model.learn(1, callback=[*callbacks, StopAtStart()])
+        model.logger.close()
     cloning = next(callback for callback in callbacks if isinstance(callback, BehaviourCloningCallback))
     states, modes = modal_targets(cast(np.ndarray, cloning.transitions.observations), cloning.transitions.actions)
     policy = model.policy
     agreement = agreement_with(policy, th.as_tensor(states, device=policy.device), th.as_tensor(modes, device=policy.device))
-    return {"loss": cloning.stats["loss"], "agreement": agreement, "states": len(modes)}
+    record = {"loss": cloning.stats["loss"], "agreement": agreement, "states": len(modes), "updates": model._n_updates}
+    return record, states, modes
 
 
 def modal_targets(observations: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -80,7 +90,10 @@ def modal_targets(observations: np.ndarray, actions: np.ndarray) -> tuple[np.nda
 class CloneHead(nn.Module):
     """
     A 64 x 64 tanh body and one of two heads over ``n_actions`` logits: a softmax through a ``rank``-unit
-    linear layer, or negative squared distances from ``tanh`` of a ``rank``-D output to free ``tanh`` rows.
+    linear layer (none with ``rank=None``), or negative squared distances from ``tanh`` of a ``rank``-D
+    output to free ``tanh`` rows. Initialised as SB3's ``ActorCriticPolicy`` (orthogonal, gain sqrt(2)
+    in the body, 0.01 in the layer that outputs the action or the mean), so that the heads differ from
+    the benchmark's policies in their head alone.
 
     :param n_inputs: Observation size
     :param n_actions: Number of actions
@@ -88,15 +101,20 @@ class CloneHead(nn.Module):
     :param distance: Distance logits (else a low-rank softmax)
     """
 
-    def __init__(self, n_inputs: int, n_actions: int, rank: int, distance: bool):
+    def __init__(self, n_inputs: int, n_actions: int, rank: int | None, distance: bool):
         super().__init__()
         self.body = nn.Sequential(nn.Linear(n_inputs, HIDDEN), nn.Tanh(), nn.Linear(HIDDEN, HIDDEN), nn.Tanh())
+        self.body.apply(partial(BasePolicy.init_weights, gain=np.sqrt(2)))
         self.distance = distance
         if distance:
+            assert rank is not None
             self.mean = nn.Linear(HIDDEN, rank)
+            BasePolicy.init_weights(self.mean, gain=0.01)
             self.raw_rows = nn.Parameter(th.randn(n_actions, rank) * 0.5)
         else:
-            self.logits = nn.Sequential(nn.Linear(HIDDEN, rank), nn.Linear(rank, n_actions))
+            layers = [nn.Linear(HIDDEN, n_actions)] if rank is None else [nn.Linear(HIDDEN, rank), nn.Linear(rank, n_actions)]
+            BasePolicy.init_weights(layers[-1], gain=0.01)
+            self.logits = nn.Sequential(*layers)
 
     def forward(self, observations: th.Tensor) -> th.Tensor:
         hidden = self.body(observations)
@@ -107,7 +125,7 @@ class CloneHead(nn.Module):
 
 
 def head_clone(
-    states: np.ndarray, modes: np.ndarray, n_actions: int, rank: int, distance: bool, epochs: int, seed: int
+    states: np.ndarray, modes: np.ndarray, n_actions: int, rank: int | None, distance: bool, epochs: int, seed: int
 ) -> dict:
     """:return: A :class:`CloneHead` fitted by cross-entropy onto the modal targets: its last epoch's loss and agreement"""
     th.manual_seed(seed)
@@ -130,17 +148,22 @@ def head_clone(
 
 def ladder(env: str, seed: int, logged: int, epochs: int, dims: list[int]) -> list[dict]:
     """:return: One record per head of the module's ladder, on ``env``'s log"""
-    records = [{"head": "softmax", "d": None, **callback_clone(env, "a2c", seed, logged, epochs, dims[0])}]
-    unwrapped = cast(NGramRecommenderEnv, gym.make(env_id_for(env), **env_kwargs_for(env)).unwrapped)
-    transitions = unwrapped.logged_transitions(logged, seed)
-    states, modes = modal_targets(transitions.observations, transitions.actions)
-    n_actions = int(cast(spaces.Discrete, unwrapped.action_space).n)
+    softmax, states, modes = callback_clone(env, "a2c", seed, logged, epochs, dims[0])
+    n_actions = int(cast(spaces.Discrete, gym.make(env_id_for(env), **env_kwargs_for(env)).action_space).n)
+    # the heads fit the very targets the callback did
+    by_hand = {
+        "head": "softmax, by hand",
+        "d": None,
+        "states": len(modes),
+        **head_clone(states, modes, n_actions, None, False, epochs, seed),
+    }
+    records = [{"head": "softmax", "d": None, **softmax}, by_hand]
     for d in dims:
         for distance, name in ((False, "softmax, rank d"), (True, "distance to free rows, d")):
             fitted = head_clone(states, modes, n_actions, d, distance, epochs, seed)
             records.append({"head": name, "d": d, "states": len(modes), **fitted})
-        records.append({"head": "PG-RA: mean regressed onto the fitted table", "d": d,
-                        **callback_clone(env, "a2c-pgra", seed, logged, epochs, d)})  # fmt: skip
+        pgra, *_ = callback_clone(env, "a2c-pgra", seed, logged, epochs, d)
+        records.append({"head": "PG-RA: mean regressed onto the fitted table", "d": d, **pgra})
     for record in records:
         record.update(env=env, seed=seed, epochs=epochs)
     return records

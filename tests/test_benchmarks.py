@@ -882,9 +882,9 @@ def test_an_evaluation_by_the_overall_mode_adds_its_column_for_pgra_and_leaves_t
 
 
 def test_a_clone_heads_agreement_is_its_argmax_on_its_targets():
-    # 20 one-hot states, each its own target: a full-rank softmax memorises them, a rank-1 bottleneck does not
+    # 20 one-hot states, each its own target: a full-rank softmax memorises them; a rank-1 bottleneck, at this budget, does not
     states, modes = np.eye(20, dtype=np.float32), np.random.default_rng(0).permutation(20).astype(np.int64)
-    full = clone_capacity.head_clone(states, modes, 20, rank=20, distance=False, epochs=300, seed=0)
+    full = clone_capacity.head_clone(states, modes, 20, rank=None, distance=False, epochs=300, seed=0)
     assert full["agreement"] == 1.0 and full["loss"] < 0.05
     assert clone_capacity.head_clone(states, modes, 20, rank=1, distance=False, epochs=300, seed=0)["agreement"] < 0.5
     rows = clone_capacity.CloneHead(20, 20, rank=2, distance=True)
@@ -897,8 +897,10 @@ def test_the_clone_capacity_ladder_fits_every_head_on_the_logs_modal_targets(tmp
     clone_capacity.main(["--logged", "2000", "--epochs", "1", "--dims", "2", "--output", str(tmp_path)])
     records = json.loads((tmp_path / "clone_capacity.json").read_text())
     assert [record["head"] for record in records] == [
-        "softmax", "softmax, rank d", "distance to free rows, d", "PG-RA: mean regressed onto the fitted table"
+        "softmax", "softmax, by hand", "softmax, rank d", "distance to free rows, d",
+        "PG-RA: mean regressed onto the fitted table",
     ]  # fmt: skip
+    assert [record.get("updates") for record in records] == [0, None, None, None, 0]  # cloned, measured, no RL update
     assert len({record["states"] for record in records}) == 1 and 1000 < records[0]["states"] <= 2000
     assert all(0.0 <= record["agreement"] <= 1.0 and record["loss"] > 0 for record in records)
     assert "| PG-RA: mean regressed onto the fitted table | 2 |" in (tmp_path / "clone_capacity.md").read_text()
