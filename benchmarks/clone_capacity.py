@@ -12,7 +12,9 @@ each distinct logged state, a 64 x 64 tanh network, Adam at 1e-3, minibatches of
 - ``distance to free rows, d``: logits ``-||tanh(mu) - tanh(w_a)||^2``, the rows fitted with the
   policy (PG-RA's geometry, with rows placed for the clone);
 - ``PG-RA``: the benchmark's ``a2c-pgra`` policy after its initial phase, its mean regressed onto
-  the fitted table's rows, through the callback itself.
+  the fitted table's rows, through the callback itself; and ``PG-RA, rows fitted too``: the same
+  policy fitted by ``BehaviourCloningCallback(fit_rows=True)``, the cross-entropy over its mean's
+  distances to the rows, which moves the rows from where the initial phase put them.
 """
 
 from __future__ import annotations
@@ -24,11 +26,9 @@ from pathlib import Path
 from tempfile import TemporaryDirectory
 from typing import cast
 
-import gymnasium as gym
 import numpy as np
 import torch as th
 import torch.nn.functional as F
-from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
 from torch import nn
@@ -36,7 +36,7 @@ from torch import nn
 import sb3_pgra  # noqa: F401 (registers the envs)
 from sb3_pgra.behaviour_cloning import BehaviourCloningCallback, agreement_with, modal_actions
 
-from .config import env_id_for, env_kwargs_for, resolve
+from .config import resolve
 from .runner import build_model
 
 HIDDEN = 64  # SB3's default actor net_arch, the benchmark's for both learners
@@ -54,17 +54,19 @@ class StopAtStart(BaseCallback):
 
 
 def callback_clone(
-    env: str, algorithm: str, seed: int, logged: int, epochs: int, embedding_dim: int
-) -> tuple[dict, np.ndarray, np.ndarray]:
+    env: str, algorithm: str, seed: int, logged: int, epochs: int, embedding_dim: int, fit_rows: bool = False
+) -> tuple[dict, np.ndarray, np.ndarray, int]:
     """
     :return: The benchmark's ``algorithm`` cloned by its own ``BehaviourCloningCallback`` (after the
-        initial phase, for PG-RA): its loss, agreement with the modal targets, their number of
-        states and the RL updates before the measure (none); and the targets' states and ids
+        initial phase, for PG-RA; with ``fit_rows``, its rows fitted too): its loss, agreement with
+        the modal targets, their number of states and the RL updates before the measure (none); the
+        targets' states and ids; and the number of actions
     """
     overrides = {
         "behaviour_cloning": logged,
         "behaviour_cloning_targets": "mode",
         "behaviour_cloning_epochs": epochs,
+        "behaviour_cloning_fit_rows": fit_rows,
         "embedding_dim": embedding_dim,
         "pgra.logged_transitions": logged,  # the initial phase's too (a learner without a table ignores it)
     }
@@ -78,7 +80,9 @@ def callback_clone(
     policy = model.policy
     agreement = agreement_with(policy, th.as_tensor(states, device=policy.device), th.as_tensor(modes, device=policy.device))
     record = {"loss": cloning.stats["loss"], "agreement": agreement, "states": len(modes), "updates": model._n_updates}
-    return record, states, modes
+    table = getattr(policy, "action_representation", None)
+    n_actions = int(getattr(model.action_space, "n", 0)) if table is None else table.n_actions
+    return record, states, modes, n_actions
 
 
 def modal_targets(observations: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -148,8 +152,7 @@ def head_clone(
 
 def ladder(env: str, seed: int, logged: int, epochs: int, dims: list[int]) -> list[dict]:
     """:return: One record per head of the module's ladder, on ``env``'s log"""
-    softmax, states, modes = callback_clone(env, "a2c", seed, logged, epochs, dims[0])
-    n_actions = int(cast(spaces.Discrete, gym.make(env_id_for(env), **env_kwargs_for(env)).action_space).n)
+    softmax, states, modes, n_actions = callback_clone(env, "a2c", seed, logged, epochs, dims[0])
     # the heads fit the very targets the callback did
     by_hand = {
         "head": "softmax, by hand",
@@ -164,6 +167,8 @@ def ladder(env: str, seed: int, logged: int, epochs: int, dims: list[int]) -> li
             records.append({"head": name, "d": d, "states": len(modes), **fitted})
         pgra, *_ = callback_clone(env, "a2c-pgra", seed, logged, epochs, d)
         records.append({"head": "PG-RA: mean regressed onto the fitted table", "d": d, **pgra})
+        pgra_rows, *_ = callback_clone(env, "a2c-pgra", seed, logged, epochs, d, fit_rows=True)
+        records.append({"head": "PG-RA, rows fitted too: cross-entropy over the table", "d": d, **pgra_rows})
     for record in records:
         record.update(env=env, seed=seed, epochs=epochs)
     return records

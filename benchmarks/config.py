@@ -84,6 +84,7 @@ class RunConfig:
     behaviour_cloning_dagger_steps: int = 4096
     behaviour_cloning_critic_warmup: int = 0  # RL's first steps train the value head only (critic_warmup_steps)
     behaviour_cloning_during_rl: int = 0  # cloning minibatches after each rollout (cloning_during_rl)
+    behaviour_cloning_fit_rows: bool = False  # a PG-RA clone fits the rows too (fit_rows); vanilla ignores it
     eval_sampled: bool = False  # each evaluation also plays the policy's samples (eval.csv's mean_return_sampled)
     eval_mode_samples: int = 0  # PG-RA: each evaluation also plays π_o's mode from n draws (eval.csv's mean_return_mode)
 
@@ -200,6 +201,7 @@ def resolve(env: str, algorithm: str, overrides: dict[str, Any] | None = None, p
         "behaviour_cloning_dagger_steps": family.get("behaviour_cloning_dagger_steps", 4096),
         "behaviour_cloning_critic_warmup": family.get("behaviour_cloning_critic_warmup", 0),
         "behaviour_cloning_during_rl": family.get("behaviour_cloning_during_rl", 0),
+        "behaviour_cloning_fit_rows": family.get("behaviour_cloning_fit_rows", False),
         "eval_sampled": family.get("eval_sampled", False),
         "eval_mode_samples": family.get("eval_mode_samples", 0),
     }

@@ -250,6 +250,7 @@ def build_model(
             dagger_steps=config.behaviour_cloning_dagger_steps,
             critic_warmup_steps=config.behaviour_cloning_critic_warmup,
             cloning_during_rl=config.behaviour_cloning_during_rl,
+            fit_rows=config.behaviour_cloning_fit_rows and config.uses_embeddings,
         )
         cloning.append(BehaviourCloningCallback(logged, **settings))
     if not config.uses_embeddings:

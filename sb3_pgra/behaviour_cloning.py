@@ -5,10 +5,12 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Callable
+from functools import partial
 from typing import cast
 
 import numpy as np
 import torch as th
+import torch.nn.functional as F
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
 from stable_baselines3.common.type_aliases import PyTorchObs
@@ -37,7 +39,7 @@ class BehaviourCloningCallback(BaseCallback):
     collect with the clone from the start). Measured on the recommenders'
     click logs (RESULTS, "A warm start from the click log": 1,498 and 1,844 rows in 16-D, about 26k distinct states), the
     deterministic PG-RA policy then took the logged action in 4-6% of the logged states, a softmax
-    in 13-31%, with logged or modal targets alike; a cross-entropy through the table's own softmax
+    in 13-31%, with logged or modal targets alike; a cross-entropy through the fixed table's softmax
     did no better. Cloning closer (256 x 256 networks, 160 epochs: agreement 2-3x) halved both
     learners' returns after RL ("A closer warm start"), and RL's updates undo a close clone unless
     cloning goes on between them (below). The same log warm-starts vanilla and PG-RA alike. The
@@ -66,6 +68,14 @@ class BehaviourCloningCallback(BaseCallback):
     clone returned 0.85-0.99 of that mode on Tutorials before RL. Without cloning steps, RL lost a
     third of it within 25k steps. With one cloning minibatch per update, it ended at 0.92-0.99 of
     one-step greedy, and as high with RL's learning rate at 0: the cloning steps earned it.
+
+    With ``fit_rows``, a PG-RA mean (a DPG-RA actor's output) is fitted by cross-entropy over its
+    similarity to every row, the mapping's metric at τ = 1, and the table's rows are fitted with it:
+    the regression cannot separate two targets whose rows lie close, and the rows the initial phase
+    placed for ĝ need not be where the clone's means can reach. Measured on the recommenders' logs
+    (RESULTS §60): the log's mode taken in 4% (Tutorials) and 8% (SoftwareTools) of the logged
+    states with the table as fitted, against 38% and 22% for a softmax. The table then holds the
+    clone's rows; the callback's online updates (unless ``freeze``) go on moving them by ĝ's loss.
 
     Logs ``pgra/cloning_loss`` (the last epoch's mean) and ``pgra/cloning_agreement`` (the share of
     logged states whose logged action the policy's deterministic choice now is) at the step it ran at;
@@ -98,6 +108,8 @@ class BehaviourCloningCallback(BaseCallback):
     :param cloning_during_rl: Cloning minibatches after each rollout (an off-policy algorithm's:
         each ``train_freq`` collection), before RL's update on it (none during the critic's
         warm-up); 0: the warm start only
+    :param fit_rows: Fit a PG-RA or DPG-RA policy by cross-entropy over the rows, the rows too
+        (above); ``False``: regress its mean onto the target's row, the table left as it is
     :param verbose: 1: a line when it is done
     """
 
@@ -114,6 +126,7 @@ class BehaviourCloningCallback(BaseCallback):
         dagger_steps: int = 4096,
         critic_warmup_steps: int = 0,
         cloning_during_rl: int = 0,
+        fit_rows: bool = False,
         verbose: int = 0,
     ):
         super().__init__(verbose)
@@ -150,6 +163,7 @@ class BehaviourCloningCallback(BaseCallback):
         self._frozen: list[th.nn.Parameter] = []
         self._warmup_end = 0
         self.cloning_during_rl = cloning_during_rl
+        self.fit_rows = fit_rows
         self._cloner: PolicyCloner | None = None
         self.done = False
         self.stats: dict[str, float] = {}
@@ -177,15 +191,16 @@ class BehaviourCloningCallback(BaseCallback):
             states, modes = modal_actions(np.asarray(self.transitions.observations), np.asarray(self.transitions.actions))
             observations = obs_as_tensor(states, policy.device)
             actions = th.as_tensor(modes, dtype=th.long, device=policy.device)
-        loss = clone_policy(policy, observations, actions, self.epochs, self.batch_size, self.learning_rate, self.seed)
+        cloner = partial(
+            PolicyCloner, policy, batch_size=self.batch_size, learning_rate=self.learning_rate, fit_rows=self.fit_rows
+        )
+        loss = cloner(observations, actions, seed=self.seed).fit(self.epochs)
         for round_ in range(self.dagger_rounds):
             visited, labels = self._visit(policy.device)
             self.dagger_agreements.append(agreement_with(policy, visited, labels))
             # DAgger refuses Dict observations: these are tensors
             observations, actions = th.cat([cast(th.Tensor, observations), visited]), th.cat([actions, labels])
-            loss = clone_policy(
-                policy, observations, actions, self.epochs, self.batch_size, self.learning_rate, self.seed + 1 + round_
-            )
+            loss = cloner(observations, actions, seed=self.seed + 1 + round_).fit(self.epochs)
         if isinstance(policy, TD3Policy):  # its target actor starts as the clone, as SB3 starts it as the actor
             policy.actor_target.load_state_dict(policy.actor.state_dict())
         # on the log itself, whatever the targets
@@ -203,7 +218,7 @@ class BehaviourCloningCallback(BaseCallback):
                 print(f"DAgger: {self.dagger_rounds} rounds of {steps:,} steps, the expert's action "
                       f"chosen in {self.stats['dagger_agreement']:.1%} of the last round's states")  # fmt: skip
         if self.cloning_during_rl:  # before the warm-up freezes the actor: its Adam keeps every parameter
-            self._cloner = PolicyCloner(policy, observations, actions, self.batch_size, self.learning_rate, self.seed)
+            self._cloner = cloner(observations, actions, seed=self.seed)
         if self.critic_warmup_steps:
             self._frozen = [param for param in actor_parameters(policy) if param.requires_grad]
             for param in self._frozen:
@@ -283,8 +298,10 @@ class PolicyCloner:
     device), with an Adam of its own over the policy's parameters but a PG-RA table's (a DPG-RA
     policy's: its actor's): cross-entropy for a softmax, the squared distance to the action's row
     of a PG-RA policy's Gaussian mean or a DPG-RA actor's output (the rows read once per epoch or
-    :meth:`step`, as the table is then: it moves between RL's updates, not within them). No
-    gradient is left behind.
+    :meth:`step`, as the table is then: it moves between RL's updates, not within them). With
+    ``fit_rows``, that mean or output is fitted by cross-entropy over its similarity to every row
+    (the mapping's metric, τ = 1), and the table's rows are among the parameters: ``batch_size``
+    times ``n_actions`` scores per step. No gradient is left behind.
 
     :param policy: The policy to fit
     :param observations: The states
@@ -292,6 +309,7 @@ class PolicyCloner:
     :param batch_size: Minibatch size
     :param learning_rate: Adam's learning rate
     :param seed: Seed of the minibatch order
+    :param fit_rows: Fit the table's rows too, by the cross-entropy over them (a PG-RA or DPG-RA policy)
     """
 
     def __init__(
@@ -302,24 +320,42 @@ class PolicyCloner:
         batch_size: int = 256,
         learning_rate: float = 1e-3,
         seed: int = 0,
+        fit_rows: bool = False,
     ):
         self.policy, self.observations, self.actions, self.batch_size = policy, observations, actions, batch_size
         self.table = getattr(policy, "action_representation", None)
+        if fit_rows and self.table is None:
+            raise ValueError(
+                f"fit_rows fits a PG-RA table's rows, and {type(policy).__name__} has none: use PGRAPolicy or PGRATD3Policy, "
+                "or fit_rows=False for a softmax policy."
+            )
+        self.fit_rows = fit_rows
         frozen = set() if self.table is None else {id(param) for param in self.table.parameters()}
         fitted = policy.actor if isinstance(policy, TD3Policy) else policy  # DPG-RA: the critic is RL's alone
         parameters = [param for param in fitted.parameters() if param.requires_grad and id(param) not in frozen]
+        if fit_rows:
+            assert self.table is not None  # checked above
+            parameters += self.table.table_parameters()  # dense gradients through tanh(W): Adam, not SparseAdam
         self.optimizer = th.optim.Adam(parameters, lr=learning_rate)
         self.generator = th.Generator().manual_seed(seed)
 
     def _loss(self, observations: PyTorchObs, targets: th.Tensor, rows: th.Tensor | None) -> th.Tensor:
         if isinstance(self.policy, TD3Policy):  # its tanh actor spans the symmetric action box, scaled to [-1, 1]
             assert rows is not None  # DPG-RA's policies hold a table
-            scaled = rows[targets] / action_scale(self.policy, rows)
-            return ((self.policy.actor(observations) - scaled) ** 2).sum(dim=1).mean()
+            scale, output = action_scale(self.policy, rows), self.policy.actor(observations)
+            if self.fit_rows:  # scored where the mapping scores it, in the table's space
+                return self._row_cross_entropy(output * scale, rows, targets)
+            return ((output - rows[targets] / scale) ** 2).sum(dim=1).mean()
         distribution = self.policy.get_distribution(observations)
         if rows is None:
             return -distribution.log_prob(targets).mean()
+        if self.fit_rows:
+            return self._row_cross_entropy(distribution.mode(), rows, targets)
         return ((distribution.mode() - rows[targets]) ** 2).sum(dim=1).mean()
+
+    def _row_cross_entropy(self, points: th.Tensor, rows: th.Tensor, targets: th.Tensor) -> th.Tensor:
+        assert self.table is not None  # fit_rows needs one
+        return F.cross_entropy(self.table.query(points) @ self.table.score_matrix(rows), targets)
 
     def fit(self, epochs: int) -> float:
         """:return: The last epoch's mean loss, after ``epochs`` passes over the targets"""
@@ -339,12 +375,18 @@ class PolicyCloner:
             table_rows = None if self.table is None else self.table.action_embeddings()
         losses = []
         for rows in batches:
+            if self.fit_rows:  # the rows as they are now, through autograd
+                assert self.table is not None  # fit_rows needs one
+                table_rows = self.table.action_embeddings()
             loss = self._loss(_rows(self.observations, rows), self.actions[rows], table_rows)
             self.optimizer.zero_grad()
             loss.backward()
             self.optimizer.step()
             losses.append(loss.item())
         self.policy.zero_grad()  # leave no gradient for the next RL update
+        if self.fit_rows:  # the mapping's cached matrix follows the rows (a fused Adam writes past the counter)
+            assert self.table is not None
+            self.table.invalidate_cache()
         return losses
 
 

@@ -251,3 +251,31 @@ def test_a_dpg_ra_clone_is_deployed_through_the_action_boxs_scale_and_the_critic
         np.testing.assert_array_equal(counted, model.policy.predict_discrete(np.eye(6, dtype=np.float32)))
         if knn_k == 1:  # the actor's own choice: the expert's path (with k = 3 the untrained critic picks)
             assert chain_path(model) == [1, 2, 3, 4, 5] and cloning.stats["agreement"] == 1.0
+
+
+@pytest.mark.parametrize("pgra", [True, "dpg"])
+def test_fit_rows_separates_two_targets_whose_rows_coincide_which_the_regression_cannot(pgra):
+    # Rows 0 and 1 of the chain's table are one point: regressed onto it, the clone maps both
+    # states to action 0 (ties go to the lower id); fitted with the rows, it takes each state's own.
+    log = Transitions(np.eye(6, dtype=np.float32)[[0, 1] * 64], np.tile([1, 0], 64), np.eye(6, dtype=np.float32)[[1, 0] * 64])
+    agreements, moved = {}, {}
+    for fit_rows in (False, True):
+        model = chain_model(pgra)
+        table = model.policy.action_representation
+        with th.no_grad():
+            table.raw_embeddings[1] = table.raw_embeddings[0]
+            before = table.action_embeddings().clone()
+        cloning = BehaviourCloningCallback(log, epochs=300, learning_rate=3e-3, fit_rows=fit_rows)
+        model.learn(0, callback=cloning)
+        agreements[fit_rows] = cloning.stats["agreement"]
+        moved[fit_rows] = float((table.action_embeddings().detach() - before).abs().max())
+        # deployment maps through the moved rows: the mapping's cached matrix was rebuilt
+        chosen = model.policy.predict_discrete(np.eye(6, dtype=np.float32)[:2])
+        np.testing.assert_array_equal(chosen, [1, 0] if fit_rows else [0, 0])
+    assert agreements[False] == 0.5 and moved[False] == 0.0  # the table as it was
+    assert agreements[True] == 1.0 and moved[True] > 0.0
+
+
+def test_fit_rows_is_refused_for_a_policy_without_a_table():
+    with pytest.raises(ValueError, match=r"fit_rows fits a PG-RA table's rows, and .* has none"):
+        chain_model().learn(0, callback=BehaviourCloningCallback(chain_log(), fit_rows=True))

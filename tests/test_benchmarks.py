@@ -898,9 +898,9 @@ def test_the_clone_capacity_ladder_fits_every_head_on_the_logs_modal_targets(tmp
     records = json.loads((tmp_path / "clone_capacity.json").read_text())
     assert [record["head"] for record in records] == [
         "softmax", "softmax, by hand", "softmax, rank d", "distance to free rows, d",
-        "PG-RA: mean regressed onto the fitted table",
+        "PG-RA: mean regressed onto the fitted table", "PG-RA, rows fitted too: cross-entropy over the table",
     ]  # fmt: skip
-    assert [record.get("updates") for record in records] == [0, None, None, None, 0]  # cloned, measured, no RL update
+    assert [record.get("updates") for record in records] == [0, None, None, None, 0, 0]  # cloned, measured, no RL update
     assert len({record["states"] for record in records}) == 1 and 1000 < records[0]["states"] <= 2000
     assert all(0.0 <= record["agreement"] <= 1.0 and record["loss"] > 0 for record in records)
     assert "| PG-RA: mean regressed onto the fitted table | 2 |" in (tmp_path / "clone_capacity.md").read_text()
