@@ -18,8 +18,10 @@ from stable_baselines3.common.utils import obs_as_tensor
 from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.td3.policies import TD3Policy
 
+from sb3_pgra.action_representation import ActionRepresentation
 from sb3_pgra.callbacks import restart_episodes
 from sb3_pgra.td3_policies import action_scale
+from sb3_pgra.trainer import grow_optimizer_state
 from sb3_pgra.transitions import Transitions
 
 Expert = Callable[[VecEnv], np.ndarray]
@@ -70,12 +72,14 @@ class BehaviourCloningCallback(BaseCallback):
     one-step greedy, and as high with RL's learning rate at 0: the cloning steps earned it.
 
     With ``fit_rows``, a PG-RA mean (a DPG-RA actor's output) is fitted by cross-entropy over its
-    similarity to every row, the mapping's metric at τ = 1, and the table's rows are fitted with it:
-    the regression cannot separate two targets whose rows lie close, and the rows the initial phase
-    placed for ĝ need not be where the clone's means can reach. Measured on the recommenders' logs
-    (RESULTS §60): the log's mode taken in 4% (Tutorials) and 8% (SoftwareTools) of the logged
-    states with the table as fitted, against 38% and 22% for a softmax. The table then holds the
-    clone's rows; the callback's online updates (unless ``freeze``) go on moving them by ĝ's loss.
+    similarity to every row, the mapping's metric at τ = 1, and the table's rows are fitted with it
+    (:class:`PolicyCloner`): the regression cannot separate two targets whose rows lie close, and
+    the rows the initial phase placed for ĝ need not be where the clone's means can reach. With the
+    table as the initial phase left it, the regression took the log's mode in 4% (Tutorials) and 8%
+    (SoftwareTools) of the logged states, against 38% and 22% for a softmax (RESULTS §60). The table
+    then holds the clone's rows. :class:`~sb3_pgra.ActionRepresentationCallback`'s online updates
+    (unless ``freeze``) go on moving them by ĝ's loss, and ``cloning_during_rl`` by the clone's,
+    under ``freeze`` too.
 
     Logs ``pgra/cloning_loss`` (the last epoch's mean) and ``pgra/cloning_agreement`` (the share of
     logged states whose logged action the policy's deterministic choice now is) at the step it ran at;
@@ -298,10 +302,17 @@ class PolicyCloner:
     device), with an Adam of its own over the policy's parameters but a PG-RA table's (a DPG-RA
     policy's: its actor's): cross-entropy for a softmax, the squared distance to the action's row
     of a PG-RA policy's Gaussian mean or a DPG-RA actor's output (the rows read once per epoch or
-    :meth:`step`, as the table is then: it moves between RL's updates, not within them). With
-    ``fit_rows``, that mean or output is fitted by cross-entropy over its similarity to every row
-    (the mapping's metric, τ = 1), and the table's rows are among the parameters: ``batch_size``
-    times ``n_actions`` scores per step. No gradient is left behind.
+    :meth:`step`, as the table is then: it moves between RL's updates, not within them). No
+    gradient is left behind.
+
+    With ``fit_rows``, that mean or output (scaled to the table's space, as the mapping scores it)
+    is fitted by cross-entropy over its similarity to every row, the mapping's metric at τ = 1,
+    ``batch_size`` times ``n_actions`` scores per step, and the table's rows are among the
+    parameters. Every row is scored, retired ones too, as in ĝ's loss. That cross-entropy falls
+    without bound as the point moves away along its target row's direction, so a squared penalty
+    on how far the point lies outside ``[-1, 1]^d``, where the rows are, keeps it among them
+    (an unsquashed mean would otherwise leave the table: its Gaussian's samples then all map to
+    the edge rows).
 
     :param policy: The policy to fit
     :param observations: The states
@@ -323,39 +334,40 @@ class PolicyCloner:
         fit_rows: bool = False,
     ):
         self.policy, self.observations, self.actions, self.batch_size = policy, observations, actions, batch_size
-        self.table = getattr(policy, "action_representation", None)
+        self.table: ActionRepresentation | None = getattr(policy, "action_representation", None)
         if fit_rows and self.table is None:
             raise ValueError(
                 f"fit_rows fits a PG-RA table's rows, and {type(policy).__name__} has none: use PGRAPolicy or PGRATD3Policy, "
                 "or fit_rows=False for a softmax policy."
             )
-        self.fit_rows = fit_rows
+        self.fitted_table = self.table if fit_rows else None  # the table whose rows this cloner fits
         frozen = set() if self.table is None else {id(param) for param in self.table.parameters()}
         fitted = policy.actor if isinstance(policy, TD3Policy) else policy  # DPG-RA: the critic is RL's alone
         parameters = [param for param in fitted.parameters() if param.requires_grad and id(param) not in frozen]
-        if fit_rows:
-            assert self.table is not None  # checked above
-            parameters += self.table.table_parameters()  # dense gradients through tanh(W): Adam, not SparseAdam
+        if self.fitted_table is not None:  # dense gradients through tanh(W): Adam, not SparseAdam
+            parameters += self.fitted_table.table_parameters()
         self.optimizer = th.optim.Adam(parameters, lr=learning_rate)
         self.generator = th.Generator().manual_seed(seed)
+        self._rows_held = 0 if self.fitted_table is None else self.fitted_table.n_actions
 
     def _loss(self, observations: PyTorchObs, targets: th.Tensor, rows: th.Tensor | None) -> th.Tensor:
         if isinstance(self.policy, TD3Policy):  # its tanh actor spans the symmetric action box, scaled to [-1, 1]
             assert rows is not None  # DPG-RA's policies hold a table
             scale, output = action_scale(self.policy, rows), self.policy.actor(observations)
-            if self.fit_rows:  # scored where the mapping scores it, in the table's space
-                return self._row_cross_entropy(output * scale, rows, targets)
+            if self.fitted_table is not None:
+                return self._row_cross_entropy(self.fitted_table, output * scale, rows, targets)
             return ((output - rows[targets] / scale) ** 2).sum(dim=1).mean()
         distribution = self.policy.get_distribution(observations)
         if rows is None:
             return -distribution.log_prob(targets).mean()
-        if self.fit_rows:
-            return self._row_cross_entropy(distribution.mode(), rows, targets)
+        if self.fitted_table is not None:
+            return self._row_cross_entropy(self.fitted_table, distribution.mode(), rows, targets)
         return ((distribution.mode() - rows[targets]) ** 2).sum(dim=1).mean()
 
-    def _row_cross_entropy(self, points: th.Tensor, rows: th.Tensor, targets: th.Tensor) -> th.Tensor:
-        assert self.table is not None  # fit_rows needs one
-        return F.cross_entropy(self.table.query(points) @ self.table.score_matrix(rows), targets)
+    @staticmethod
+    def _row_cross_entropy(table: ActionRepresentation, points: th.Tensor, rows: th.Tensor, targets: th.Tensor) -> th.Tensor:
+        outside = (points.abs() - 1.0).clamp(min=0.0).pow(2).sum(dim=1).mean()
+        return F.cross_entropy(table.query(points) @ table.score_matrix(rows), targets) + outside
 
     def fit(self, epochs: int) -> float:
         """:return: The last epoch's mean loss, after ``epochs`` passes over the targets"""
@@ -371,23 +383,29 @@ class PolicyCloner:
         return float(np.mean(self._steps(list(draws))))
 
     def _steps(self, batches: list[th.Tensor] | tuple[th.Tensor, ...]) -> list[float]:
-        with th.no_grad():  # all K rows once, not per minibatch (rows from features recompute them)
-            table_rows = None if self.table is None else self.table.action_embeddings()
+        table_rows = None
+        if self.fitted_table is not None:
+            self._grow_with(self.fitted_table)
+        elif self.table is not None:
+            with th.no_grad():  # all K rows once, not per minibatch (rows from features recompute them)
+                table_rows = self.table.action_embeddings()
         losses = []
         for rows in batches:
-            if self.fit_rows:  # the rows as they are now, through autograd
-                assert self.table is not None  # fit_rows needs one
-                table_rows = self.table.action_embeddings()
+            if self.fitted_table is not None:  # the rows as they are now, through autograd
+                table_rows = self.fitted_table.action_embeddings()
             loss = self._loss(_rows(self.observations, rows), self.actions[rows], table_rows)
             self.optimizer.zero_grad()
             loss.backward()
             self.optimizer.step()
             losses.append(loss.item())
         self.policy.zero_grad()  # leave no gradient for the next RL update
-        if self.fit_rows:  # the mapping's cached matrix follows the rows (a fused Adam writes past the counter)
-            assert self.table is not None
-            self.table.invalidate_cache()
         return losses
+
+    def _grow_with(self, table: ActionRepresentation) -> None:
+        """Give rows appended to a free table since the last step (a catalogue that grew) their own Adam state."""
+        if table.raw_embeddings is not None and table.n_actions != self._rows_held:
+            grow_optimizer_state(self.optimizer, table.raw_embeddings, self._rows_held)
+        self._rows_held = table.n_actions
 
 
 def clone_policy(

@@ -253,27 +253,56 @@ def test_a_dpg_ra_clone_is_deployed_through_the_action_boxs_scale_and_the_critic
             assert chain_path(model) == [1, 2, 3, 4, 5] and cloning.stats["agreement"] == 1.0
 
 
-@pytest.mark.parametrize("pgra", [True, "dpg"])
-def test_fit_rows_separates_two_targets_whose_rows_coincide_which_the_regression_cannot(pgra):
+@pytest.mark.filterwarnings("ignore:EmbeddingTD3Policy rescales its tanh actor")  # a box of ±2 on purpose
+@pytest.mark.parametrize("pgra, action_bound", [(True, 1.0), ("dpg", 2.0)])
+def test_fit_rows_separates_two_targets_whose_rows_coincide_which_the_regression_cannot(pgra, action_bound):
     # Rows 0 and 1 of the chain's table are one point: regressed onto it, the clone maps both
-    # states to action 0 (ties go to the lower id); fitted with the rows, it takes each state's own.
+    # states to one action; fitted with the rows, it takes each state's own.
     log = Transitions(np.eye(6, dtype=np.float32)[[0, 1] * 64], np.tile([1, 0], 64), np.eye(6, dtype=np.float32)[[1, 0] * 64])
-    agreements, moved = {}, {}
     for fit_rows in (False, True):
-        model = chain_model(pgra)
+        model = chain_model(pgra, action_bound=action_bound)
         table = model.policy.action_representation
         with th.no_grad():
             table.raw_embeddings[1] = table.raw_embeddings[0]
             before = table.action_embeddings().clone()
         cloning = BehaviourCloningCallback(log, epochs=300, learning_rate=3e-3, fit_rows=fit_rows)
         model.learn(0, callback=cloning)
-        agreements[fit_rows] = cloning.stats["agreement"]
-        moved[fit_rows] = float((table.action_embeddings().detach() - before).abs().max())
-        # deployment maps through the moved rows: the mapping's cached matrix was rebuilt
-        chosen = model.policy.predict_discrete(np.eye(6, dtype=np.float32)[:2])
-        np.testing.assert_array_equal(chosen, [1, 0] if fit_rows else [0, 0])
-    assert agreements[False] == 0.5 and moved[False] == 0.0  # the table as it was
-    assert agreements[True] == 1.0 and moved[True] > 0.0
+        moved = float((table.action_embeddings().detach() - before).abs().max())
+        chosen = model.policy.predict_discrete(np.eye(6, dtype=np.float32)[:2])  # deployed, through the rows as they are now
+        if not fit_rows:
+            assert cloning.stats["agreement"] <= 0.5 and chosen[0] == chosen[1] and moved == 0.0
+            continue
+        assert cloning.stats["agreement"] == 1.0 and moved > 0.0
+        np.testing.assert_array_equal(chosen, [1, 0])
+        if pgra is True:  # A2C's mean is not squashed here: the penalty keeps it where the rows are
+            with th.no_grad():
+                assert float(model.policy.get_distribution(th.eye(6)[:2]).mode().abs().max()) < 1.25  # 9.7 without it
+
+
+@pytest.mark.parametrize("metric", ["euclidean", "dot"])
+def test_fit_rows_loss_is_the_cross_entropy_over_the_mappings_scores_plus_the_penalty_outside_the_box(metric):
+    from sb3_pgra.behaviour_cloning import PolicyCloner
+
+    table = chain_model(True).policy.action_representation
+    table.metric = metric
+    rows, targets = table.action_embeddings().detach(), th.tensor([3, 0, 5])
+    points = th.tensor([[0.2, -0.4], [1.5, 0.0], [-0.3, -2.0]])
+    scores = -(th.cdist(points, rows) ** 2) if metric == "euclidean" else points @ rows.T
+    penalty = (0.5**2 + 1.0**2) / 3  # 1.5 and -2.0 lie 0.5 and 1.0 outside [-1, 1]
+    loss = PolicyCloner._row_cross_entropy(table, points, rows, targets)
+    th.testing.assert_close(loss, th.nn.functional.cross_entropy(scores, targets) + penalty)
+
+
+def test_fit_rows_gives_rows_added_during_rl_their_own_optimiser_state():
+    from sb3_pgra.behaviour_cloning import PolicyCloner
+
+    model = chain_model(True)
+    table = model.policy.action_representation
+    cloner = PolicyCloner(model.policy, th.eye(6)[:2], th.tensor([1, 0]), batch_size=2, fit_rows=True)
+    cloner.step(2)
+    table.add_actions(2)  # a catalogue that grew between two rollouts
+    cloner.step(2)
+    assert cloner.optimizer.state[table.raw_embeddings]["exp_avg"].shape == (8, 2)
 
 
 def test_fit_rows_is_refused_for_a_policy_without_a_table():
