@@ -28,7 +28,8 @@ from .config import env_id_for, env_kwargs_for
 from .report import aggregate_table
 
 DOMAINS = ("tutorials", "software")
-PAIRS = (("a2c-pgra", "a2c"), ("ppo-pgra", "ppo"))  # PG-RA learner, its vanilla counterpart
+# PG-RA learner, its vanilla counterpart; DPG-RA against vanilla A2C, as no DDPG acts on the items without a table
+PAIRS = (("a2c-pgra", "a2c"), ("ppo-pgra", "ppo"), ("ddpg-pgra", "a2c"))
 REWARDS = {"paper": "", "dense": "-dense", "followed": "-followed"}  # --rewards -> the env names' suffix
 
 

@@ -381,7 +381,7 @@ def test_the_sweep_table_divides_pgra_by_vanilla_and_reads_the_carry_over(tmp_pa
     results = [
         {"env": env, "algorithm": algorithm, "seed": seed, "final_success_rate": float("nan"), "final_mean_return": value}
         for env, scale in (("tutorials", 1.0), ("tutorials-choice-sigma4", 3.0))
-        for algorithm, base in (("a2c", 10.0), ("a2c-pgra", 20.0))
+        for algorithm, base in (("a2c", 10.0), ("a2c-pgra", 20.0), ("ddpg-pgra", 5.0))
         for seed, value in enumerate(np.array([1.0, 1.0, 1.0]) * base * scale)
     ]
     (tmp_path / "transfer").mkdir()
@@ -391,6 +391,7 @@ def test_the_sweep_table_divides_pgra_by_vanilla_and_reads_the_carry_over(tmp_pa
         (tmp_path / "transfer" / f"{env}__return.json").write_text(json.dumps({"carry_over": carry / 2}))
     table = choice_sweep.sweep_table(results, tmp_path)
     assert table["a2c-pgra / a2c"].tolist() == pytest.approx([2.0, 2.0])
+    assert table["ddpg-pgra / a2c"].tolist() == pytest.approx([0.5, 0.5]) and "ppo-pgra / ppo" not in table
     assert table["σ"].tolist()[1] == 4.0 and np.isnan(table["σ"].tolist()[0]) and table["carry-over"].tolist() == [0.01, 0.44]
     assert table["carry-over of the reward"].tolist() == [0.0025, 0.11] and table["carry-over of Q*"].tolist() == [0.005, 0.22]
     assert choice_sweep.plot_sweep(table, tmp_path).exists()
