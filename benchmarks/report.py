@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 from collections import defaultdict
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import matplotlib
@@ -121,6 +123,21 @@ def plot_embeddings(out_dir: Path, results: list[dict]) -> list[Path]:
     return paths
 
 
+@contextmanager
+def global_numpy_seed(seed: int) -> Iterator[None]:
+    """
+    Seed NumPy's global generator inside the block, and give the caller's state back after it:
+    rliable's bootstrap (0.x, over arch 7) draws from it whatever ``random_state`` it is passed
+    (measured: three calls with ``RandomState(0)`` gave three intervals).
+    """
+    state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        yield
+    finally:
+        np.random.set_state(state)
+
+
 def aggregate_table(results: list[dict], reps: int = 2000) -> pd.DataFrame:
     """
     Final score per (env, algorithm): success rate, or return where the env has no success
@@ -133,12 +150,13 @@ def aggregate_table(results: list[dict], reps: int = 2000) -> pd.DataFrame:
     for (env, algorithm), runs in sorted(groups.items()):
         metric = score_metric([result for result in results if result["env"] == env])
         final = [run[f"final_{metric}"] for run in runs]
-        point, interval = rly.get_interval_estimates(
-            {algorithm: np.array(final)[:, None]},
-            lambda x: np.array([metrics.aggregate_iqm(x)]),
-            reps=reps,
-            confidence_interval_size=0.95,
-        )
+        with global_numpy_seed(0):  # one stream per row: a report of the same runs repeats to the digit
+            point, interval = rly.get_interval_estimates(
+                {algorithm: np.array(final)[:, None]},
+                lambda x: np.array([metrics.aggregate_iqm(x)]),
+                reps=reps,
+                confidence_interval_size=0.95,
+            )
         r2 = [run["table_r2"] for run in runs if "table_r2" in run]
         phases = [run.get("initial_phase", {}) for run in runs]
         rows.append(

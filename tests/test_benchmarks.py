@@ -179,6 +179,9 @@ def test_the_table_reports_the_interquartile_mean_of_the_final_scores():
     assert row["IQM"] == pytest.approx(0.55) and row["median"] == pytest.approx(0.55)
     low, high = (float(bound) for bound in row["95% CI"].strip("[]").split(","))
     assert low < 0.55 < high and row["final return (mean)"] == pytest.approx(35.0) and row["seeds"] == 8
+    # the bootstrap is seeded per row: the same runs give the same interval, whatever else the report holds
+    others = [{**result, "algorithm": "ppo"} for result in results]
+    assert aggregate_table(others + results, reps=200).set_index("algorithm").loc["a2c", "95% CI"] == row["95% CI"]
 
 
 def test_the_table_adds_the_sampled_and_mode_plays_iqm_where_the_curves_have_them(tmp_path):
