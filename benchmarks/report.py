@@ -127,7 +127,7 @@ def plot_embeddings(out_dir: Path, results: list[dict]) -> list[Path]:
 def global_numpy_seed(seed: int) -> Iterator[None]:
     """
     Seed NumPy's global generator inside the block, and give the caller's state back after it:
-    rliable's bootstrap (0.x, over arch 7) draws from it whatever ``random_state`` it is passed
+    rliable's bootstrap (1.2, over arch 7.2) draws from it whatever ``random_state`` it is passed
     (measured: three calls with ``RandomState(0)`` gave three intervals).
     """
     state = np.random.get_state()
