@@ -29,6 +29,7 @@ from typing import cast
 import numpy as np
 import torch as th
 import torch.nn.functional as F
+from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
 from torch import nn
@@ -81,7 +82,7 @@ def callback_clone(
     agreement = agreement_with(policy, th.as_tensor(states, device=policy.device), th.as_tensor(modes, device=policy.device))
     record = {"loss": cloning.stats["loss"], "agreement": agreement, "states": len(modes), "updates": model._n_updates}
     table = getattr(policy, "action_representation", None)
-    n_actions = int(getattr(model.action_space, "n", 0)) if table is None else table.n_actions
+    n_actions = table.n_actions if table is not None else int(cast(spaces.Discrete, model.action_space).n)
     return record, states, modes, n_actions
 
 

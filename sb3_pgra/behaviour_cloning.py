@@ -76,10 +76,11 @@ class BehaviourCloningCallback(BaseCallback):
     (:class:`PolicyCloner`): the regression cannot separate two targets whose rows lie close, and
     the rows the initial phase placed for ĝ need not be where the clone's means can reach. With the
     table as the initial phase left it, the regression took the log's mode in 4% (Tutorials) and 8%
-    (SoftwareTools) of the logged states, against 38% and 22% for a softmax (RESULTS §60). The table
-    then holds the clone's rows. :class:`~sb3_pgra.ActionRepresentationCallback`'s online updates
-    (unless ``freeze``) go on moving them by ĝ's loss, and ``cloning_during_rl`` by the clone's,
-    under ``freeze`` too.
+    (SoftwareTools) of the logged states, against 38% and 22% for a softmax (RESULTS §60); with the
+    rows fitted too, 10% and 18%, and A2C + PG-RA then returned 1.53x as much on Tutorials and as
+    much on SoftwareTools (§61). The table then holds the clone's rows.
+    :class:`~sb3_pgra.ActionRepresentationCallback`'s online updates (unless ``freeze``) go on
+    moving them by ĝ's loss, and ``cloning_during_rl`` by the clone's, under ``freeze`` too.
 
     Logs ``pgra/cloning_loss`` (the last epoch's mean) and ``pgra/cloning_agreement`` (the share of
     logged states whose logged action the policy's deterministic choice now is) at the step it ran at;
