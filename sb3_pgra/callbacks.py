@@ -3,14 +3,15 @@
 from __future__ import annotations
 
 import time
-from contextlib import AbstractContextManager
+from collections.abc import Iterator
+from contextlib import AbstractContextManager, contextmanager
 from typing import Any, Literal, cast
 
 import numpy as np
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
-from stable_baselines3.common.vec_env import VecEnv, unwrap_vec_wrapper
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecNormalize, unwrap_vec_wrapper
 
 from sb3_pgra.action_representation import ActionRepresentation
 from sb3_pgra.action_set_growth import collect_on_new_actions, grow_action_set, new_action_count
@@ -474,3 +475,30 @@ def restart_episodes(model: BaseAlgorithm) -> None:
     vec_normalize = getattr(model, "_vec_normalize_env", None)
     if vec_normalize is not None and hasattr(model, "_last_original_obs"):
         model._last_original_obs = vec_normalize.get_original_obs()
+
+
+@contextmanager
+def steps_outside_rl(env: VecEnv) -> Iterator[None]:
+    """
+    Step ``env`` for something other than the algorithm (DAgger's rounds) and leave no trace in its
+    wrappers: every ``VecNormalize`` in it keeps its observation and return statistics (it still
+    normalises), and every :class:`~sb3_pgra.VecActionEmbedding` records no tuple, so none reaches
+    ĝ's buffer or the first rollout's exploration statistics. Both are put back as they were.
+    """
+    wrappers = []
+    while isinstance(env, VecEnvWrapper):
+        wrappers.append(env)
+        env = env.venv
+    normalizers = [(wrapper, wrapper.training) for wrapper in wrappers if isinstance(wrapper, VecNormalize)]
+    embeddings = [(wrapper, wrapper.recording) for wrapper in wrappers if isinstance(wrapper, VecActionEmbedding)]
+    for normalize, _ in normalizers:
+        normalize.training = False
+    for embedding, _ in embeddings:
+        embedding.recording = False
+    try:
+        yield
+    finally:
+        for normalize, training in normalizers:
+            normalize.training = training
+        for embedding, recording in embeddings:
+            embedding.recording = recording
