@@ -8,7 +8,7 @@ import shutil
 import sys
 import time
 import warnings
-from collections.abc import MutableMapping
+from collections.abc import MutableMapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -285,11 +285,14 @@ def run_one(
     eval_episodes: int,
     out_dir: Path,
     status: MutableMapping[str, str] | None = None,
+    probes: Sequence[BaseCallback] = (),
 ) -> dict:
     """
     Train and evaluate one (env, algorithm, seed); skip it if its result already exists (resume).
 
     :param status: Where to report live progress (:class:`~benchmarks.progress.RunProgress`), if anywhere
+    :param probes: Callbacks that measure the run as it goes (e.g. :class:`~benchmarks.dpg_trace.CriticTrace`),
+        after the evaluation's: they must draw no random number, so that the run stays the one the grid runs
     :return: The run's summary, also written to ``result.json`` in its folder
     """
     run_dir = Path(out_dir) / "runs" / run_name(config.env, config.algorithm, seed)
@@ -315,7 +318,7 @@ def run_one(
         config.eval_sampled,
         config.eval_mode_samples,
     )
-    watchers: list[BaseCallback] = [curve]
+    watchers: list[BaseCallback] = [curve, *probes]
     if status is not None:
         name = f"{config.env} {config.algorithm} s{seed}"
         status[name] = "initial phase" if config.uses_pgra else "starting"

@@ -1,0 +1,174 @@
+"""
+What a DPG-RA actor recommends as it trains, and whether its critic ranks the items as Q* does
+(``python -m benchmarks.dpg_trace``): the benchmark's own run of ``ddpg-pgra`` (or ``td3-pgra``)
+on a recommender, its evaluation curve included, traced every ``--eval-freq`` steps and once
+after the warm start on a pool of contexts drawn from the log and paid Q* under the env's known
+user model (:func:`benchmarks.network_bandit.context_pool`: 0 for the mean item, 1 for the best).
+
+In each trace, of the items the deterministic actor deploys there (its output's nearest row, as
+the evaluation plays it): their mean Q* (``deployed``), how often they are followed
+(``acceptance``), how often each is its context's best item (``best``), how many distinct items
+are deployed per context (``distinct``) and the most frequent one's share (``top``); the share of
+the actor's output coordinates at the edge of its box (``saturated``, beyond 0.99). And the
+critic's view of every item, its row as the action, in the pool's first ``--critic-contexts``
+contexts: the rank correlation of its Q with Q* within each context (``critic rank``), the Q* of
+the item it values most (``critic's best``: what the critic would deploy if it searched every
+row), and how far the actor's own output lies below that item on the critic's scale (``gap``;
+below 0 where the critic values the output, between the rows, above every row).
+A policy that falls off where the critic still ranks well has an actor that lost the critic's
+maximum; one whose critic ranks badly where the actor follows it has a critic that misleads it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+from pathlib import Path
+
+import pandas as pd
+import torch as th
+from stable_baselines3.common.callbacks import BaseCallback
+
+import sb3_pgra  # noqa: F401 (registers the envs)
+from sb3_pgra.td3_policies import EmbeddingTD3Policy, action_scale
+
+from .bandit_budget import bandit_recommender
+from .config import parse_override, resolve
+from .network_bandit import ContextPool, context_pool
+from .runner import run_name, run_one
+
+TRACE_FILE = "dpg_trace.csv"
+FIELDS = ("deployed", "acceptance", "best", "distinct", "top", "saturated", "critic rank", "critic's best", "gap")
+
+
+def rank_correlation(first: th.Tensor, second: th.Tensor) -> th.Tensor:
+    """:return: Spearman's correlation of each row of ``first`` with the same row of ``second`` (ties broken by order)"""
+    ranks = [values.argsort(dim=1).argsort(dim=1).float() for values in (first, second)]
+    centred = [rank - rank.mean(dim=1, keepdim=True) for rank in ranks]
+    return (centred[0] * centred[1]).sum(dim=1) / (centred[0].norm(dim=1) * centred[1].norm(dim=1)).clamp(min=1e-12)
+
+
+@th.no_grad()
+def critic_item_values(policy: EmbeddingTD3Policy, observations: th.Tensor) -> th.Tensor:
+    """:return: ``(n, K)``: the critic's first Q-network at every item's row, in each observed context"""
+    rows = policy.action_representation.action_embeddings()
+    actions = rows / action_scale(policy, rows)  # the actor's [-1, 1] range, as the critic was trained on it
+    critic = policy.critic
+    return th.stack([critic.q1_forward(observation.expand(len(actions), -1), actions)[:, 0] for observation in observations])
+
+
+@th.no_grad()
+def trace(policy: EmbeddingTD3Policy, pool: ContextPool, critic_contexts: int) -> dict[str, float]:
+    """:return: One trace of ``policy`` on ``pool`` (the module's fields)"""
+    deployed = th.as_tensor(policy.predict_discrete(pool.observations.numpy(), deterministic=True), dtype=th.long)
+    output = policy.actor(pool.observations)
+    counts = th.bincount(deployed, minlength=pool.values.shape[1])
+    critic = critic_item_values(policy, pool.observations[:critic_contexts])
+    values = pool.values[:critic_contexts]
+    at_actor = policy.critic.q1_forward(pool.observations[:critic_contexts], output[:critic_contexts])[:, 0]
+    return {
+        "deployed": float(pool.values.gather(1, deployed[:, None]).mean()),
+        "acceptance": float(pool.acceptance.gather(1, deployed[:, None]).mean()),
+        "best": float((deployed == pool.values.argmax(dim=1)).float().mean()),
+        "distinct": float((counts > 0).sum()) / len(deployed),
+        "top": float(counts.max()) / len(deployed),
+        "saturated": float((output.abs() > 0.99).float().mean()),
+        "critic rank": float(rank_correlation(critic, values).mean()),
+        "critic's best": float(values.gather(1, critic.argmax(dim=1, keepdim=True)).mean()),
+        "gap": float((critic.max(dim=1).values - at_actor).mean()),
+    }
+
+
+class CriticTrace(BaseCallback):
+    """
+    :func:`trace` after the warm start (the callbacks before this one in the list) and every
+    ``every`` env steps, written to ``csv_path`` as it goes.
+
+    :param pool: The contexts, paid Q*
+    :param every: Env steps between traces
+    :param csv_path: Where to write the traces, one row each
+    :param critic_contexts: Contexts of the pool whose every item the critic scores
+    """
+
+    def __init__(self, pool: ContextPool, every: int, csv_path: Path, critic_contexts: int = 64):
+        super().__init__()
+        self.pool, self.every, self.csv_path, self.critic_contexts = pool, every, csv_path, critic_contexts
+        self.rows: list[dict[str, float]] = []
+        self._next = every
+
+    def _on_training_start(self) -> None:
+        if not isinstance(self.model.policy, EmbeddingTD3Policy):
+            name = type(self.model.policy).__name__
+            raise TypeError(f"CriticTrace traces a DPG-RA policy (ddpg-pgra, td3-pgra), got {name}.")
+        self._record()
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps >= self._next:
+            self._next += self.every
+            self._record()
+        return True
+
+    def _record(self) -> None:
+        policy = self.model.policy
+        assert isinstance(policy, EmbeddingTD3Policy)  # checked when training started
+        training = policy.training
+        policy.set_training_mode(False)
+        try:
+            self.rows.append({"timesteps": float(self.num_timesteps), **trace(policy, self.pool, self.critic_contexts)})
+        finally:
+            policy.set_training_mode(training)
+        with self.csv_path.open("w", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=list(self.rows[0]))
+            writer.writeheader()
+            writer.writerows(self.rows)
+
+
+def traced_run(env: str, algorithm: str, seed: int, args: argparse.Namespace, overrides: dict) -> pd.DataFrame:
+    """:return: The run's traces beside its evaluation's return at the same steps (``return``), run into ``args.output``"""
+    config = resolve(env, algorithm, overrides)
+    pool = context_pool(bandit_recommender(env), args.contexts, seed)
+    run_dir = Path(args.output) / "runs" / run_name(config.env, config.algorithm, seed)
+    probe = CriticTrace(pool, args.eval_freq, run_dir / TRACE_FILE, args.critic_contexts)
+    run_one(config, seed, args.steps, args.eval_freq, args.eval_episodes, Path(args.output), probes=[probe])
+    traces = pd.read_csv(run_dir / TRACE_FILE)
+    curve = pd.read_csv(run_dir / "eval.csv")[["timesteps", "mean_return"]].rename(columns={"mean_return": "return"})
+    return curve.merge(traces, on="timesteps", how="right").assign(env=env, algorithm=algorithm, seed=seed)
+
+
+def report(frame: pd.DataFrame) -> str:
+    """:return: A markdown table of every trace, one row per run and step"""
+    columns = ["env", "algorithm", "seed", "timesteps", "return", *FIELDS]
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    for _, row in frame[columns].iterrows():
+        cells = [str(row[column]) if column in ("env", "algorithm", "seed") else f"{row[column]:.3g}" for column in columns]
+        cells[3] = f"{int(row['timesteps']):,}"
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog=f"python -m {__package__}.dpg_trace", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    parser.add_argument("--envs", nargs="+", default=["tutorials-choice-norepeat-sigma8-followed"])
+    parser.add_argument("--algos", nargs="+", choices=["ddpg-pgra", "td3-pgra"], default=["ddpg-pgra"])
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0])
+    parser.add_argument("--steps", type=int, default=100_000)
+    parser.add_argument("--eval-freq", type=int, default=10_000, help="env steps between evaluations and traces")
+    parser.add_argument("--eval-episodes", type=int, default=100)
+    parser.add_argument("--contexts", type=int, default=1000, help="contexts of the pool, drawn from the log")
+    parser.add_argument("--critic-contexts", type=int, default=64, help="contexts whose every item the critic scores")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="a run setting, as the benchmark's --set")  # fmt: skip
+    parser.add_argument("--output", type=Path, default=Path("benchmark-results/dpg_trace"))
+    args = parser.parse_args(argv)
+    if args.critic_contexts > args.contexts:
+        parser.error(f"--critic-contexts ({args.critic_contexts}) must not exceed --contexts ({args.contexts}).")
+    overrides = dict(parse_override(text) for text in args.overrides)
+    frames = [traced_run(env, algo, seed, args, overrides) for env in args.envs for algo in args.algos for seed in args.seeds]
+    table = report(pd.concat(frames, ignore_index=True))
+    (args.output / "dpg_trace.md").write_text(table)
+    print(table)
+
+
+if __name__ == "__main__":
+    main()

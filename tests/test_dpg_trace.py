@@ -1,0 +1,79 @@
+"""The DPG-RA trace: what the actor deploys on a pool of logged contexts, and how its critic ranks the items."""
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch as th
+from scipy.stats import spearmanr
+from stable_baselines3 import A2C, DDPG
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from benchmarks.dpg_trace import CriticTrace, rank_correlation, trace
+from benchmarks.network_bandit import context_pool
+from sb3_pgra import NGramRecommenderEnv, PGRATD3Policy, VecActionEmbedding
+from sb3_pgra.envs import BoostResponse, build_click_model
+
+ROWS = np.array([[0.5, 0.0], [-0.5, 0.2], [0.1, 0.8], [0.0, -0.6]], dtype=np.float32)
+
+
+def tiny_recommender() -> NGramRecommenderEnv:
+    """Four items, logged as a-b and c-d, a 1-D observation (the last item's feature)."""
+    log = pd.DataFrame({"session": [0, 0, 1, 1, 2, 2], "item": list("abcdab"), "t": [0, 1] * 3})
+    features = {"a": [0.0], "b": [1.0], "c": [10.0], "d": [11.0]}
+    model = build_click_model(log, order_col="t", n=2, min_clicks=0, features=features)
+    return NGramRecommenderEnv(model, response=BoostResponse(3.0, 0.1), reward="followed")
+
+
+def linear_model(actor_row: int, critic_weights: np.ndarray) -> DDPG:
+    """
+    :return: DDPG + PG-RA on the tiny recommender through ``ROWS``, in the table's own box, with no hidden layer: its actor
+        outputs ``ROWS[actor_row]`` in every context, its critic is ``critic_weights · a`` plus a
+        term of the observation alone
+    """
+    env = VecActionEmbedding(DummyVecEnv([tiny_recommender]), initial_embeddings=ROWS, action_bound=1.0)
+    model = DDPG(PGRATD3Policy, env, policy_kwargs={"net_arch": {"pi": [], "qf": []}}, seed=0)
+    with th.no_grad():
+        linear = model.policy.actor.mu[0]
+        linear.weight.zero_()
+        linear.bias.copy_(th.atanh(th.as_tensor(ROWS[actor_row])))
+        q = model.policy.critic.q_networks[0][0]  # its input: the observation, then the action
+        q.weight[0, -2:] = th.as_tensor(critic_weights)
+    return model
+
+
+def test_rank_correlation_is_spearmans_per_row():
+    first, second = th.randn(2, 5, 30, generator=th.Generator().manual_seed(0))
+    expected = [spearmanr(a, b).statistic for a, b in zip(first.numpy(), second.numpy())]
+    np.testing.assert_allclose(rank_correlation(first, second).numpy(), expected, rtol=1e-5)
+    assert th.allclose(rank_correlation(first, first), th.ones(5))
+    assert th.allclose(rank_correlation(first, -first), -th.ones(5))
+
+
+def test_the_trace_reads_the_deployed_item_and_the_critics_ranking_off_the_pool():
+    weights = np.array([1.0, 2.0], dtype=np.float32)  # the critic values the rows as 0.5, -0.1, 1.7, -1.2
+    model = linear_model(actor_row=0, critic_weights=weights)
+    pool = context_pool(tiny_recommender(), 40, seed=0)
+    traced = trace(model.policy, pool, critic_contexts=10)
+    # every context gets item 0
+    assert traced["top"] == 1.0 and traced["distinct"] == 1 / 40
+    assert traced["deployed"] == pytest.approx(float(pool.values[:, 0].mean()))
+    assert traced["acceptance"] == pytest.approx(float(pool.acceptance[:, 0].mean()))
+    assert traced["best"] == pytest.approx(float((pool.values.argmax(1) == 0).float().mean()))
+    # the critic's ranking is the same in every context: item 2, 0, 1, 3
+    critic = th.as_tensor(ROWS @ weights).expand(10, -1)
+    assert traced["critic rank"] == pytest.approx(float(rank_correlation(critic, pool.values[:10]).mean()), abs=1e-6)
+    assert traced["critic's best"] == pytest.approx(float(pool.values[:10, 2].mean()))
+    assert traced["gap"] == pytest.approx(1.7 - 0.5, abs=1e-5)  # the observation's term cancels
+    assert traced["saturated"] == 0.0
+
+
+def test_the_callback_traces_after_the_warm_start_and_every_interval_and_refuses_a_softmax(tmp_path):
+    model = linear_model(actor_row=2, critic_weights=np.zeros(2, dtype=np.float32))
+    model.learning_starts = 1_000  # no update: the linear actor stays where it was put
+    probe = CriticTrace(context_pool(tiny_recommender(), 20, seed=0), every=8, csv_path=tmp_path / "trace.csv")
+    model.learn(20, callback=probe)
+    traces = pd.read_csv(tmp_path / "trace.csv")
+    assert traces["timesteps"].tolist() == [0, 8, 16] and (traces["top"] == 1.0).all()
+    vanilla = A2C("MlpPolicy", DummyVecEnv([tiny_recommender]), n_steps=4)
+    with pytest.raises(TypeError, match="CriticTrace traces a DPG-RA policy"):
+        vanilla.learn(4, callback=CriticTrace(probe.pool, every=4, csv_path=tmp_path / "softmax.csv"))
