@@ -134,6 +134,31 @@ def test_hand_computed_horizon_one_and_two():
     assert plan.action([start], 0) == B
 
 
+def test_hand_computed_horizon_one_and_two_under_the_choice_model():
+    # n = 2, sessions "ab", "a", R(a) = 1, R(b) = 3; features a: 0, b: 1. The context's interest u_c is
+    # the mean feature of its next items: 0 after start (a), 1 after a (b; the end is no item), 0 after b
+    # (none). q = sigmoid(0 - ln 4 · (u_c - φ_r)²): 1/2 where φ_r = u_c, 1/5 a unit away; p = q + (1 - q)·P̂(r|c).
+    env = recommender("ab", "a", n=2, rewards={"a": 1.0, "b": 3.0})
+    features = np.array([[0.0], [1.0]])
+    choice = ChoiceResponse(context_interests(env.model.ngram, features), features, 0.0, np.log(4.0), 0.0)
+    env = NGramRecommenderEnv(env.model, response=choice)
+    start = env.model.ngram.end
+    # From start: recommend a: p = 1/2 + 1/2·1 = 1 -> 1. Recommend b: p = 1/5 -> 3, else a -> 1: 1.4.
+    plan = plan_recommender(env, gamma=1.0, horizon=1)
+    assert plan.start_value == pytest.approx(1.4)
+    assert plan.action([start]) == B
+    # One click left, in a: recommend b: p = 1/2 + 1/2·1/2 = 3/4 -> 3, else the end: 2.25; recommend a:
+    # p = 1/5 -> 1, else b or the end at 2/5 each: 0.2 + 1.2 = 1.4. V1(a) = 2.25 (b).
+    # In b: recommend a: p = 1/2 -> 1, else the end: 0.5; recommend b: p = 1/5 -> 3: 0.6. V1(b) = 0.6 (b).
+    # Two clicks from start, γ = 1: recommend a: 1 + V1(a) = 3.25; recommend b:
+    # 0.2·(3 + V1(b)) + 0.8·(1 + V1(a)) = 0.72 + 2.6 = 3.32. Optimum 3.32, by b, then b.
+    plan = plan_recommender(env, gamma=1.0, horizon=2)
+    assert plan.start_value == pytest.approx(3.32)
+    assert (plan.action([start], 0), plan.action([A], 1), plan.action([B], 1)) == (B, B, B)
+    # Two clicks from a: recommend b: 0.75·(3 + V1(b)) = 2.7; recommend a: 0.2·(1 + V1(a)) + 0.4·(3 + V1(b)) = 2.09
+    assert plan.values[plan.state([A])] == pytest.approx(2.7)
+
+
 @pytest.mark.parametrize(
     "response", ["boost", "choice", "choice with item bias", "choice with context bias", "boost, followed", "choice, followed"]
 )
