@@ -17,6 +17,15 @@ row), and how far the actor's own output lies below that item on the critic's sc
 below 0 where the critic values the output, between the rows, above every row).
 A policy that falls off where the critic still ranks well has an actor that lost the critic's
 maximum; one whose critic ranks badly where the actor follows it has a critic that misleads it.
+
+The log's contexts are not where the policy goes: a followed recommendation becomes the next
+context. So each trace also plays the policy on the first ``--played-episodes`` of the
+evaluation's own episodes (the same reset seeds) and reads, in the contexts it visits: its return
+(``played return``), the share of its recommendations followed (``played followed``), the distinct
+contexts per step (``played contexts``), the largest chance of any item there (``played best``),
+and the rank correlation of the critic's Q over every item with the chance each is followed there
+(``played critic rank``; the reward of a ``-followed`` domain), in up to ``--critic-contexts`` of
+the distinct visited contexts.
 """
 
 from __future__ import annotations
@@ -25,20 +34,25 @@ import argparse
 import csv
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 
 import sb3_pgra  # noqa: F401 (registers the envs)
+from sb3_pgra import NGramRecommenderEnv
 from sb3_pgra.td3_policies import EmbeddingTD3Policy, action_scale
 
 from .bandit_budget import bandit_recommender
 from .config import parse_override, resolve
 from .network_bandit import ContextPool, context_pool
+from .references import evaluate_policy_returns
 from .runner import run_name, run_one
 
 TRACE_FILE = "dpg_trace.csv"
-FIELDS = ("deployed", "acceptance", "best", "distinct", "top", "saturated", "critic rank", "critic's best", "gap")
+POOL_FIELDS = ("deployed", "acceptance", "best", "distinct", "top", "saturated", "critic rank", "critic's best", "gap")
+PLAYED_FIELDS = ("played return", "played followed", "played contexts", "played best", "played critic rank")
+FIELDS = POOL_FIELDS + PLAYED_FIELDS
 
 
 def rank_correlation(first: th.Tensor, second: th.Tensor) -> th.Tensor:
@@ -79,20 +93,60 @@ def trace(policy: EmbeddingTD3Policy, pool: ContextPool, critic_contexts: int) -
     }
 
 
+@th.no_grad()
+def played(
+    policy: EmbeddingTD3Policy, recommender: NGramRecommenderEnv, seed: int, episodes: int, critic_contexts: int
+) -> dict[str, float]:
+    """:return: ``policy`` played on ``episodes`` of the evaluation's episodes of ``seed``: the module's played fields"""
+    visited: dict[tuple[int, ...], np.ndarray] = {}  # each distinct context's acceptance, in visiting order
+    steps = 0
+
+    def act(env: NGramRecommenderEnv) -> int:
+        nonlocal steps
+        steps += 1
+        visited.setdefault(tuple(env.context), env.acceptance_probabilities())
+        return int(policy.predict_discrete(env.model.observations(np.asarray(env.context)), deterministic=True))
+
+    outcome = evaluate_policy_returns(recommender, act, seed, episodes)
+    contexts = list(visited)[:critic_contexts]
+    observations = th.as_tensor(recommender.model.observations(np.asarray(contexts)), dtype=th.float32)
+    acceptance = th.as_tensor(np.stack([visited[context] for context in contexts]), dtype=th.float32)
+    return {
+        "played return": outcome["return"],
+        "played followed": outcome["followed"],
+        "played contexts": len(visited) / steps,
+        "played best": float(np.mean([chances.max() for chances in visited.values()])),
+        "played critic rank": float(rank_correlation(critic_item_values(policy, observations), acceptance).mean()),
+    }
+
+
 class CriticTrace(BaseCallback):
     """
     :func:`trace` after the warm start (the callbacks before this one in the list) and every
-    ``every`` env steps, written to ``csv_path`` as it goes.
+    ``every`` env steps, and :func:`played` (with a ``recommender``), written to ``csv_path`` as it goes.
 
     :param pool: The contexts, paid Q*
     :param every: Env steps between traces
     :param csv_path: Where to write the traces, one row each
-    :param critic_contexts: Contexts of the pool whose every item the critic scores
+    :param critic_contexts: Contexts of the pool (and of the played episodes) whose every item the critic scores
+    :param recommender: The env to play the evaluation's episodes on (its own instance); ``None``: the pool only
+    :param seed: The evaluation's seed, whose episodes are played
+    :param played_episodes: How many of them
     """
 
-    def __init__(self, pool: ContextPool, every: int, csv_path: Path, critic_contexts: int = 64):
+    def __init__(
+        self,
+        pool: ContextPool,
+        every: int,
+        csv_path: Path,
+        critic_contexts: int = 64,
+        recommender: NGramRecommenderEnv | None = None,
+        seed: int = 0,
+        played_episodes: int = 20,
+    ):
         super().__init__()
         self.pool, self.every, self.csv_path, self.critic_contexts = pool, every, csv_path, critic_contexts
+        self.recommender, self.seed, self.played_episodes = recommender, seed, played_episodes
         self.rows: list[dict[str, float]] = []
         self._next = every
 
@@ -114,7 +168,10 @@ class CriticTrace(BaseCallback):
         training = policy.training
         policy.set_training_mode(False)
         try:
-            self.rows.append({"timesteps": float(self.num_timesteps), **trace(policy, self.pool, self.critic_contexts)})
+            row = {"timesteps": float(self.num_timesteps), **trace(policy, self.pool, self.critic_contexts)}
+            if self.recommender is not None:
+                row |= played(policy, self.recommender, self.seed, self.played_episodes, self.critic_contexts)
+            self.rows.append(row)
         finally:
             policy.set_training_mode(training)
         with self.csv_path.open("w", newline="") as handle:
@@ -126,9 +183,12 @@ class CriticTrace(BaseCallback):
 def traced_run(env: str, algorithm: str, seed: int, args: argparse.Namespace, overrides: dict) -> pd.DataFrame:
     """:return: The run's traces beside its evaluation's return at the same steps (``return``), run into ``args.output``"""
     config = resolve(env, algorithm, overrides)
-    pool = context_pool(bandit_recommender(env), args.contexts, seed)
+    recommender = bandit_recommender(env)
+    pool = context_pool(recommender, args.contexts, seed)
     run_dir = Path(args.output) / "runs" / run_name(config.env, config.algorithm, seed)
-    probe = CriticTrace(pool, args.eval_freq, run_dir / TRACE_FILE, args.critic_contexts)
+    probe = CriticTrace(
+        pool, args.eval_freq, run_dir / TRACE_FILE, args.critic_contexts, recommender, seed, args.played_episodes
+    )
     run_one(config, seed, args.steps, args.eval_freq, args.eval_episodes, Path(args.output), probes=[probe])
     traces = pd.read_csv(run_dir / TRACE_FILE)
     curve = pd.read_csv(run_dir / "eval.csv")[["timesteps", "mean_return"]].rename(columns={"mean_return": "return"})
@@ -157,6 +217,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--eval-episodes", type=int, default=100)
     parser.add_argument("--contexts", type=int, default=1000, help="contexts of the pool, drawn from the log")
     parser.add_argument("--critic-contexts", type=int, default=64, help="contexts whose every item the critic scores")
+    parser.add_argument("--played-episodes", type=int, default=20, help="of the evaluation's episodes, played per trace")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="a run setting, as the benchmark's --set")  # fmt: skip
     parser.add_argument("--output", type=Path, default=Path("benchmark-results/dpg_trace"))

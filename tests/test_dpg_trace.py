@@ -8,8 +8,9 @@ from scipy.stats import spearmanr
 from stable_baselines3 import A2C, DDPG
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from benchmarks.dpg_trace import CriticTrace, rank_correlation, trace
+from benchmarks.dpg_trace import CriticTrace, played, rank_correlation, trace
 from benchmarks.network_bandit import context_pool
+from benchmarks.references import evaluate_policy_returns
 from sb3_pgra import NGramRecommenderEnv, PGRATD3Policy, VecActionEmbedding
 from sb3_pgra.envs import BoostResponse, build_click_model
 
@@ -67,13 +68,35 @@ def test_the_trace_reads_the_deployed_item_and_the_critics_ranking_off_the_pool(
     assert traced["saturated"] == 0.0
 
 
+def test_the_played_episodes_are_the_evaluations_own_read_in_the_contexts_the_policy_visits():
+    weights = np.array([1.0, 2.0], dtype=np.float32)
+    model = linear_model(actor_row=2, critic_weights=weights)
+    visited = {}
+
+    def constant(env):  # what the linear actor deploys everywhere
+        visited.setdefault(tuple(env.context), env.acceptance_probabilities())
+        return 2
+
+    expected = evaluate_policy_returns(tiny_recommender(), constant, seed=3, episodes=5)
+    traced = played(model.policy, tiny_recommender(), seed=3, episodes=5, critic_contexts=10)
+    assert traced["played return"] == expected["return"] and traced["played followed"] == expected["followed"]
+    assert traced["played contexts"] == pytest.approx(len(visited) / (expected["length"] * 5))
+    assert traced["played best"] == pytest.approx(np.mean([chances.max() for chances in visited.values()]))
+    acceptance = th.as_tensor(np.stack(list(visited.values())), dtype=th.float32)
+    critic = th.as_tensor(ROWS @ weights).expand(len(visited), -1)
+    assert traced["played critic rank"] == pytest.approx(float(rank_correlation(critic, acceptance).mean()), abs=1e-6)
+
+
 def test_the_callback_traces_after_the_warm_start_and_every_interval_and_refuses_a_softmax(tmp_path):
     model = linear_model(actor_row=2, critic_weights=np.zeros(2, dtype=np.float32))
     model.learning_starts = 1_000  # no update: the linear actor stays where it was put
-    probe = CriticTrace(context_pool(tiny_recommender(), 20, seed=0), every=8, csv_path=tmp_path / "trace.csv")
+    pool = context_pool(tiny_recommender(), 20, seed=0)
+    probe = CriticTrace(pool, every=8, csv_path=tmp_path / "trace.csv", recommender=tiny_recommender(), played_episodes=2)
     model.learn(20, callback=probe)
     traces = pd.read_csv(tmp_path / "trace.csv")
     assert traces["timesteps"].tolist() == [0, 8, 16] and (traces["top"] == 1.0).all()
+    alone = played(model.policy, tiny_recommender(), seed=0, episodes=2, critic_contexts=64)["played return"]
+    assert (traces["played return"] == alone).all()  # the same episodes each time, the same actor
     vanilla = A2C("MlpPolicy", DummyVecEnv([tiny_recommender]), n_steps=4)
     with pytest.raises(TypeError, match="CriticTrace traces a DPG-RA policy"):
         vanilla.learn(4, callback=CriticTrace(probe.pool, every=4, csv_path=tmp_path / "softmax.csv"))
