@@ -23,9 +23,10 @@ context. So each trace also plays the policy on the first ``--played-episodes`` 
 evaluation's own episodes (the same reset seeds) and reads, in the contexts it visits: its return
 (``played return``), the share of its recommendations followed (``played followed``), the distinct
 contexts per step (``played contexts``), the largest chance of any item there (``played best``),
-and the rank correlation of the critic's Q over every item with the chance each is followed there
-(``played critic rank``; the reward of a ``-followed`` domain), in up to ``--critic-contexts`` of
-the distinct visited contexts.
+the rank correlation of the critic's Q over every item with the chance each is followed there
+(``played critic rank``; the reward of a ``-followed`` domain) and that chance for the item the
+critic values most (``played critic's best``), in up to ``--critic-contexts`` of the distinct
+visited contexts.
 """
 
 from __future__ import annotations
@@ -51,7 +52,8 @@ from .runner import run_name, run_one
 
 TRACE_FILE = "dpg_trace.csv"
 POOL_FIELDS = ("deployed", "acceptance", "best", "distinct", "top", "saturated", "critic rank", "critic's best", "gap")
-PLAYED_FIELDS = ("played return", "played followed", "played contexts", "played best", "played critic rank")
+PLAYED_FIELDS = ("played return", "played followed", "played contexts", "played best")
+PLAYED_FIELDS += ("played critic rank", "played critic's best")
 FIELDS = POOL_FIELDS + PLAYED_FIELDS
 
 
@@ -111,12 +113,14 @@ def played(
     contexts = list(visited)[:critic_contexts]
     observations = th.as_tensor(recommender.model.observations(np.asarray(contexts)), dtype=th.float32)
     acceptance = th.as_tensor(np.stack([visited[context] for context in contexts]), dtype=th.float32)
+    critic = critic_item_values(policy, observations)
     return {
         "played return": outcome["return"],
         "played followed": outcome["followed"],
         "played contexts": len(visited) / steps,
         "played best": float(np.mean([chances.max() for chances in visited.values()])),
-        "played critic rank": float(rank_correlation(critic_item_values(policy, observations), acceptance).mean()),
+        "played critic rank": float(rank_correlation(critic, acceptance).mean()),
+        "played critic's best": float(acceptance.gather(1, critic.argmax(dim=1, keepdim=True)).mean()),
     }
 
 

@@ -85,6 +85,7 @@ def test_the_played_episodes_are_the_evaluations_own_read_in_the_contexts_the_po
     acceptance = th.as_tensor(np.stack(list(visited.values())), dtype=th.float32)
     critic = th.as_tensor(ROWS @ weights).expand(len(visited), -1)
     assert traced["played critic rank"] == pytest.approx(float(rank_correlation(critic, acceptance).mean()), abs=1e-6)
+    assert traced["played critic's best"] == pytest.approx(float(acceptance[:, 2].mean()))  # the critic's best row is 2
 
 
 def test_the_callback_traces_after_the_warm_start_and_every_interval_and_refuses_a_softmax(tmp_path):
