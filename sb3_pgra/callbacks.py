@@ -11,7 +11,7 @@ import numpy as np
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
-from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecNormalize, unwrap_vec_wrapper
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, unwrap_vec_wrapper
 
 from sb3_pgra.action_representation import ActionRepresentation
 from sb3_pgra.action_set_growth import collect_on_new_actions, grow_action_set, new_action_count
@@ -478,27 +478,22 @@ def restart_episodes(model: BaseAlgorithm) -> None:
 
 
 @contextmanager
-def steps_outside_rl(env: VecEnv) -> Iterator[None]:
+def unrecorded_steps(env: VecEnv) -> Iterator[None]:
     """
-    Step ``env`` for something other than the algorithm (DAgger's rounds) and leave no trace in its
-    wrappers: every ``VecNormalize`` in it keeps its observation and return statistics (it still
-    normalises), and every :class:`~sb3_pgra.VecActionEmbedding` records no tuple, so none reaches
-    ĝ's buffer or the first rollout's exploration statistics. Both are put back as they were.
+    Step ``env`` for something other than the algorithm (DAgger's rounds) unrecorded: every
+    :class:`~sb3_pgra.VecActionEmbedding` in it records no tuple, so none reaches ĝ's buffer or the
+    first rollout's exploration statistics, and its ``recording`` is put back afterwards. A
+    ``VecNormalize`` goes on updating its statistics, as on any step of the training env (SB3's
+    convention: they describe the states the training env visits).
     """
     wrappers = []
     while isinstance(env, VecEnvWrapper):
-        wrappers.append(env)
+        if isinstance(env, VecActionEmbedding):
+            wrappers.append((env, env.recording))
+            env.recording = False
         env = env.venv
-    normalizers = [(wrapper, wrapper.training) for wrapper in wrappers if isinstance(wrapper, VecNormalize)]
-    embeddings = [(wrapper, wrapper.recording) for wrapper in wrappers if isinstance(wrapper, VecActionEmbedding)]
-    for normalize, _ in normalizers:
-        normalize.training = False
-    for embedding, _ in embeddings:
-        embedding.recording = False
     try:
         yield
     finally:
-        for normalize, training in normalizers:
-            normalize.training = training
-        for embedding, recording in embeddings:
-            embedding.recording = recording
+        for wrapper, recording in wrappers:
+            wrapper.recording = recording

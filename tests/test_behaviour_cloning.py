@@ -170,24 +170,18 @@ def test_dagger_restarts_the_episodes_for_rl_and_takes_a_callable_expert():
     assert cloning.stats["dagger_env_steps"] == 2 * 3 * 2
 
 
-@pytest.mark.parametrize("pgra", [False, True])
-def test_daggers_steps_leave_a_vec_normalizes_statistics_and_the_tables_recording_as_they_were(pgra):
+def test_daggers_steps_reach_no_buffer_and_a_vec_normalize_counts_them_as_any_step():
     venv = make_vec_env(ChainEnv, n_envs=2, seed=0)
     rows = np.random.default_rng(1).uniform(-1, 1, (6, 2)).astype(np.float32)
-    embedding = VecActionEmbedding(venv, initial_embeddings=rows) if pgra else None
-    env = VecNormalize(embedding or venv)
-    model = A2C(PGRAPolicy if pgra else "MlpPolicy", env, n_steps=4, seed=0)
-    if embedding is not None:
-        embedding.recording = True  # as ActionRepresentationCallback leaves it after its initial phase
+    embedding = VecActionEmbedding(venv, initial_embeddings=rows)
+    env = VecNormalize(embedding)
+    model = A2C(PGRAPolicy, env, n_steps=4, seed=0)
+    embedding.recording = True  # as ActionRepresentationCallback leaves it after its initial phase
     cloning = BehaviourCloningCallback(chain_log(), epochs=5, expert="expert_action", dagger_rounds=3, dagger_steps=40)
     model.learn(0, callback=cloning)
-    assert cloning.stats["dagger_env_steps"] == 3 * 40
-    # learn()'s own reset and RL's fresh one after DAgger, 2 envs each: none of DAgger's steps
-    assert env.obs_rms.count == pytest.approx(1e-4 + 2 * 2)
-    assert env.ret_rms.count == pytest.approx(1e-4)
-    assert env.training
-    if embedding is not None:
-        assert embedding.recording and embedding.pop_recorded() is None
+    assert embedding.recording and embedding.pop_recorded() is None  # put back, with nothing recorded
+    # learn()'s reset, each DAgger round's reset and 20 steps, and RL's fresh reset, 2 envs each
+    assert env.obs_rms.count == pytest.approx(1e-4 + 2 * (1 + 3 * (1 + 20) + 1))
 
 
 def test_dagger_refuses_bad_input():
