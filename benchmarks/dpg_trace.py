@@ -5,10 +5,11 @@ on a recommender, its evaluation curve included, traced every ``--eval-freq`` st
 after the warm start on a pool of contexts drawn from the log and paid Q* under the env's known
 user model (:func:`benchmarks.network_bandit.context_pool`: 0 for the mean item, 1 for the best).
 
-In each trace, of the items the deterministic actor deploys there (its output's nearest row, as
-the evaluation plays it): their mean Q* (``deployed``), how often they are followed
-(``acceptance``), how often each is its context's best item (``best``), how many distinct items
-are deployed per context (``distinct``) and the most frequent one's share (``top``); the share of
+In each trace, of the items the deterministic actor deploys there (as the evaluation plays it:
+its output's nearest row; with ``knn_k`` > 1, the critic's pick among the nearest): their mean
+Q* (``deployed``), how often they are followed (``acceptance``), how often each is its context's
+best item (``best``), how many distinct items are deployed per context (``distinct``) and the
+most frequent one's share (``top``); the share of
 the actor's output coordinates at the edge of its box (``saturated``, beyond 0.99). And the
 critic's view of every item, its row as the action, in the pool's first ``--critic-contexts``
 contexts: the rank correlation of its Q with Q* within each context (``critic rank``), the Q* of
@@ -35,16 +36,18 @@ import argparse
 import csv
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pandas as pd
 import torch as th
+from gymnasium import spaces
+from scipy.stats import rankdata
 from stable_baselines3.common.callbacks import BaseCallback
 
 import sb3_pgra  # noqa: F401 (registers the envs)
-from sb3_pgra import NGramRecommenderEnv
+from sb3_pgra import ApproximateIndex, NGramRecommenderEnv
 from sb3_pgra.td3_policies import EmbeddingTD3Policy, action_scale
 
-from .bandit_budget import bandit_recommender
 from .config import parse_override, resolve
 from .network_bandit import ContextPool, context_pool
 from .references import evaluate_policy_returns
@@ -57,11 +60,23 @@ PLAYED_FIELDS += ("played critic rank", "played critic's best")
 FIELDS = POOL_FIELDS + PLAYED_FIELDS
 
 
-def rank_correlation(first: th.Tensor, second: th.Tensor) -> th.Tensor:
-    """:return: Spearman's correlation of each row of ``first`` with the same row of ``second`` (ties broken by order)"""
-    ranks = [values.argsort(dim=1).argsort(dim=1).float() for values in (first, second)]
-    centred = [rank - rank.mean(dim=1, keepdim=True) for rank in ranks]
-    return (centred[0] * centred[1]).sum(dim=1) / (centred[0].norm(dim=1) * centred[1].norm(dim=1)).clamp(min=1e-12)
+def rank_correlation(first: th.Tensor, second: th.Tensor) -> np.ndarray:
+    """
+    :return: Spearman's correlation of each row of ``first`` with the same row of ``second``, tied
+        values sharing their mean rank (a boost's unseen items all tie at its floor); NaN for a row
+        of equal values
+    """
+    ranks = [rankdata(values.cpu().numpy(), axis=1) for values in (first, second)]
+    centred = [rank - rank.mean(axis=1, keepdims=True) for rank in ranks]
+    norms = np.linalg.norm(centred[0], axis=1) * np.linalg.norm(centred[1], axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return (centred[0] * centred[1]).sum(axis=1) / norms
+
+
+def defined_mean(values: np.ndarray) -> float:
+    """:return: The mean of the values that are not NaN; NaN if none is"""
+    defined = values[~np.isnan(values)]
+    return float(defined.mean()) if defined.size else float("nan")
 
 
 @th.no_grad()
@@ -74,14 +89,20 @@ def critic_item_values(policy: EmbeddingTD3Policy, observations: th.Tensor) -> t
 
 
 @th.no_grad()
-def trace(policy: EmbeddingTD3Policy, pool: ContextPool, critic_contexts: int) -> dict[str, float]:
-    """:return: One trace of ``policy`` on ``pool`` (the module's fields)"""
-    deployed = th.as_tensor(policy.predict_discrete(pool.observations.numpy(), deterministic=True), dtype=th.long)
-    output = policy.actor(pool.observations)
+def trace(
+    policy: EmbeddingTD3Policy, pool: ContextPool, critic_contexts: int, index: ApproximateIndex | None = None
+) -> dict[str, float]:
+    """
+    :param index: The training wrapper's approximate index, to deploy as the evaluation does; ``None``: the exact mapping
+    :return: One trace of ``policy`` on ``pool`` (the module's fields)
+    """
+    deployed = th.as_tensor(policy.predict_discrete(pool.observations.numpy(), deterministic=True, index=index))
+    observations = pool.observations.to(policy.device)
+    output = policy.actor(observations)
     counts = th.bincount(deployed, minlength=pool.values.shape[1])
-    critic = critic_item_values(policy, pool.observations[:critic_contexts])
+    critic = critic_item_values(policy, observations[:critic_contexts]).cpu()
     values = pool.values[:critic_contexts]
-    at_actor = policy.critic.q1_forward(pool.observations[:critic_contexts], output[:critic_contexts])[:, 0]
+    at_actor = policy.critic.q1_forward(observations[:critic_contexts], output[:critic_contexts])[:, 0].cpu()
     return {
         "deployed": float(pool.values.gather(1, deployed[:, None]).mean()),
         "acceptance": float(pool.acceptance.gather(1, deployed[:, None]).mean()),
@@ -89,7 +110,7 @@ def trace(policy: EmbeddingTD3Policy, pool: ContextPool, critic_contexts: int) -
         "distinct": float((counts > 0).sum()) / len(deployed),
         "top": float(counts.max()) / len(deployed),
         "saturated": float((output.abs() > 0.99).float().mean()),
-        "critic rank": float(rank_correlation(critic, values).mean()),
+        "critic rank": defined_mean(rank_correlation(critic, values)),
         "critic's best": float(values.gather(1, critic.argmax(dim=1, keepdim=True)).mean()),
         "gap": float((critic.max(dim=1).values - at_actor).mean()),
     }
@@ -97,29 +118,41 @@ def trace(policy: EmbeddingTD3Policy, pool: ContextPool, critic_contexts: int) -
 
 @th.no_grad()
 def played(
-    policy: EmbeddingTD3Policy, recommender: NGramRecommenderEnv, seed: int, episodes: int, critic_contexts: int
+    policy: EmbeddingTD3Policy,
+    recommender: NGramRecommenderEnv,
+    seed: int,
+    episodes: int,
+    critic_contexts: int,
+    index: ApproximateIndex | None = None,
 ) -> dict[str, float]:
-    """:return: ``policy`` played on ``episodes`` of the evaluation's episodes of ``seed``: the module's played fields"""
+    """
+    :param index: As :func:`trace`'s
+    :return: ``policy`` played on ``episodes`` of the evaluation's episodes of ``seed``: the module's
+        played fields (``played best`` over every distinct visited context, the critic's over the
+        first ``critic_contexts`` of them)
+    """
     visited: dict[tuple[int, ...], np.ndarray] = {}  # each distinct context's acceptance, in visiting order
     steps = 0
 
     def act(env: NGramRecommenderEnv) -> int:
         nonlocal steps
         steps += 1
-        visited.setdefault(tuple(env.context), env.acceptance_probabilities())
-        return int(policy.predict_discrete(env.model.observations(np.asarray(env.context)), deterministic=True))
+        context = tuple(env.context)
+        if context not in visited:
+            visited[context] = env.acceptance_probabilities()
+        return int(policy.predict_discrete(env.model.observations(np.asarray(context)), deterministic=True, index=index))
 
     outcome = evaluate_policy_returns(recommender, act, seed, episodes)
     contexts = list(visited)[:critic_contexts]
     observations = th.as_tensor(recommender.model.observations(np.asarray(contexts)), dtype=th.float32)
     acceptance = th.as_tensor(np.stack([visited[context] for context in contexts]), dtype=th.float32)
-    critic = critic_item_values(policy, observations)
+    critic = critic_item_values(policy, observations.to(policy.device)).cpu()
     return {
         "played return": outcome["return"],
         "played followed": outcome["followed"],
         "played contexts": len(visited) / steps,
         "played best": float(np.mean([chances.max() for chances in visited.values()])),
-        "played critic rank": float(rank_correlation(critic, acceptance).mean()),
+        "played critic rank": defined_mean(rank_correlation(critic, acceptance)),
         "played critic's best": float(acceptance.gather(1, critic.argmax(dim=1, keepdim=True)).mean()),
     }
 
@@ -155,9 +188,11 @@ class CriticTrace(BaseCallback):
         self._next = every
 
     def _on_training_start(self) -> None:
-        if not isinstance(self.model.policy, EmbeddingTD3Policy):
-            name = type(self.model.policy).__name__
-            raise TypeError(f"CriticTrace traces a DPG-RA policy (ddpg-pgra, td3-pgra), got {name}.")
+        policy = self.model.policy
+        if not isinstance(policy, EmbeddingTD3Policy) or isinstance(policy.observation_space, spaces.Dict):
+            name = type(policy).__name__
+            raise TypeError(f"CriticTrace traces a DPG-RA policy of flat observations (ddpg-pgra, td3-pgra), got {name}.")
+        self._next = self.num_timesteps + self.every  # as the evaluation counts
         self._record()
 
     def _on_step(self) -> bool:
@@ -172,9 +207,10 @@ class CriticTrace(BaseCallback):
         training = policy.training
         policy.set_training_mode(False)
         try:
-            row = {"timesteps": float(self.num_timesteps), **trace(policy, self.pool, self.critic_contexts)}
+            index = getattr(self.model.get_env(), "approximate_index", None)  # as the evaluation deploys
+            row = {"timesteps": float(self.num_timesteps), **trace(policy, self.pool, self.critic_contexts, index)}
             if self.recommender is not None:
-                row |= played(policy, self.recommender, self.seed, self.played_episodes, self.critic_contexts)
+                row |= played(policy, self.recommender, self.seed, self.played_episodes, self.critic_contexts, index)
             self.rows.append(row)
         finally:
             policy.set_training_mode(training)
@@ -187,9 +223,13 @@ class CriticTrace(BaseCallback):
 def traced_run(env: str, algorithm: str, seed: int, args: argparse.Namespace, overrides: dict) -> pd.DataFrame:
     """:return: The run's traces beside its evaluation's return at the same steps (``return``), run into ``args.output``"""
     config = resolve(env, algorithm, overrides)
-    recommender = bandit_recommender(env)
-    pool = context_pool(recommender, args.contexts, seed)
+    recommender = gym.make(config.env_id, **config.env_kwargs).unwrapped  # the env the run trains on, overrides too
+    if not isinstance(recommender, NGramRecommenderEnv):
+        raise ValueError(f"{env} is not a recommender: the trace reads the user model of NGramRecommenderEnv.")
     run_dir = Path(args.output) / "runs" / run_name(config.env, config.algorithm, seed)
+    if (run_dir / "result.json").exists():  # run_one would skip it, untraced
+        raise SystemExit(f"{run_dir} holds a finished run: trace into another --output.")
+    pool = context_pool(recommender, args.contexts, seed)
     probe = CriticTrace(
         pool, args.eval_freq, run_dir / TRACE_FILE, args.critic_contexts, recommender, seed, args.played_episodes
     )

@@ -27,16 +27,16 @@ def tiny_recommender() -> NGramRecommenderEnv:
 
 def linear_model(actor_row: int, critic_weights: np.ndarray) -> DDPG:
     """
-    :return: DDPG + PG-RA on the tiny recommender through ``ROWS``, in the table's own box, with no hidden layer: its actor
-        outputs ``ROWS[actor_row]`` in every context, its critic is ``critic_weights · a`` plus a
-        term of the observation alone
+    :return: DDPG + PG-RA on the tiny recommender through ``ROWS``, in a box of half-width 2, with no
+        hidden layer: its actor deploys ``ROWS[actor_row]`` in every context (its tanh output is
+        that row over 2), its critic is ``critic_weights · a`` plus a term of the observation alone
     """
-    env = VecActionEmbedding(DummyVecEnv([tiny_recommender]), initial_embeddings=ROWS, action_bound=1.0)
+    env = VecActionEmbedding(DummyVecEnv([tiny_recommender]), initial_embeddings=ROWS, action_bound=2.0)
     model = DDPG(PGRATD3Policy, env, policy_kwargs={"net_arch": {"pi": [], "qf": []}}, seed=0)
     with th.no_grad():
         linear = model.policy.actor.mu[0]
         linear.weight.zero_()
-        linear.bias.copy_(th.atanh(th.as_tensor(ROWS[actor_row])))
+        linear.bias.copy_(th.atanh(th.as_tensor(ROWS[actor_row] / 2)))
         q = model.policy.critic.q_networks[0][0]  # its input: the observation, then the action
         q.weight[0, -2:] = th.as_tensor(critic_weights)
     return model
@@ -44,10 +44,11 @@ def linear_model(actor_row: int, critic_weights: np.ndarray) -> DDPG:
 
 def test_rank_correlation_is_spearmans_per_row():
     first, second = th.randn(2, 5, 30, generator=th.Generator().manual_seed(0))
+    second[:, :20] = second[:, :20].round()  # ties, as a boost's floor makes them
     expected = [spearmanr(a, b).statistic for a, b in zip(first.numpy(), second.numpy())]
-    np.testing.assert_allclose(rank_correlation(first, second).numpy(), expected, rtol=1e-5)
-    assert th.allclose(rank_correlation(first, first), th.ones(5))
-    assert th.allclose(rank_correlation(first, -first), -th.ones(5))
+    np.testing.assert_allclose(rank_correlation(first, second), expected, rtol=1e-5)
+    np.testing.assert_allclose(rank_correlation(first, -first), -np.ones(5), rtol=1e-6)
+    assert np.isnan(rank_correlation(first[:1], th.zeros(1, 30))).all()  # nothing to rank
 
 
 def test_the_trace_reads_the_deployed_item_and_the_critics_ranking_off_the_pool():
@@ -61,10 +62,11 @@ def test_the_trace_reads_the_deployed_item_and_the_critics_ranking_off_the_pool(
     assert traced["acceptance"] == pytest.approx(float(pool.acceptance[:, 0].mean()))
     assert traced["best"] == pytest.approx(float((pool.values.argmax(1) == 0).float().mean()))
     # the critic's ranking is the same in every context: item 2, 0, 1, 3
-    critic = th.as_tensor(ROWS @ weights).expand(10, -1)
-    assert traced["critic rank"] == pytest.approx(float(rank_correlation(critic, pool.values[:10]).mean()), abs=1e-6)
+    spearman = [spearmanr(ROWS @ weights, values).statistic for values in pool.values[:10].numpy()]
+    assert traced["critic rank"] == pytest.approx(float(np.nanmean(spearman)), abs=1e-6)
     assert traced["critic's best"] == pytest.approx(float(pool.values[:10, 2].mean()))
-    assert traced["gap"] == pytest.approx(1.7 - 0.5, abs=1e-5)  # the observation's term cancels
+    # the critic reads a row over the box's half-width, as the actor's output is: (1.7 - 0.5) / 2
+    assert traced["gap"] == pytest.approx(0.6, abs=1e-5)  # the observation's term cancels
     assert traced["saturated"] == 0.0
 
 
@@ -78,14 +80,14 @@ def test_the_played_episodes_are_the_evaluations_own_read_in_the_contexts_the_po
         return 2
 
     expected = evaluate_policy_returns(tiny_recommender(), constant, seed=3, episodes=5)
-    traced = played(model.policy, tiny_recommender(), seed=3, episodes=5, critic_contexts=10)
+    traced = played(model.policy, tiny_recommender(), seed=3, episodes=5, critic_contexts=2)
     assert traced["played return"] == expected["return"] and traced["played followed"] == expected["followed"]
-    assert traced["played contexts"] == pytest.approx(len(visited) / (expected["length"] * 5))
+    assert len(visited) > 2 and traced["played contexts"] == pytest.approx(len(visited) / (expected["length"] * 5))
     assert traced["played best"] == pytest.approx(np.mean([chances.max() for chances in visited.values()]))
-    acceptance = th.as_tensor(np.stack(list(visited.values())), dtype=th.float32)
-    critic = th.as_tensor(ROWS @ weights).expand(len(visited), -1)
-    assert traced["played critic rank"] == pytest.approx(float(rank_correlation(critic, acceptance).mean()), abs=1e-6)
-    assert traced["played critic's best"] == pytest.approx(float(acceptance[:, 2].mean()))  # the critic's best row is 2
+    first_two = list(visited.values())[:2]  # the critic's fields: the first 2 contexts visited
+    spearman = [spearmanr(ROWS @ weights, chances).statistic for chances in first_two]
+    assert traced["played critic rank"] == pytest.approx(float(np.nanmean(spearman)), abs=1e-6)
+    assert traced["played critic's best"] == pytest.approx(float(np.mean([chances[2] for chances in first_two])))
 
 
 def test_the_callback_traces_after_the_warm_start_and_every_interval_and_refuses_a_softmax(tmp_path):
@@ -101,3 +103,15 @@ def test_the_callback_traces_after_the_warm_start_and_every_interval_and_refuses
     vanilla = A2C("MlpPolicy", DummyVecEnv([tiny_recommender]), n_steps=4)
     with pytest.raises(TypeError, match="CriticTrace traces a DPG-RA policy"):
         vanilla.learn(4, callback=CriticTrace(probe.pool, every=4, csv_path=tmp_path / "softmax.csv"))
+
+
+def test_the_trace_draws_no_random_number_so_the_run_it_watches_is_the_one_without_it(tmp_path):
+    pool = context_pool(tiny_recommender(), 20, seed=0)
+    actors = []
+    for probes in ([], [CriticTrace(pool, 16, tmp_path / "trace.csv", recommender=tiny_recommender(), played_episodes=2)]):
+        env = VecActionEmbedding(DummyVecEnv([tiny_recommender]), initial_embeddings=ROWS, action_bound=1.0)
+        model = DDPG(PGRATD3Policy, env, learning_starts=8, batch_size=8, seed=0)
+        model.learn(64, callback=probes)
+        actors.append(th.nn.utils.parameters_to_vector(model.policy.actor.parameters()))
+    assert len(pd.read_csv(tmp_path / "trace.csv")) == 5  # at 0, 16, 32, 48 and 64 steps
+    assert th.equal(actors[0], actors[1])
