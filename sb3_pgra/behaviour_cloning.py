@@ -56,9 +56,9 @@ class BehaviourCloningCallback(BaseCallback):
     in the log: RESULTS, "The bandit's policies played in the env"). These steps are not RL's: they
     do not count in ``num_timesteps``, no reward is read, no tuple reaches ĝ's buffer
     (:func:`~sb3_pgra.callbacks.unrecorded_steps`; a ``VecNormalize`` does count them, as any step
-    of the training env), and RL starts from a fresh reset. (The
-    ``imitation`` library's DAgger fits the log-likelihood, the std included; a PG-RA mean needs its
-    regression onto the rows, the std left to RL.)
+    of the training env), and RL starts from a fresh reset. (The ``imitation`` library's DAgger
+    fits the log-likelihood, the std included; a PG-RA mean needs its regression onto the rows, the
+    std left to RL.)
 
     With ``critic_warmup_steps``, RL's first updates fit the value head alone, the policy left as
     cloned: the critic is untrained until then, and its advantages could move the policy off its
