@@ -25,7 +25,8 @@ from sb3_pgra.envs import neighbour_transfer
 
 from .cli import finished_results, run_grid
 from .config import env_id_for, env_kwargs_for
-from .report import aggregate_table
+from .report import aggregate_table, is_reference
+from .runner import run_name
 
 DOMAINS = ("tutorials", "software")
 # PG-RA learner, its vanilla counterpart; DPG-RA against vanilla A2C, as no DDPG acts on the items without a table
@@ -97,6 +98,31 @@ def sweep_table(results: list[dict], out_dir: Path) -> pd.DataFrame:
                 row[f"{learner} / {vanilla}"] = iqm[learner] / iqm[vanilla]
         rows.append(row)
     return pd.DataFrame(rows)
+
+
+def rl_factors(results: list[dict], out_dir: Path) -> pd.DataFrame:
+    """
+    One row per env and algorithm whose runs were evaluated at step 0 (a warm start's own return,
+    before any RL step): RL's factor, the final evaluation's return over the step-0 one's, each
+    the mean over seeds, and each seed's best evaluation, in seed order. An empty table where no
+    run was.
+    """
+    rows = []
+    for result in sorted(results, key=lambda result: result["seed"]):
+        if is_reference(result):
+            continue
+        curve = pd.read_csv(out_dir / "runs" / run_name(result["env"], result["algorithm"], result["seed"]) / "eval.csv")
+        if curve.empty or curve["timesteps"].iloc[0] != 0:
+            continue  # no warm start: the first evaluation comes after RL's first steps
+        returns = curve["mean_return"]
+        rows.append({"env": result["env"], "algorithm": result["algorithm"], "final": returns.iloc[-1],
+                     "start": returns.iloc[0], "best": returns.max()})  # fmt: skip
+    if not rows:
+        return pd.DataFrame()
+    grouped = pd.DataFrame(rows).groupby(["env", "algorithm"], sort=False)
+    best = grouped["best"].agg(lambda values: " / ".join(f"{value:.1f}" for value in values))
+    factor = grouped["final"].mean() / grouped["start"].mean()
+    return pd.DataFrame({"RL's factor": factor, "best evaluation, per seed": best}).reset_index()
 
 
 def plot_sweep(table: pd.DataFrame, out_dir: Path) -> Path:
@@ -171,9 +197,13 @@ def main(argv: list[str] | None = None) -> None:
     grid += ["--workers", str(args.workers), "--output", str(args.output), "--yes"]
     grid += [f"--set={override}" for override in args.overrides] + (["--report-only"] if args.report_only else [])
     run_grid(grid)
-    table = sweep_table(finished_results(args.output), args.output)  # every run the folder holds, as --report-only reads it
-    (args.output / "choice_sweep.md").write_text(table.to_markdown(index=False, floatfmt=".2f") + "\n")
-    print(table.to_markdown(index=False, floatfmt=".2f"))
+    results = finished_results(args.output)  # every run the folder holds, as --report-only reads it
+    table, factors = sweep_table(results, args.output), rl_factors(results, args.output)
+    report = table.to_markdown(index=False, floatfmt=".2f") + "\n"
+    if not factors.empty:
+        report += "\nFrom the warm start (step 0) on:\n\n" + factors.to_markdown(index=False, floatfmt=".2f") + "\n"
+    (args.output / "choice_sweep.md").write_text(report)
+    print(report)
     print(f"Figure: {plot_sweep(table, args.output)}")
 
 

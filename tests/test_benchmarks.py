@@ -380,6 +380,22 @@ def test_carry_over_plans_once_per_env_and_reads_every_table(monkeypatch):
     assert computed == []  # refused before any value was computed
 
 
+def test_rls_factor_is_the_final_return_over_the_warm_starts_and_the_best_evaluation_is_each_seeds(tmp_path):
+    curves = {("a2c", 0): [2.0, 5.0, 3.0], ("a2c", 1): [4.0, 4.5, 9.0], ("ppo", 0): [1.0, 2.0]}
+    for (algorithm, seed), returns in curves.items():
+        run = tmp_path / "runs" / f"tutorials__{algorithm}__seed{seed}"
+        run.mkdir(parents=True)
+        steps = [0, 10_000, 20_000][: len(returns)] if algorithm == "a2c" else [10_000, 20_000]  # ppo: no warm start
+        pd.DataFrame({"timesteps": steps, "mean_return": returns}).to_csv(run / "eval.csv", index=False)
+    results = [{"env": "tutorials", "algorithm": algorithm, "seed": seed} for algorithm, seed in curves]
+    results.append({"env": "tutorials", "algorithm": "ref: one-step greedy", "seed": 0})  # no run folder
+    factors = choice_sweep.rl_factors(results[::-1], tmp_path)  # in seed order, whatever the results' order
+    assert factors["algorithm"].tolist() == ["a2c"]
+    assert factors["RL's factor"].tolist() == pytest.approx([(3.0 + 9.0) / (2.0 + 4.0)])  # the means' ratio
+    assert factors["best evaluation, per seed"].tolist() == ["5.0 / 9.0"]
+    assert choice_sweep.rl_factors(results[2:3], tmp_path).empty
+
+
 def test_the_sweep_table_divides_pgra_by_vanilla_and_reads_the_carry_over(tmp_path):
     results = [
         {"env": env, "algorithm": algorithm, "seed": seed, "final_success_rate": float("nan"), "final_mean_return": value}
