@@ -19,7 +19,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.td3.policies import TD3Policy
 
 from sb3_pgra.action_representation import ActionRepresentation
-from sb3_pgra.callbacks import restart_episodes, unrecorded_steps
+from sb3_pgra.callbacks import restart_episodes
 from sb3_pgra.td3_policies import action_scale
 from sb3_pgra.trainer import grow_optimizer_state
 from sb3_pgra.transitions import Transitions
@@ -54,9 +54,9 @@ class BehaviourCloningCallback(BaseCallback):
     state so far, ``dagger_rounds`` times. A clone of the log alone is fitted on the log's states,
     but deployed in the states its own choices lead to (on the recommenders, 51-77% of them never
     in the log: RESULTS, "The bandit's policies played in the env"). These steps are not RL's: they
-    do not count in ``num_timesteps``, no reward is read, no tuple reaches ĝ's buffer
-    (:func:`~sb3_pgra.callbacks.unrecorded_steps`; a ``VecNormalize`` does count them, as any step
-    of the training env), and RL starts from a fresh reset. (The ``imitation`` library's DAgger
+    do not count in ``num_timesteps``, no reward is read, no tuple reaches ĝ's buffer (its
+    callback records from RL's first rollout on; a ``VecNormalize`` does count them, as any step of
+    the training env), and RL starts from a fresh reset. (The ``imitation`` library's DAgger
     fits the log-likelihood, the std included; a PG-RA mean needs its regression onto the rows, the
     std left to RL.)
 
@@ -268,13 +268,12 @@ class BehaviourCloningCallback(BaseCallback):
         env = self.model.get_env()
         assert env is not None  # learn() has an env
         states, labels = [], []
-        with unrecorded_steps(env):
-            obs = cast(np.ndarray, env.reset())  # flat: DAgger refuses Dict observations
-            for _ in range(self._steps_per_env):
-                states.append(np.asarray(obs))
-                labels.append(self._expert_actions(env))
-                actions, _ = self.model.predict(obs, deterministic=True)
-                obs = cast(np.ndarray, env.step(actions)[0])
+        obs = cast(np.ndarray, env.reset())  # flat: DAgger refuses Dict observations
+        for _ in range(self._steps_per_env):
+            states.append(np.asarray(obs))
+            labels.append(self._expert_actions(env))
+            actions, _ = self.model.predict(obs, deterministic=True)
+            obs = cast(np.ndarray, env.step(actions)[0])
         observations = th.as_tensor(np.concatenate(states).astype(np.float32), device=device)
         return observations, th.as_tensor(np.concatenate(labels), dtype=th.long, device=device)
 

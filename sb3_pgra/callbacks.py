@@ -3,15 +3,14 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
-from contextlib import AbstractContextManager, contextmanager
+from contextlib import AbstractContextManager
 from typing import Any, Literal, cast
 
 import numpy as np
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
-from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, unwrap_vec_wrapper
+from stable_baselines3.common.vec_env import VecEnv, unwrap_vec_wrapper
 
 from sb3_pgra.action_representation import ActionRepresentation
 from sb3_pgra.action_set_growth import collect_on_new_actions, grow_action_set, new_action_count
@@ -244,9 +243,10 @@ class ActionRepresentationCallback(BaseCallback):
                 self.run_initial_phase(n_steps, progress_bar=bool(self.locals.get("progress_bar", False)))
             if random_steps:
                 self._restart_episodes()
-        self._set_recording()
 
     def _on_rollout_start(self) -> None:
+        # Recording starts with RL's first rollout, not here: a callback that steps the envs before
+        # it (BehaviourCloningCallback's DAgger rounds) adds no tuple to ĝ's buffer.
         self._set_recording()
 
     def _on_step(self) -> bool:
@@ -475,25 +475,3 @@ def restart_episodes(model: BaseAlgorithm) -> None:
     vec_normalize = getattr(model, "_vec_normalize_env", None)
     if vec_normalize is not None and hasattr(model, "_last_original_obs"):
         model._last_original_obs = vec_normalize.get_original_obs()
-
-
-@contextmanager
-def unrecorded_steps(env: VecEnv) -> Iterator[None]:
-    """
-    Step ``env`` for something other than the algorithm (DAgger's rounds) unrecorded: every
-    :class:`~sb3_pgra.VecActionEmbedding` in it records no tuple, so none reaches ĝ's buffer or the
-    first rollout's exploration statistics, and its ``recording`` is put back afterwards. A
-    ``VecNormalize`` goes on updating its statistics, as on any step of the training env (SB3's
-    convention: they describe the states the training env visits).
-    """
-    wrappers = []
-    while isinstance(env, VecEnvWrapper):
-        if isinstance(env, VecActionEmbedding):
-            wrappers.append((env, env.recording))
-            env.recording = False
-        env = env.venv
-    try:
-        yield
-    finally:
-        for wrapper, recording in wrappers:
-            wrapper.recording = recording

@@ -10,7 +10,7 @@ from stable_baselines3 import A2C, DDPG
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecNormalize
 
-from sb3_pgra import BehaviourCloningCallback, PGRAPolicy, PGRATD3Policy, VecActionEmbedding
+from sb3_pgra import ActionRepresentationCallback, BehaviourCloningCallback, PGRAPolicy, PGRATD3Policy, VecActionEmbedding
 from sb3_pgra.transitions import Transitions, collect_random_transitions
 
 
@@ -176,12 +176,12 @@ def test_daggers_steps_reach_no_buffer_and_a_vec_normalize_counts_them_as_any_st
     embedding = VecActionEmbedding(venv, initial_embeddings=rows)
     env = VecNormalize(embedding)
     model = A2C(PGRAPolicy, env, n_steps=4, seed=0)
-    embedding.recording = True  # as ActionRepresentationCallback leaves it after its initial phase
+    pgra = ActionRepresentationCallback(initial_phase_steps=0)  # the a-priori rows, updated online
     cloning = BehaviourCloningCallback(chain_log(), epochs=5, expert="expert_action", dagger_rounds=3, dagger_steps=40)
-    model.learn(0, callback=cloning)
-    assert embedding.recording and embedding.pop_recorded() is None  # put back, with nothing recorded
-    # learn()'s reset, each DAgger round's reset and 20 steps, and RL's fresh reset, 2 envs each
-    assert env.obs_rms.count == pytest.approx(1e-4 + 2 * (1 + 3 * (1 + 20) + 1))
+    model.learn(8, callback=[pgra, cloning])  # one rollout of 4 steps on 2 envs
+    assert len(pgra.buffer) == 8  # ĝ's buffer holds the rollout's tuples, none of DAgger's 120
+    # learn()'s reset, each DAgger round's reset and 20 steps, RL's fresh reset and its 4 steps, 2 envs each
+    assert env.obs_rms.count == pytest.approx(1e-4 + 2 * (1 + 3 * (1 + 20) + 1 + 4))
 
 
 def test_dagger_refuses_bad_input():
