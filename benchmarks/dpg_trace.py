@@ -33,7 +33,6 @@ visited contexts.
 from __future__ import annotations
 
 import argparse
-import csv
 from pathlib import Path
 
 import gymnasium as gym
@@ -42,7 +41,6 @@ import pandas as pd
 import torch as th
 from gymnasium import spaces
 from scipy.stats import rankdata
-from stable_baselines3.common.callbacks import BaseCallback
 
 import sb3_pgra  # noqa: F401 (registers the envs)
 from sb3_pgra import ApproximateIndex, NGramRecommenderEnv
@@ -50,6 +48,7 @@ from sb3_pgra.td3_policies import EmbeddingTD3Policy, action_scale
 
 from .config import parse_override, resolve
 from .network_bandit import ContextPool, context_pool
+from .periodic import PeriodicRecorder
 from .references import evaluate_policy_returns
 from .runner import run_name, run_one
 
@@ -157,7 +156,7 @@ def played(
     }
 
 
-class CriticTrace(BaseCallback):
+class CriticTrace(PeriodicRecorder):
     """
     :func:`trace` after the warm start (the callbacks before this one in the list) and every
     ``every`` env steps, and :func:`played` (with a ``recommender``), written to ``csv_path`` as it goes.
@@ -181,27 +180,19 @@ class CriticTrace(BaseCallback):
         seed: int = 0,
         played_episodes: int = 20,
     ):
-        super().__init__()
-        self.pool, self.every, self.csv_path, self.critic_contexts = pool, every, csv_path, critic_contexts
+        super().__init__(every, csv_path, at_start=True)
+        self.pool, self.critic_contexts = pool, critic_contexts
         self.recommender, self.seed, self.played_episodes = recommender, seed, played_episodes
-        self.rows: list[dict[str, float]] = []
-        self._next = every
 
     def _on_training_start(self) -> None:
         policy = self.model.policy
         if not isinstance(policy, EmbeddingTD3Policy) or isinstance(policy.observation_space, spaces.Dict):
             name = type(policy).__name__
             raise TypeError(f"CriticTrace traces a DPG-RA policy of flat observations (ddpg-pgra, td3-pgra), got {name}.")
-        self._next = self.num_timesteps + self.every  # as the evaluation counts
-        self._record()
+        super()._on_training_start()
 
-    def _on_step(self) -> bool:
-        if self.num_timesteps >= self._next:
-            self._next += self.every
-            self._record()
-        return True
-
-    def _record(self) -> None:
+    def record(self) -> dict[str, float]:
+        """:return: One trace's row"""
         policy = self.model.policy
         assert isinstance(policy, EmbeddingTD3Policy)  # checked when training started
         training = policy.training
@@ -211,13 +202,9 @@ class CriticTrace(BaseCallback):
             row = {"timesteps": float(self.num_timesteps), **trace(policy, self.pool, self.critic_contexts, index)}
             if self.recommender is not None:
                 row |= played(policy, self.recommender, self.seed, self.played_episodes, self.critic_contexts, index)
-            self.rows.append(row)
         finally:
             policy.set_training_mode(training)
-        with self.csv_path.open("w", newline="") as handle:
-            writer = csv.DictWriter(handle, fieldnames=list(self.rows[0]))
-            writer.writeheader()
-            writer.writerows(self.rows)
+        return row
 
 
 def traced_run(env: str, algorithm: str, seed: int, args: argparse.Namespace, overrides: dict) -> pd.DataFrame:

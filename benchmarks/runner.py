@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import csv
 import json
 import shutil
 import sys
@@ -39,10 +38,10 @@ from sb3_pgra import (
 )
 
 from .config import RunConfig
+from .periodic import PeriodicRecorder
 from .progress import RunProgress
 
 ALGORITHM_CLASSES: dict[str, type[BaseAlgorithm]] = {"a2c": A2C, "ppo": PPO, "trpo": TRPO, "ddpg": DDPG, "td3": TD3}
-EVAL_FIELDS = ("timesteps", "success_rate", "mean_return", "wall_time_s")
 SAMPLED_FIELD = "mean_return_sampled"  # with ``eval_sampled``: the return of the policy's own samples
 MODE_FIELD = "mean_return_mode"  # with ``eval_mode_samples``: a PG-RA policy deployed by π_o's mode
 
@@ -57,7 +56,7 @@ def evaluation_seed(seed: int, episode: int) -> int:
     return seed * 100_003 + episode
 
 
-class EvaluationCurve(BaseCallback):
+class EvaluationCurve(PeriodicRecorder):
     """
     Every ``eval_freq`` env steps, ``n_episodes`` deterministic episodes on a fresh, un-wrapped
     env: discrete actions from ``predict_discrete`` for PG-RA (how the agent is deployed, through the
@@ -94,19 +93,14 @@ class EvaluationCurve(BaseCallback):
         sampled: bool = False,
         mode_samples: int = 0,
     ):
-        super().__init__()
+        super().__init__(eval_freq, csv_path, at_start=evaluate_at_start)
         if isinstance(mode_samples, bool) or not isinstance(mode_samples, int) or mode_samples < 0:
             raise ValueError(f"eval_mode_samples must be an int of at least 0, got {mode_samples!r}.")
         self.sampled = sampled
         self.mode_samples = mode_samples
-        self.evaluate_at_start = evaluate_at_start
         self.eval_env = gym.make(env_id, **(env_kwargs or {}))
-        self.eval_freq = eval_freq
         self.n_episodes = n_episodes
-        self.csv_path = csv_path
         self.seed = seed
-        self.rows: list[dict[str, float]] = []
-        self._next = eval_freq
         self._start = time.perf_counter()
 
     def last_score(self) -> str:
@@ -140,7 +134,8 @@ class EvaluationCurve(BaseCallback):
             returns.append(total)
         return returns, successes
 
-    def evaluate(self) -> dict[str, float]:
+    def record(self) -> dict[str, float]:
+        """:return: One evaluation's row, logged as ``eval/...``"""
         returns, successes = self.play()
         reported = [float(success) for success in successes if success is not None]
         row = {
@@ -165,30 +160,13 @@ class EvaluationCurve(BaseCallback):
             finally:
                 policy.mode_samples = deployed
             self.logger.record("eval/mean_return_mode", row[MODE_FIELD])
-        self.rows.append(row)
         self.logger.record("eval/success_rate", row["success_rate"])
         self.logger.record("eval/mean_return", row["mean_return"])
-        with open(self.csv_path, "w", newline="") as file:
-            extra = [key for key in (SAMPLED_FIELD, MODE_FIELD) if key in row]
-            writer = csv.DictWriter(file, fieldnames=[*EVAL_FIELDS, *extra])
-            writer.writeheader()
-            writer.writerows(self.rows)
         return row
 
     @property
     def _plays_mode(self) -> bool:
         return self.mode_samples > 0 and hasattr(self.model.policy, "mode_samples")
-
-    def _on_training_start(self) -> None:
-        self._next = self.num_timesteps + self.eval_freq  # a learn() that goes on from an earlier one's steps
-        if self.evaluate_at_start:
-            self.evaluate()
-
-    def _on_step(self) -> bool:
-        if self.num_timesteps >= self._next:
-            self._next += self.eval_freq
-            self.evaluate()
-        return True
 
 
 def class_name(value: Any) -> str:
@@ -327,7 +305,7 @@ def run_one(
         if config.fixed_embeddings == "random":  # the random-table baseline: its arbitrary actions are the point
             warnings.simplefilter("ignore", UnfittedTableWarning)
         model.learn(total_steps, callback=[*callbacks, *watchers], tb_log_name=config.algorithm)
-    final = curve.rows[-1] if curve.rows and curve.rows[-1]["timesteps"] >= model.num_timesteps else curve.evaluate()
+    final = curve.rows[-1] if curve.rows and curve.rows[-1]["timesteps"] >= model.num_timesteps else curve.add_row()
     result: dict[str, Any] = {
         "env": config.env,
         "algorithm": config.algorithm,
