@@ -111,7 +111,8 @@ class BehaviourCloningCallback(BaseCallback):
     :param critic_warmup_steps: RL steps (these count in ``num_timesteps``) whose updates train the
         value head only: every other parameter of the policy but a PG-RA table's (a DPG-RA policy's
         actor) is frozen until a rollout ends past them (counted from ``learning_starts`` for DDPG
-        and TD3, whose first update comes then). 0: none
+        and TD3, whose first update comes then), in this callback's ``learn()`` calls only: between
+        them (a model saved, or trained on without the callback) every parameter trains. 0: none
     :param cloning_during_rl: Cloning minibatches after each rollout (an off-policy algorithm's:
         each ``train_freq`` collection), before RL's update on it (none during the critic's
         warm-up); 0: the warm start only
@@ -176,7 +177,8 @@ class BehaviourCloningCallback(BaseCallback):
         self.stats: dict[str, float] = {}
 
     def _on_training_start(self) -> None:
-        if self.done:  # a later learn() goes on from the policy as RL left it
+        if self.done:  # a later learn() goes on from the policy as RL left it, in the warm-up if it is not over
+            self._set_frozen(True)
             return
         policy = self.model.policy
         table = getattr(policy, "action_representation", None)
@@ -228,18 +230,25 @@ class BehaviourCloningCallback(BaseCallback):
             self._cloner = cloner(observations, actions, seed=self.seed)
         if self.critic_warmup_steps:
             self._frozen = [param for param in actor_parameters(policy) if param.requires_grad]
-            for param in self._frozen:
-                param.requires_grad_(False)
+            self._set_frozen(True)
             # an off-policy algorithm acts uniformly and trains nothing until learning_starts
             first_update = max(self.num_timesteps, getattr(self.model, "learning_starts", 0))
             self._warmup_end = first_update + self.critic_warmup_steps
         self.done = True
 
+    def _on_training_end(self) -> None:
+        # the freeze holds within this callback's learn() calls only: a model saved, or trained on
+        # without the callback, before the warm-up's end has an actor that trains
+        self._set_frozen(False)
+
+    def _set_frozen(self, frozen: bool) -> None:
+        for param in self._frozen:
+            param.requires_grad_(not frozen)
+
     def _on_rollout_end(self) -> None:
         # before the update on this rollout: past the warm-up, the policy trains too
         if self._frozen and self.num_timesteps > self._warmup_end:
-            for param in self._frozen:
-                param.requires_grad_(True)
+            self._set_frozen(False)
             self._frozen = []
         if self._cloner is not None and not self._frozen:
             self.logger.record("pgra/cloning_during_rl_loss", self._cloner.step(self.cloning_during_rl))

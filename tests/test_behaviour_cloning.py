@@ -204,6 +204,8 @@ def test_the_critic_warm_up_trains_the_value_head_alone_then_the_policy_too(pgra
     actor = {name for name in actor if not name.startswith(not_actor)}
     cloning = BehaviourCloningCallback(chain_log(), epochs=5, critic_warmup_steps=16)
     model.learn(0, callback=cloning)
+    # between learn() calls the actor trains (saved, or trained on without the callback)
+    assert actor and all(param.requires_grad for name, param in policy.named_parameters() if name in actor)
     cloned = {name: param.detach().clone() for name, param in policy.named_parameters()}
     value = {name for name in cloned if name.startswith(("value_net", "mlp_extractor.value_net"))}
     model.learn(16, callback=cloning, reset_num_timesteps=False)  # two updates, on rollouts within the warm-up
