@@ -25,8 +25,7 @@ from sb3_pgra.envs import neighbour_transfer
 
 from .cli import finished_results, run_grid
 from .config import env_id_for, env_kwargs_for
-from .report import aggregate_table, is_reference
-from .runner import run_name
+from .report import aggregate_table, is_reference, run_dir_of
 
 DOMAINS = ("tutorials", "software")
 # PG-RA learner, its vanilla counterpart; DPG-RA against vanilla A2C, as no DDPG acts on the items without a table
@@ -111,7 +110,7 @@ def rl_factors(results: list[dict], out_dir: Path) -> pd.DataFrame:
     for result in sorted(results, key=lambda result: result["seed"]):
         if is_reference(result):
             continue
-        curve = pd.read_csv(out_dir / "runs" / run_name(result["env"], result["algorithm"], result["seed"]) / "eval.csv")
+        curve = pd.read_csv(run_dir_of(out_dir, result) / "eval.csv")
         if curve.empty or curve["timesteps"].iloc[0] != 0:
             continue  # no warm start: the first evaluation comes after RL's first steps
         returns = curve["mean_return"]

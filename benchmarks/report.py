@@ -29,7 +29,8 @@ def is_reference(result: dict) -> bool:
     return result["algorithm"].startswith(REFERENCE_PREFIX)
 
 
-def _run_dir(out_dir: Path, result: dict) -> Path:
+def run_dir_of(out_dir: Path, result: dict) -> Path:
+    """:return: The folder of the run ``result`` describes under ``out_dir``"""
     return out_dir / "runs" / run_name(result["env"], result["algorithm"], result["seed"])
 
 
@@ -44,7 +45,7 @@ def with_extra_finals(out_dir: Path, result: dict) -> dict:
     """:return: ``result`` with its last evaluation's sampled and mode returns, where its curve has them"""
     if is_reference(result):
         return result
-    last = pd.read_csv(_run_dir(out_dir, result) / "eval.csv").iloc[-1]
+    last = pd.read_csv(run_dir_of(out_dir, result) / "eval.csv").iloc[-1]
     fields = (SAMPLED_FIELD, MODE_FIELD)
     return {**result, **{f"final_{field}": float(last[field]) for field in fields if field in last}}
 
@@ -61,7 +62,7 @@ def plot_learning_curves(out_dir: Path, results: list[dict]) -> list[Path]:
     """One figure per env: evaluation success rate (or return) over env steps, mean ± std over seeds."""
     by_env: dict[str, dict[str, list[pd.DataFrame]]] = defaultdict(lambda: defaultdict(list))
     for result in results:
-        curve = _run_dir(out_dir, result) / "eval.csv"
+        curve = run_dir_of(out_dir, result) / "eval.csv"
         if curve.exists():
             by_env[result["env"]][result["algorithm"]].append(pd.read_csv(curve))
     paths = []
@@ -97,7 +98,7 @@ def plot_embeddings(out_dir: Path, results: list[dict]) -> list[Path]:
     paths = []
     done = set()
     for result in sorted(results, key=lambda r: (r["env"], r["algorithm"], r["seed"])):
-        run_dir = _run_dir(out_dir, result)
+        run_dir = run_dir_of(out_dir, result)
         truth_path, table_path = run_dir / "true_displacements.npy", run_dir / "table.npy"
         if result["env"] in done or not truth_path.exists() or not table_path.exists():
             continue
@@ -199,7 +200,7 @@ def runs_table(out_dir: Path, results: list[dict], threshold: float = 0.8) -> pd
     rows = []
     learners = [result for result in results if not is_reference(result)]
     for result in sorted(learners, key=lambda r: (r["env"], r["algorithm"], r["seed"])):
-        curve = pd.read_csv(_run_dir(out_dir, result) / "eval.csv")
+        curve = pd.read_csv(run_dir_of(out_dir, result) / "eval.csv")
         reached = curve.loc[curve["success_rate"] >= threshold, "timesteps"]
         has_success = np.isfinite(result["final_success_rate"])
         rows.append(
